@@ -1,0 +1,39 @@
+"""The ego's candidate plans: a padded batch of trajectories (SPEC section 5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Plan columns.
+PX, PY, PHEADING, PSPEED, PACCEL, PCURVATURE = range(6)
+PLAN_COLUMNS = ("x", "y", "heading", "speed", "acceleration", "curvature")
+PLAN_DIM = 6
+
+
+@dataclass(frozen=True, eq=False)
+class Plans:
+    """``traj [N, T+1, 6]`` (t0 and the T steps after it) with a validity ``mask [N]``.
+
+    Padded rows (``mask == False``) hold a copy of the ego state at every step so that code
+    which ignores the mask still sees finite, physically meaningful numbers.
+    """
+
+    traj: np.ndarray  # [N, T+1, 6] float64, columns PLAN_COLUMNS
+    mask: np.ndarray  # [N] bool
+
+    def __post_init__(self) -> None:
+        if self.traj.ndim != 3 or self.traj.shape[-1] != PLAN_DIM:
+            raise ValueError(f"plans.traj: expected shape [N, T+1, {PLAN_DIM}], got {self.traj.shape}")
+        if self.mask.shape != self.traj.shape[:1]:
+            raise ValueError(f"plans.mask: expected shape {self.traj.shape[:1]}, got {self.mask.shape}")
+
+    @property
+    def num_valid(self) -> int:
+        return int(self.mask.sum())
+
+    @property
+    def valid(self) -> np.ndarray:
+        """``[N_valid, T+1, 6]`` the unpadded plans."""
+        return self.traj[self.mask]

@@ -1,0 +1,1 @@
+"""Scene sources: procedural (``synthetic``), hand-built (``handmade``) and real logs."""
