@@ -293,8 +293,11 @@ class DrivableArea:
         S = self._padded
         x0, y0, x1, y1 = i0[..., 0], i0[..., 1], i1[..., 0], i1[..., 1]
         fx, fy = f[..., 0], f[..., 1]
-        return ((S[x0, y0] * (1 - fx) + S[x1, y0] * fx) * (1 - fy)
-                + (S[x0, y1] * (1 - fx) + S[x1, y1] * fx) * fy)
+        val = ((S[x0, y0] * (1 - fx) + S[x1, y0] * fx) * (1 - fy)
+               + (S[x0, y1] * (1 - fx) + S[x1, y1] * fx) * fy)
+        rel = (p - self.origin) / (self.n * self.resolution)
+        outside = np.any((rel < 0.0) | (rel > 1.0), axis=-1)
+        return np.where(outside, -self.clip, val)
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         return self.margin(points) > 0
