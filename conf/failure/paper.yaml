@@ -1,0 +1,15 @@
+# Perception-failure injection, paper Algorithm 1 (SPEC section 7).
+mode: paper            # paper | phantom (phantom: a borrowed state placed at the monitor position)
+failures_per_scene: 25 # K (the single-failure set uses 1)
+p_near: 0.7            # probability of sampling the monitor position near an existing agent
+sigma_near: 1.0        # m, std of the offset from that agent
+sigma_far: 20.0        # m, std of the position around the ego otherwise
+r_near: 2.0            # m, agents within this radius of the monitor position count as nearby
+# Branch 1 (scene without agents): a random plausible agent on a lane.
+plausible:
+  max_distance: 60.0   # m from the ego along the map
+  speed_factor: [0.5, 1.1]   # x lane speed limit
+  vehicle_length: [4.0, 5.2] # m
+  vehicle_width: [1.7, 2.0]  # m
+# Phantom mode: snap the heading to the lane when the position is this close to a lane.
+phantom_snap_distance: 2.0

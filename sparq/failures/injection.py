@@ -1,0 +1,172 @@
+"""Perception-failure injection: paper Algorithm 1 (SPEC section 7).
+
+For each failure a monitor position ``p_mon`` is sampled, near an existing agent with
+probability ``p_near`` ("prioritise failures near existing agents"), else around the ego. Then
+exactly one of three branches applies:
+
+1. the scene has no agents: the failure is a random plausible vehicle on a lane;
+   perceived = scene, monitored = scene + failure;
+2. no agent within ``r_near`` of ``p_mon``: the failure is the state of a random agent of the
+   scene (the monitor flags something already perceived, so labels equal those without
+   failure; this teaches the general safety-filter behaviour); perceived = scene,
+   monitored = scene + failure. With ``mode: phantom`` the borrowed state is moved to
+   ``p_mon`` instead (heading snapped to a lane there), creating a missed agent anywhere;
+3. an agent is within ``r_near``: one of them, at random, is the missed agent;
+   perceived = scene without it, monitored = scene.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sparq.config import ConfigError, require
+from sparq.scene.geometry import LaneIndex
+from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
+
+BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT = 1, 2, 3
+BRANCH_NAMES = {1: "no_agents", 2: "not_nearby", 3: "missed_agent"}
+FAILURE_FEATURES = ("x", "y", "heading", "speed", "length", "width", "type", "valid")
+MODES = ("paper", "phantom")
+
+
+@dataclass(frozen=True)
+class FailureConfig:
+    """Settings of :func:`sample_failures` (defaults: ``conf/failure/paper.yaml``)."""
+
+    mode: str
+    failures_per_scene: int
+    p_near: float
+    sigma_near: float
+    sigma_far: float
+    r_near: float
+    plausible: dict
+    phantom_snap_distance: float
+
+    @classmethod
+    def from_conf(cls, cfg: Any) -> FailureConfig:
+        d = dict(cfg)
+        missing = [k for k in cls.__dataclass_fields__ if k not in d]
+        if missing:
+            raise ConfigError(f"failure config: missing keys {missing}")
+        c = cls(**{k: d[k] for k in cls.__dataclass_fields__})
+        c.validate()
+        return c
+
+    def validate(self) -> None:
+        require(self.mode in MODES, "failure.mode", f"must be one of {MODES}, got {self.mode!r}")
+        require(int(self.failures_per_scene) >= 1, "failure.failures_per_scene",
+                f"must be >= 1, got {self.failures_per_scene}")
+        require(0.0 <= self.p_near <= 1.0, "failure.p_near", f"must be in [0, 1], got {self.p_near}")
+        for k in ("sigma_near", "sigma_far", "r_near"):
+            require(getattr(self, k) > 0, f"failure.{k}", f"must be > 0, got {getattr(self, k)}")
+        p = self.plausible
+        require(p["max_distance"] > 0, "failure.plausible.max_distance", "must be > 0")
+        for k in ("speed_factor", "vehicle_length", "vehicle_width"):
+            lo, hi = p[k]
+            require(0 <= lo <= hi, f"failure.plausible.{k}", f"must be [lo, hi] with 0 <= lo <= hi, got {[lo, hi]}")
+
+
+@dataclass(frozen=True)
+class Failure:
+    """One injected perception failure: the monitor's report and how it edits the scene."""
+
+    branch: int  # BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY or BRANCH_MISSED_AGENT
+    monitor_xy: np.ndarray  # [2] sampled monitor position (scene frame)
+    state: np.ndarray  # [7] reported agent state at t0 (scene frame)
+    agent_type: int
+    agent_index: int  # agent of the scene whose state was used, -1 for none
+    history: np.ndarray | None = None  # [H, 7] history of the reported agent when known
+
+    def perceived(self, scene: Scene) -> Scene:
+        """What the ego's perception saw (the planner's input)."""
+        if self.branch == BRANCH_MISSED_AGENT:
+            return scene.remove_agent(self.agent_index)
+        return scene
+
+    def monitored(self, scene: Scene) -> Scene:
+        """The scene as the monitor says it is (the labels' ground truth)."""
+        if self.branch == BRANCH_MISSED_AGENT:
+            return scene
+        hist = self.history if self.history is not None else self.state
+        return scene.add_agent(hist, self.agent_type)
+
+    def network_vector(self) -> np.ndarray:
+        """``[8]`` x, y, heading, speed, length, width, type, valid (valid = 1)."""
+        s = self.state
+        return np.array([s[X], s[Y], s[HEADING], np.hypot(s[VX], s[VY]), s[LENGTH], s[WIDTH],
+                         float(self.agent_type), 1.0])
+
+
+NO_FAILURE_VECTOR = np.zeros(len(FAILURE_FEATURES))  # valid = 0: "no monitor report"
+
+
+def _plausible_state(scene: Scene, rng: np.random.Generator, cfg: FailureConfig) -> np.ndarray:
+    m, ego = scene.map, scene.ego[-1]
+    p = cfg.plausible
+    d = np.linalg.norm(m.lane_xy - ego[:2], axis=1)
+    lane_of = m.lane_index
+    # Candidate centerline points within reach, excluding each lane's last point (no tangent).
+    last = np.zeros(len(d), bool)
+    last[m.lane_offsets[1:] - 1] = True
+    cand = np.flatnonzero((d <= p["max_distance"]) & ~last & (d > 1e-9))
+    if len(cand) == 0:
+        cand = np.flatnonzero(~last)
+    k = int(rng.choice(cand))
+    tangent = m.lane_xy[k + 1] - m.lane_xy[k]
+    heading = float(np.arctan2(tangent[1], tangent[0]))
+    speed = float(rng.uniform(*p["speed_factor"]) * m.lane_speed_limit[lane_of[k]])
+    return np.array([m.lane_xy[k, 0], m.lane_xy[k, 1], heading, speed * np.cos(heading),
+                     speed * np.sin(heading), rng.uniform(*p["vehicle_length"]),
+                     rng.uniform(*p["vehicle_width"])])
+
+
+def _phantom_state(scene: Scene, borrowed: np.ndarray, p_mon: np.ndarray, cfg: FailureConfig,
+                   lane_index: LaneIndex) -> np.ndarray:
+    s = np.array(borrowed, dtype=np.float64)
+    speed = np.hypot(s[VX], s[VY])
+    s[X], s[Y] = p_mon
+    match = lane_index.lookup(p_mon[None], max_offset=cfg.phantom_snap_distance, require_inside=True)
+    if match.lane[0] >= 0:
+        s[HEADING] = match.heading[0]
+    s[VX], s[VY] = speed * np.cos(s[HEADING]), speed * np.sin(s[HEADING])
+    return s
+
+
+def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
+                    num: int | None = None, lane_index: LaneIndex | None = None) -> list[Failure]:
+    """Draw ``num`` (default ``cfg.failures_per_scene``) failures for ``scene`` (Algorithm 1)."""
+    num = cfg.failures_per_scene if num is None else num
+    present = np.flatnonzero(scene.agents_valid[:, -1])
+    pos = scene.agents[present, -1, :2]
+    ego_xy = scene.ego[-1, :2]
+    if cfg.mode == "phantom" and lane_index is None:
+        lane_index = LaneIndex(scene.map)
+    out: list[Failure] = []
+    for _ in range(num):
+        if len(present) and rng.random() < cfg.p_near:
+            anchor = pos[rng.integers(len(present))]
+            p_mon = anchor + rng.normal(0.0, cfg.sigma_near, 2)
+        else:
+            p_mon = ego_xy + rng.normal(0.0, cfg.sigma_far, 2)
+        if len(present) == 0:
+            state = _plausible_state(scene, rng, cfg)
+            out.append(Failure(BRANCH_NO_AGENTS, p_mon, state, VEHICLE, -1))
+            continue
+        nearby = present[np.linalg.norm(pos - p_mon, axis=1) <= cfg.r_near]
+        if len(nearby) == 0:
+            j = int(present[rng.integers(len(present))])
+            hist = scene.agents[j]
+            state = hist[-1].copy()
+            if cfg.mode == "phantom":
+                state = _phantom_state(scene, state, p_mon, cfg, lane_index)
+                hist = None
+            out.append(Failure(BRANCH_NOT_NEARBY, p_mon, state, int(scene.agents_type[j]), j,
+                               None if hist is None else np.array(hist)))
+        else:
+            j = int(nearby[rng.integers(len(nearby))])
+            out.append(Failure(BRANCH_MISSED_AGENT, p_mon, scene.agents[j, -1].copy(),
+                               int(scene.agents_type[j]), j, np.array(scene.agents[j])))
+    return out

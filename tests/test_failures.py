@@ -1,0 +1,93 @@
+"""Failure injection follows Algorithm 1: three branches, near-agent-first sampling."""
+
+import numpy as np
+import pytest
+
+from sparq.config import ConfigError, load_conf
+from sparq.failures import (
+    BRANCH_MISSED_AGENT, BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, FailureConfig, sample_failures,
+)
+from sparq.scene import VEHICLE
+from sparq.scenes.handmade import make_scene, straight_road
+
+
+@pytest.fixture()
+def cfg() -> FailureConfig:
+    return FailureConfig.from_conf(load_conf("failure/paper"))
+
+
+def road_scene(agents):
+    return make_scene(straight_road(2), (0, 0, 0, 10), agents=agents)
+
+
+def test_missed_agent_branch_removes_it_from_the_perceived_scene(cfg):
+    sc = road_scene([((20, 0, 0, 5), VEHICLE), ((60, 3.5, 0, 8), VEHICLE)])
+    fs = sample_failures(sc, np.random.default_rng(0), cfg, num=400)
+    missed = [f for f in fs if f.branch == BRANCH_MISSED_AGENT]
+    assert missed
+    for f in missed[:20]:
+        per, mon = f.perceived(sc), f.monitored(sc)
+        assert per.num_agents == 1 and mon is sc
+        assert f.agent_index not in [int(i) for i in per.agents_id]
+        np.testing.assert_array_equal(f.state, sc.agents[f.agent_index, -1])
+        assert np.linalg.norm(f.monitor_xy - f.state[:2]) <= cfg.r_near
+
+
+def test_not_nearby_branch_duplicates_a_perceived_agent(cfg):
+    sc = road_scene([((20, 0, 0, 5), VEHICLE)])
+    fs = sample_failures(sc, np.random.default_rng(1), cfg, num=300)
+    far = [f for f in fs if f.branch == BRANCH_NOT_NEARBY]
+    assert far
+    f = far[0]
+    assert f.perceived(sc) is sc
+    mon = f.monitored(sc)
+    assert mon.num_agents == 2
+    np.testing.assert_array_equal(mon.agents[1], sc.agents[0])
+    assert np.linalg.norm(f.monitor_xy - sc.agents[0, -1, :2]) > cfg.r_near
+
+
+def test_branch_shares_follow_p_near(cfg):
+    # One isolated agent: near-sampling lands within r_near with prob P(|N(0,1)^2| <= 2) = 1 - exp(-2).
+    sc = road_scene([((40, 0, 0, 5), VEHICLE)])
+    n = 4000
+    fs = sample_failures(sc, np.random.default_rng(2), cfg, num=n)
+    share3 = np.mean([f.branch == BRANCH_MISSED_AGENT for f in fs])
+    expected = cfg.p_near * (1 - np.exp(-cfg.r_near ** 2 / (2 * cfg.sigma_near ** 2)))
+    assert abs(share3 - expected) < 4 * np.sqrt(expected * (1 - expected) / n)
+
+
+def test_no_agents_branch_places_a_plausible_vehicle_on_a_lane(cfg):
+    sc = road_scene([])
+    fs = sample_failures(sc, np.random.default_rng(3), cfg, num=50)
+    assert all(f.branch == BRANCH_NO_AGENTS for f in fs)
+    for f in fs:
+        assert abs(f.state[1]) < 1e-9 or abs(f.state[1] - 3.5) < 1e-9  # on a centerline
+        assert abs(f.state[2]) < 1e-9  # lane heading
+        assert 0.5 * 15 - 1e-9 <= np.hypot(f.state[3], f.state[4]) <= 1.1 * 15 + 1e-9
+        assert f.monitored(sc).num_agents == 1 and f.perceived(sc) is sc
+        assert f.network_vector()[-1] == 1.0
+
+
+def test_phantom_mode_moves_the_borrowed_state_to_the_monitor(cfg):
+    c = FailureConfig.from_conf(load_conf("failure/paper", mode="phantom"))
+    sc = road_scene([((20, 0, 0.2, 5), VEHICLE)])
+    fs = [f for f in sample_failures(sc, np.random.default_rng(4), c, num=300) if f.branch == BRANCH_NOT_NEARBY]
+    f = fs[0]
+    np.testing.assert_allclose(f.state[:2], f.monitor_xy)
+    assert f.monitored(sc).num_agents == 2
+
+
+def test_same_seed_same_failures(cfg):
+    sc = road_scene([((20, 0, 0, 5), VEHICLE), ((60, 3.5, 0, 8), VEHICLE)])
+    a = sample_failures(sc, np.random.default_rng(7), cfg)
+    b = sample_failures(sc, np.random.default_rng(7), cfg)
+    assert len(a) == cfg.failures_per_scene
+    for x, y in zip(a, b):
+        assert x.branch == y.branch and np.array_equal(x.state, y.state)
+
+
+@pytest.mark.parametrize("key,value", [("p_near", 1.5), ("r_near", 0.0), ("mode", "bogus"),
+                                       ("failures_per_scene", 0)])
+def test_bad_config_names_the_key(key, value):
+    with pytest.raises(ConfigError, match=key):
+        FailureConfig.from_conf(load_conf("failure/paper", **{key: value}))
