@@ -1,0 +1,177 @@
+"""Per-map lane structures shared by the predictors and the trajectory tree.
+
+:class:`LaneGraph` wraps a map once: its :class:`~sparq.scene.geometry.LaneIndex`, the lane
+lengths, the *straightest successor* of every lane (the successor with the smallest heading
+change at the joint) and, built lazily and memoised, successor *chains*: a lane's centerline
+joined with the centerlines of the lanes that follow it (along the route where the route
+continues, else the straightest successor) up to a look-ahead distance. A chain is one polyline
+with its own arc length, so "advance ``s`` metres along the lane and whatever comes after it" is
+a single interpolation.
+
+:class:`ChainBatch` concatenates several chains so that points on many chains (one chain index
+per query) are interpolated in one vectorised call. Beyond either end of a chain the polyline is
+extended straight along its end tangent. Headings are interpolated between vertex tangents, so
+points offset laterally from a chain move continuously.
+
+:func:`lane_graph` returns the memoised :class:`LaneGraph` of a map (keyed on the map object, so
+scenes that share a map -- edits such as ``remove_agent``/``add_agent`` do -- share it).
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+
+from sparq.scene.geometry import LaneIndex
+from sparq.scene.model import NO_LANE, MapData, wrap_angle
+
+
+@dataclass(frozen=True, eq=False)
+class Chain:
+    """One lane followed by its successors, as a single polyline."""
+
+    xy: np.ndarray  # [P, 2] vertices (duplicate joints dropped)
+    cum: np.ndarray  # [P] arc length from the chain start
+    lanes: np.ndarray  # [K] lane indices along the chain, first = the start lane
+    lane_start: np.ndarray  # [K] chain arc length where each lane starts
+
+    @property
+    def length(self) -> float:
+        return float(self.cum[-1])
+
+    def lane_at(self, s: np.ndarray) -> np.ndarray:
+        """Lane index under chain arc length ``s`` (first/last lane beyond the ends)."""
+        k = np.clip(np.searchsorted(self.lane_start, s, side="right") - 1, 0, len(self.lanes) - 1)
+        return self.lanes[k]
+
+
+class LaneGraph:
+    """A map's lane index, straightest successors and memoised successor chains."""
+
+    def __init__(self, m: MapData, lane_index: LaneIndex | None = None) -> None:
+        self.map = m
+        self.index = lane_index if lane_index is not None else LaneIndex(m)
+        L = m.num_lanes
+        off = m.lane_offsets
+        xy = m.lane_xy
+        d0 = xy[off[:-1] + 1] - xy[off[:-1]]
+        d1 = xy[off[1:] - 1] - xy[off[1:] - 2]
+        self.lane_start_heading = np.arctan2(d0[:, 1], d0[:, 0])
+        self.lane_end_heading = np.arctan2(d1[:, 1], d1[:, 0])
+        self.lane_length = self.index.lane_length
+        src = np.repeat(np.arange(L), np.diff(m.lane_succ_offsets))
+        dst = m.lane_succ
+        turn = np.abs(wrap_angle(self.lane_start_heading[dst] - self.lane_end_heading[src]))
+        order = np.lexsort((dst, turn, src))  # by lane, then smallest turn, then lowest index
+        src_o, dst_o = src[order], dst[order]
+        first = np.ones(len(order), bool)
+        first[1:] = src_o[1:] != src_o[:-1]
+        self.straightest = np.full(L, NO_LANE, np.int64)
+        self.straightest[src_o[first]] = dst_o[first]
+        self._chains: dict[tuple, Chain] = {}
+
+    def next_lane(self, lane: int, route: tuple[int, ...] = ()) -> int:
+        """The lane after ``lane``: the route's next lane when the route continues through
+        ``lane`` to one of its successors, else the straightest successor (-1 at a dead end)."""
+        if route:
+            succ = self.map.successors(lane)
+            for i, r in enumerate(route[:-1]):
+                if r == lane and route[i + 1] in succ:
+                    return int(route[i + 1])
+        return int(self.straightest[lane])
+
+    def chain(self, lane: int, lookahead: float, max_lanes: int, route: tuple[int, ...] = ()) -> Chain:
+        """``lane`` and its successors until the chain extends ``lookahead`` m past the end of
+        ``lane`` or holds ``max_lanes`` lanes (memoised)."""
+        key = (int(lane), float(lookahead), int(max_lanes), tuple(int(r) for r in route))
+        hit = self._chains.get(key)
+        if hit is not None:
+            return hit
+        m = self.map
+        lanes = [int(lane)]
+        need = self.lane_length[lane] + lookahead
+        total = self.lane_length[lane]
+        while total < need and len(lanes) < max_lanes:
+            nxt = self.next_lane(lanes[-1], key[3])
+            if nxt == NO_LANE:
+                break
+            lanes.append(nxt)
+            total += self.lane_length[nxt]
+        parts, starts, s = [], [], 0.0
+        for ln in lanes:
+            p = m.lane(ln)
+            if parts and np.linalg.norm(parts[-1][-1] - p[0]) < 1e-6:
+                p = p[1:]
+            starts.append(s)
+            s += float(self.lane_length[ln])
+            parts.append(p)
+        xy = np.concatenate(parts, axis=0)
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        keep = np.concatenate([[True], seg > 1e-9])
+        xy = xy[keep]
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        ch = Chain(xy=xy, cum=cum, lanes=np.asarray(lanes, np.int64), lane_start=np.asarray(starts))
+        self._chains[key] = ch
+        return ch
+
+
+class ChainBatch:
+    """Several chains concatenated for vectorised interpolation (one chain index per query)."""
+
+    def __init__(self, chains: list[Chain]) -> None:
+        self.chains = chains
+        n = np.array([len(c.xy) for c in chains], np.int64)
+        self.first = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+        self.last = self.first + n - 1
+        self.length = np.array([c.length for c in chains])
+        self.xy = np.concatenate([c.xy for c in chains], axis=0)
+        # Chains laid end to end with a 1 m gap keep one global, increasing arc length.
+        self.shift = np.concatenate([[0.0], np.cumsum(self.length + 1.0)[:-1]])
+        self.cum = np.concatenate([c.cum + sh for c, sh in zip(chains, self.shift)])
+        d = np.diff(self.xy, axis=0)
+        seg_heading = np.arctan2(d[:, 1], d[:, 0])  # [P-1], entries across chain borders unused
+        # Vertex tangents: mean direction of the adjacent segments within the chain.
+        P = len(self.xy)
+        before = np.concatenate([[0.0], seg_heading])
+        after = np.concatenate([seg_heading, [0.0]])
+        is_first = np.zeros(P, bool)
+        is_first[self.first] = True
+        is_last = np.zeros(P, bool)
+        is_last[self.last] = True
+        before = np.where(is_first, after, before)
+        after = np.where(is_last, before, after)
+        self.vertex_heading = np.arctan2(np.sin(before) + np.sin(after), np.cos(before) + np.cos(after))
+        self.seg_heading = np.concatenate([seg_heading, [0.0]])
+
+    def interpolate(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points ``[..., 2]`` and headings ``[...]`` at arc length ``s`` on chains ``k``
+        (broadcast); straight extension along the end tangents outside ``[0, length]``."""
+        k, s = np.broadcast_arrays(np.asarray(k, np.int64), np.asarray(s, np.float64))
+        first, last = self.first[k], self.last[k]
+        q = np.clip(s, 0.0, self.length[k]) + self.shift[k]
+        seg = np.clip(np.searchsorted(self.cum, q, side="right") - 1, first, last - 1)
+        a = self.xy[seg]
+        seg_len = np.maximum(self.cum[seg + 1] - self.cum[seg], 1e-12)
+        u = (s + self.shift[k] - self.cum[seg]) / seg_len  # unclamped: extrapolates at the ends
+        inside = np.clip(u, 0.0, 1.0)
+        h0, h1 = self.vertex_heading[seg], self.vertex_heading[seg + 1]
+        heading = wrap_angle(h0 + wrap_angle(h1 - h0) * inside)
+        sh = self.seg_heading[seg]
+        # Position: along the segment direction (exact on the polyline, straight beyond the ends).
+        dist = u * seg_len
+        xy = a + dist[..., None] * np.stack([np.cos(sh), np.sin(sh)], axis=-1)
+        return xy, heading
+
+
+_GRAPHS: weakref.WeakKeyDictionary[MapData, LaneGraph] = weakref.WeakKeyDictionary()
+
+
+def lane_graph(m: MapData, lane_index: LaneIndex | None = None) -> LaneGraph:
+    """The memoised :class:`LaneGraph` of map ``m`` (a given ``lane_index`` of ``m`` is reused)."""
+    g = _GRAPHS.get(m)
+    if g is None or (lane_index is not None and g.index is not lane_index):
+        g = LaneGraph(m, lane_index)
+        _GRAPHS[m] = g
+    return g

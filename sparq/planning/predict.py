@@ -1,0 +1,177 @@
+"""Futures of the other agents over the plan horizon (SPEC section 4).
+
+- Vehicles: *lane-keep*. The agent's state at t0 is matched to a lane (candidate lanes whose
+  projection of the agent lies within the lane, ``|lateral offset| < lane_max_offset`` and
+  ``|heading difference| < lane_max_heading_error``; the one minimising
+  ``|offset| + lane_heading_weight * |heading difference|`` wins). The agent then advances along
+  that lane's centerline and its straightest successors (smallest heading change at each joint,
+  up to ``successor_lookahead`` m past the lane end, straight beyond) at its current speed, its
+  lateral offset decays as ``d0 * exp(-t / offset_time_constant)``, and its heading is the
+  centerline tangent at its arc length. A vehicle with no lane match, or slower than
+  ``lane_keep_min_speed`` (a parked car must not slide onto the centerline), moves at constant
+  velocity.
+- Pedestrians and cyclists: constant velocity, heading held.
+- Static objects: stay in place.
+
+Agents not valid at t0 are predicted from their last valid history state, first carried to t0
+at constant velocity. Arc length is advanced at the agent's speed along the centerline (the
+small ``1 - curvature * offset`` correction of an offset path is ignored).
+
+Everything is vectorised over agents and time; the only Python loop is over the distinct lanes
+matched in a scene, to fetch their memoised successor chains (:mod:`sparq.planning.lanegraph`).
+:func:`predict_agent_state` predicts one extra agent (the failure injector's) through the same
+vectorised code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from omegaconf import DictConfig
+
+from sparq.config import require
+from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
+from sparq.scene.geometry import LaneIndex
+from sparq.scene.model import (
+    HEADING, NO_LANE, STATE_DIM, STATIC, VEHICLE, VX, VY, X, Y, Scene,
+)
+
+# Prediction columns.
+PRED_X, PRED_Y, PRED_HEADING = range(3)
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """Settings of the predictors; defaults in ``conf/planner/predictor.yaml``."""
+
+    horizon_steps: int
+    dt: float
+    lane_max_offset: float
+    lane_max_heading_error: float
+    lane_heading_weight: float
+    offset_time_constant: float
+    lane_keep_min_speed: float
+    successor_lookahead: float
+    successor_max_lanes: int
+
+    def __post_init__(self) -> None:
+        require(int(self.horizon_steps) == self.horizon_steps and self.horizon_steps >= 1,
+                "horizon_steps", f"must be a positive integer, got {self.horizon_steps}")
+        require(self.dt > 0, "dt", f"must be > 0 s, got {self.dt}")
+        require(self.lane_max_offset > 0, "lane_max_offset", f"must be > 0 m, got {self.lane_max_offset}")
+        require(0 < self.lane_max_heading_error <= np.pi, "lane_max_heading_error",
+                f"must be in (0, pi] rad, got {self.lane_max_heading_error}")
+        require(self.lane_heading_weight >= 0, "lane_heading_weight",
+                f"must be >= 0 m/rad, got {self.lane_heading_weight}")
+        require(self.offset_time_constant > 0, "offset_time_constant",
+                f"must be > 0 s, got {self.offset_time_constant}")
+        require(self.lane_keep_min_speed >= 0, "lane_keep_min_speed",
+                f"must be >= 0 m/s, got {self.lane_keep_min_speed}")
+        require(self.successor_lookahead >= 0, "successor_lookahead",
+                f"must be >= 0 m, got {self.successor_lookahead}")
+        require(int(self.successor_max_lanes) == self.successor_max_lanes and self.successor_max_lanes >= 1,
+                "successor_max_lanes", f"must be a positive integer, got {self.successor_max_lanes}")
+
+    @classmethod
+    def from_conf(cls, conf: DictConfig | dict) -> PredictorConfig:
+        """Build from the YAML (``load_conf("planner/predictor")``); unknown/missing keys raise."""
+        d = dict(conf)
+        names = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(d) - names)
+        require(not unknown, unknown[0] if unknown else "", "unknown predictor config key")
+        missing = sorted(names - set(d))
+        require(not missing, missing[0] if missing else "", "missing predictor config key")
+        return cls(**{k: d[k] for k in names})
+
+    @property
+    def times(self) -> np.ndarray:
+        """``[T]`` prediction times after t0 (s): dt, 2 dt, ..., T dt."""
+        return np.arange(1, int(self.horizon_steps) + 1) * self.dt
+
+
+def _graph(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGraph:
+    if isinstance(lane_index, LaneGraph):
+        return lane_index
+    return lane_graph(scene.map, lane_index)
+
+
+def predict_states(states: np.ndarray, types: np.ndarray, graph: LaneGraph,
+                   cfg: PredictorConfig) -> np.ndarray:
+    """Futures ``[A, T, 3]`` (x, y, heading) of agents with t0 ``states [A, 7]`` and ``types [A]``."""
+    states = np.asarray(states, dtype=np.float64).reshape(-1, STATE_DIM)
+    types = np.asarray(types).reshape(-1)
+    A = len(states)
+    t = cfg.times  # [T]
+    T = len(t)
+    out = np.empty((A, T, 3))
+    if A == 0:
+        return out
+    pos = states[:, [X, Y]]
+    vel = states[:, [VX, VY]]
+    heading = states[:, HEADING]
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    # Constant velocity for everybody first; static and lane-keeping agents are overwritten.
+    out[..., :2] = pos[:, None, :] + t[None, :, None] * vel[:, None, :]
+    out[..., 2] = heading[:, None]
+    static = types == STATIC
+    out[static, :, :2] = pos[static, None, :]
+    vehicle = np.flatnonzero((types == VEHICLE) & (speed >= cfg.lane_keep_min_speed))
+    if len(vehicle) == 0 or graph.map.num_lanes == 0:
+        return out
+    match = graph.index.lookup(pos[vehicle], heading[vehicle], max_offset=cfg.lane_max_offset,
+                               max_heading_error=cfg.lane_max_heading_error,
+                               heading_weight=cfg.lane_heading_weight)
+    on_lane = match.lane != NO_LANE
+    if not on_lane.any():
+        return out
+    idx = vehicle[on_lane]
+    lanes, chain_of = np.unique(match.lane[on_lane], return_inverse=True)
+    batch = ChainBatch([graph.chain(int(ln), cfg.successor_lookahead, int(cfg.successor_max_lanes))
+                        for ln in lanes])
+    s = match.s[on_lane][:, None] + speed[idx][:, None] * t[None, :]  # [M, T]
+    d = match.d[on_lane][:, None] * np.exp(-t / cfg.offset_time_constant)[None, :]
+    centre, tangent = batch.interpolate(chain_of[:, None], s)
+    normal = np.stack([-np.sin(tangent), np.cos(tangent)], axis=-1)
+    out[idx, :, :2] = centre + d[..., None] * normal
+    out[idx, :, 2] = tangent
+    return out
+
+
+def scene_states_at_t0(scene: Scene) -> np.ndarray:
+    """``[A, 7]`` agent states at t0; an agent invalid at t0 is carried from its last valid
+    history step to t0 at constant velocity (agents never valid keep their t0 row)."""
+    ag = scene.agents
+    A, H = ag.shape[:2]
+    if A == 0:
+        return np.zeros((0, STATE_DIM))
+    valid = scene.agents_valid
+    last = H - 1 - np.argmax(valid[:, ::-1], axis=1)
+    last = np.where(valid.any(axis=1), last, H - 1)
+    st = ag[np.arange(A), last].copy()
+    gap = (H - 1 - last) * scene.dt
+    st[:, X] += gap * st[:, VX]
+    st[:, Y] += gap * st[:, VY]
+    return st
+
+
+def predict_agents(scene: Scene, cfg: PredictorConfig,
+                   lane_index: LaneIndex | LaneGraph | None = None) -> np.ndarray:
+    """Predicted futures ``[A, T, 3]`` (x, y, heading) of every agent of ``scene`` at the
+    ``T`` plan steps after t0. ``lane_index`` (a ``LaneIndex`` or ``LaneGraph`` of
+    ``scene.map``) is reused when given; otherwise the map's memoised graph is used."""
+    return predict_states(scene_states_at_t0(scene), scene.agents_type, _graph(scene, lane_index), cfg)
+
+
+def predict_agent_state(scene: Scene, state: np.ndarray, agent_type: int, cfg: PredictorConfig,
+                        lane_index: LaneIndex | LaneGraph | None = None) -> np.ndarray:
+    """Future ``[T, 3]`` of ONE agent with t0 ``state [7]`` that is not part of ``scene``
+    (e.g. an injected perception failure), on ``scene``'s map."""
+    st = np.asarray(state, dtype=np.float64).reshape(1, STATE_DIM)
+    return predict_states(st, np.array([agent_type]), _graph(scene, lane_index), cfg)[0]
+
+
+__all__ = [
+    "PredictorConfig", "predict_agents", "predict_agent_state", "predict_states",
+    "scene_states_at_t0", "PRED_X", "PRED_Y", "PRED_HEADING",
+]
