@@ -1,0 +1,1 @@
+"""Stage 4: the dataset: sample schema, shard writing and reading, generation, manifest, report."""

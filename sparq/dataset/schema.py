@@ -1,0 +1,148 @@
+"""The sample schema of SPARQ shards (documented key by key in ``docs/dataset.md``).
+
+One webdataset sample is one *scene group*: a scene (ego frame at t0), its trajectory tree and
+the K perception failures injected into it, with the labels of every plan under every failure.
+The scene and the tree are stored once for all K failures, which is what keeps the paper-scale
+dataset within its disk budget; a training sample (one monitored scene) is the pair
+(group, failure index k) and :func:`expand_group` yields those pairs.
+
+Members (no pickle, no ``.pth``; every member decodes with ``WDS_SECURE=1``):
+
+- ``scene.npz``: :meth:`sparq.scene.Scene.to_arrays` of the ground-truth scene, compressed.
+- ``plans.npz``: ``traj [N, 51, 6] float32`` and ``mask [N] bool``.
+- ``labels.npz``: per failure k (``[K, ...]``): ``branch int8``, ``failure float32 [K, 8]``,
+  ``failure_agent int16``, ``monitor_xy float32 [K, 2]``, ``robustness float32 [K, N, 7]``,
+  ``reward float32 [K, N]``, ``cls int8 [K, N]``, ``reward_perceived float32 [K, N]``,
+  ``candidate int16 [K]``.
+- ``meta.json``: provenance (set, split, scene index, seed, source, log id, counts).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sparq.failures import BRANCH_MISSED_AGENT
+from sparq.planning.plans import Plans
+from sparq.scene.model import Scene
+
+SCHEMA_VERSION = 1
+MEMBERS = ("scene.npz", "plans.npz", "labels.npz", "meta.json")
+
+# Label arrays: name -> (dtype, shape suffix after [K]); "N" is the plan count.
+LABEL_ARRAYS: dict[str, tuple[str, tuple]] = {
+    "branch": ("int8", ()),
+    "failure": ("float32", (8,)),
+    "failure_agent": ("int16", ()),
+    "monitor_xy": ("float32", (2,)),
+    "robustness": ("float32", ("N", 7)),
+    "reward": ("float32", ("N",)),
+    "cls": ("int8", ("N",)),
+    "reward_perceived": ("float32", ("N",)),
+    "candidate": ("int16", ()),
+}
+
+
+class SampleError(ValueError):
+    """A stored sample does not match the schema; the message names the member and key."""
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def _npz_load(data: Any, member: str) -> dict[str, np.ndarray]:
+    if isinstance(data, dict):  # already decoded by webdataset's npz decoder
+        return data
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - any decoding failure is a corrupt member
+        raise SampleError(f"{member}: cannot decode ({type(e).__name__}: {e})") from e
+
+
+@dataclass(frozen=True)
+class SceneGroup:
+    """A decoded sample: the scene, its plans and the per-failure labels."""
+
+    key: str
+    scene: Scene
+    plans: Plans
+    labels: dict[str, np.ndarray]
+    meta: dict
+
+    @property
+    def num_failures(self) -> int:
+        return int(self.labels["branch"].shape[0])
+
+    def perceived_scene(self, k: int) -> Scene:
+        """The scene the planner saw under failure ``k`` (missed agent removed in branch 3)."""
+        if int(self.labels["branch"][k]) == BRANCH_MISSED_AGENT:
+            return self.scene.remove_agent(int(self.labels["failure_agent"][k]))
+        return self.scene
+
+
+def encode_group(key: str, scene: Scene, plans: Plans, labels: dict[str, np.ndarray],
+                 meta: dict) -> dict[str, Any]:
+    """The webdataset sample dict (bytes per member) for one scene group."""
+    check_labels(labels, plans.traj.shape[0], where=key)
+    return {
+        "__key__": key,
+        "scene.npz": _npz_bytes(scene.to_arrays()),
+        "plans.npz": _npz_bytes({"traj": plans.traj.astype(np.float32), "mask": plans.mask}),
+        "labels.npz": _npz_bytes({k: np.asarray(labels[k], dtype=LABEL_ARRAYS[k][0]) for k in LABEL_ARRAYS}),
+        "meta.json": json.dumps({"schema_version": SCHEMA_VERSION, **meta}, sort_keys=True).encode(),
+    }
+
+
+def check_labels(labels: dict[str, np.ndarray], num_plans: int, where: str = "") -> None:
+    """Raise :class:`SampleError` unless ``labels`` has every key with the right shape."""
+    missing = [k for k in LABEL_ARRAYS if k not in labels]
+    if missing:
+        raise SampleError(f"{where} labels.npz: missing keys {missing}")
+    K = np.asarray(labels["branch"]).shape[0]
+    for k, (_, suffix) in LABEL_ARRAYS.items():
+        want = (K, *[num_plans if s == "N" else s for s in suffix])
+        got = np.asarray(labels[k]).shape
+        if got != want:
+            raise SampleError(f"{where} labels.npz: {k} has shape {got}, expected {want}")
+
+
+def decode_group(sample: dict[str, Any]) -> SceneGroup:
+    """Decode a raw (bytes) or webdataset-decoded sample into a :class:`SceneGroup`."""
+    key = sample.get("__key__", "?")
+    where = f"{sample.get('__url__', '')}:{key}".lstrip(":")
+    missing = [m for m in MEMBERS if m not in sample]
+    if missing:
+        raise SampleError(f"{where}: missing members {missing}")
+    scene_arrays = _npz_load(sample["scene.npz"], f"{where} scene.npz")
+    try:
+        scene = Scene.from_arrays(scene_arrays)
+    except ValueError as e:
+        raise SampleError(f"{where} scene.npz: {e}") from e
+    p = _npz_load(sample["plans.npz"], f"{where} plans.npz")
+    if "traj" not in p or "mask" not in p:
+        raise SampleError(f"{where} plans.npz: expected keys traj and mask, got {sorted(p)}")
+    plans = Plans(traj=p["traj"], mask=p["mask"].astype(bool))
+    labels = _npz_load(sample["labels.npz"], f"{where} labels.npz")
+    check_labels(labels, plans.traj.shape[0], where=where)
+    meta = sample["meta.json"]
+    if isinstance(meta, (bytes, bytearray)):
+        try:
+            meta = json.loads(meta)
+        except json.JSONDecodeError as e:
+            raise SampleError(f"{where} meta.json: {e}") from e
+    return SceneGroup(key=key, scene=scene, plans=plans, labels=labels, meta=meta)
+
+
+def expand_group(group: SceneGroup) -> Iterator[tuple[SceneGroup, int]]:
+    """The training samples (one per failure) of a scene group."""
+    for k in range(group.num_failures):
+        yield group, k
