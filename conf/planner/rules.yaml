@@ -1,0 +1,55 @@
+# Rule hierarchy (SPEC section 6): robustness of the seven rules, the rank-preserving reward and
+# the Safe / Risky / Critical classes. Units: m, s, m/s, rad.
+
+# Every robustness is clipped to [-clip, +clip] in its own unit; the clip is part of the
+# definition (the fast and the reference implementation agree on the clipped values).
+clip: 10.0
+
+collision:
+  # A contact in which a following agent runs into the ego from behind does not count (nuPlan
+  # at-fault style): at the first contact the agent's centre is behind the ego's rear edge in the
+  # ego frame and the headings differ by less than rear_end_max_heading_diff.
+  ignore_rear_end: true
+  rear_end_max_heading_diff: 0.7853981633974483  # rad (pi / 4)
+  # Rounding guard of the fast path: a step is skipped only when its lower bound on the box
+  # distance exceeds the best upper bound by more than this (it never changes the result).
+  prune_slack: 1.0e-9        # m
+
+offroad:
+  raster_resolution: 0.25    # m per cell of the drivable-area signed-distance raster
+  raster_margin: 15.0        # m of raster around the plans' footprints (>= clip: margins saturate)
+
+traffic_light:
+  # Yellow is treated like green (not enforced) unless yellow_is_red; unknown is never enforced.
+  yellow_is_red: false
+
+speed_limit:
+  tolerance: 0.5             # m/s allowed above the limit of the route lane under the ego
+
+progression:
+  factor: 0.25               # required distance = factor * speed limit (route lane at t0) * horizon
+
+route:
+  centerline_tolerance: 1.0  # m of lateral distance to the route centerline allowed
+  alignment_tolerance: 0.25  # rad of heading difference to the route centerline allowed
+  alignment_min_speed: 1.0   # m/s; steps at or below this speed are not checked for alignment
+  extension: 200.0           # m, the route polyline is extended straight beyond both ends
+  extension_spacing: 1.0     # m between the extension's vertices
+  projection_neighbours: 8   # nearest route vertices searched for each projected point
+
+reward:
+  # R = sum_i base^(8-i) 1[rho_i > 0] + (1/7) sum_i tanh(scale_i rho_i), i = 1..7.
+  # base 2 gives weights 128 ... 2 and R in (-1, 255); the Veer et al. reference code uses 2.01.
+  base: 2.0
+  scales:                    # s_i, per unit of each rule's robustness
+    collision: 1.0           # 1/m
+    offroad: 1.0             # 1/m
+    traffic_light: 0.5       # 1/m
+    speed_limit: 0.5         # s/m
+    progression: 0.2         # 1/m
+    route_centerline_distance: 1.0   # 1/m
+    route_alignment: 4.0     # 1/rad
+
+classes:
+  safe_above: 225.0          # Safe: R > safe_above
+  critical_below: 150.0      # Critical: R < critical_below; Risky in between (inclusive)

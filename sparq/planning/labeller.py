@@ -1,0 +1,181 @@
+"""The one labelling API of SPARQ: rule robustness, reward and class of every plan of a scene.
+
+The dataset generator and the runtime both call it:
+
+- :func:`label_plans` ``(scene, plans) -> PlanLabels``: predicts the scene's agents
+  (:mod:`sparq.planning.predict`), evaluates the seven rules (:mod:`sparq.planning.rules`) and
+  the reward and classes (:mod:`sparq.planning.reward`).
+- :func:`choose_candidate`: the plan the ego would execute, the highest reward among the valid
+  plans (ties: lowest index).
+- :class:`Labeller`: the same for one (scene, plans) with everything that does not depend on the
+  agents computed once -- the map rules, the ego footprints -- and the collision robustness kept
+  per agent, so that the failure injector's edits are cheap: :meth:`Labeller.without_agent`
+  drops one column, :meth:`Labeller.with_agent` predicts and evaluates only the new agent, and
+  :meth:`Labeller.for_scene` relabels another agent set on the same map, route and plans.
+
+Padded plans (``mask == False``) are not evaluated; they get robustness ``-clip`` on every rule
+(and ``-clip`` in every collision column), the reward of that vector (just above -1) and class
+Critical, so that they can never look safe or be chosen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from omegaconf import DictConfig
+
+from sparq.config import load_conf
+from sparq.planning.plans import Plans
+from sparq.planning.predict import PredictorConfig, predict_agent_state, predict_agents
+from sparq.planning.reward import CRITICAL, RewardConfig, classify, reward
+from sparq.planning.rules import (
+    COLLISION, NUM_RULES, EgoFootprints, MapRules, RuleConfig, agent_sizes, collision_per_agent,
+)
+from sparq.scene.model import LENGTH, STATE_DIM, WIDTH, Scene
+
+
+@dataclass(frozen=True)
+class LabellerConfig:
+    """Rules, reward and predictor settings (``conf/planner/rules.yaml`` and ``predictor.yaml``)."""
+
+    rules: RuleConfig
+    reward: RewardConfig
+    predictor: PredictorConfig
+
+    @classmethod
+    def from_conf(cls, rules: DictConfig | dict | None = None,
+                  predictor: DictConfig | dict | None = None) -> LabellerConfig:
+        """From the two YAML configs; a missing one is loaded from the shipped defaults."""
+        rules = load_conf("planner/rules") if rules is None else rules
+        predictor = load_conf("planner/predictor") if predictor is None else predictor
+        return cls(rules=RuleConfig.from_conf(rules), reward=RewardConfig.from_conf(rules),
+                   predictor=PredictorConfig.from_conf(predictor))
+
+
+_DEFAULT: LabellerConfig | None = None
+
+
+def default_config() -> LabellerConfig:
+    """The shipped defaults (loaded once)."""
+    global _DEFAULT
+    if _DEFAULT is None:
+        _DEFAULT = LabellerConfig.from_conf()
+    return _DEFAULT
+
+
+@dataclass(frozen=True, eq=False)
+class PlanLabels:
+    """Labels of ``N`` plans (padded rows included, see the module doc)."""
+
+    robustness: np.ndarray  # [N, 7] RULE_NAMES order, clipped
+    reward: np.ndarray  # [N]
+    cls: np.ndarray  # [N] int8: 0 Safe, 1 Risky, 2 Critical
+    collision_per_agent: np.ndarray  # [N, A] collision robustness against each agent
+    mask: np.ndarray  # [N] bool, the valid plans
+
+    @property
+    def candidate(self) -> int:
+        """Index of the highest-reward valid plan (ties: lowest index)."""
+        if not self.mask.any():
+            raise ValueError("no valid plan to choose from")
+        return int(np.argmax(np.where(self.mask, self.reward, -np.inf)))
+
+
+def _as_plans(plans: Plans | np.ndarray) -> Plans:
+    if isinstance(plans, Plans):
+        return plans
+    traj = np.asarray(plans, dtype=np.float64)
+    return Plans(traj=traj, mask=np.ones(traj.shape[0], bool))
+
+
+class Labeller:
+    """Labels of one set of plans on one scene, with the agent-independent parts cached.
+
+    ``futures`` (``[A, T, 3]``) may be given to skip the prediction of the scene's agents.
+    """
+
+    def __init__(self, scene: Scene, plans: Plans | np.ndarray, cfg: LabellerConfig | None = None,
+                 *, futures: np.ndarray | None = None, _shared: tuple | None = None) -> None:
+        self.cfg = default_config() if cfg is None else cfg
+        self.scene = scene
+        self.plans = _as_plans(plans)
+        self.valid = np.flatnonzero(self.plans.mask)
+        if _shared is not None:
+            self.ego, self.map_rules = _shared
+        else:
+            traj = self.plans.traj[self.valid]
+            self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
+            self.map_rules = MapRules.compute(scene, traj, self.cfg.rules)
+        T = self.plans.traj.shape[1] - 1
+        if int(self.cfg.predictor.horizon_steps) != T:
+            raise ValueError(f"predictor.horizon_steps = {self.cfg.predictor.horizon_steps} but the "
+                             f"plans have {T} steps after t0")
+        self.futures = predict_agents(scene, self.cfg.predictor) if futures is None else np.asarray(futures)
+        sizes, active = agent_sizes(scene)
+        self.columns = collision_per_agent(self.ego, self.futures, sizes, self.cfg.rules, active)  # [Nv, A]
+
+    # ---- building labels ------------------------------------------------------------------
+    def _labels(self, columns: np.ndarray) -> PlanLabels:
+        clip = self.cfg.rules.clip
+        N = self.plans.traj.shape[0]
+        rob = np.full((N, NUM_RULES), -clip)
+        rob[self.valid, COLLISION] = columns.min(axis=1, initial=clip)
+        rob[self.valid, 1:] = self.map_rules.robustness
+        col = np.full((N, columns.shape[1]), -clip)
+        col[self.valid] = columns
+        r = reward(rob, self.cfg.reward)
+        cls = classify(r, self.cfg.reward)
+        cls[~self.plans.mask] = CRITICAL
+        return PlanLabels(robustness=rob, reward=r, cls=cls, collision_per_agent=col, mask=self.plans.mask)
+
+    def labels(self) -> PlanLabels:
+        """Labels of the plans on this labeller's scene."""
+        return self._labels(self.columns)
+
+    def without_agent(self, i: int) -> PlanLabels:
+        """Labels on the scene without agent ``i`` (``scene.remove_agent(i)``)."""
+        A = self.columns.shape[1]
+        if not -A <= i < A:
+            raise IndexError(f"without_agent: index {i} out of range for {A} agents")
+        return self._labels(np.delete(self.columns, i, axis=1))
+
+    def agent_column(self, state: np.ndarray, agent_type: int) -> np.ndarray:
+        """Collision robustness ``[N_valid]`` of the valid plans against one extra agent."""
+        state = np.asarray(state, dtype=np.float64).reshape(STATE_DIM)
+        future = predict_agent_state(self.scene, state, int(agent_type), self.cfg.predictor)
+        return collision_per_agent(self.ego, future[None], state[None, [LENGTH, WIDTH]], self.cfg.rules)[:, 0]
+
+    def with_agent(self, state: np.ndarray, agent_type: int) -> PlanLabels:
+        """Labels on the scene with one more agent (``scene.add_agent(state, agent_type)``),
+        predicting only that agent."""
+        col = self.agent_column(state, agent_type)
+        return self._labels(np.concatenate([self.columns, col[:, None]], axis=1))
+
+    def for_scene(self, scene: Scene, futures: np.ndarray | None = None) -> Labeller:
+        """A labeller of the same plans on ``scene``, which must differ from this one only in its
+        agents (same map object, route, lights and ego): the map rules are reused."""
+        same = (scene.map is self.scene.map and np.array_equal(scene.route, self.scene.route)
+                and np.array_equal(scene.ego, self.scene.ego)
+                and np.array_equal(scene.light_lane, self.scene.light_lane)
+                and np.array_equal(scene.light_state, self.scene.light_state))
+        if not same:
+            raise ValueError("for_scene: the scene differs in more than its agents; build a new Labeller")
+        return Labeller(scene, self.plans, self.cfg, futures=futures, _shared=(self.ego, self.map_rules))
+
+
+def label_plans(scene: Scene, plans: Plans | np.ndarray, cfg: LabellerConfig | None = None) -> PlanLabels:
+    """Robustness, reward and class of every plan of ``plans`` on ``scene``."""
+    return Labeller(scene, plans, cfg).labels()
+
+
+def choose_candidate(scene: Scene, plans: Plans | np.ndarray, labels: PlanLabels | None = None,
+                     cfg: LabellerConfig | None = None) -> int:
+    """Index of the plan with the highest reward among the valid plans (ties: lowest index);
+    ``labels`` from :func:`label_plans` are reused when given."""
+    if labels is None:
+        labels = label_plans(scene, plans, cfg)
+    return labels.candidate
+
+
+__all__ = ["LabellerConfig", "PlanLabels", "Labeller", "label_plans", "choose_candidate", "default_config"]

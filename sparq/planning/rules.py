@@ -1,0 +1,568 @@
+"""Robustness of the seven rules of the rule hierarchy (SPEC section 6.1), vectorised.
+
+Each rule maps a plan to a robustness ``rho`` (> 0 satisfied, <= 0 violated) in its own unit,
+clipped to ``[-clip, clip]`` (the clip is part of the definition). Rules, most important first
+(:data:`RULE_NAMES`):
+
+1. ``collision`` (m): min over the 50 plan steps and the agents of the exact signed distance
+   between the ego's box and the agent's box (positive: gap, negative: penetration depth). No
+   circle cover is needed: the exact distance of two oriented boxes (separating-axis test for
+   overlap, corner-to-box distances for the gap) is cheaper than a cover that errs by <= 0.2 m
+   (10 circles for a car, 42 for a truck) and has no error. With ``ignore_rear_end`` a contact
+   in which the agent runs into the ego from behind -- at the first contact step the agent's
+   centre is behind the ego's rear edge (ego frame at that step) and the headings differ by less
+   than ``rear_end_max_heading_diff`` -- does not count: that agent is then judged on the steps
+   before its first contact only.
+2. ``offroad`` (m): min over steps and the ego's 4 footprint corners of the drivable-area margin
+   (:class:`~sparq.scene.geometry.DrivableArea` raster, positive inside).
+3. ``traffic_light`` (m): for every route lane whose light is red at some plan step and whose
+   stop line (the lane's end, SPEC 2) the ego's front bumper had not reached at t0: min over the
+   red steps of (stop-line arc length - front-bumper arc length) along the route. Yellow is
+   treated like green unless ``yellow_is_red``; unknown is never enforced. No such light: clip.
+4. ``speed_limit`` (m/s): min over steps of (limit + tolerance - speed), where the limit is that
+   of the *route lane at the ego's projected arc length* (the lane the route puts under the ego;
+   consistent with the other route rules and well defined off the lane graph).
+5. ``progression`` (m): arc length along the route at the horizon minus at t0, minus
+   ``factor * limit(route lane at t0) * horizon``.
+6. ``route_centerline_distance`` (m): min over steps of (tolerance - |lateral offset|).
+7. ``route_alignment`` (rad): min over steps with speed > ``alignment_min_speed`` of
+   (tolerance - |heading - route heading|); clip when no step is that fast.
+
+Route geometry: the route's lanes joined into one polyline, extended straight by
+``route.extension`` m beyond both ends; points are projected with a KD-tree
+(:class:`~sparq.scene.geometry.PolylineIndex`). The route heading at a foot point is interpolated
+between vertex tangents, so points whose nearest point is a vertex (outside a bend) get one
+well-defined heading whichever adjacent segment the search returns.
+
+Rules 2-7 depend only on the map, the route, the lights and the plans, never on the agents:
+:class:`MapRules` computes them once per (scene map, plans) for reuse across failures. The
+collision rule is kept per agent (:func:`collision_per_agent`, ``[N, A]``) so that removing or
+adding one agent costs one column. Its fast path never evaluates what cannot matter: agents whose
+centre stays farther than ``clip`` plus both boxes' circumradii from every plan at every step
+are dropped; for the rest, cheap lower bounds (separation along the centre line) and upper bounds
+(inscribed discs) per step leave only the steps that can hold the per-agent minimum or the first
+contact, and only those get the exact box distance. :mod:`sparq.planning.reference` computes the
+same definitions with plain loops.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, fields
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from sparq.config import require
+from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans
+from sparq.scene.geometry import DrivableArea, PolylineIndex
+from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene, wrap_angle
+
+RULE_NAMES = ("collision", "offroad", "traffic_light", "speed_limit", "progression",
+              "route_centerline_distance", "route_alignment")
+NUM_RULES = len(RULE_NAMES)
+(COLLISION, OFFROAD, TRAFFIC_LIGHT, SPEED_LIMIT, PROGRESSION, ROUTE_CENTERLINE_DISTANCE,
+ ROUTE_ALIGNMENT) = range(NUM_RULES)
+MAP_RULE_NAMES = RULE_NAMES[1:]  # the rules that do not depend on the agents
+
+
+# ---------------------------------------------------------------------------------------------
+# configuration
+# ---------------------------------------------------------------------------------------------
+# (dataclass field, YAML section, YAML key)
+_RULE_KEYS = (
+    ("clip", None, "clip"),
+    ("ignore_rear_end", "collision", "ignore_rear_end"),
+    ("rear_end_max_heading_diff", "collision", "rear_end_max_heading_diff"),
+    ("prune_slack", "collision", "prune_slack"),
+    ("raster_resolution", "offroad", "raster_resolution"),
+    ("raster_margin", "offroad", "raster_margin"),
+    ("yellow_is_red", "traffic_light", "yellow_is_red"),
+    ("speed_tolerance", "speed_limit", "tolerance"),
+    ("progression_factor", "progression", "factor"),
+    ("centerline_tolerance", "route", "centerline_tolerance"),
+    ("alignment_tolerance", "route", "alignment_tolerance"),
+    ("alignment_min_speed", "route", "alignment_min_speed"),
+    ("route_extension", "route", "extension"),
+    ("route_extension_spacing", "route", "extension_spacing"),
+    ("projection_neighbours", "route", "projection_neighbours"),
+)
+_OTHER_SECTIONS = ("reward", "classes")  # read by sparq.planning.reward
+
+
+@dataclass(frozen=True)
+class RuleConfig:
+    """Settings of the rules; defaults in ``conf/planner/rules.yaml`` (see its comments)."""
+
+    clip: float
+    ignore_rear_end: bool
+    rear_end_max_heading_diff: float
+    prune_slack: float
+    raster_resolution: float
+    raster_margin: float
+    yellow_is_red: bool
+    speed_tolerance: float
+    progression_factor: float
+    centerline_tolerance: float
+    alignment_tolerance: float
+    alignment_min_speed: float
+    route_extension: float
+    route_extension_spacing: float
+    projection_neighbours: int
+
+    def __post_init__(self) -> None:
+        key = {f: (f"{s}.{k}" if s else k) for f, s, k in _RULE_KEYS}
+        require(self.clip > 0, key["clip"], f"must be > 0, got {self.clip}")
+        require(isinstance(self.ignore_rear_end, bool), key["ignore_rear_end"], "must be true or false")
+        require(0 < self.rear_end_max_heading_diff <= np.pi, key["rear_end_max_heading_diff"],
+                f"must be in (0, pi] rad, got {self.rear_end_max_heading_diff}")
+        require(0 <= self.prune_slack < 1e-3, key["prune_slack"],
+                f"must be in [0, 1e-3) m, got {self.prune_slack}")
+        require(0 < self.raster_resolution <= 1.0, key["raster_resolution"],
+                f"must be in (0, 1] m, got {self.raster_resolution}")
+        require(self.raster_margin >= self.clip, key["raster_margin"],
+                f"must be >= clip ({self.clip}) so that margins inside the raster saturate, "
+                f"got {self.raster_margin}")
+        require(isinstance(self.yellow_is_red, bool), key["yellow_is_red"], "must be true or false")
+        require(self.speed_tolerance >= 0, key["speed_tolerance"], f"must be >= 0 m/s, got {self.speed_tolerance}")
+        require(self.progression_factor >= 0, key["progression_factor"],
+                f"must be >= 0, got {self.progression_factor}")
+        require(self.centerline_tolerance > 0, key["centerline_tolerance"],
+                f"must be > 0 m, got {self.centerline_tolerance}")
+        require(self.alignment_tolerance > 0, key["alignment_tolerance"],
+                f"must be > 0 rad, got {self.alignment_tolerance}")
+        require(self.alignment_min_speed >= 0, key["alignment_min_speed"],
+                f"must be >= 0 m/s, got {self.alignment_min_speed}")
+        require(self.route_extension >= 0, key["route_extension"], f"must be >= 0 m, got {self.route_extension}")
+        require(0 < self.route_extension_spacing <= 1.0, key["route_extension_spacing"],
+                f"must be in (0, 1] m (route vertices are <= 1 m apart), got {self.route_extension_spacing}")
+        require(int(self.projection_neighbours) == self.projection_neighbours and self.projection_neighbours >= 2,
+                key["projection_neighbours"], f"must be an integer >= 2, got {self.projection_neighbours}")
+
+    @classmethod
+    def from_conf(cls, conf: DictConfig | dict) -> RuleConfig:
+        """Build from ``load_conf("planner/rules")``; unknown or missing keys raise ``ConfigError``."""
+        d = OmegaConf.to_container(conf, resolve=True) if isinstance(conf, DictConfig) else dict(conf)
+        sections = {s for _, s, _ in _RULE_KEYS if s}
+        for k in d:
+            require(k == "clip" or k in sections or k in _OTHER_SECTIONS, k, "unknown rules config key")
+        for s in sections:
+            require(isinstance(d.get(s), dict), s, "missing section")
+            known = {k for _, sec, k in _RULE_KEYS if sec == s}
+            for k in d[s]:
+                require(k in known, f"{s}.{k}", "unknown rules config key")
+        kw = {}
+        for f, s, k in _RULE_KEYS:
+            src = d if s is None else d[s]
+            require(k in src, f"{s}.{k}" if s else k, "missing rules config key")
+            kw[f] = src[k]
+        for f in fields(cls):
+            if f.type in ("float", float):
+                kw[f.name] = float(kw[f.name])
+        return cls(**kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# collision
+# ---------------------------------------------------------------------------------------------
+def box_signed_distance(p: np.ndarray, c: np.ndarray, s: np.ndarray, hl: np.ndarray, hw: np.ndarray,
+                        q: np.ndarray, cq: np.ndarray, sq: np.ndarray, ql: np.ndarray,
+                        qw: np.ndarray) -> np.ndarray:
+    """Exact signed distance between oriented boxes (broadcast over leading dimensions).
+
+    Box A: centre ``p [..., 2]``, heading cosine/sine ``c, s``, half length/width ``hl, hw``;
+    box B likewise. Positive: the gap between them; negative: minus the penetration depth (the
+    smallest translation that separates them, along one of the four edge normals).
+    """
+    dx = q[..., 0] - p[..., 0]
+    dy = q[..., 1] - p[..., 1]
+    u = c * dx + s * dy  # B's centre in A's frame
+    v = c * dy - s * dx
+    cr = c * cq + s * sq  # B's heading relative to A
+    sr = c * sq - s * cq
+    acr, asr = np.abs(cr), np.abs(sr)
+    ub = cq * dx + sq * dy  # -(A's centre in B's frame)
+    vb = cq * dy - sq * dx
+    # Separating-axis test along the four edge normals: max separation (negative: overlap).
+    sep = np.maximum(
+        np.maximum(np.abs(u) - hl - (ql * acr + qw * asr), np.abs(v) - hw - (ql * asr + qw * acr)),
+        np.maximum(np.abs(ub) - ql - (hl * acr + hw * asr), np.abs(vb) - qw - (hl * asr + hw * acr)))
+    # Separated boxes: the gap is attained at a corner of one of them.
+    s1 = np.array([1.0, 1.0, -1.0, -1.0])
+    s2 = np.array([1.0, -1.0, 1.0, -1.0])
+    e = (..., None)
+    hl, hw, ql, qw = (np.asarray(x, dtype=np.float64)[e] for x in (hl, hw, ql, qw))
+    # B's corners in A's frame, squared distance to A's box.
+    gx = np.maximum(np.abs(u[e] + s1 * (ql * cr[e]) - s2 * (qw * sr[e])) - hl, 0.0)
+    gy = np.maximum(np.abs(v[e] + s1 * (ql * sr[e]) + s2 * (qw * cr[e])) - hw, 0.0)
+    d_b = np.min(gx * gx + gy * gy, axis=-1)
+    # A's corners in B's frame (A's centre there is (-ub, -vb), relative heading -theta).
+    gx = np.maximum(np.abs(s1 * (hl * cr[e]) + s2 * (hw * sr[e]) - ub[e]) - ql, 0.0)
+    gy = np.maximum(np.abs(s2 * (hw * cr[e]) - s1 * (hl * sr[e]) - vb[e]) - qw, 0.0)
+    d_a = np.min(gx * gx + gy * gy, axis=-1)
+    gap = np.sqrt(np.minimum(d_a, d_b))
+    return np.where(sep > 0, gap, sep)
+
+
+@dataclass(frozen=True, eq=False)
+class EgoFootprints:
+    """The ego's box along every valid plan at the evaluated steps (1..T), for the collision rule."""
+
+    xy: np.ndarray  # [N, T, 2] box centres
+    cos: np.ndarray  # [N, T]
+    sin: np.ndarray  # [N, T]
+    heading: np.ndarray  # [N, T]
+    half_length: float
+    half_width: float
+    step_lo: np.ndarray  # [T, 2] bounding box of the centres over the plans, per step
+    step_hi: np.ndarray  # [T, 2]
+
+    @classmethod
+    def from_traj(cls, traj: np.ndarray, length: float, width: float) -> EgoFootprints:
+        """From plan trajectories ``[N, T+1, 6]`` (step 0 = t0 is not evaluated)."""
+        xy = np.ascontiguousarray(traj[:, 1:, PX:PY + 1])
+        h = np.ascontiguousarray(traj[:, 1:, PHEADING])
+        T = traj.shape[1] - 1
+        if len(xy):
+            lo, hi = xy.min(axis=0), xy.max(axis=0)
+        else:
+            lo = hi = np.zeros((T, 2))
+        return cls(xy=xy, cos=np.cos(h), sin=np.sin(h), heading=h, half_length=0.5 * float(length),
+                   half_width=0.5 * float(width), step_lo=lo, step_hi=hi)
+
+    @property
+    def num_plans(self) -> int:
+        return self.xy.shape[0]
+
+    @property
+    def num_steps(self) -> int:
+        return self.xy.shape[1]
+
+
+def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarray,
+                        cfg: RuleConfig, active: np.ndarray | None = None) -> np.ndarray:
+    """Collision robustness ``[N, A]`` of every plan against every agent (clipped).
+
+    ``futures [A, T, 3]`` (x, y, heading at the plan steps), ``sizes [A, 2]`` (length, width);
+    inactive agents (``active == False``) get ``clip``. The rule's value is the min over agents.
+    """
+    N, T = ego.num_plans, ego.num_steps
+    futures = np.asarray(futures, dtype=np.float64)
+    A = futures.shape[0]
+    clip = cfg.clip
+    out = np.full((N, A), clip)
+    if A == 0 or N == 0:
+        return out
+    if futures.shape[1:] != (T, 3):
+        raise ValueError(f"futures: expected shape [A, {T}, 3] (the plans' steps), got {futures.shape}")
+    sizes = np.asarray(sizes, dtype=np.float64).reshape(A, 2)
+    act = np.ones(A, bool) if active is None else np.asarray(active, bool)
+    act = act & (sizes[:, 0] > 0) & (sizes[:, 1] > 0)
+    hl, hw = ego.half_length, ego.half_width
+    ql_all, qw_all = 0.5 * sizes[:, 0], 0.5 * sizes[:, 1]
+    # 1. Agents that come within reach of some plan at some step (bounding-circle test against the
+    #    per-step box of all plans' centres).
+    q = futures[..., :2]
+    g = np.maximum(np.maximum(ego.step_lo[None] - q, q - ego.step_hi[None]), 0.0)  # [A, T, 2]
+    reach = np.hypot(hl, hw) + np.hypot(ql_all, qw_all)  # [A]
+    near = (g[..., 0] ** 2 + g[..., 1] ** 2 < (clip + reach[:, None]) ** 2) & act[:, None]
+    agents = np.flatnonzero(near.any(axis=1))
+    if len(agents) == 0:
+        return out
+    # 2. Per (plan, step, agent) bounds, only on the steps where the agent is near.
+    near = near[agents].T  # [T, S]
+    fut = futures[agents]  # [S, T, 3]
+    qx, qy = fut[..., 0].T[None], fut[..., 1].T[None]  # [1, T, S]
+    qh = fut[..., 2].T[None]
+    cq, sq = np.cos(qh), np.sin(qh)
+    ql, qw = ql_all[agents], qw_all[agents]  # [S]
+    px, py = ego.xy[..., 0][..., None], ego.xy[..., 1][..., None]  # [N, T, 1]
+    ce, se = ego.cos[..., None], ego.sin[..., None]
+    dx, dy = qx - px, qy - py  # [N, T, S]
+    D = np.sqrt(dx * dx + dy * dy)
+    inv = 1.0 / np.maximum(D, 1e-12)
+    # Lower bound: separation of the two boxes along the centre line (support functions).
+    lb = D - (hl * np.abs(ce * dx + se * dy) + hw * np.abs(ce * dy - se * dx)
+              + ql * np.abs(cq * dx + sq * dy) + qw * np.abs(cq * dy - sq * dx)) * inv
+    # Upper bound: the boxes contain discs of radius min(half length, half width).
+    ub = D - (min(hl, hw) + np.minimum(ql, qw))
+    far = ~near[None]
+    lb = np.where(far, np.inf, lb)
+    ub = np.where(far, np.inf, ub)
+    # 3. A step can hold the minimum over the steps up to the first contact, or the first contact
+    #    itself, only if its lower bound is below the best upper bound up to that step.
+    prefix_ub = np.minimum.accumulate(ub, axis=1)
+    cand = (lb < clip) & (lb <= prefix_ub + cfg.prune_slack)
+    n_i, t_i, s_i = np.nonzero(cand)
+    exact = np.full(cand.shape, np.inf)
+    if len(n_i):
+        f = fut[s_i, t_i]  # [M, 3]
+        exact[n_i, t_i, s_i] = box_signed_distance(
+            ego.xy[n_i, t_i], ego.cos[n_i, t_i], ego.sin[n_i, t_i], hl, hw,
+            f[:, :2], cq[0, t_i, s_i], sq[0, t_i, s_i], ql[s_i], qw[s_i])
+    value = exact.min(axis=1)  # [N, S]
+    if cfg.ignore_rear_end:
+        contact = exact <= 0.0
+        has = contact.any(axis=1)
+        if has.any():
+            n_c, s_c = np.nonzero(has)
+            t_c = np.argmax(contact[n_c, :, s_c], axis=1)  # first contact step
+            rear = _is_rear_end(ego.xy[n_c, t_c], ego.cos[n_c, t_c], ego.sin[n_c, t_c],
+                                ego.heading[n_c, t_c], hl, fut[s_c, t_c], cfg.rear_end_max_heading_diff)
+            if rear.any():
+                n_r, s_r, t_r = n_c[rear], s_c[rear], t_c[rear]
+                before = np.arange(T)[None, :] < t_r[:, None]  # [R, T]
+                value[n_r, s_r] = np.where(before, exact[n_r, :, s_r], np.inf).min(axis=1)
+    out[:, agents] = np.clip(value, -clip, clip)  # inf (nothing within reach) -> clip
+    return out
+
+
+def _is_rear_end(p: np.ndarray, c: np.ndarray, s: np.ndarray, heading: np.ndarray, hl: float,
+                 agent: np.ndarray, max_heading_diff: float) -> np.ndarray:
+    """Whether the agent (``[M, 3]`` x, y, heading) is behind the ego's rear edge, heading the
+    same way (within ``max_heading_diff``), at the given ego poses."""
+    u = c * (agent[:, 0] - p[:, 0]) + s * (agent[:, 1] - p[:, 1])
+    same_way = np.abs(wrap_angle(agent[:, 2] - heading)) < max_heading_diff
+    return (u < -hl) & same_way
+
+
+# ---------------------------------------------------------------------------------------------
+# route geometry
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class RouteFrame:
+    """The ego route as one extended polyline with arc length measured from the route start."""
+
+    poly: np.ndarray  # [P, 2] vertices, including the straight extensions
+    cum: np.ndarray  # [P] arc length of each vertex, 0 at the route start (negative before it)
+    vertex_heading: np.ndarray  # [P] tangent heading at each vertex (mean of adjacent segments)
+    lanes: np.ndarray  # [R] route lane indices
+    lane_start_s: np.ndarray  # [R] arc length where each route lane starts
+    lane_end_s: np.ndarray  # [R] arc length of each route lane's last point (its stop line)
+    speed_limit: np.ndarray  # [R] m/s
+    index: PolylineIndex
+
+    @classmethod
+    def build(cls, m: MapData, route: np.ndarray, cfg: RuleConfig) -> RouteFrame:
+        route = np.asarray(route, np.int64)
+        if len(route) == 0:
+            raise ValueError("the scene's route is empty: the route rules need at least one lane")
+        parts, first_idx, last_idx, n = [], [], [], 0
+        for lane in route:
+            p = np.asarray(m.lane(int(lane)))
+            if parts and np.linalg.norm(parts[-1][-1] - p[0]) < 1e-6:
+                p = p[1:]
+                first_idx.append(n - 1)
+            else:
+                first_idx.append(n)
+            parts.append(p)
+            n += len(p)
+            last_idx.append(n - 1)
+        core = np.concatenate(parts, axis=0)
+        seg = np.linalg.norm(np.diff(core, axis=0), axis=1)
+        keep = np.concatenate([[True], seg > 1e-9])
+        remap = np.cumsum(keep) - 1
+        core = core[keep]
+        first_idx, last_idx = remap[first_idx], remap[last_idx]
+        if len(core) < 2:
+            raise ValueError("the scene's route has fewer than two distinct points")
+        cum_core = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(core, axis=0), axis=1))])
+        k = int(np.ceil(cfg.route_extension / cfg.route_extension_spacing)) if cfg.route_extension > 0 else 0
+        step = np.arange(1, k + 1) * (cfg.route_extension / max(k, 1))
+        d0 = core[1] - core[0]
+        d0 /= np.linalg.norm(d0)
+        d1 = core[-1] - core[-2]
+        d1 /= np.linalg.norm(d1)
+        before = core[0] - step[::-1, None] * d0
+        after = core[-1] + step[:, None] * d1
+        poly = np.concatenate([before, core, after], axis=0)
+        cum = np.concatenate([-step[::-1], cum_core, cum_core[-1] + step])
+        sh = np.arctan2(np.diff(poly[:, 1]), np.diff(poly[:, 0]))
+        b = np.concatenate([[sh[0]], sh])
+        a = np.concatenate([sh, [sh[-1]]])
+        vh = np.arctan2(np.sin(a) + np.sin(b), np.cos(a) + np.cos(b))
+        return cls(poly=poly, cum=cum, vertex_heading=vh, lanes=route,
+                   lane_start_s=cum_core[first_idx], lane_end_s=cum_core[last_idx],
+                   speed_limit=np.asarray(m.lane_speed_limit)[route],
+                   index=PolylineIndex(poly, k=int(cfg.projection_neighbours)))
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arc length, signed lateral offset (left positive) and route heading of points ``[..., 2]``."""
+        pts = np.asarray(points, dtype=np.float64)
+        pr = self.index.project(pts.reshape(-1, 2))
+        return self.from_foot(pr.segment, pr.t, pr.d, pts.shape[:-1])
+
+    def from_foot(self, segment: np.ndarray, t: np.ndarray, d: np.ndarray,
+                  shape: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, d, heading) from a foot point given as segment index and position ``t`` on it."""
+        s = self.cum[segment] + t * (self.cum[segment + 1] - self.cum[segment])
+        h0, h1 = self.vertex_heading[segment], self.vertex_heading[segment + 1]
+        heading = wrap_angle(h0 + wrap_angle(h1 - h0) * t)
+        return s.reshape(shape), np.asarray(d).reshape(shape), heading.reshape(shape)
+
+    def lane_position(self, s: np.ndarray) -> np.ndarray:
+        """Index into the route of the lane at arc length ``s`` (first/last lane beyond the ends)."""
+        k = np.searchsorted(self.lane_start_s, s, side="right") - 1
+        return np.clip(k, 0, len(self.lanes) - 1)
+
+
+_ROUTES: weakref.WeakKeyDictionary[MapData, dict] = weakref.WeakKeyDictionary()
+_AREAS: weakref.WeakKeyDictionary[MapData, list] = weakref.WeakKeyDictionary()
+
+
+def route_frame(scene: Scene, cfg: RuleConfig) -> RouteFrame:
+    """The memoised :class:`RouteFrame` of the scene's route on its map."""
+    per_map = _ROUTES.setdefault(scene.map, {})
+    key = (tuple(int(r) for r in scene.route), cfg.route_extension, cfg.route_extension_spacing,
+           int(cfg.projection_neighbours))
+    rf = per_map.get(key)
+    if rf is None:
+        rf = per_map[key] = RouteFrame.build(scene.map, scene.route, cfg)
+    return rf
+
+
+def footprint_corners(xy: np.ndarray, heading: np.ndarray, length: float, width: float) -> np.ndarray:
+    """``[..., 4, 2]`` corners of boxes with centres ``xy [..., 2]`` and headings ``[...]``."""
+    c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    lx = 0.5 * length * np.array([1.0, 1.0, -1.0, -1.0])
+    ly = 0.5 * width * np.array([1.0, -1.0, -1.0, 1.0])
+    return np.stack([xy[..., 0:1] + c * lx - s * ly, xy[..., 1:2] + s * lx + c * ly], axis=-1)
+
+
+def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
+                      cfg: RuleConfig) -> DrivableArea:
+    """A drivable-area raster of map ``m`` covering every footprint of ``traj [N, T+1, 6]`` with
+    ``raster_margin`` to spare; memoised per map (a cached raster that already covers is reused)."""
+    xy = traj[..., PX:PY + 1].reshape(-1, 2)
+    reach = 0.5 * float(np.hypot(length, width)) + cfg.raster_margin
+    lo, hi = xy.min(axis=0) - reach, xy.max(axis=0) + reach
+    for area in _AREAS.get(m, []):
+        a_lo = area.origin
+        a_hi = area.origin + area.n * area.resolution
+        if (area.resolution == cfg.raster_resolution and area.clip == cfg.clip
+                and np.all(a_lo <= lo) and np.all(a_hi >= hi)):
+            return area
+    center = 0.5 * (lo + hi)
+    radius = 0.5 * float(np.max(hi - lo))
+    area = DrivableArea(m, center=center, radius=radius, resolution=cfg.raster_resolution, clip=cfg.clip)
+    cached = _AREAS.setdefault(m, [])
+    cached.append(area)
+    del cached[:-4]  # keep the few most recent rasters per map
+    return area
+
+
+# ---------------------------------------------------------------------------------------------
+# map rules
+# ---------------------------------------------------------------------------------------------
+def red_route_lights(scene: Scene, rf: RouteFrame, cfg: RuleConfig) -> list[tuple[float, np.ndarray]]:
+    """``(stop-line arc length, [T] bool enforced-at-step)`` for each lit route lane that is red
+    (or yellow, with ``yellow_is_red``) at some plan step 1..T."""
+    out = []
+    if len(scene.light_lane) == 0:
+        return out
+    states = scene.light_state[:, 1:]
+    bad = states == LIGHT_RED
+    if cfg.yellow_is_red:
+        bad = bad | (states == LIGHT_YELLOW)
+    for k, lane in enumerate(rf.lanes):
+        rows = np.flatnonzero(scene.light_lane == lane)
+        if len(rows) == 0:
+            continue
+        enforced = bad[rows].any(axis=0)
+        if enforced.any():
+            out.append((float(rf.lane_end_s[k]), enforced))
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class MapRules:
+    """Robustness of the map rules (2..7) for the valid plans of one scene, computed once."""
+
+    robustness: np.ndarray  # [N_valid, 6] in MAP_RULE_NAMES order, clipped
+    drivable: DrivableArea
+    route: RouteFrame
+
+    @classmethod
+    def compute(cls, scene: Scene, traj: np.ndarray, cfg: RuleConfig,
+                drivable: DrivableArea | None = None) -> MapRules:
+        """``traj [N, T+1, 6]``: the (valid) plans in the scene's frame."""
+        traj = np.asarray(traj, dtype=np.float64)
+        N, T1 = traj.shape[:2]
+        T = T1 - 1
+        clip = cfg.clip
+        length, width = float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH])
+        rf = route_frame(scene, cfg)
+        rho = np.full((N, len(MAP_RULE_NAMES)), clip)
+        if N == 0:
+            area = drivable if drivable is not None else DrivableArea(scene.map, radius=1.0, clip=clip)
+            return cls(rho, area, rf)
+        area = drivable if drivable is not None else drivable_area_for(scene.map, traj, length, width, cfg)
+        xy, heading, speed = traj[..., PX:PY + 1], traj[..., PHEADING], traj[..., PSPEED]
+        # offroad
+        corners = footprint_corners(xy[:, 1:], heading[:, 1:], length, width)
+        rho[:, OFFROAD - 1] = area.margin(corners).min(axis=(1, 2))
+        # route projection of the centres, steps 0..T
+        s, d, rh = rf.project(xy)
+        lane_k = rf.lane_position(s)
+        limit = rf.speed_limit[lane_k]  # [N, T+1]
+        # traffic light
+        lights = red_route_lights(scene, rf, cfg)
+        if lights:
+            front = xy + 0.5 * length * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+            s_front, _, _ = rf.project(front)
+            tl = np.full(N, np.inf)
+            for s_stop, enforced in lights:
+                ahead = s_front[:, 0] < s_stop  # not yet crossed at t0
+                margin = np.where(enforced[None], s_stop - s_front[:, 1:], np.inf).min(axis=1)
+                tl = np.minimum(tl, np.where(ahead, margin, np.inf))
+            rho[:, TRAFFIC_LIGHT - 1] = tl
+        # speed limit
+        rho[:, SPEED_LIMIT - 1] = (limit[:, 1:] + cfg.speed_tolerance - speed[:, 1:]).min(axis=1)
+        # progression
+        horizon = T * float(scene.dt)
+        rho[:, PROGRESSION - 1] = s[:, T] - s[:, 0] - cfg.progression_factor * limit[:, 0] * horizon
+        # route centerline distance and alignment
+        rho[:, ROUTE_CENTERLINE_DISTANCE - 1] = (cfg.centerline_tolerance - np.abs(d[:, 1:])).min(axis=1)
+        herr = np.abs(wrap_angle(heading[:, 1:] - rh[:, 1:]))
+        fast = speed[:, 1:] > cfg.alignment_min_speed
+        rho[:, ROUTE_ALIGNMENT - 1] = np.where(fast, cfg.alignment_tolerance - herr, np.inf).min(axis=1)
+        return cls(np.clip(rho, -clip, clip), area, rf)
+
+
+# ---------------------------------------------------------------------------------------------
+# all rules
+# ---------------------------------------------------------------------------------------------
+def agent_sizes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """``[A, 2]`` (length, width) of each agent at its last valid history step, and ``[A]``
+    whether the agent counts (valid at some history step)."""
+    ag = scene.agents
+    A, H = ag.shape[:2]
+    if A == 0:
+        return np.zeros((0, 2)), np.zeros(0, bool)
+    valid = scene.agents_valid
+    last = H - 1 - np.argmax(valid[:, ::-1], axis=1)
+    st = ag[np.arange(A), last]
+    return st[:, [LENGTH, WIDTH]], valid.any(axis=1)
+
+
+def rule_robustness(scene: Scene, plans: Plans | np.ndarray, futures: np.ndarray,
+                    cfg: RuleConfig) -> np.ndarray:
+    """``[N, 7]`` robustness of plans (a :class:`Plans` or a ``[N, T+1, 6]`` array, all rows
+    evaluated) against the agents' predicted ``futures [A, T, 3]``."""
+    traj = plans.traj if isinstance(plans, Plans) else np.asarray(plans, dtype=np.float64)
+    ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
+    sizes, active = agent_sizes(scene)
+    col = collision_per_agent(ego, futures, sizes, cfg, active)
+    out = np.empty((traj.shape[0], NUM_RULES))
+    out[:, COLLISION] = col.min(axis=1, initial=cfg.clip)
+    out[:, 1:] = MapRules.compute(scene, traj, cfg).robustness
+    return out
+
+
+__all__ = [
+    "RULE_NAMES", "NUM_RULES", "MAP_RULE_NAMES", "COLLISION", "OFFROAD", "TRAFFIC_LIGHT",
+    "SPEED_LIMIT", "PROGRESSION", "ROUTE_CENTERLINE_DISTANCE", "ROUTE_ALIGNMENT", "RuleConfig",
+    "EgoFootprints", "MapRules", "RouteFrame", "box_signed_distance", "collision_per_agent",
+    "route_frame", "drivable_area_for", "footprint_corners", "red_route_lights", "agent_sizes",
+    "rule_robustness",
+]
