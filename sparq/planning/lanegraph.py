@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
@@ -45,6 +47,25 @@ class Chain:
         """Lane index under chain arc length ``s`` (first/last lane beyond the ends)."""
         k = np.clip(np.searchsorted(self.lane_start, s, side="right") - 1, 0, len(self.lanes) - 1)
         return self.lanes[k]
+
+    @cached_property
+    def seg_dir(self) -> np.ndarray:
+        """``[P, 2]`` unit direction of each segment (the last row repeats the last segment)."""
+        d = np.diff(self.xy, axis=0)
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        return np.concatenate([d, d[-1:]], axis=0)
+
+    @cached_property
+    def vertex_tangent(self) -> np.ndarray:
+        """``[P, 2]`` unit tangent at each vertex: mean direction of its adjacent segments."""
+        d = self.seg_dir
+        before = np.concatenate([d[:1], d[:-1]], axis=0)
+        t = before + d
+        return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+
+    @cached_property
+    def kdtree(self) -> cKDTree:
+        return cKDTree(self.xy)
 
 
 class LaneGraph:
@@ -130,39 +151,72 @@ class ChainBatch:
         # Chains laid end to end with a 1 m gap keep one global, increasing arc length.
         self.shift = np.concatenate([[0.0], np.cumsum(self.length + 1.0)[:-1]])
         self.cum = np.concatenate([c.cum + sh for c, sh in zip(chains, self.shift)])
-        d = np.diff(self.xy, axis=0)
-        seg_heading = np.arctan2(d[:, 1], d[:, 0])  # [P-1], entries across chain borders unused
-        # Vertex tangents: mean direction of the adjacent segments within the chain.
-        P = len(self.xy)
-        before = np.concatenate([[0.0], seg_heading])
-        after = np.concatenate([seg_heading, [0.0]])
-        is_first = np.zeros(P, bool)
-        is_first[self.first] = True
-        is_last = np.zeros(P, bool)
-        is_last[self.last] = True
-        before = np.where(is_first, after, before)
-        after = np.where(is_last, before, after)
-        self.vertex_heading = np.arctan2(np.sin(before) + np.sin(after), np.cos(before) + np.cos(after))
-        self.seg_heading = np.concatenate([seg_heading, [0.0]])
+        self.seg_dir = np.concatenate([c.seg_dir for c in chains], axis=0)
+        self.vertex_tangent = np.concatenate([c.vertex_tangent for c in chains], axis=0)
+        self.lane_start = np.concatenate([c.lane_start + sh for c, sh in zip(chains, self.shift)])
+        self.lane_ids = np.concatenate([c.lanes for c in chains])
+        nl = np.array([len(c.lanes) for c in chains], np.int64)
+        self.lane_first = np.concatenate([[0], np.cumsum(nl)[:-1]]).astype(np.int64)
+        self.lane_last = self.lane_first + nl - 1
 
-    def interpolate(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Points ``[..., 2]`` and headings ``[...]`` at arc length ``s`` on chains ``k``
-        (broadcast); straight extension along the end tangents outside ``[0, length]``."""
+    def interpolate_tangent(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points ``[..., 2]`` and unit tangents ``[..., 2]`` at arc length ``s`` on chains ``k``
+        (broadcast); straight extension along the end tangents outside ``[0, length]``.
+        Tangents are interpolated between vertex tangents, so they turn continuously."""
         k, s = np.broadcast_arrays(np.asarray(k, np.int64), np.asarray(s, np.float64))
         first, last = self.first[k], self.last[k]
         q = np.clip(s, 0.0, self.length[k]) + self.shift[k]
         seg = np.clip(np.searchsorted(self.cum, q, side="right") - 1, first, last - 1)
-        a = self.xy[seg]
-        seg_len = np.maximum(self.cum[seg + 1] - self.cum[seg], 1e-12)
-        u = (s + self.shift[k] - self.cum[seg]) / seg_len  # unclamped: extrapolates at the ends
-        inside = np.clip(u, 0.0, 1.0)
-        h0, h1 = self.vertex_heading[seg], self.vertex_heading[seg + 1]
-        heading = wrap_angle(h0 + wrap_angle(h1 - h0) * inside)
-        sh = self.seg_heading[seg]
-        # Position: along the segment direction (exact on the polyline, straight beyond the ends).
-        dist = u * seg_len
-        xy = a + dist[..., None] * np.stack([np.cos(sh), np.sin(sh)], axis=-1)
-        return xy, heading
+        along = s + self.shift[k] - self.cum[seg]  # unclamped: extrapolates at the ends
+        xy = self.xy[seg] + along[..., None] * self.seg_dir[seg]
+        w = np.clip(along / np.maximum(self.cum[seg + 1] - self.cum[seg], 1e-12), 0.0, 1.0)[..., None]
+        tan = (1.0 - w) * self.vertex_tangent[seg] + w * self.vertex_tangent[seg + 1]
+        tan /= np.maximum(np.sqrt(np.sum(tan * tan, axis=-1, keepdims=True)), 1e-12)
+        return xy, tan
+
+    def interpolate(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points ``[..., 2]`` and tangent headings ``[...]`` (rad); see :meth:`interpolate_tangent`."""
+        xy, tan = self.interpolate_tangent(k, s)
+        return xy, np.arctan2(tan[..., 1], tan[..., 0])
+
+    def lane_at(self, k: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Lane index under arc length ``s`` of chains ``k`` (first/last lane beyond the ends)."""
+        k, s = np.broadcast_arrays(np.asarray(k, np.int64), np.asarray(s, np.float64))
+        q = np.clip(s, 0.0, self.length[k]) + self.shift[k]
+        j = np.clip(np.searchsorted(self.lane_start, q, side="right") - 1, self.lane_first[k],
+                    self.lane_last[k])
+        return self.lane_ids[j]
+
+    def project(self, k: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length ``s [M]`` and signed lateral offset ``d [M]`` (left positive) of
+        ``points [M, 2]`` on chains ``k [M]``: the two nearest vertices (KD-tree per chain),
+        then the segments adjacent to them."""
+        k = np.asarray(k, np.int64).reshape(-1)
+        pts = np.asarray(points, np.float64).reshape(-1, 2)
+        M = len(k)
+        if M == 0:
+            return np.zeros(0), np.zeros(0)
+        v = np.empty((M, 2), np.int64)
+        for c in np.unique(k):  # a handful of chains per call
+            sel = np.flatnonzero(k == c)
+            ch = self.chains[c]
+            _, vi = ch.kdtree.query(pts[sel], k=min(2, len(ch.xy)))
+            v[sel] = self.first[c] + np.asarray(vi).reshape(len(sel), -1)[:, [0, -1]]
+        first, last = self.first[k][:, None], self.last[k][:, None]
+        a_idx = np.concatenate([np.maximum(v - 1, first), v], axis=1)
+        a_idx = np.minimum(a_idx, last - 1)  # [M, 4] segment starts
+        A, D = self.xy[a_idx], self.seg_dir[a_idx]
+        L = self.cum[a_idx + 1] - self.cum[a_idx]
+        ap = pts[:, None, :] - A
+        along = np.clip(np.sum(ap * D, axis=-1), 0.0, L)
+        diff = ap - along[..., None] * D
+        dist2 = np.sum(diff * diff, axis=-1)
+        j = np.argmin(dist2, axis=1)
+        r = np.arange(M)
+        cross = D[r, j, 0] * ap[r, j, 1] - D[r, j, 1] * ap[r, j, 0]
+        s = self.cum[a_idx[r, j]] - self.shift[k] + along[r, j]
+        d = np.sqrt(dist2[r, j]) * np.where(cross >= 0, 1.0, -1.0)
+        return s, d
 
 
 _GRAPHS: weakref.WeakKeyDictionary[MapData, LaneGraph] = weakref.WeakKeyDictionary()
