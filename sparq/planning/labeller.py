@@ -105,7 +105,8 @@ class Labeller:
             self.ego, self.map_rules = _shared
         else:
             traj = self.plans.traj[self.valid]
-            self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
+            self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH],
+                                               self.cfg.rules.chunk_steps)
             self.map_rules = MapRules.compute(scene, traj, self.cfg.rules)
         T = self.plans.traj.shape[1] - 1
         if int(self.cfg.predictor.horizon_steps) != T:

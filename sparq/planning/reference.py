@@ -144,9 +144,9 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig,
         align = math.inf
         x, y, h, v = traj[n, :, PX], traj[n, :, PY], traj[n, :, PHEADING], traj[n, :, PSPEED]
         centres = _project(rf, np.stack([x, y], axis=1))
-        fronts = _project(rf, np.stack([x + 0.5 * length * np.cos(h), y + 0.5 * length * np.sin(h)], axis=1))
         s_centre = [c[0] for c in centres]
-        s_front = [f[0] for f in fronts]
+        # front bumper: centre arc length + half length along the route tangent
+        s_front = [c[0] + 0.5 * length * math.cos(h[t] - c[2]) for t, c in enumerate(centres)]
         for t in range(1, T + 1):
             s, d, rh = centres[t]
             corners = np.array(box_corners(x[t], y[t], h[t], length, width))

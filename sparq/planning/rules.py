@@ -17,7 +17,8 @@ clipped to ``[-clip, clip]`` (the clip is part of the definition). Rules, most i
    (:class:`~sparq.scene.geometry.DrivableArea` raster, positive inside).
 3. ``traffic_light`` (m): for every route lane whose light is red at some plan step and whose
    stop line (the lane's end, SPEC 2) the ego's front bumper had not reached at t0: min over the
-   red steps of (stop-line arc length - front-bumper arc length) along the route. Yellow is
+   red steps of (stop-line arc length - front-bumper arc length) along the route; the front
+   bumper's arc length is the centre's plus ``length/2 * cos(heading - route heading)``. Yellow is
    treated like green unless ``yellow_is_red``; unknown is never enforced. No such light: clip.
 4. ``speed_limit`` (m/s): min over steps of (limit + tolerance - speed), where the limit is that
    of the *route lane at the ego's projected arc length* (the lane the route puts under the ego;
@@ -75,6 +76,7 @@ _RULE_KEYS = (
     ("ignore_rear_end", "collision", "ignore_rear_end"),
     ("rear_end_max_heading_diff", "collision", "rear_end_max_heading_diff"),
     ("prune_slack", "collision", "prune_slack"),
+    ("chunk_steps", "collision", "chunk_steps"),
     ("raster_resolution", "offroad", "raster_resolution"),
     ("raster_margin", "offroad", "raster_margin"),
     ("yellow_is_red", "traffic_light", "yellow_is_red"),
@@ -98,6 +100,7 @@ class RuleConfig:
     ignore_rear_end: bool
     rear_end_max_heading_diff: float
     prune_slack: float
+    chunk_steps: int
     raster_resolution: float
     raster_margin: float
     yellow_is_red: bool
@@ -118,6 +121,8 @@ class RuleConfig:
                 f"must be in (0, pi] rad, got {self.rear_end_max_heading_diff}")
         require(0 <= self.prune_slack < 1e-3, key["prune_slack"],
                 f"must be in [0, 1e-3) m, got {self.prune_slack}")
+        require(int(self.chunk_steps) == self.chunk_steps and self.chunk_steps >= 1, key["chunk_steps"],
+                f"must be a positive integer, got {self.chunk_steps}")
         require(0 < self.raster_resolution <= 1.0, key["raster_resolution"],
                 f"must be in (0, 1] m, got {self.raster_resolution}")
         require(self.raster_margin >= self.clip, key["raster_margin"],
@@ -165,48 +170,74 @@ class RuleConfig:
 # ---------------------------------------------------------------------------------------------
 # collision
 # ---------------------------------------------------------------------------------------------
-def box_signed_distance(p: np.ndarray, c: np.ndarray, s: np.ndarray, hl: np.ndarray, hw: np.ndarray,
-                        q: np.ndarray, cq: np.ndarray, sq: np.ndarray, ql: np.ndarray,
-                        qw: np.ndarray) -> np.ndarray:
-    """Exact signed distance between oriented boxes (broadcast over leading dimensions).
-
-    Box A: centre ``p [..., 2]``, heading cosine/sine ``c, s``, half length/width ``hl, hw``;
-    box B likewise. Positive: the gap between them; negative: minus the penetration depth (the
-    smallest translation that separates them, along one of the four edge normals).
-    """
-    dx = q[..., 0] - p[..., 0]
-    dy = q[..., 1] - p[..., 1]
-    u = c * dx + s * dy  # B's centre in A's frame
-    v = c * dy - s * dx
-    cr = c * cq + s * sq  # B's heading relative to A
-    sr = c * sq - s * cq
+def _separation(u, v, ub, vb, cr, sr, hl, hw, ql, qw):
+    """Separating-axis test of boxes A (half dims ``hl, hw``) and B (``ql, qw``) given B's centre
+    in A's frame ``(u, v)``, A's centre in B's frame ``(-ub, -vb)`` and B's heading relative to A
+    ``(cr, sr)``. Returns the largest separation over the four edge normals (a lower bound on the
+    signed distance; exact when <= 0) and whether it is certainly exact: overlap, or a corner (or
+    edge point) of one box that is extreme along a separating normal lies in front of the other
+    box's face, so that the gap is attained along that normal."""
     acr, asr = np.abs(cr), np.abs(sr)
-    ub = cq * dx + sq * dy  # -(A's centre in B's frame)
-    vb = cq * dy - sq * dx
-    # Separating-axis test along the four edge normals: max separation (negative: overlap).
-    sep = np.maximum(
-        np.maximum(np.abs(u) - hl - (ql * acr + qw * asr), np.abs(v) - hw - (ql * asr + qw * acr)),
-        np.maximum(np.abs(ub) - ql - (hl * acr + hw * asr), np.abs(vb) - qw - (hl * asr + hw * acr)))
-    # Separated boxes: the gap is attained at a corner of one of them.
+    sgc, sgs = np.sign(cr), np.sign(sr)
+    sx = np.abs(u) - hl - (ql * acr + qw * asr)
+    sy = np.abs(v) - hw - (ql * asr + qw * acr)
+    sxb = np.abs(ub) - ql - (hl * acr + hw * asr)
+    syb = np.abs(vb) - qw - (hl * asr + hw * acr)
+    sep = np.maximum(np.maximum(sx, sy), np.maximum(sxb, syb))
+    # B's point extreme towards A along A's x (resp. y) normal, its other coordinate.
+    cert = sep <= 0.0
+    cert |= (sx > 0) & (np.abs(v - np.sign(u) * (sgc * ql * sr - sgs * qw * cr)) <= hw)
+    cert |= (sy > 0) & (np.abs(u - np.sign(v) * (sgs * ql * cr - sgc * qw * sr)) <= hl)
+    # A's point extreme towards B along B's normals (A's centre (-ub, -vb), relative heading -theta).
+    cert |= (sxb > 0) & (np.abs(vb - np.sign(ub) * (sgc * hl * sr - sgs * hw * cr)) <= qw)
+    cert |= (syb > 0) & (np.abs(ub - np.sign(vb) * (sgs * hl * cr - sgc * hw * sr)) <= ql)
+    return sep, cert
+
+
+def _corner_gap(u, v, ub, vb, cr, sr, hl, hw, ql, qw):
+    """Gap between separated boxes (arguments as :func:`_separation`): the smallest distance of a
+    corner of either box to the other box."""
     s1 = np.array([1.0, 1.0, -1.0, -1.0])
     s2 = np.array([1.0, -1.0, 1.0, -1.0])
     e = (..., None)
     hl, hw, ql, qw = (np.asarray(x, dtype=np.float64)[e] for x in (hl, hw, ql, qw))
+    cr, sr = cr[e], sr[e]
     # B's corners in A's frame, squared distance to A's box.
-    gx = np.maximum(np.abs(u[e] + s1 * (ql * cr[e]) - s2 * (qw * sr[e])) - hl, 0.0)
-    gy = np.maximum(np.abs(v[e] + s1 * (ql * sr[e]) + s2 * (qw * cr[e])) - hw, 0.0)
+    gx = np.maximum(np.abs(u[e] + s1 * (ql * cr) - s2 * (qw * sr)) - hl, 0.0)
+    gy = np.maximum(np.abs(v[e] + s1 * (ql * sr) + s2 * (qw * cr)) - hw, 0.0)
     d_b = np.min(gx * gx + gy * gy, axis=-1)
     # A's corners in B's frame (A's centre there is (-ub, -vb), relative heading -theta).
-    gx = np.maximum(np.abs(s1 * (hl * cr[e]) + s2 * (hw * sr[e]) - ub[e]) - ql, 0.0)
-    gy = np.maximum(np.abs(s2 * (hw * cr[e]) - s1 * (hl * sr[e]) - vb[e]) - qw, 0.0)
+    gx = np.maximum(np.abs(s1 * (hl * cr) + s2 * (hw * sr) - ub[e]) - ql, 0.0)
+    gy = np.maximum(np.abs(s2 * (hw * cr) - s1 * (hl * sr) - vb[e]) - qw, 0.0)
     d_a = np.min(gx * gx + gy * gy, axis=-1)
-    gap = np.sqrt(np.minimum(d_a, d_b))
-    return np.where(sep > 0, gap, sep)
+    return np.sqrt(np.minimum(d_a, d_b))
+
+
+def _relative(dx, dy, c, s, cq, sq):
+    """``(u, v, ub, vb, cr, sr)`` of :func:`_separation` from the centre offset B - A and both
+    headings' cosines and sines."""
+    return (c * dx + s * dy, c * dy - s * dx, cq * dx + sq * dy, cq * dy - sq * dx,
+            c * cq + s * sq, c * sq - s * cq)
+
+
+def box_signed_distance(p: np.ndarray, c: np.ndarray, s: np.ndarray, hl, hw,
+                        q: np.ndarray, cq: np.ndarray, sq: np.ndarray, ql, qw) -> np.ndarray:
+    """Exact signed distance between oriented boxes (broadcast over leading dimensions).
+
+    Box A: centre ``p [..., 2]``, heading cosine/sine ``c, s``, half length/width ``hl, hw``;
+    box B likewise. Positive: the gap between them (attained at a corner of one of them);
+    negative: minus the penetration depth (the smallest translation that separates them, along
+    one of the four edge normals).
+    """
+    rel = _relative(q[..., 0] - p[..., 0], q[..., 1] - p[..., 1], c, s, cq, sq)
+    sep, _ = _separation(*rel, hl, hw, ql, qw)
+    return np.where(sep > 0, _corner_gap(*rel, hl, hw, ql, qw), sep)
 
 
 @dataclass(frozen=True, eq=False)
 class EgoFootprints:
-    """The ego's box along every valid plan at the evaluated steps (1..T), for the collision rule."""
+    """The ego's box along every valid plan at the evaluated steps (1..T), for the collision rule,
+    with the bounding circles of the centres over chunks of ``chunk_steps`` steps (prefilter)."""
 
     xy: np.ndarray  # [N, T, 2] box centres
     cos: np.ndarray  # [N, T]
@@ -216,9 +247,13 @@ class EgoFootprints:
     half_width: float
     step_lo: np.ndarray  # [T, 2] bounding box of the centres over the plans, per step
     step_hi: np.ndarray  # [T, 2]
+    chunk_steps: int
+    chunk_first: np.ndarray  # [N, C, 2] centre at the first step of each chunk
+    chunk_last: np.ndarray  # [N, C, 2] centre at the last step of each chunk
+    chunk_resid: np.ndarray  # [N, C] max distance of the chunk's centres from the line first-last
 
     @classmethod
-    def from_traj(cls, traj: np.ndarray, length: float, width: float) -> EgoFootprints:
+    def from_traj(cls, traj: np.ndarray, length: float, width: float, chunk_steps: int) -> EgoFootprints:
         """From plan trajectories ``[N, T+1, 6]`` (step 0 = t0 is not evaluated)."""
         xy = np.ascontiguousarray(traj[:, 1:, PX:PY + 1])
         h = np.ascontiguousarray(traj[:, 1:, PHEADING])
@@ -227,8 +262,10 @@ class EgoFootprints:
             lo, hi = xy.min(axis=0), xy.max(axis=0)
         else:
             lo = hi = np.zeros((T, 2))
+        first, last, resid = chunk_lines(xy, int(chunk_steps))
         return cls(xy=xy, cos=np.cos(h), sin=np.sin(h), heading=h, half_length=0.5 * float(length),
-                   half_width=0.5 * float(width), step_lo=lo, step_hi=hi)
+                   half_width=0.5 * float(width), step_lo=lo, step_hi=hi, chunk_steps=int(chunk_steps),
+                   chunk_first=first, chunk_last=last, chunk_resid=resid)
 
     @property
     def num_plans(self) -> int:
@@ -237,6 +274,26 @@ class EgoFootprints:
     @property
     def num_steps(self) -> int:
         return self.xy.shape[1]
+
+
+def chunk_lines(xy: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Piecewise-linear summary of tracks ``xy [..., T, 2]`` over chunks of ``k`` steps (the last
+    chunk may be shorter): the first and last point of each chunk ``[..., C, 2]`` and the largest
+    distance ``[..., C]`` of the chunk's points from the constant-rate interpolation between them."""
+    T = xy.shape[-2]
+    C = -(-T // k)
+    pad = C * k - T
+    if pad:
+        xy = np.concatenate([xy, np.repeat(xy[..., -1:, :], pad, axis=-2)], axis=-2)
+    ch = xy.reshape(*xy.shape[:-2], C, k, 2)
+    n = np.minimum(k, T - np.arange(C) * k)  # steps in each chunk
+    first = ch[..., 0, :]
+    last = ch[..., np.arange(C), n - 1, :]
+    frac = np.arange(k)[None, :] / np.maximum(n - 1, 1)[:, None]  # [C, k]
+    frac = np.minimum(frac, 1.0)
+    lerp = first[..., None, :] + frac[..., None] * (last - first)[..., None, :]
+    resid = np.sqrt(((ch - lerp) ** 2).sum(axis=-1).max(axis=-1))
+    return first, last, resid
 
 
 def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarray,
@@ -249,7 +306,7 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
     N, T = ego.num_plans, ego.num_steps
     futures = np.asarray(futures, dtype=np.float64)
     A = futures.shape[0]
-    clip = cfg.clip
+    clip, slack = cfg.clip, cfg.prune_slack
     out = np.full((N, A), clip)
     if A == 0 or N == 0:
         return out
@@ -259,62 +316,142 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
     act = np.ones(A, bool) if active is None else np.asarray(active, bool)
     act = act & (sizes[:, 0] > 0) & (sizes[:, 1] > 0)
     hl, hw = ego.half_length, ego.half_width
-    ql_all, qw_all = 0.5 * sizes[:, 0], 0.5 * sizes[:, 1]
-    # 1. Agents that come within reach of some plan at some step (bounding-circle test against the
-    #    per-step box of all plans' centres).
+    ego_reach = float(np.hypot(hl, hw))
+    # 1. Agents and steps within reach of some plan: bounding circles against the per-step box
+    #    of all plans' centres.
     q = futures[..., :2]
     g = np.maximum(np.maximum(ego.step_lo[None] - q, q - ego.step_hi[None]), 0.0)  # [A, T, 2]
-    reach = np.hypot(hl, hw) + np.hypot(ql_all, qw_all)  # [A]
+    reach = ego_reach + 0.5 * np.hypot(sizes[:, 0], sizes[:, 1])  # [A]
     near = (g[..., 0] ** 2 + g[..., 1] ** 2 < (clip + reach[:, None]) ** 2) & act[:, None]
     agents = np.flatnonzero(near.any(axis=1))
     if len(agents) == 0:
         return out
-    # 2. Per (plan, step, agent) bounds, only on the steps where the agent is near.
-    near = near[agents].T  # [T, S]
-    fut = futures[agents]  # [S, T, 3]
-    qx, qy = fut[..., 0].T[None], fut[..., 1].T[None]  # [1, T, S]
-    qh = fut[..., 2].T[None]
-    cq, sq = np.cos(qh), np.sin(qh)
-    ql, qw = ql_all[agents], qw_all[agents]  # [S]
-    px, py = ego.xy[..., 0][..., None], ego.xy[..., 1][..., None]  # [N, T, 1]
-    ce, se = ego.cos[..., None], ego.sin[..., None]
-    dx, dy = qx - px, qy - py  # [N, T, S]
-    D = np.sqrt(dx * dx + dy * dy)
-    inv = 1.0 / np.maximum(D, 1e-12)
-    # Lower bound: separation of the two boxes along the centre line (support functions).
-    lb = D - (hl * np.abs(ce * dx + se * dy) + hw * np.abs(ce * dy - se * dx)
-              + ql * np.abs(cq * dx + sq * dy) + qw * np.abs(cq * dy - sq * dx)) * inv
-    # Upper bound: the boxes contain discs of radius min(half length, half width).
-    ub = D - (min(hl, hw) + np.minimum(ql, qw))
-    far = ~near[None]
-    lb = np.where(far, np.inf, lb)
-    ub = np.where(far, np.inf, ub)
-    # 3. A step can hold the minimum over the steps up to the first contact, or the first contact
-    #    itself, only if its lower bound is below the best upper bound up to that step.
-    prefix_ub = np.minimum.accumulate(ub, axis=1)
-    cand = (lb < clip) & (lb <= prefix_ub + cfg.prune_slack)
-    n_i, t_i, s_i = np.nonzero(cand)
-    exact = np.full(cand.shape, np.inf)
-    if len(n_i):
-        f = fut[s_i, t_i]  # [M, 3]
-        exact[n_i, t_i, s_i] = box_signed_distance(
-            ego.xy[n_i, t_i], ego.cos[n_i, t_i], ego.sin[n_i, t_i], hl, hw,
-            f[:, :2], cq[0, t_i, s_i], sq[0, t_i, s_i], ql[s_i], qw[s_i])
-    value = exact.min(axis=1)  # [N, S]
+    S, K = len(agents), ego.chunk_steps
+    near = near[agents]  # [S, T]
+    fut = futures[agents]
+    f_cos, f_sin = np.cos(fut[..., 2]), np.sin(fut[..., 2])  # [S, T]
+    ql, qw = 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1]
+    reach = reach[agents]
+    # 2. Chunks of steps per (plan, agent). Over a chunk the relative position of the two centres
+    #    is the line between its values at the chunk's ends, up to both residuals, so the centre
+    #    distance lies in [distance of that segment from 0 - rho, farther end + rho]. Hence bounds
+    #    on the box distance of every step of the chunk (circumscribed / inscribed circles); keep
+    #    the chunks that can hold the pair's minimum or (when contact is possible) its first
+    #    contact and the minimum before it.
+    a_first, a_last, a_resid = chunk_lines(fut[..., :2], K)  # [S, C, 2], [S, C]
+    C = a_first.shape[1]
+    pad = C * K - T
+    near_pad = np.concatenate([near, np.zeros((S, pad), bool)], axis=1) if pad else near
+    near_chunk = near_pad.reshape(S, C, K).any(axis=2)
+    r0 = a_first[None] - ego.chunk_first[:, None]  # [N, S, C, 2]
+    r1 = a_last[None] - ego.chunk_last[:, None]
+    dr = r1 - r0
+    tau = np.clip(-(r0[..., 0] * dr[..., 0] + r0[..., 1] * dr[..., 1])
+                  / np.maximum(dr[..., 0] ** 2 + dr[..., 1] ** 2, 1e-12), 0.0, 1.0)
+    cx, cy = r0[..., 0] + tau * dr[..., 0], r0[..., 1] + tau * dr[..., 1]
+    rho = ego.chunk_resid[:, None] + a_resid[None]
+    lb_c = np.sqrt(cx * cx + cy * cy) - rho - reach[None, :, None]
+    far_end = np.sqrt(np.maximum(r0[..., 0] ** 2 + r0[..., 1] ** 2, r1[..., 0] ** 2 + r1[..., 1] ** 2))
+    ub_c = far_end + rho - min(hl, hw) - np.minimum(ql, qw)[None, :, None]
+    ub_c = np.where(near_chunk[None], ub_c, np.inf)
+    lb_c = np.where(near_chunk[None], lb_c, np.inf)
+    bound_c = np.min(ub_c, axis=2, keepdims=True)
     if cfg.ignore_rear_end:
-        contact = exact <= 0.0
-        has = contact.any(axis=1)
-        if has.any():
-            n_c, s_c = np.nonzero(has)
-            t_c = np.argmax(contact[n_c, :, s_c], axis=1)  # first contact step
-            rear = _is_rear_end(ego.xy[n_c, t_c], ego.cos[n_c, t_c], ego.sin[n_c, t_c],
-                                ego.heading[n_c, t_c], hl, fut[s_c, t_c], cfg.rear_end_max_heading_diff)
-            if rear.any():
-                n_r, s_r, t_r = n_c[rear], s_c[rear], t_c[rear]
-                before = np.arange(T)[None, :] < t_r[:, None]  # [R, T]
-                value[n_r, s_r] = np.where(before, exact[n_r, :, s_r], np.inf).min(axis=1)
-    out[:, agents] = np.clip(value, -clip, clip)  # inf (nothing within reach) -> clip
+        maybe_c = np.min(lb_c, axis=2, keepdims=True) <= 0.0
+        bound_c = np.where(maybe_c, np.minimum.accumulate(ub_c, axis=2), bound_c)
+    n_k, s_k, c_k = np.nonzero((lb_c < clip) & (lb_c <= bound_c + slack))  # sorted by (plan, agent, chunk)
+    if len(n_k) == 0:
+        return out
+    # 3. Their steps (sorted by plan, agent, step), near ones only.
+    j = np.arange(K)
+    n_i = np.repeat(n_k, K)
+    s_i = np.repeat(s_k, K)
+    t_i = (c_k[:, None] * K + j[None]).reshape(-1)
+    keep = t_i < T
+    keep[keep] = near[s_i[keep], t_i[keep]]
+    n_i, s_i, t_i = n_i[keep], s_i[keep], t_i[keep]
+    # 4. Per step: the separating-axis lower bound, exact where certified (overlap, or a face in
+    #    front of the other box's extreme point); elsewhere the inscribed discs bound from above.
+    fe = n_i * T + t_i
+    fa = s_i * T + t_i
+    ex, ey = ego.xy[..., 0].ravel()[fe], ego.xy[..., 1].ravel()[fe]
+    ec, es = ego.cos.ravel()[fe], ego.sin.ravel()[fe]
+    dx = fut[..., 0].ravel()[fa] - ex
+    dy = fut[..., 1].ravel()[fa] - ey
+    qli, qwi = ql[s_i], qw[s_i]
+    rel = _relative(dx, dy, ec, es, f_cos.ravel()[fa], f_sin.ravel()[fa])
+    lb, cert = _separation(*rel, hl, hw, qli, qwi)
+    ub = np.where(cert, lb, np.sqrt(dx * dx + dy * dy) - min(hl, hw) - np.minimum(qli, qwi))
+    values = np.where(cert, lb, np.inf)  # exact values known so far
+
+    def exact(sel: np.ndarray) -> np.ndarray:  # uncertified items: separated, gap at a corner
+        return _corner_gap(*(x[sel] for x in rel), hl, hw, qli[sel], qwi[sel])
+
+    # 5. Per (plan, agent) pair: segments of consecutive items.
+    pair = n_i * S + s_i
+    starts = np.flatnonzero(np.concatenate([[True], pair[1:] != pair[:-1]]))
+    seg_len = np.diff(np.append(starts, len(pair)))
+    seg = np.repeat(np.arange(len(starts)), seg_len)
+    min_lb = np.minimum.reduceat(lb, starts)
+    bound = np.minimum.reduceat(ub, starts)
+    # The exact value at each pair's smallest lower bound is an upper bound on its minimum.
+    at_min = np.flatnonzero(lb == min_lb[seg])
+    first = at_min[np.concatenate([[True], seg[at_min][1:] != seg[at_min][:-1]])]
+    first = first[~cert[first]]
+    if len(first):
+        values[first] = exact(first)
+        bound[seg[first]] = np.minimum(bound[seg[first]], values[first])
+    # Every other step whose lower bound is below that bound gets its exact value.
+    sel = np.flatnonzero(~np.isfinite(values) & (lb < bound[seg] + slack))
+    if len(sel):
+        values[sel] = exact(sel)
+    value = np.minimum.reduceat(values, starts)
+    # 6. Pairs that may touch, with the rear-end rule: the first contact decides.
+    if cfg.ignore_rear_end:
+        maybe = np.flatnonzero(min_lb <= 0.0)
+        if len(maybe):
+            value[maybe] = _contact_pairs(maybe, starts, seg_len, t_i, lb, ub, values, exact, ego,
+                                          n_i, fut, s_i, clip, slack, cfg.rear_end_max_heading_diff, T)
+    out[n_i[starts], agents[s_i[starts]]] = np.clip(value, -clip, clip)  # inf (no step near) -> clip
     return out
+
+
+def _contact_pairs(pairs, starts, seg_len, t_i, lb, ub, values, exact, ego, n_i, fut, s_i,
+                   clip, slack, max_heading_diff, T) -> np.ndarray:
+    """Collision value of (plan, agent) pairs that may touch, under the rear-end rule."""
+    P = len(pairs)
+    lens = seg_len[pairs]
+    rows = np.repeat(np.arange(P), lens)
+    items = np.repeat(starts[pairs] - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(int(lens.sum()))
+    cols = t_i[items]
+    LB = np.full((P, T), np.inf)
+    UB = np.full((P, T), np.inf)
+    LB[rows, cols] = lb[items]
+    UB[rows, cols] = ub[items]
+    # A step can hold the first contact or the minimum over the steps before it only if its
+    # lower bound is below the best upper bound up to it; those get their exact value.
+    need = (LB < clip) & (LB <= np.minimum.accumulate(UB, axis=1) + slack)
+    need_items = items[need[rows, cols]]
+    todo = need_items[~np.isfinite(values[need_items])]
+    if len(todo):
+        values[todo] = exact(todo)
+    E = np.full((P, T), np.inf)  # exact values where computed (every other step cannot matter)
+    E[rows, cols] = values[items]
+    value = E.min(axis=1)
+    contact = E <= 0.0
+    has = contact.any(axis=1)
+    if has.any():
+        r_c = np.flatnonzero(has)
+        t_c = np.argmax(contact[r_c], axis=1)  # first contact step
+        n_c = n_i[starts[pairs[r_c]]]
+        s_c = s_i[starts[pairs[r_c]]]
+        rear = _is_rear_end(ego.xy[n_c, t_c], ego.cos[n_c, t_c], ego.sin[n_c, t_c],
+                            ego.heading[n_c, t_c], ego.half_length, fut[s_c, t_c], max_heading_diff)
+        if rear.any():
+            r_r, t_r = r_c[rear], t_c[rear]
+            before = np.arange(T)[None, :] < t_r[:, None]
+            value[r_r] = np.where(before, E[r_r], np.inf).min(axis=1)
+    return value
 
 
 def _is_rear_end(p: np.ndarray, c: np.ndarray, s: np.ndarray, heading: np.ndarray, hl: float,
@@ -443,7 +580,7 @@ def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
                 and np.all(a_lo <= lo) and np.all(a_hi >= hi)):
             return area
     center = 0.5 * (lo + hi)
-    radius = 0.5 * float(np.max(hi - lo))
+    radius = 0.5 * float(np.max(hi - lo)) + cfg.raster_resolution  # a cell to spare: rounding
     area = DrivableArea(m, center=center, radius=radius, resolution=cfg.raster_resolution, clip=cfg.clip)
     cached = _AREAS.setdefault(m, [])
     cached.append(area)
@@ -454,6 +591,12 @@ def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
 # ---------------------------------------------------------------------------------------------
 # map rules
 # ---------------------------------------------------------------------------------------------
+def front_arc_length(s: np.ndarray, heading: np.ndarray, route_heading: np.ndarray, length: float) -> np.ndarray:
+    """Arc length of the ego's front bumper along the route: the centre's arc length plus the
+    half length projected on the route tangent (exact on straight routes, first order on bends)."""
+    return s + 0.5 * length * np.cos(heading - route_heading)
+
+
 def red_route_lights(scene: Scene, rf: RouteFrame, cfg: RuleConfig) -> list[tuple[float, np.ndarray]]:
     """``(stop-line arc length, [T] bool enforced-at-step)`` for each lit route lane that is red
     (or yellow, with ``yellow_is_red``) at some plan step 1..T."""
@@ -508,8 +651,7 @@ class MapRules:
         # traffic light
         lights = red_route_lights(scene, rf, cfg)
         if lights:
-            front = xy + 0.5 * length * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-            s_front, _, _ = rf.project(front)
+            s_front = front_arc_length(s, heading, rh, length)
             tl = np.full(N, np.inf)
             for s_stop, enforced in lights:
                 ahead = s_front[:, 0] < s_stop  # not yet crossed at t0
@@ -550,7 +692,7 @@ def rule_robustness(scene: Scene, plans: Plans | np.ndarray, futures: np.ndarray
     """``[N, 7]`` robustness of plans (a :class:`Plans` or a ``[N, T+1, 6]`` array, all rows
     evaluated) against the agents' predicted ``futures [A, T, 3]``."""
     traj = plans.traj if isinstance(plans, Plans) else np.asarray(plans, dtype=np.float64)
-    ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
+    ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH], cfg.chunk_steps)
     sizes, active = agent_sizes(scene)
     col = collision_per_agent(ego, futures, sizes, cfg, active)
     out = np.empty((traj.shape[0], NUM_RULES))
