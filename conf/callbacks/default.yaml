@@ -1,0 +1,37 @@
+model_checkpoint:          # best checkpoint on the optimised metric, plus last.ckpt for resuming
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: epoch_{epoch:03d}
+  monitor: ${optimized_metric}
+  mode: max
+  save_top_k: 1
+  save_last: true
+  auto_insert_metric_name: false
+
+early_stopping:
+  _target_: lightning.pytorch.callbacks.EarlyStopping
+  monitor: ${optimized_metric}
+  mode: max
+  patience: 5
+  min_delta: 0.0
+
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: step
+
+progress_bar:
+  _target_: lightning.pytorch.callbacks.TQDMProgressBar
+  refresh_rate: 10
+
+plot_scenes:               # validation scenes, plans coloured by predicted | true class
+  _target_: callbacks.PlotValidationScenes
+  out_dir: ${paths.output_dir}/plots
+  num_scenes: 4
+  every_n_epochs: 1
+
+checkpoint_artifacts:      # best + last checkpoint as a wandb artifact (works offline)
+  _target_: callbacks.WandbCheckpointArtifacts
+
+data_throughput:           # per-rank batches, samples/s and data-wait share per epoch
+  _target_: callbacks.DataThroughput
+  out_dir: ${paths.output_dir}

@@ -1,0 +1,9 @@
+# Checkpoints and progress only.
+defaults:
+  - default
+  - _self_
+early_stopping: null
+lr_monitor: null
+plot_scenes: null
+checkpoint_artifacts: null
+data_throughput: null

@@ -1,0 +1,8 @@
+# Output folders: outputs/<task_name>/runs/<time> and, for multiruns, .../multiruns/<time>/<job>.
+run:
+  dir: ${paths.log_dir}/${task_name}/runs/${now:%Y-%m-%d_%H-%M-%S}
+sweep:
+  dir: ${paths.log_dir}/${task_name}/multiruns/${now:%Y-%m-%d_%H-%M-%S}
+  subdir: ${hydra.job.num}
+job:
+  chdir: false

@@ -1,0 +1,441 @@
+"""Model inputs: (perceived scene, monitor report, plans) -> padded arrays with masks (SPEC 9).
+
+:func:`build_features` is the one function that turns a scene into network inputs; training
+(the DataModule) and the runtime monitor both call it, so the two can never disagree. Every
+array is in the ego frame at t0 (ego at the origin, heading along +x): a scene that is not is
+transformed first, together with the failure and the plans. Output (float32 features, bool
+masks; sizes from ``conf/model/features/default.yaml``):
+
+==================  ===================  ======================================================
+key                 shape                features
+==================  ===================  ======================================================
+``ego``             ``[H, 9]``           x, y, cos h, sin h, vx, vy, speed, length, width
+``ego_mask``        ``[H]``              step exists in the scene's history
+``agents``          ``[A, H, 13]``       ego features + type one-hot (vehicle, ped, cyclist, static)
+``agents_mask``     ``[A, H]``           agent observed at that step (padding agents all False)
+``road``            ``[R, P, 17]``       x, y, direction cos/sin, kind one-hot (lane, road edge,
+                                         lane boundary, crosswalk, stop line, area), connector,
+                                         on-route, speed limit, light one-hot at t0
+                                         (unknown, green, yellow, red)
+``road_mask``       ``[R, P]``           point exists (padding polylines all False)
+``monitor``         ``[12]``             x, y, cos h, sin h, speed, length, width, type one-hot,
+                                         valid; all zero when the monitor reports nothing
+``plans``           ``[N, T_p, 7]``      x, y, cos h, sin h, speed, acceleration, curvature at
+                                         every ``plan_stride``-th step after t0
+``plans_mask``      ``[N]``              plan exists
+==================  ===================  ======================================================
+
+Agents are the ``max_agents`` nearest to the ego (by their last observed position) within
+``agent_radius``; road polylines are chunks of at most ``points_per_polyline`` points (long
+segments densified to ``point_spacing``), the ``max_polylines`` nearest within ``map_radius``.
+Positions are divided by ``position_scale`` and so on (the ``*_scale`` keys).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+from sparq.config import ConfigError, require
+from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PSPEED, PX, PY, Plans
+from sparq.scene.model import (
+    AGENT_TYPES, HEADING, LANE_BOUNDARY, LENGTH, LIGHT_STATES, ROAD_EDGE, VX, VY, WIDTH, X, Y,
+    Scene,
+)
+
+EGO_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy", "speed", "length", "width")
+AGENT_FEATURES = EGO_FEATURES + tuple(f"type_{t}" for t in AGENT_TYPES)
+ROAD_KINDS = ("lane", "road_edge", "lane_boundary", "crosswalk", "stop_line", "area")
+ROAD_FEATURES = (("x", "y", "dir_cos", "dir_sin") + tuple(f"kind_{k}" for k in ROAD_KINDS)
+                 + ("connector", "on_route", "speed_limit") + tuple(f"light_{s}" for s in LIGHT_STATES))
+MONITOR_FEATURES = (("x", "y", "cos_heading", "sin_heading", "speed", "length", "width")
+                    + tuple(f"type_{t}" for t in AGENT_TYPES) + ("valid",))
+PLAN_FEATURES = ("x", "y", "cos_heading", "sin_heading", "speed", "acceleration", "curvature")
+# The raw monitor report (SPEC 7): x, y, heading, speed, length, width, type, valid.
+FAILURE_DIM = 8
+
+_LANE, _EDGE, _BOUNDARY, _CROSSWALK, _STOP_LINE, _AREA = range(len(ROAD_KINDS))
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Sizes and scales of the model inputs (defaults: ``conf/model/features/default.yaml``)."""
+
+    history: int
+    max_agents: int
+    agent_radius: float
+    max_polylines: int
+    points_per_polyline: int
+    point_spacing: float
+    map_radius: float
+    plan_horizon: int
+    plan_stride: int
+    position_scale: float
+    speed_scale: float
+    size_scale: float
+    accel_scale: float
+    curvature_scale: float
+
+    @classmethod
+    def from_conf(cls, cfg: Mapping[str, Any]) -> FeatureConfig:
+        d = dict(cfg)
+        missing = [f.name for f in fields(cls) if f.name not in d]
+        if missing:
+            raise ConfigError(f"model.features: missing keys {missing}")
+        c = cls(**{f.name: (int if f.type == "int" else float)(d[f.name]) for f in fields(cls)})
+        c.validate()
+        return c
+
+    def validate(self) -> None:
+        for k in ("history", "max_agents", "max_polylines", "plan_horizon", "plan_stride"):
+            require(int(getattr(self, k)) >= 1, f"model.features.{k}", f"must be >= 1, got {getattr(self, k)}")
+        require(int(self.points_per_polyline) >= 2, "model.features.points_per_polyline",
+                f"must be >= 2, got {self.points_per_polyline}")
+        require(self.plan_horizon % self.plan_stride == 0, "model.features.plan_stride",
+                f"must divide plan_horizon={self.plan_horizon}, got {self.plan_stride}")
+        for k in ("agent_radius", "point_spacing", "map_radius", "position_scale", "speed_scale",
+                  "size_scale", "accel_scale", "curvature_scale"):
+            require(float(getattr(self, k)) > 0, f"model.features.{k}", f"must be > 0, got {getattr(self, k)}")
+
+    @property
+    def plan_steps(self) -> int:
+        """T_p: plan tokens per plan."""
+        return self.plan_horizon // self.plan_stride
+
+    @property
+    def dims(self) -> dict[str, int]:
+        """Feature width of every input kind (the network's input sizes)."""
+        return {"ego": len(EGO_FEATURES), "agents": len(AGENT_FEATURES), "road": len(ROAD_FEATURES),
+                "monitor": len(MONITOR_FEATURES), "plans": len(PLAN_FEATURES)}
+
+
+# ---- frames -------------------------------------------------------------------------------
+def _ego_pose(scene: Scene) -> tuple[float, float, float]:
+    e = scene.ego[-1]
+    return float(e[X]), float(e[Y]), float(e[HEADING])
+
+
+def _is_identity(pose: tuple[float, float, float]) -> bool:
+    return abs(pose[0]) < 1e-6 and abs(pose[1]) < 1e-6 and abs(pose[2]) < 1e-9
+
+
+def _to_frame(xy: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+    """Points ``[..., 2]`` in the frame of ``pose`` (x, y, heading)."""
+    if _is_identity(pose):
+        return xy
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    dx, dy = xy[..., 0] - pose[0], xy[..., 1] - pose[1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def _rotate(v: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+    """Vectors ``[..., 2]`` (velocities) rotated into the frame of ``pose``."""
+    if _is_identity(pose):
+        return v
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+# ---- agents and ego -----------------------------------------------------------------------
+def _state_features(states: np.ndarray, pose: tuple[float, float, float], cfg: FeatureConfig) -> np.ndarray:
+    """``[..., 7]`` agent states -> ``[..., 9]`` ego-frame features (EGO_FEATURES)."""
+    xy = _to_frame(states[..., :2], pose) / cfg.position_scale
+    h = states[..., HEADING] - pose[2]
+    v = _rotate(states[..., VX:VY + 1], pose) / cfg.speed_scale
+    speed = np.hypot(v[..., 0], v[..., 1])
+    size = states[..., LENGTH:WIDTH + 1] / cfg.size_scale
+    return np.concatenate([xy, np.cos(h)[..., None], np.sin(h)[..., None], v, speed[..., None], size], axis=-1)
+
+
+def _fit_history(a: np.ndarray, H: int, axis: int) -> tuple[np.ndarray, int]:
+    """Keep the last ``H`` steps along ``axis``; returns (array, number of front pad steps)."""
+    n = a.shape[axis]
+    if n >= H:
+        return np.take(a, np.arange(n - H, n), axis=axis), 0
+    return a, H - n
+
+
+def _ego_features(scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    H = cfg.history
+    ego, pad = _fit_history(scene.ego, H, axis=0)
+    out = np.zeros((H, len(EGO_FEATURES)), np.float32)
+    mask = np.zeros(H, bool)
+    out[pad:] = _state_features(ego, pose, cfg)
+    mask[pad:] = True
+    return out, mask
+
+
+def _agent_features(scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    H, A = cfg.history, cfg.max_agents
+    out = np.zeros((A, H, len(AGENT_FEATURES)), np.float32)
+    mask = np.zeros((A, H), bool)
+    if scene.num_agents == 0:
+        return out, mask
+    states, pad = _fit_history(scene.agents, H, axis=1)
+    valid, _ = _fit_history(scene.agents_valid, H, axis=1)
+    seen = valid.any(axis=1)
+    last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)  # last observed step
+    last_xy = _to_frame(states[np.arange(len(states)), last, :2], pose)
+    dist = np.where(seen, np.hypot(last_xy[:, 0], last_xy[:, 1]), np.inf)
+    order = np.argsort(dist, kind="stable")
+    keep = order[dist[order] <= cfg.agent_radius][:A]
+    n = len(keep)
+    feats = _state_features(states[keep], pose, cfg)  # [n, H', 9]
+    onehot = np.eye(len(AGENT_TYPES), dtype=np.float32)[scene.agents_type[keep]]  # [n, 4]
+    v = valid[keep]
+    out[:n, pad:, :len(EGO_FEATURES)] = feats
+    out[:n, pad:, len(EGO_FEATURES):] = onehot[:, None, :]
+    out[:n, pad:] *= v[..., None]  # unobserved steps carry zeros
+    mask[:n, pad:] = v
+    return out, mask
+
+
+# ---- road graph ---------------------------------------------------------------------------
+def _close_rings(xy: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Polygons (CSR, not closed) -> closed polylines (first vertex repeated at the end)."""
+    counts = np.diff(offsets)
+    keep = counts > 0
+    starts, counts = offsets[:-1][keep], counts[keep]
+    new_counts = counts + 1
+    new_off = np.zeros(len(new_counts) + 1, np.int64)
+    new_off[1:] = np.cumsum(new_counts)
+    local = np.arange(new_off[-1]) - np.repeat(new_off[:-1], new_counts)
+    idx = np.repeat(starts, new_counts) + local
+    idx = np.where(local == np.repeat(counts, new_counts), np.repeat(starts, new_counts), idx)
+    return xy[idx], new_off
+
+
+def _densify(xy: np.ndarray, poly: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Insert points so that consecutive points of a polyline are at most ``spacing`` apart.
+
+    ``xy [Q, 2]`` points, ``poly [Q]`` polyline id of each point (sorted). Returns the same pair.
+    """
+    if len(xy) < 2:
+        return xy, poly
+    same = poly[1:] == poly[:-1]
+    seg_len = np.hypot(*(xy[1:] - xy[:-1]).T)
+    n_sub = np.where(same, np.maximum(np.ceil(seg_len / spacing), 1), 1).astype(np.int64)
+    # Every point except the last of each polyline emits n_sub points along its outgoing segment.
+    is_last = np.append(~same, True)
+    emit = np.ones(len(xy), np.int64)
+    emit[:-1] = np.where(same, n_sub, 1)
+    src = np.repeat(np.arange(len(xy)), emit)
+    frac = (np.arange(len(src)) - np.repeat(np.cumsum(emit) - emit, emit)) / np.repeat(
+        np.where(is_last, 1, np.append(n_sub, 1)), emit)
+    nxt = np.minimum(src + 1, len(xy) - 1)
+    step = np.where(is_last[src, None], 0.0, xy[nxt] - xy[src])
+    return xy[src] + frac[:, None] * step, poly[src]
+
+
+def _road_features(scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    m = scene.map
+    R, P = cfg.max_polylines, cfg.points_per_polyline
+    # 1. every polyline of the map as (points, polyline id) with per-polyline attributes.
+    stop_off = np.arange(len(m.stop_line_xy) + 1, dtype=np.int64) * 2
+    cw_xy, cw_off = _close_rings(m.crosswalk_xy, m.crosswalk_offsets)
+    ar_xy, ar_off = _close_rings(m.area_xy, m.area_offsets)
+    parts = [
+        (m.lane_xy, m.lane_offsets, np.full(m.num_lanes, _LANE)),
+        (m.line_xy, m.line_offsets, np.where(m.line_type == ROAD_EDGE, _EDGE,
+                                             np.where(m.line_type == LANE_BOUNDARY, _BOUNDARY, _EDGE))),
+        (cw_xy, cw_off, np.full(len(cw_off) - 1, _CROSSWALK)),
+        (m.stop_line_xy.reshape(-1, 2), stop_off, np.full(len(m.stop_line_xy), _STOP_LINE)),
+        (ar_xy, ar_off, np.full(len(ar_off) - 1, _AREA)),
+    ]
+    light_t0 = scene.light_state_of_lane()[:, 0] if m.num_lanes else np.zeros(0, np.int8)
+    on_route = np.zeros(m.num_lanes, bool)
+    on_route[scene.route] = True
+    # Lane attributes for lanes; stop lines inherit the light of the lane they control.
+    lane_of_poly = [np.arange(m.num_lanes), np.full(len(m.line_offsets) - 1, -1),
+                    np.full(len(cw_off) - 1, -1), m.stop_line_lane, np.full(len(ar_off) - 1, -1)]
+    xy = np.concatenate([p[0] for p in parts]).reshape(-1, 2)
+    counts = np.concatenate([np.diff(p[1]) for p in parts]).astype(np.int64)
+    kind = np.concatenate([p[2] for p in parts]).astype(np.int64)
+    lane = np.concatenate(lane_of_poly).astype(np.int64)
+    poly = np.repeat(np.arange(len(counts)), counts)
+    if len(xy) == 0:
+        return np.zeros((R, P, len(ROAD_FEATURES)), np.float32), np.zeros((R, P), bool)
+    xy = _to_frame(xy, pose)
+    xy, poly = _densify(xy, poly, cfg.point_spacing)
+    # 2. direction of every point: towards the next point of its polyline (last: from previous).
+    d = np.zeros_like(xy)
+    same = poly[1:] == poly[:-1]
+    fwd = xy[1:] - xy[:-1]
+    d[:-1][same] = fwd[same]
+    last = np.append(~same, True)
+    has_prev = np.insert(same, 0, False)
+    d[last & has_prev] = fwd[(last & has_prev)[1:]]
+    norm = np.hypot(d[:, 0], d[:, 1])
+    d = np.where(norm[:, None] > 0, d / np.maximum(norm, 1e-12)[:, None], 0.0)
+    # 3. chunks of at most P points, consecutive chunks sharing one end point.
+    n_pts = np.bincount(poly, minlength=len(counts))
+    start = np.zeros(len(counts) + 1, np.int64)
+    start[1:] = np.cumsum(n_pts)
+    n_chunks = np.where(n_pts > 0, np.maximum(np.ceil((n_pts - 1) / (P - 1)), 1), 0).astype(np.int64)
+    chunk_poly = np.repeat(np.arange(len(counts)), n_chunks)
+    chunk_no = np.arange(len(chunk_poly)) - np.repeat(np.cumsum(n_chunks) - n_chunks, n_chunks)
+    first = start[chunk_poly] + chunk_no * (P - 1)
+    length = np.minimum(P, n_pts[chunk_poly] - chunk_no * (P - 1))
+    local = np.arange(P)
+    pmask = local[None, :] < length[:, None]
+    pidx = np.where(pmask, first[:, None] + local[None, :], first[:, None])
+    # 4. the nearest chunks within map_radius.
+    dist = np.where(pmask, np.hypot(xy[pidx, 0], xy[pidx, 1]), np.inf).min(axis=1)
+    order = np.argsort(dist, kind="stable")
+    sel = order[dist[order] <= cfg.map_radius][:R]
+    n = len(sel)
+    pidx, pmask, cp = pidx[sel], pmask[sel], chunk_poly[sel]
+    out = np.zeros((R, P, len(ROAD_FEATURES)), np.float32)
+    mask = np.zeros((R, P), bool)
+    attrs = np.zeros((n, len(ROAD_FEATURES) - 4), np.float32)
+    attrs[np.arange(n), kind[cp]] = 1.0
+    ln = lane[cp]
+    is_lane = ln >= 0
+    k0 = len(ROAD_KINDS)
+    lane_safe = np.where(is_lane, ln, 0)
+    if m.num_lanes:
+        attrs[:, k0] = np.where(kind[cp] == _LANE, m.lane_is_connector[lane_safe], False)
+        attrs[:, k0 + 1] = np.where(kind[cp] == _LANE, on_route[lane_safe], False)
+        attrs[:, k0 + 2] = np.where(kind[cp] == _LANE, m.lane_speed_limit[lane_safe] / cfg.speed_scale, 0.0)
+        light = np.where(is_lane, light_t0[lane_safe], 0)
+        attrs[np.arange(n), k0 + 3 + light] = 1.0
+    else:
+        attrs[:, k0 + 3] = 1.0  # light unknown
+    out[:n, :, 0:2] = xy[pidx] / cfg.position_scale
+    out[:n, :, 2:4] = d[pidx]
+    out[:n, :, 4:] = attrs[:, None, :]
+    out[:n] *= pmask[..., None]
+    mask[:n] = pmask
+    return out, mask
+
+
+# ---- monitor and plans --------------------------------------------------------------------
+def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> np.ndarray:
+    out = np.zeros(len(MONITOR_FEATURES), np.float32)
+    if failure is None:
+        return out
+    f = np.asarray(failure, dtype=np.float64).reshape(-1)
+    if f.shape != (FAILURE_DIM,):
+        raise ValueError(f"failure: expected {FAILURE_DIM} values (x, y, heading, speed, length, width, "
+                         f"type, valid), got shape {np.shape(failure)}")
+    if f[7] < 0.5:  # valid = 0: no monitor report
+        return out
+    xy = _to_frame(f[None, :2], pose)[0] / cfg.position_scale
+    h = f[2] - pose[2]
+    t = int(np.clip(round(f[6]), 0, len(AGENT_TYPES) - 1))
+    out[:7] = [xy[0], xy[1], np.cos(h), np.sin(h), f[3] / cfg.speed_scale, f[4] / cfg.size_scale,
+               f[5] / cfg.size_scale]
+    out[7 + t] = 1.0
+    out[-1] = 1.0
+    return out
+
+
+def _plan_features(plans: Plans, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    traj = plans.traj
+    steps = np.arange(cfg.plan_stride, cfg.plan_horizon + 1, cfg.plan_stride)
+    if traj.shape[1] <= steps[-1]:
+        raise ValueError(f"plans.traj: needs {cfg.plan_horizon + 1} steps (t0 + plan_horizon), "
+                         f"got {traj.shape[1]}")
+    t = traj[:, steps]
+    xy = _to_frame(t[..., [PX, PY]], pose) / cfg.position_scale
+    h = t[..., PHEADING] - pose[2]
+    out = np.concatenate([xy, np.cos(h)[..., None], np.sin(h)[..., None],
+                          t[..., PSPEED, None] / cfg.speed_scale, t[..., PACCEL, None] / cfg.accel_scale,
+                          t[..., PCURVATURE, None] / cfg.curvature_scale], axis=-1).astype(np.float32)
+    mask = np.asarray(plans.mask, bool).copy()
+    out[~mask] = 0.0
+    return out, mask
+
+
+# ---- the one entry point ------------------------------------------------------------------
+class FeatureCache:
+    """Reuse of the road-graph and plan features between calls on the same scene and plans.
+
+    A scene group's K samples share the map, route, lights and plans (only the agents and the
+    monitor report differ), so the DataModule computes those parts once per group. Entries are
+    keyed by object identity (the cache holds the objects, so identities cannot be recycled).
+    """
+
+    def __init__(self) -> None:
+        self._road_key: tuple | None = None
+        self._road: tuple[np.ndarray, np.ndarray] | None = None
+        self._plans_key: tuple | None = None
+        self._plans: tuple[np.ndarray, np.ndarray] | None = None
+
+    def road(self, scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+        key = (scene.map, scene.route, scene.light_lane, scene.light_state, pose, cfg)
+        if self._road_key is None or not _same(self._road_key, key):
+            self._road_key, self._road = key, _frozen(_road_features(scene, pose, cfg))
+        return self._road
+
+    def plans(self, plans: Plans, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+        key = (plans.traj, plans.mask, pose, cfg)
+        if self._plans_key is None or not _same(self._plans_key, key):
+            self._plans_key, self._plans = key, _frozen(_plan_features(plans, pose, cfg))
+        return self._plans
+
+
+def _same(a: tuple, b: tuple) -> bool:
+    return all(x is y if isinstance(x, np.ndarray) or hasattr(x, "lane_xy") else x == y for x, y in zip(a, b))
+
+
+def _frozen(arrays: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    for a in arrays:
+        a.flags.writeable = False
+    return arrays
+
+
+def build_features(scene: Scene, failure: np.ndarray | Sequence[float] | None, plans: Plans,
+                   cfg: FeatureConfig, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
+    """Network inputs for one monitored scene (see the module docstring for the layout).
+
+    ``scene``: the perceived scene; ``failure``: the ``[8]`` monitor report (x, y, heading, speed,
+    length, width, type, valid) in the scene's frame, or None / valid = 0 for "no report";
+    ``plans``: the candidate plans (``traj [N, >= plan_horizon + 1, 6]``) in the scene's frame.
+    ``cache`` lets calls on the same scene and plans share their road and plan arrays.
+    """
+    pose = _ego_pose(scene)
+    cache = cache or FeatureCache()
+    ego, ego_mask = _ego_features(scene, pose, cfg)
+    agents, agents_mask = _agent_features(scene, pose, cfg)
+    road, road_mask = cache.road(scene, pose, cfg)
+    plan, plan_mask = cache.plans(plans, pose, cfg)
+    return {"ego": ego, "ego_mask": ego_mask, "agents": agents, "agents_mask": agents_mask,
+            "road": road, "road_mask": road_mask, "monitor": _monitor_features(failure, pose, cfg),
+            "plans": plan, "plans_mask": plan_mask}
+
+
+# ---- batching -----------------------------------------------------------------------------
+INPUT_KEYS = ("ego", "ego_mask", "agents", "agents_mask", "road", "road_mask", "monitor", "plans", "plans_mask")
+
+
+def collate(samples: Sequence[Mapping[str, Any]], trim: bool = True) -> dict[str, torch.Tensor]:
+    """Stack samples into a batch of tensors.
+
+    With ``trim`` the agent and road-polyline axes are cut to the largest number of valid
+    elements in the batch (at least one): padding beyond it is masked anyway, and cutting it
+    is the main saving on CPU. Keys other than the inputs (labels, indices) are stacked as is.
+    """
+    if not samples:
+        raise ValueError("collate: empty batch")
+    keys = list(samples[0].keys())
+    n_agents = n_road = None
+    if trim:
+        n_agents = max(1, max(int(s["agents_mask"].any(axis=-1).sum()) for s in samples))
+        n_road = max(1, max(int(s["road_mask"].any(axis=-1).sum()) for s in samples))
+    out: dict[str, torch.Tensor] = {}
+    for k in keys:
+        vals = [s[k] for s in samples]
+        if trim and k in ("agents", "agents_mask"):
+            vals = [v[:n_agents] for v in vals]
+        elif trim and k in ("road", "road_mask"):
+            vals = [v[:n_road] for v in vals]
+        if isinstance(vals[0], str):
+            out[k] = vals  # type: ignore[assignment]
+            continue
+        out[k] = torch.from_numpy(np.stack(vals))
+    return out

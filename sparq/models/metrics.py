@@ -1,0 +1,97 @@
+"""Classification metrics of a stage, over all valid plans and over candidate plans (SPEC 10).
+
+Names (``{stage}/`` is prepended by the LightningModule; candidates get ``cand/`` as well):
+``acc`` (plain accuracy), ``acc_balanced`` (macro accuracy = mean per-class recall; what the
+paper calls accuracy), ``precision_macro``, ``recall_macro``, ``f1_macro``, ``auroc_macro``,
+per class ``acc_{c}``, ``precision_{c}``, ``recall_{c}``, ``f1_{c}``, ``auroc_{c}`` for c in
+safe, risky, critical, and the confusion matrix as counts ``cm/{true}_as_{pred}``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torchmetrics import MetricCollection
+from torchmetrics.classification import (
+    MulticlassAccuracy, MulticlassAUROC, MulticlassConfusionMatrix, MulticlassF1Score,
+    MulticlassPrecision, MulticlassRecall,
+)
+
+from sparq.models.heads import CLASS_NAMES, NUM_CLASSES
+
+
+def _hard_metrics() -> MetricCollection:
+    C = NUM_CLASSES
+    return MetricCollection({
+        "acc": MulticlassAccuracy(C, average="micro"),
+        "acc_balanced": MulticlassAccuracy(C, average="macro"),
+        "acc_per_class": MulticlassAccuracy(C, average="none"),
+        "precision_macro": MulticlassPrecision(C, average="macro"),
+        "precision_per_class": MulticlassPrecision(C, average="none"),
+        "recall_macro": MulticlassRecall(C, average="macro"),
+        "recall_per_class": MulticlassRecall(C, average="none"),
+        "f1_macro": MulticlassF1Score(C, average="macro"),
+        "f1_per_class": MulticlassF1Score(C, average="none"),
+        "cm": MulticlassConfusionMatrix(C),
+    }, compute_groups=True)
+
+
+def _soft_metrics(thresholds: int | None) -> MetricCollection:
+    C = NUM_CLASSES
+    return MetricCollection({
+        "auroc_macro": MulticlassAUROC(C, average="macro", thresholds=thresholds),
+        "auroc_per_class": MulticlassAUROC(C, average="none", thresholds=thresholds),
+    }, compute_groups=True)
+
+
+def _flatten(values: dict[str, Tensor], prefix: str) -> dict[str, Tensor]:
+    out: dict[str, Tensor] = {}
+    for name, v in values.items():
+        if name == "cm":
+            for i, t in enumerate(CLASS_NAMES):
+                for j, p in enumerate(CLASS_NAMES):
+                    out[f"{prefix}cm/{t}_as_{p}"] = v[i, j].float()
+        elif name.endswith("_per_class"):
+            base = name[: -len("_per_class")]
+            for i, c in enumerate(CLASS_NAMES):
+                out[f"{prefix}{base}_{c}"] = v[i]
+        else:
+            out[f"{prefix}{name}"] = v
+    return out
+
+
+class SafetyMetrics(nn.Module):
+    """Accumulates predictions of one stage and computes every metric at once.
+
+    ``auroc_thresholds``: None computes the exact AUROC (stores every score); an int bins the
+    scores (constant memory, for large validation sets).
+    """
+
+    def __init__(self, auroc_thresholds: int | None = 200):
+        super().__init__()
+        self.plans_hard, self.plans_soft = _hard_metrics(), _soft_metrics(auroc_thresholds)
+        self.cand_hard, self.cand_soft = _hard_metrics(), _soft_metrics(auroc_thresholds)
+        self.register_buffer("count", torch.zeros((), dtype=torch.long), persistent=False)
+
+    def update(self, preds: Tensor, probs: Tensor, target: Tensor,
+               cand_preds: Tensor, cand_probs: Tensor, cand_target: Tensor) -> None:
+        """``preds [M]`` classes, ``probs [M, 3]`` scores, ``target [M]`` of the valid plans, and
+        the same for the candidate plans."""
+        if target.numel():
+            self.plans_hard.update(preds, target)
+            self.plans_soft.update(probs, target)
+            self.count += target.numel()
+        if cand_target.numel():
+            self.cand_hard.update(cand_preds, cand_target)
+            self.cand_soft.update(cand_probs, cand_target)
+
+    def compute(self) -> dict[str, Tensor]:
+        out = {**_flatten(self.plans_hard.compute(), ""), **_flatten(self.plans_soft.compute(), "")}
+        out.update(_flatten(self.cand_hard.compute(), "cand/"))
+        out.update(_flatten(self.cand_soft.compute(), "cand/"))
+        return out
+
+    def reset(self) -> None:
+        for m in (self.plans_hard, self.plans_soft, self.cand_hard, self.cand_soft):
+            m.reset()
+        self.count.zero_()

@@ -1,0 +1,104 @@
+"""Training entry point behind ``python train.py`` (everything is chosen by the Hydra config).
+
+:func:`train` builds the DataModule, model, callbacks, loggers and trainer from ``cfg``, fits
+(resuming from ``cfg.ckpt_path`` when given), tests the best checkpoint, prints the test
+metrics table and returns the value of ``cfg.optimized_metric`` for hyper-parameter sweepers.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+from lightning.pytorch.loggers import Logger, WandbLogger
+from omegaconf import DictConfig, OmegaConf
+
+from sparq.config import ConfigError
+from sparq.models.heads import CLASS_NAMES
+
+log = logging.getLogger(__name__)
+
+
+def _instantiate_all(group: DictConfig | None) -> list[Any]:
+    """Instantiate every entry of a ``{name: {_target_: ...}}`` group (null entries are skipped)."""
+    if not group:
+        return []
+    return [hydra.utils.instantiate(c) for c in group.values() if isinstance(c, Mapping) and "_target_" in c]
+
+
+def _check(cfg: DictConfig) -> None:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        mode = HydraConfig.get().mode.name if HydraConfig.initialized() else "RUN"
+    except Exception:  # noqa: BLE001 - outside a Hydra job
+        mode = "RUN"
+    strategy = str(cfg.trainer.get("strategy", "auto"))
+    if mode == "MULTIRUN" and strategy.startswith("ddp"):
+        raise ConfigError("config key 'trainer.strategy': DDP inside a multirun relaunches the whole sweep; "
+                          "run DDP jobs one at a time")
+    if cfg.get("optimized_metric") is not None and not str(cfg.optimized_metric).startswith(("val/", "test/")):
+        raise ConfigError(f"config key 'optimized_metric': expected a val/ or test/ metric, got {cfg.optimized_metric!r}")
+
+
+def metrics_table(metrics: Mapping[str, Any], stage: str = "test") -> str:
+    """The stage's headline metrics as a text table (all valid plans and candidate plans)."""
+    def val(key: str) -> str:
+        v = metrics.get(key)
+        return "   -  " if v is None else f"{float(v):6.3f}"
+
+    rows = [("acc (plain)", "acc"), ("acc (balanced)", "acc_balanced"), ("precision (macro)", "precision_macro"),
+            ("recall (macro)", "recall_macro"), ("F1 (macro)", "f1_macro"), ("AUROC (macro)", "auroc_macro")]
+    for c in CLASS_NAMES:
+        rows += [(f"precision {c}", f"precision_{c}"), (f"recall {c}", f"recall_{c}"), (f"F1 {c}", f"f1_{c}")]
+    lines = [f"{stage} metrics        all plans   candidates", "-" * 42]
+    lines += [f"{name:<20} {val(f'{stage}/{k}'):>9}   {val(f'{stage}/cand/{k}'):>9}" for name, k in rows]
+    cm = [[metrics.get(f"{stage}/cm/{t}_as_{p}") for p in CLASS_NAMES] for t in CLASS_NAMES]
+    if all(v is not None for r in cm for v in r):
+        lines += ["", "confusion (rows true, columns predicted): " + " / ".join(CLASS_NAMES)]
+        lines += [f"  {t:<9}" + "".join(f"{int(float(v)):>10d}" for v in r) for t, r in zip(CLASS_NAMES, cm)]
+    return "\n".join(lines)
+
+
+def train(cfg: DictConfig) -> float | None:
+    """Fit and test the model described by ``cfg``; returns ``cfg.optimized_metric``."""
+    _check(cfg)
+    if cfg.get("seed") is not None:
+        L.seed_everything(int(cfg.seed), workers=True)
+    datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
+    model: L.LightningModule = hydra.utils.instantiate(cfg.model)
+    callbacks = _instantiate_all(cfg.get("callbacks"))
+    loggers: list[Logger] = _instantiate_all(cfg.get("logger"))
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    try:
+        for lg in trainer.loggers:
+            lg.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
+        metric_dict: dict[str, float] = {}
+        if cfg.get("train", True):
+            trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+            metric_dict.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+        if cfg.get("test", True):
+            best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
+            ckpt = best if best and Path(best).is_file() else (None if cfg.get("train", True) else cfg.get("ckpt_path"))
+            if ckpt is None and not cfg.get("train", True):
+                log.warning("testing an untrained model (no ckpt_path)")
+            trainer.test(model, datamodule=datamodule, ckpt_path=ckpt)
+            metric_dict.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+            if trainer.is_global_zero:
+                print(metrics_table(metric_dict, "test"), flush=True)
+        name = cfg.get("optimized_metric")
+        if name is None:
+            return None
+        if name not in metric_dict:
+            raise ConfigError(f"config key 'optimized_metric': {name!r} was not logged "
+                              f"(logged: {sorted(k for k in metric_dict if k.startswith('val/'))[:8]} ...)")
+        return metric_dict[name]
+    finally:
+        if any(isinstance(lg, WandbLogger) for lg in trainer.loggers):
+            import wandb
+
+            wandb.finish()  # one wandb run per job, also in a multirun
