@@ -8,7 +8,7 @@ rule exceeds the sum of all less important weights by 2 (``2^m - (2^m - 2)``) wh
 of the other six rules can change ``R`` by less than ``12/7``: a plan that satisfies rule ``i``
 always scores higher than one that violates it when both agree on the rules above ``i``, whatever
 the less important rules and all robustness values are. :class:`RewardConfig` refuses a base for
-which that margin does not hold (any base below about 1.98).
+which that margin does not hold (any base below about 1.996).
 """
 
 from __future__ import annotations

@@ -189,8 +189,8 @@ def _separation(u, v, ub, vb, cr, sr, hl, hw, ql, qw):
     cert |= (sx > 0) & (np.abs(v - np.sign(u) * (sgc * ql * sr - sgs * qw * cr)) <= hw)
     cert |= (sy > 0) & (np.abs(u - np.sign(v) * (sgs * ql * cr - sgc * qw * sr)) <= hl)
     # A's point extreme towards B along B's normals (A's centre (-ub, -vb), relative heading -theta).
-    cert |= (sxb > 0) & (np.abs(vb - np.sign(ub) * (sgc * hl * sr - sgs * hw * cr)) <= qw)
-    cert |= (syb > 0) & (np.abs(ub - np.sign(vb) * (sgs * hl * cr - sgc * hw * sr)) <= ql)
+    cert |= (sxb > 0) & (np.abs(vb + np.sign(ub) * (sgc * hl * sr - sgs * hw * cr)) <= qw)
+    cert |= (syb > 0) & (np.abs(ub + np.sign(vb) * (sgs * hl * cr - sgc * hw * sr)) <= ql)
     return sep, cert
 
 
