@@ -1,0 +1,181 @@
+"""Longitudinal traffic simulation: the intelligent driver model, vectorised over agents.
+
+Every IDM body moves along its own path (a lane sequence). Its leader is the nearest body ahead
+on a shared stretch of lane, found for all pairs at once from each body's lane table:
+
+- ``j`` is on a lane of ``i``'s path: the gap is the path distance from ``i`` to ``j``;
+- ``j`` has not yet reached the first lane the two paths share (a merge, or two connectors
+  joining one exit): the gap is the difference of their distances to that lane, so the body
+  nearer the merge point leads (zipper merging);
+- a lane-changing ``j`` also occupies its origin lane until its manoeuvre is half done.
+
+Stop lines whose light is red (or yellow, when the body can still stop comfortably) and
+crossings occupied by pedestrians act as standing leaders. In curves the desired speed follows
+``sqrt(a_lat / curvature)``; before a curve a body brakes at the constant deceleration that
+brings it to that speed at the curve's start. Above its
+desired speed a body brakes with at most the comfortable deceleration (the "improved IDM" free
+term), so speed limits never cause emergency braking.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sparq.scene.model import LIGHT_GREEN, LIGHT_RED, LIGHT_YELLOW
+from sparq.scenes.synthetic.config import IDMConfig
+
+BLOCKED = LIGHT_RED  # state-table value of an occupied crossing
+
+
+@dataclass
+class IDMBodies:
+    """IDM-driven bodies, arrays over bodies ``[M]`` unless noted."""
+
+    s: np.ndarray  # initial arc length along the path
+    v: np.ndarray  # initial speed
+    v_des: np.ndarray  # desired speed
+    max_accel: np.ndarray
+    headway: np.ndarray  # time headway T
+    half_length: np.ndarray
+    parked: np.ndarray  # bool, never moves
+    lanes: np.ndarray  # [M, K] lane sequence of each path, -1 padded
+    lane_start: np.ndarray  # [M, K+1] arc length where each lane starts, +inf padded
+    lane2: np.ndarray  # lane a lane changer still occupies (its origin lane), -1 none
+    lane2_until: np.ndarray  # arc length up to which it occupies lane2
+    event_s: np.ndarray  # [M, E] arc length of stop positions (stop lines, crossings), +inf padded
+    event_row: np.ndarray  # [M, E] row of the state table that says whether the stop applies
+
+
+class IDMSimulation:
+    """Steps :class:`IDMBodies` forward; ``run`` returns arc lengths and speeds per step.
+
+    Interactions are evaluated only for pairs of bodies whose paths share a lane (or whose
+    path meets a lane changer's origin lane), as flat pair arrays sorted by follower.
+    """
+
+    def __init__(self, bodies: IDMBodies, num_lanes: int, lane_curve_speed: np.ndarray,
+                 cfg: IDMConfig, dt: float) -> None:
+        self.b = bodies
+        self.cfg = cfg
+        self.dt = dt
+        M, K = bodies.lanes.shape
+        self.M = M
+        self.rows = np.arange(M)
+        valid = bodies.lanes >= 0
+        # start_tab[i, l]: arc length on i's path where lane l starts (nan when l is not on it).
+        start_tab = np.full((M, num_lanes + 1), np.nan)  # last column: "no lane"
+        ii = np.repeat(self.rows, K).reshape(M, K)
+        start_tab[ii[valid], bodies.lanes[valid]] = bodies.lane_start[:, :K][valid]
+        self.start_tab = start_tab
+        # First lane of i's path that is also on j's path (walking i's lanes in order).
+        on_path = np.isfinite(start_tab)  # [M, L+1]
+        first = np.full((M, M), -1, np.int64)
+        for k in range(K):
+            lane_k = np.where(valid[:, k], bodies.lanes[:, k], num_lanes)
+            shared = on_path[:, lane_k].T & (first < 0)  # [i, j]: j's path holds i's k-th lane
+            first[shared] = np.broadcast_to(lane_k[:, None], (M, M))[shared]
+        np.fill_diagonal(first, -1)
+        lane2 = np.where(bodies.lane2 >= 0, bodies.lane2, num_lanes)
+        meets_lane2 = on_path[:, lane2] & (bodies.lane2 >= 0)[None, :]
+        np.fill_diagonal(meets_lane2, False)
+        pi, pj = np.nonzero((first >= 0) | meets_lane2)
+        # One dummy self-pair per body keeps every reduceat segment non-empty.
+        pi, pj = np.concatenate([pi, self.rows]), np.concatenate([pj, self.rows])
+        order = np.lexsort((pj, pi))
+        self.pi, self.pj = pi[order], pj[order]
+        self.dummy = self.pi == self.pj
+        self.seg = np.searchsorted(self.pi, self.rows)
+        fc = np.where(self.dummy, num_lanes, first[self.pi, self.pj])
+        fc = np.where(fc < 0, num_lanes, fc)
+        si, sj = start_tab[self.pi, fc], start_tab[self.pj, fc]
+        self.merge_offset = si - sj  # nan where no common lane
+        self.merge_start_j = np.where(np.isfinite(sj), sj, -np.inf)
+        self.pair_lane2 = lane2[self.pj]
+        self.half_sum = bodies.half_length[self.pi] + bodies.half_length[self.pj]
+        self.lane_change = bool(np.any(bodies.lane2 >= 0))
+        vc = np.append(lane_curve_speed, np.inf)  # index -1 (padding) -> no curve
+        self.curve_speed = vc[np.concatenate([bodies.lanes, np.full((M, 1), -1)], axis=1)]
+        self.sqrt_ab = np.sqrt(bodies.max_accel * cfg.comfort_decel)
+
+    def pair_gaps(self, s: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
+        """Bumper gap of each pair ``(i, j)`` with ``j`` ahead of ``i`` (nan when ``j`` is not
+        ``i``'s potential leader)."""
+        b, pi, pj = self.b, self.pi, self.pj
+        slocal = s - b.lane_start[self.rows, k]
+        g = self.start_tab[pi, lane[pj]] + (slocal[pj] - s[pi])
+        sj, si = s[pj], s[pi]
+        g = np.fmin(g, np.where(sj < self.merge_start_j, self.merge_offset + (sj - si), np.nan))
+        if self.lane_change:
+            occ = (b.lane2 >= 0) & (s < b.lane2_until)
+            if occ.any():
+                g2 = self.start_tab[pi, self.pair_lane2] + (sj - si)
+                g = np.fmin(g, np.where(occ[pj], g2, np.nan))
+        return np.where((g > 0) & ~self.dummy, g - self.half_sum, np.nan)
+
+    def interaction(self, s: np.ndarray, v: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
+        """IDM interaction term ``max_j (s*(v_i, v_i - v_j) / gap_ij)^2`` of each body."""
+        gap = self.pair_gaps(s, k, lane)
+        vi = v[self.pi]
+        s_star = self.cfg.min_gap + np.maximum(
+            0.0, vi * self.b.headway[self.pi] + vi * (vi - v[self.pj]) / (2 * self.sqrt_ab[self.pi]))
+        z = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
+        return np.maximum.reduceat(z, self.seg)
+
+    def safe_speeds(self, s: np.ndarray, v: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
+        """Largest speed of each body from which it can stop comfortably behind its leaders and
+        keep its time headway (inf without leaders)."""
+        c = self.cfg
+        gap = self.pair_gaps(s, k, lane)
+        room = np.maximum(gap - c.min_gap, 0.0)
+        vj = v[self.pj]
+        safe = np.minimum(np.sqrt(vj * vj + 2 * c.comfort_decel * room), room / self.b.headway[self.pi] + vj)
+        return np.minimum.reduceat(np.where(np.isfinite(gap), safe, np.inf), self.seg)
+
+    def run(self, states: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Simulate ``steps`` steps. ``states [R, steps]`` holds the light/crossing state of each
+        event row per step. Returns arc lengths and speeds ``[M, steps + 1]``."""
+        b, c, dt = self.b, self.cfg, self.dt
+        s, v = b.s.astype(np.float64).copy(), b.v.astype(np.float64).copy()
+        S, V = np.empty((self.M, steps + 1)), np.empty((self.M, steps + 1))
+        S[:, 0], V[:, 0] = s, v
+        committed = np.zeros(b.event_s.shape, bool)
+        moving = ~b.parked
+        v_des = np.maximum(b.v_des, 0.1)
+        for t in range(steps):
+            k = np.sum(s[:, None] >= b.lane_start, axis=1) - 1
+            lane = b.lanes[self.rows, k]
+            z_v = self.interaction(s, v, k, lane)
+            # Stop lines and crossings ahead.
+            st = states[b.event_row, t]
+            egap = b.event_s - (s + b.half_length)[:, None]
+            yellow = st == LIGHT_YELLOW
+            committed = (committed | (yellow & (egap > (v * v / (2 * c.yellow_decel))[:, None]))) & (st != LIGHT_GREEN)
+            blocked = (egap > -0.5) & ((st == BLOCKED) | (yellow & committed))
+            gap_e = np.where(blocked, egap, np.inf).min(axis=1)
+            # Desired speed: the limit and the current curve; the next curve is reached at its
+            # comfortable speed by braking at the constant deceleration that just suffices.
+            v0 = np.maximum(np.minimum(v_des, self.curve_speed[self.rows, k]), 0.1)
+            a = self.acceleration(v, v0, z_v, gap_e)
+            vc = np.minimum(self.curve_speed[self.rows, k + 1], 1e3)
+            dist_next = np.clip(b.lane_start[self.rows, k + 1] - s, 0.5, 1e6)
+            a = np.where(v > vc, np.maximum(np.minimum(a, (vc * vc - v * v) / (2 * dist_next)), -c.max_decel), a)
+            v_new = v + a * dt
+            stop = v_new < 0
+            ds = np.where(stop, v * v / (2 * np.maximum(-a, 1e-9)), 0.5 * (v + v_new) * dt)
+            v = np.where(moving, np.maximum(v_new, 0.0), 0.0)
+            s = s + np.where(moving, ds, 0.0)
+            S[:, t + 1], V[:, t + 1] = s, v
+        return S, V
+
+    def acceleration(self, v: np.ndarray, v0: np.ndarray, z_v: np.ndarray, gap_e: np.ndarray) -> np.ndarray:
+        """IDM acceleration from the free-road term, the leaders' interaction term ``z_v`` and
+        a standing stop at bumper gap ``gap_e``."""
+        b, c = self.b, self.cfg
+        ratio = v / v0
+        free = np.where(ratio <= 1.0, b.max_accel * (1.0 - ratio ** c.exponent),
+                        -c.comfort_decel * (1.0 - (1.0 / np.maximum(ratio, 1e-9)) ** c.exponent))
+        s_e = c.min_gap + v * b.headway + v * v / (2 * self.sqrt_ab)
+        z = np.maximum(z_v, (s_e / np.maximum(gap_e, 0.1)) ** 2)
+        return np.clip(free - b.max_accel * z, -c.max_decel, b.max_accel)

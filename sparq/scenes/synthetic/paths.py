@@ -1,0 +1,115 @@
+"""Agent paths: polylines with arc length, and where many agents are along them at many times.
+
+Every simulated body follows a path: a vehicle the centerlines of a lane sequence, a pedestrian
+a sidewalk or a crossing. Bodies sharing a path share one copy. All paths are packed into one
+array so that positions and headings of all agents at all steps come from a single
+``np.interp`` each (see :meth:`PathSet.pose`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_JOIN_TOL = 1e-3  # m; consecutive lanes whose joint is closer than this share the point
+
+
+class PathSet:
+    """Distinct paths. Lane paths are deduplicated by their lane sequence.
+
+    Each path is extended straight beyond its end (and, for free paths, before its start) by
+    ``extension`` metres, so bodies that run past the map's end keep moving consistently.
+    ``origin[p]`` is the arc length of the path's real start (0 for lane paths).
+    """
+
+    def __init__(self, lanes: list[np.ndarray], lane_length: np.ndarray, extension: float) -> None:
+        self._lanes = lanes
+        self._lane_length = lane_length
+        self.extension = float(extension)
+        self.polys: list[np.ndarray] = []
+        self.origin: list[float] = []
+        self.lane_seq: list[tuple[int, ...]] = []
+        self.lane_start: list[np.ndarray] = []  # arc length where each lane of the sequence starts
+        self._index: dict[tuple[int, ...], int] = {}
+
+    def __len__(self) -> int:
+        return len(self.polys)
+
+    def lane_path(self, lanes: tuple[int, ...]) -> int:
+        """Index of the path along ``lanes`` (created on first use)."""
+        lanes = tuple(int(x) for x in lanes)
+        if lanes in self._index:
+            return self._index[lanes]
+        parts = [self._lanes[lanes[0]]]
+        for ln in lanes[1:]:
+            p = self._lanes[ln]
+            parts.append(p[1:] if np.linalg.norm(p[0] - parts[-1][-1]) < _JOIN_TOL else p)
+        poly = np.concatenate(parts, axis=0)
+        starts = np.concatenate([[0.0], np.cumsum(self._lane_length[list(lanes[:-1])])])
+        idx = self._add(poly, 0.0, extend_start=False)
+        self.lane_seq.append(lanes)
+        self.lane_start.append(starts)
+        self._index[lanes] = idx
+        return idx
+
+    def free_path(self, poly: np.ndarray) -> int:
+        """Index of a new path along ``poly`` (extended at both ends), e.g. a sidewalk."""
+        idx = self._add(np.asarray(poly, dtype=np.float64), self.extension, extend_start=True)
+        self.lane_seq.append(())
+        self.lane_start.append(np.zeros(0))
+        return idx
+
+    def _add(self, poly: np.ndarray, origin: float, extend_start: bool) -> int:
+        d_end = poly[-1] - poly[-2]
+        pts = [poly, (poly[-1] + d_end / np.linalg.norm(d_end) * self.extension)[None]]
+        if extend_start:
+            d0 = poly[1] - poly[0]
+            pts.insert(0, (poly[0] - d0 / np.linalg.norm(d0) * self.extension)[None])
+        self.polys.append(np.concatenate(pts, axis=0))
+        self.origin.append(origin)
+        return len(self.polys) - 1
+
+    def length(self, p: int) -> float:
+        """Length of path ``p`` from its real start to its real end (extensions excluded)."""
+        seg = np.linalg.norm(np.diff(self.polys[p], axis=0), axis=1)
+        return float(seg.sum() - self.extension - self.origin[p])
+
+    def pack(self) -> PackedPaths:
+        return PackedPaths(self.polys, np.asarray(self.origin))
+
+
+class PackedPaths:
+    """All paths concatenated on one arc-length axis (paths separated by a 1 m gap)."""
+
+    def __init__(self, polys: list[np.ndarray], origin: np.ndarray) -> None:
+        xs, ss, hs, hs_s = [], [], [], []
+        base = np.zeros(len(polys))
+        lengths = np.zeros(len(polys))
+        b = 0.0
+        for i, p in enumerate(polys):
+            d = np.diff(p, axis=0)
+            seg = np.linalg.norm(d, axis=1)
+            cum = np.concatenate([[0.0], np.cumsum(seg)])
+            h = np.arctan2(d[:, 1], d[:, 0])
+            mid = 0.5 * (cum[1:] + cum[:-1])
+            base[i], lengths[i] = b, cum[-1]
+            xs.append(p)
+            ss.append(cum + b)
+            hs.append(np.concatenate([h[:1], h, h[-1:]]))
+            hs_s.append(np.concatenate([[0.0], mid, [cum[-1]]]) + b)
+            b += cum[-1] + 1.0
+        self.xy = np.concatenate(xs, axis=0)
+        self.s = np.concatenate(ss)
+        self.h = np.unwrap(np.concatenate(hs))
+        self.h_s = np.concatenate(hs_s)
+        self.base = base
+        self.lengths = lengths
+        self.origin = origin
+
+    def pose(self, path: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y, tangent heading of bodies on ``path [N]`` at arc lengths ``s [N, T]`` (from the
+        path's real start)."""
+        g = self.base[path][:, None] + np.clip(s + self.origin[path][:, None], 0.0, self.lengths[path][:, None])
+        x = np.interp(g, self.s, self.xy[:, 0])
+        y = np.interp(g, self.s, self.xy[:, 1])
+        h = np.interp(g, self.h_s, self.h)
+        return x, y, h
