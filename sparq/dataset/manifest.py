@@ -75,3 +75,22 @@ def shard_paths(out_dir: Path, split: str) -> list[Path]:
         raise FileNotFoundError(f"{path}: no manifest (is the dataset complete? run the merge step)")
     m = json.loads(path.read_text())
     return [Path(out_dir) / s["path"] for s in m["shards"] if s["split"] == split]
+
+
+def main() -> None:
+    """``python -m sparq.dataset.manifest DIR``: merge the manifest of a dataset by hand (e.g.
+    after a cluster run); the config is taken from the first job's saved config when present."""
+    import argparse
+
+    from omegaconf import OmegaConf
+
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("out_dir", type=Path)
+    a = p.parse_args()
+    cfg_path = a.out_dir / "jobs" / "config.yaml"
+    cfg = OmegaConf.load(cfg_path) if cfg_path.is_file() else None
+    print(f"wrote {write_manifest(a.out_dir, cfg)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -47,6 +47,9 @@ def write_shard(tar_path: Path, samples: Iterable[dict[str, Any]],
     """Write encoded ``samples`` to ``tar_path`` atomically; ``stats()`` (called after the last
     sample) goes to the sidecar ``.json``. Returns the stats."""
     tar_path.parent.mkdir(parents=True, exist_ok=True)
+    # Leftovers of a killed run for this shard (only this shard's job ever writes it).
+    for stale in tar_path.parent.glob(f".{tar_path.stem}.*.tar.partial"):
+        stale.unlink(missing_ok=True)
     partial = tar_path.with_name(f".{tar_path.stem}.%06d.tar.partial")
     done: list[str] = []
     writer = wds.ShardWriter(str(partial), maxcount=10**9, maxsize=1e15, start_shard=os.getpid() % 10**6,

@@ -1,0 +1,32 @@
+# python generate.py generator=synthetic dataset.num_scenes=N dataset.failures_per_scene=K out_dir=DIR
+defaults:
+  - _self_
+  - generator: synthetic
+  - planner@planner.predictor: predictor
+  - planner@planner.tree: tree
+  - planner@planner.rules: rules
+  - failure: paper
+
+out_dir: data/synthetic   # relative paths are relative to where you start the command
+
+dataset:
+  name: synthetic
+  seed: 0
+  num_scenes: 2000          # scenes of the default single set
+  failures_per_scene: 25    # K
+  set_name: main
+  sets: null                # a list of {name, num_scenes, failures_per_scene} replaces the two keys above
+  scenes_per_shard: 20
+  splits: {train: 0.9, val: 0.05, test: 0.05}
+  job: 0                    # this job's number ...
+  num_jobs: 1               # ... out of this many (shards are dealt round robin)
+  progress: true
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/generate/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: outputs/generate-multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: job${dataset.job}

@@ -1,0 +1,144 @@
+"""Dataset generation end to end: contents, determinism, resume after SIGKILL, multi-job runs."""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+from sparq.config import CONF_DIR, ConfigError
+from sparq.dataset.generate import generate, plan_shards
+from sparq.dataset.manifest import shard_paths
+from sparq.dataset.shards import iter_shard
+from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY
+from sparq.planning.labeller import LabellerConfig
+from sparq.planning.reward import classify, reward
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_cfg(out_dir, *overrides):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("generate", overrides=[f"out_dir={out_dir}", "dataset.progress=false", *overrides])
+
+
+SMALL = ("dataset.num_scenes=12", "dataset.failures_per_scene=3", "dataset.scenes_per_shard=2")
+
+
+def digests(out_dir: Path) -> dict[str, str]:
+    """sha256 of every tar member of every shard, keyed by split/shard/member."""
+    out = {}
+    for tar in sorted(out_dir.glob("*/*.tar")):
+        with tarfile.open(tar) as tf:
+            for m in tf.getmembers():
+                out[f"{tar.parent.name}/{tar.name}/{m.name}"] = hashlib.sha256(tf.extractfile(m).read()).hexdigest()
+    return out
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    generate(make_cfg(out, *SMALL))
+    return out
+
+
+def test_dataset_contents_are_consistent(small_dataset):
+    out = small_dataset
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["splits"]["train"]["groups"] + m["splits"]["val"]["groups"] + m["splits"]["test"]["groups"] == 12
+    assert m["stats"]["samples"] == 36
+    rcfg = LabellerConfig.from_conf().reward
+    seen: dict[str, str] = {}
+    for split in ("train", "val", "test"):
+        for path in shard_paths(out, split):
+            for g in iter_shard(path):
+                assert g.key not in seen, f"scene {g.key} in {seen.get(g.key)} and {split}"
+                seen[g.key] = split
+                lab = g.labels
+                # reward from stored robustness, class from stored reward: exactly what is stored
+                np.testing.assert_array_equal(reward(lab["robustness"].astype(np.float64), rcfg).astype(np.float32),
+                                              lab["reward"])
+                np.testing.assert_array_equal(classify(lab["reward"].astype(np.float64), rcfg), lab["cls"])
+                for k in range(g.num_failures):
+                    rp = np.where(g.plans.mask, lab["reward_perceived"][k], -np.inf)
+                    assert lab["candidate"][k] == int(np.argmax(rp))
+                    if lab["branch"][k] == BRANCH_NOT_NEARBY:
+                        # the monitor flags an already perceived agent: labels equal those without failure
+                        np.testing.assert_array_equal(lab["reward"][k], lab["reward_perceived"][k])
+                    if lab["branch"][k] == BRANCH_MISSED_AGENT:
+                        assert g.perceived_scene(k).num_agents == g.scene.num_agents - 1
+                assert g.plans.traj.shape == (256, 51, 6) and g.plans.mask.sum() >= 1
+    assert len(seen) == 12
+
+
+def test_same_config_and_seed_give_identical_shards(small_dataset, tmp_path):
+    generate(make_cfg(tmp_path, *SMALL))
+    assert digests(tmp_path) == digests(small_dataset)
+    # Resuming a complete dataset writes nothing.
+    summary = generate(make_cfg(tmp_path, *SMALL))
+    assert summary["written"] == 0 and summary["skipped"] == len(plan_shards(make_cfg(tmp_path, *SMALL).dataset))
+
+
+def test_two_jobs_give_the_same_dataset_as_one(small_dataset, tmp_path):
+    for job in (1, 0):
+        generate(make_cfg(tmp_path, *SMALL, f"dataset.job={job}", "dataset.num_jobs=2"))
+    assert digests(tmp_path) == digests(small_dataset)
+    a = json.loads((tmp_path / "manifest.json").read_text())
+    b = json.loads((small_dataset / "manifest.json").read_text())
+    assert a["shards"] == b["shards"] and a["stats"] == b["stats"]
+
+
+def test_joblib_multirun_two_jobs(small_dataset, tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    subprocess.run([sys.executable, str(REPO / "generate.py"), "-m", "dataset.job=0,1", "dataset.num_jobs=2",
+                    "hydra/launcher=joblib", f"out_dir={tmp_path / 'ds'}", "dataset.progress=false",
+                    f"hydra.sweep.dir={tmp_path / 'sweep'}", *SMALL],
+                   check=True, env=env, cwd=tmp_path, capture_output=True, timeout=300)
+    assert digests(tmp_path / "ds") == digests(small_dataset)
+    assert (tmp_path / "ds" / "manifest.json").is_file()
+
+
+def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_dataset(small_dataset, tmp_path):
+    out = tmp_path / "ds"
+    cmd = [sys.executable, str(REPO / "generate.py"), f"out_dir={out}", "dataset.progress=false",
+           f"hydra.run.dir={tmp_path / 'run'}", *SMALL]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(out.glob("*/*.tar"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finals = list(out.glob("*/*.tar"))
+    assert 0 < len(finals) < len(list(small_dataset.glob("*/*.tar"))), "kill landed outside the run"
+    for tar in finals:  # every shard under a final name is complete and readable
+        assert tar.with_suffix(".json").is_file()
+        list(iter_shard(tar))
+    subprocess.run(cmd, cwd=tmp_path, check=True, capture_output=True, timeout=300)
+    assert digests(out) == digests(small_dataset)
+    assert not [p for p in out.glob("*/.*") if p.name.endswith(".partial")]  # leftovers cleaned
+
+
+@pytest.mark.parametrize("override,key", [("dataset.num_scenes=0", "num_scenes"),
+                                          ("dataset.failures_per_scene=0", "failures_per_scene"),
+                                          ("dataset.job=2", "dataset.job"),
+                                          ("dataset.splits.train=0.5", "dataset.splits")])
+def test_bad_dataset_config_names_the_key(tmp_path, override, key):
+    with pytest.raises(ConfigError, match=key):
+        generate(make_cfg(tmp_path, *SMALL, override))
+
+
+def test_paper_dataset_config_composes(tmp_path):
+    cfg = make_cfg(tmp_path, "+dataset=paper")
+    sets = {s.name: (s.num_scenes, s.failures_per_scene) for s in
+            __import__("sparq.dataset.generate", fromlist=["set_specs"]).set_specs(cfg.dataset)}
+    assert sets == {"multi": (60000, 25), "single": (60000, 1)}
+    total = sum(n * k for n, k in sets.values())
+    assert total == 1_560_000
