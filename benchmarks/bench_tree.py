@@ -1,0 +1,115 @@
+"""Trajectory-tree benchmark: milliseconds per scene and plan counts.
+
+Run single-threaded for comparable figures::
+
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 python benchmarks/bench_tree.py
+
+Scenes: hand-built ones of several kinds (straight roads with 1-4 lanes, lane ends, curves,
+stopped / slow / fast ego) and, when ``sparq.scenes.synthetic`` is available, ``--synthetic``
+synthetic scenes (default 200). For each scene the map's lane graph (``LaneIndex`` + straightest
+successors, shared with the predictors and the rules) is built first and timed separately;
+``first`` is the first ``build_tree`` call on the scene (it also builds the lane chains the tree
+needs), ``repeat`` the median of ``--repeats`` further calls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import time
+
+import numpy as np
+
+from sparq.config import load_conf
+from sparq.planning.lanegraph import LaneGraph
+from sparq.planning.tree import TreeConfig, build_tree
+from sparq.scene.model import MapData
+from sparq.scenes.handmade import make_scene, straight_road
+
+
+def curved_road(radius: float, num_lanes: int, lane_width: float = 3.5) -> MapData:
+    lanes, succ, left, right = [], [], [], []
+    for k in range(num_lanes):
+        off = k * lane_width
+        lanes.append(np.stack([np.linspace(-80.0, 0.0, 81), np.full(81, off)], axis=1))
+        r = radius - off
+        a = -np.pi / 2 + np.linspace(0.0, np.pi / 2, int(np.ceil(np.pi / 2 * r)) + 1)
+        lanes.append(np.stack([r * np.cos(a), radius + r * np.sin(a)], axis=1))
+    L = len(lanes)
+    for i in range(L):
+        k, is_arc = divmod(i, 2)
+        succ.append([] if is_arc else [i + 1])
+        left.append(i + 2 if k + 1 < num_lanes else -1)
+        right.append(i - 2 if k > 0 else -1)
+    return MapData.from_lists(lanes=lanes, successors=succ, lane_left=np.array(left),
+                              lane_right=np.array(right), lane_width=np.full(L, lane_width),
+                              lane_speed_limit=np.full(L, 15.0))
+
+
+def handmade_scenes():
+    for lanes in (1, 2, 3, 4):
+        for speed in (0.0, 3.0, 10.0, 20.0, 30.0):
+            m = straight_road(lanes, breaks=(40.0,))
+            yield f"straight{lanes}-v{speed:g}", make_scene(m, (0.0, 3.5 * (lanes // 2), 0.0, speed))
+    for radius in (40.0, 100.0, 300.0):
+        for speed in (5.0, 12.0, 20.0):
+            m = curved_road(radius, 2)
+            yield f"curve{radius:g}-v{speed:g}", make_scene(m, (-15.0, 0.0, 0.0, speed), route=[0, 1])
+
+
+def synthetic_scenes(n: int):
+    if importlib.util.find_spec("sparq.scenes.synthetic") is None:
+        print("synthetic source not available: skipped")
+        return
+    from hydra.utils import instantiate
+    src = instantiate(load_conf("generator/synthetic"))
+    for seed in range(n):
+        yield f"synthetic{seed}", src.scene(seed)
+
+
+def run(scenes, cfg: TreeConfig, repeats: int) -> dict:
+    graph_ms, first_ms, repeat_ms, counts = [], [], [], []
+    for _, scene in scenes:
+        t = time.perf_counter()
+        graph = LaneGraph(scene.map)
+        graph_ms.append((time.perf_counter() - t) * 1e3)
+        t = time.perf_counter()
+        plans = build_tree(scene, cfg, graph)
+        first_ms.append((time.perf_counter() - t) * 1e3)
+        rep = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            build_tree(scene, cfg, graph)
+            rep.append((time.perf_counter() - t) * 1e3)
+        repeat_ms.append(float(np.median(rep)))
+        counts.append(plans.num_valid)
+    return {k: np.asarray(v) for k, v in
+            dict(graph_ms=graph_ms, first_ms=first_ms, repeat_ms=repeat_ms, counts=counts).items()}
+
+
+def report(name: str, r: dict) -> None:
+    if len(r["counts"]) == 0:
+        return
+    q = lambda a: f"median {np.median(a):6.2f}  p90 {np.percentile(a, 90):6.2f}"  # noqa: E731
+    print(f"{name}: {len(r['counts'])} scenes")
+    print(f"  build_tree, first call (incl. lane chains) ms: {q(r['first_ms'])}")
+    print(f"  build_tree, repeated call ms:                 {q(r['repeat_ms'])}")
+    print(f"  lane graph of the map (once per map) ms:      {q(r['graph_ms'])}")
+    c = r["counts"]
+    print(f"  plans per scene: median {np.median(c):.0f}, min {c.min()}, "
+          f"share with >= 64 plans {np.mean(c >= 64):.3f}, share with 256 {np.mean(c == 256):.3f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--synthetic", type=int, default=200, help="number of synthetic scenes (0: none)")
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats per scene")
+    args = ap.parse_args()
+    cfg = TreeConfig.from_conf(load_conf("planner/tree"))
+    report("hand-built", run(list(handmade_scenes()), cfg, args.repeats))
+    if args.synthetic > 0:
+        report("synthetic", run(list(synthetic_scenes(args.synthetic)), cfg, args.repeats))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,643 @@
+"""The ego's candidate plans: a two-stage trajectory tree (SPEC section 5).
+
+Edges
+    Every edge is a cubic Hermite polynomial in ``x(t)`` and ``y(t)`` over one stage
+    (``stage_duration``, default 2.5 s) that matches position and velocity vector at both ends
+    (flat outputs). Speed, heading, longitudinal/lateral acceleration and curvature follow in
+    closed form from the polynomial's first and second derivatives (:func:`hermite_edges`):
+    heading is the direction of the velocity, held where the velocity vanishes and turned by pi
+    after a reversal (so that speed is *signed* and a reversing edge shows ``speed < 0``),
+    longitudinal acceleration ``a . u`` and lateral acceleration ``u x a`` with ``u`` the heading
+    unit vector, curvature ``lateral acceleration / speed^2``. An edge whose longitudinal target
+    comes to a standstill at ``t_stop`` before the stage ends is the Hermite cubic over
+    ``[0, t_stop]`` (on a straight lane exactly the constant-deceleration profile) followed by
+    standing still.
+
+Terminals of a node (the ego at t0, then every stage-1 child)
+    The node's lane is the best ``LaneIndex.lookup`` match of its position and heading (within
+    half the lane width and ``lane_max_heading_error``; failing that within
+    ``lane_fallback_max_offset``). For that lane and its left and right neighbours (where they
+    exist) and every acceleration ``a`` of ``accelerations``: the longitudinal distance ``ds`` and
+    terminal speed of the motion at constant ``a`` with the speed clipped to ``[0, v_max]``
+    (a vehicle that reaches 0 stays stopped). The node is projected on each lane's *chain* (the
+    lane followed by its successors: the route's next lane where the route continues, else the
+    straightest successor; straight beyond the chain end), and the terminal is the chain point
+    at ``s + ds`` shifted by each lateral offset of ``lateral_offsets`` (left positive), with
+    velocity ``terminal speed x lane tangent``. Two primitives are added: *constant speed*
+    (straight ahead along the node heading at the node speed) and *comfortable stop*
+    (``-comfortable_deceleration`` along the node's lane, keeping its lateral offset, to a
+    standstill). A node without any lane gets the primitives only (the stop goes straight ahead).
+
+Selection (at most ``max_children`` per node)
+    Candidates failing the exact limit checks at their first/last sample, and duplicates (the
+    same terminal position, velocity and arrival time; the better-ranked one is kept), are
+    dropped first. The rest is ranked: (1) the primitives (constant speed first), (2) the
+    centerline terminals (offset 0), (3) the other offsets. Inside tiers 2 and 3 the order is
+    *stratified over (lane, acceleration)*: the node's lanes take turns in a seeded random
+    order, each lane walking a seeded random permutation of the accelerations from a different
+    starting point (lane rank x max(1, Na // lanes)), so that a partial tier covers every lane
+    and distinct accelerations; tier 3 goes in rounds, each round taking one random unused
+    offset of every stratum in that stratum order. Edges are then sampled and checked in
+    ranking order (in windows that grow with each node's deficit, so that only a little more
+    than ``max_children`` edges per node are sampled) and the first ``max_children`` feasible
+    ones are the node's children. The random numbers come from
+    ``numpy.random.default_rng([seed, scene.seed mod 2^32])``: the same config and scene always
+    give the same tree.
+
+Feasibility (every sample of an edge, t = 0 included)
+    signed speed >= ``min_speed``; ``|longitudinal acceleration| <= max_longitudinal_acceleration``;
+    ``|lateral acceleration| <= max_lateral_acceleration``; ``|curvature| <= max_curvature``
+    wherever the speed is at least ``curvature_min_speed``. Below that speed the flat-output
+    curvature is ill-conditioned (it grows like 1/speed when a stop coincides with lateral
+    motion), so a geometric bound takes over: on every step that touches a slow sample the
+    heading change is at most ``max_curvature x distance travelled + heading_step_tolerance``
+    (this also rejects sideways starts from standstill); the stored curvature is clipped to the
+    limit at slow samples. An infeasible edge is dropped with its subtree; the constant-speed
+    primitive (zero curvature and acceleration) is always feasible, so every node has at least
+    one child.
+
+Ego state
+    Plans start exactly at the ego state at t0 (x, y, heading, speed = |velocity|) with the
+    initial velocity along the heading. The cubic edge fixes position and velocity only, so the
+    ego's current acceleration is neither estimated nor needed: the acceleration column at t0
+    is each plan's own initial acceleration. The tree depends on the ego state, the map, the
+    route (successor choice) and the scene seed (selection), never on the agents.
+
+Result
+    :func:`build_tree` returns :class:`TreePlans`, a :class:`~sparq.planning.plans.Plans`
+    (``traj [max_plans, T+1, 6]``, ``mask``; padded rows hold the ego state) with per-plan,
+    per-stage metadata: ``kind`` (:data:`KIND_LANE`, :data:`KIND_CONSTANT_SPEED`,
+    :data:`KIND_COMFORT_STOP`), ``terminal_lane``, ``terminal_lane_slot`` (current / left /
+    right), ``terminal_offset``, ``terminal_accel``, and ``stage1_index`` (the plan's stage-1
+    child). Padded rows carry kind -1.
+
+Everything is vectorised over the candidate terminals of all nodes of a stage
+(``[nodes, candidates, steps]``); Python loops run only over stages and over the few distinct
+lanes of a stage (to fetch their memoised successor chains).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from sparq.config import require
+from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
+from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PLAN_DIM, PSPEED, PX, PY, Plans
+from sparq.scene.geometry import LaneIndex
+from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene
+
+KIND_PADDING, KIND_LANE, KIND_CONSTANT_SPEED, KIND_COMFORT_STOP = -1, 0, 1, 2
+KIND_NAMES = {KIND_LANE: "lane", KIND_CONSTANT_SPEED: "constant_speed", KIND_COMFORT_STOP: "comfort_stop"}
+SLOT_NONE, SLOT_CURRENT, SLOT_LEFT, SLOT_RIGHT = -1, 0, 1, 2
+
+_QUANTUM = 1e-3  # m, m/s, s: terminals closer than this are duplicates
+
+
+@dataclass(frozen=True)
+class TreeConfig:
+    """Settings of the trajectory tree; defaults in ``conf/planner/tree.yaml``."""
+
+    dt: float
+    stage_duration: float
+    num_stages: int
+    accelerations: tuple[float, ...]
+    lateral_offsets: tuple[float, ...]
+    max_children: int
+    max_plans: int
+    v_max: float
+    comfortable_deceleration: float
+    min_speed: float
+    max_longitudinal_acceleration: float
+    max_lateral_acceleration: float
+    max_curvature: float
+    curvature_min_speed: float
+    heading_step_tolerance: float
+    lane_max_heading_error: float
+    lane_fallback_max_offset: float
+    chain_lookahead: float
+    chain_max_lanes: int
+    seed: int
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "accelerations", tuple(float(a) for a in self.accelerations))
+        object.__setattr__(self, "lateral_offsets", tuple(float(d) for d in self.lateral_offsets))
+        require(self.dt > 0, "dt", f"must be > 0 s, got {self.dt}")
+        require(self.stage_duration > 0, "stage_duration", f"must be > 0 s, got {self.stage_duration}")
+        k = self.stage_duration / self.dt
+        require(abs(k - round(k)) < 1e-9, "stage_duration",
+                f"must be a whole number of steps of dt={self.dt}, got {self.stage_duration}")
+        require(int(self.num_stages) == self.num_stages and self.num_stages >= 1, "num_stages",
+                f"must be a positive integer, got {self.num_stages}")
+        require(len(self.accelerations) >= 1, "accelerations", "needs at least one value")
+        require(len(set(self.accelerations)) == len(self.accelerations), "accelerations", "values must be distinct")
+        require(len(self.lateral_offsets) >= 1, "lateral_offsets", "needs at least one value")
+        require(len(set(self.lateral_offsets)) == len(self.lateral_offsets), "lateral_offsets",
+                "values must be distinct")
+        require(int(self.max_children) == self.max_children and self.max_children >= 2, "max_children",
+                f"must be an integer >= 2 (room for the two primitives), got {self.max_children}")
+        require(int(self.max_plans) == self.max_plans and self.max_plans >= 1, "max_plans",
+                f"must be a positive integer, got {self.max_plans}")
+        require(self.max_children ** self.num_stages <= self.max_plans, "max_plans",
+                f"must be >= max_children ** num_stages = {self.max_children ** self.num_stages}")
+        require(self.v_max > 0, "v_max", f"must be > 0 m/s, got {self.v_max}")
+        require(self.comfortable_deceleration > 0, "comfortable_deceleration",
+                f"must be > 0 m/s^2, got {self.comfortable_deceleration}")
+        require(self.min_speed <= 0, "min_speed", f"must be <= 0 m/s, got {self.min_speed}")
+        for key in ("max_longitudinal_acceleration", "max_lateral_acceleration", "max_curvature"):
+            require(getattr(self, key) > 0, key, f"must be > 0, got {getattr(self, key)}")
+        require(self.curvature_min_speed >= 0, "curvature_min_speed",
+                f"must be >= 0 m/s, got {self.curvature_min_speed}")
+        require(self.heading_step_tolerance >= 0, "heading_step_tolerance",
+                f"must be >= 0 rad, got {self.heading_step_tolerance}")
+        require(0 < self.lane_max_heading_error <= np.pi, "lane_max_heading_error",
+                f"must be in (0, pi] rad, got {self.lane_max_heading_error}")
+        require(self.lane_fallback_max_offset >= 0, "lane_fallback_max_offset",
+                f"must be >= 0 m, got {self.lane_fallback_max_offset}")
+        require(self.chain_lookahead >= 0, "chain_lookahead", f"must be >= 0 m, got {self.chain_lookahead}")
+        require(int(self.chain_max_lanes) == self.chain_max_lanes and self.chain_max_lanes >= 1,
+                "chain_max_lanes", f"must be a positive integer, got {self.chain_max_lanes}")
+        require(int(self.seed) == self.seed, "seed", f"must be an integer, got {self.seed}")
+
+    @classmethod
+    def from_conf(cls, conf: DictConfig | dict) -> TreeConfig:
+        """Build from the YAML (``load_conf("planner/tree")``); unknown/missing keys raise."""
+        d = OmegaConf.to_container(conf, resolve=True) if isinstance(conf, DictConfig) else dict(conf)
+        names = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - names)
+        require(not unknown, unknown[0] if unknown else "", "unknown tree config key")
+        missing = sorted(names - set(d))
+        require(not missing, missing[0] if missing else "", "missing tree config key")
+        return cls(**d)
+
+    @property
+    def steps_per_stage(self) -> int:
+        return int(round(self.stage_duration / self.dt))
+
+    @property
+    def horizon_steps(self) -> int:
+        return self.steps_per_stage * int(self.num_stages)
+
+
+@dataclass(frozen=True, eq=False)
+class TreePlans(Plans):
+    """The tree's plans (a :class:`Plans`) with per-plan, per-stage metadata ``[N, S]``."""
+
+    kind: np.ndarray  # [N, S] int8: KIND_LANE / KIND_CONSTANT_SPEED / KIND_COMFORT_STOP, -1 padding
+    terminal_lane: np.ndarray  # [N, S] int64: lane under the stage's terminal (-1: none/primitive)
+    terminal_lane_slot: np.ndarray  # [N, S] int8: SLOT_CURRENT / SLOT_LEFT / SLOT_RIGHT, -1 none
+    terminal_offset: np.ndarray  # [N, S] float: lateral offset from the lane centerline (nan: none)
+    terminal_accel: np.ndarray  # [N, S] float: longitudinal target acceleration (nan: padding)
+    stage1_index: np.ndarray  # [N] int64: index of the plan's stage-1 child (-1 padding)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        n = self.traj.shape[0]
+        for name in ("kind", "terminal_lane", "terminal_lane_slot", "terminal_offset", "terminal_accel"):
+            a = getattr(self, name)
+            if a.ndim != 2 or a.shape[0] != n:
+                raise ValueError(f"tree_plans.{name}: expected shape [{n}, stages], got {a.shape}")
+        if self.stage1_index.shape != (n,):
+            raise ValueError(f"tree_plans.stage1_index: expected shape [{n}], got {self.stage1_index.shape}")
+
+    def as_plans(self) -> Plans:
+        """The bare :class:`Plans` (trajectories and mask only)."""
+        return Plans(traj=self.traj, mask=self.mask)
+
+    @property
+    def constant_speed_plan(self) -> int:
+        """Index of the plan that is the constant-speed primitive at every stage (-1: none)."""
+        hit = np.flatnonzero(self.mask & np.all(self.kind == KIND_CONSTANT_SPEED, axis=1))
+        return int(hit[0]) if len(hit) else -1
+
+    @property
+    def comfort_stop_plan(self) -> int:
+        """Index of the plan that is the comfortable-stop primitive at every stage (-1: none)."""
+        hit = np.flatnonzero(self.mask & np.all(self.kind == KIND_COMFORT_STOP, axis=1))
+        return int(hit[0]) if len(hit) else -1
+
+    def stopping(self, speed_tolerance: float = 1e-6) -> np.ndarray:
+        """``[N]`` valid plans that end at a standstill."""
+        return self.mask & (self.traj[:, -1, PSPEED] <= speed_tolerance)
+
+
+# ----------------------------------------------------------------------------------------------
+# Edges
+
+
+@dataclass(frozen=True)
+class Edges:
+    """Sampled Hermite edges: ``samples [E, K+1, 6]`` (plan columns, sample 0 = the start) and
+    ``feasible [E]``."""
+
+    samples: np.ndarray
+    feasible: np.ndarray
+
+
+def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray,
+                  duration: np.ndarray, start_heading: np.ndarray, cfg: TreeConfig) -> Edges:
+    """Cubic Hermite edges from ``(p0, v0)`` to ``(p1, v1)`` (all ``[E, 2]``) reached after
+    ``duration [E]`` s (<= the stage duration; the edge stands still afterwards), sampled every
+    ``dt`` over one stage, with their closed-form speed, heading, accelerations, curvature and
+    feasibility (see the module docstring). ``start_heading [E]`` is the heading at the start
+    (the direction of ``v0``; the heading held while the edge starts from standstill).
+
+    Reversal detection and the standstill rules only run on the edges that ever drop below
+    ``curvature_min_speed``: at higher speed a turn of the velocity by more than pi/2 between
+    samples needs ``|acceleration| > sqrt(max_lon^2 + max_lat^2)`` at a sample, which the
+    acceleration limits reject anyway."""
+    p0, v0, p1, v1 = (np.asarray(a, np.float64).reshape(-1, 2) for a in (p0, v0, p1, v1))
+    E = len(p0)
+    K = cfg.steps_per_stage
+    t = np.arange(K + 1) * cfg.dt  # [K+1]
+    dur_raw = np.asarray(duration, np.float64).reshape(-1)
+    dur = np.maximum(dur_raw, 1e-9)[:, None]  # [E, 1]
+    inv = 1.0 / dur
+    dp = p1 - p0
+    c = (3.0 * dp * inv - 2.0 * v0 - v1) * inv  # p(t) = p0 + v0 t + c t^2 + d t^3
+    d = (-2.0 * dp * inv + v0 + v1) * (inv * inv)
+    c2, d3, d6 = 2.0 * c, 3.0 * d, 6.0 * d
+    te = np.minimum(t[None, :], dur)  # [E, K+1]
+    stops = np.flatnonzero(dur_raw < t[-1] - 1e-9)
+    after = t[None, :] > dur[stops] + 1e-9  # standing still after the arrival (v1 = 0 there)
+    axes = []
+    for i in (0, 1):
+        pos = d[:, i:i + 1] * te
+        pos += c[:, i:i + 1]
+        pos *= te
+        pos += v0[:, i:i + 1]
+        pos *= te
+        pos += p0[:, i:i + 1]
+        vel = d3[:, i:i + 1] * te
+        vel += c2[:, i:i + 1]
+        vel *= te
+        vel += v0[:, i:i + 1]
+        acc = d6[:, i:i + 1] * te
+        acc += c2[:, i:i + 1]
+        if len(stops):
+            vel[stops] = np.where(after, v1[stops, i:i + 1], vel[stops])
+            acc[stops] = np.where(after, 0.0, acc[stops])
+        axes.append((pos, vel, acc))
+    (px, vx, ax), (py, vy, ay) = axes
+    speed_abs = np.sqrt(vx * vx + vy * vy)
+    inv_speed = 1.0 / np.maximum(speed_abs, 1e-12)
+    ux, uy = vx * inv_speed, vy * inv_speed
+    slow = speed_abs < cfg.curvature_min_speed
+    slow_rows = np.flatnonzero(slow.any(axis=1))
+    speed = speed_abs
+    h0 = np.asarray(start_heading, np.float64).reshape(-1)
+    if len(slow_rows):
+        sr = slow_rows
+        rx, ry = np.cos(h0[sr])[:, None], np.sin(h0[sr])[:, None]
+        sx, sy, sp = ux[sr], uy[sr], speed_abs[sr]
+        moving = sp > 1e-9
+        # Direction of motion held where the velocity vanishes (forward fill from the start heading).
+        last = np.maximum.accumulate(np.where(moving, np.arange(K + 1)[None, :], -1), axis=1)
+        li = np.maximum(last, 0)
+        sx = np.where(last >= 0, np.take_along_axis(sx, li, axis=1), rx)
+        sy = np.where(last >= 0, np.take_along_axis(sy, li, axis=1), ry)
+        # A reversal turns the direction of motion by more than pi/2 between samples: the
+        # heading keeps pointing forward and the speed turns negative.
+        px_prev = np.concatenate([rx, sx[:, :-1]], axis=1)
+        py_prev = np.concatenate([ry, sy[:, :-1]], axis=1)
+        flips = sx * px_prev + sy * py_prev < 0.0
+        sign = np.where(np.cumsum(flips, axis=1) % 2 == 1, -1.0, 1.0)
+        sx, sy = sx * sign, sy * sign
+        ux[sr], uy[sr] = sx, sy
+        speed = speed_abs.copy()
+        speed[sr] = sp * sign
+    a_lon = ax * ux
+    a_lon += ay * uy
+    a_lat = ux * ay
+    a_lat -= uy * ax
+    curvature = a_lat * (inv_speed * inv_speed)
+    kmax = cfg.max_curvature
+    abs_k = np.abs(curvature)
+    feasible = ((np.abs(a_lon).max(axis=1) <= cfg.max_longitudinal_acceleration)
+                & (np.abs(a_lat).max(axis=1) <= cfg.max_lateral_acceleration))
+    ok_k = abs_k.max(axis=1) <= kmax
+    if len(slow_rows):
+        sr = slow_rows
+        sl = slow[sr]
+        # Curvature is checked where the speed is at least curvature_min_speed; on every step
+        # that touches a slower sample the geometric bound |dheading| <= kmax ds + tol instead.
+        ok_k[sr] = np.where(sl, 0.0, abs_k[sr]).max(axis=1) <= kmax
+        curvature[sr] = np.clip(curvature[sr], -kmax, kmax)
+        hx_prev = np.concatenate([rx, sx[:, :-1]], axis=1)
+        hy_prev = np.concatenate([ry, sy[:, :-1]], axis=1)
+        dheading = np.arctan2(np.abs(hx_prev * sy - hy_prev * sx), hx_prev * sx + hy_prev * sy)
+        step = np.hypot(np.diff(px[sr], axis=1, prepend=p0[sr, :1]),
+                        np.diff(py[sr], axis=1, prepend=p0[sr, 1:]))
+        touches = sl | np.concatenate([sl[:, :1], sl[:, :-1]], axis=1)
+        feasible[sr] &= (~touches | (dheading <= kmax * step + cfg.heading_step_tolerance)).all(axis=1)
+        feasible[sr] &= speed[sr].min(axis=1) >= cfg.min_speed
+    feasible &= ok_k
+    samples = np.empty((E, K + 1, PLAN_DIM))
+    samples[..., PX], samples[..., PY] = px, py
+    samples[..., PHEADING], samples[..., PSPEED] = np.arctan2(uy, ux), speed
+    samples[..., PACCEL], samples[..., PCURVATURE] = a_lon, curvature
+    return Edges(samples=samples, feasible=feasible)
+
+
+def longitudinal_targets(speed: np.ndarray, accel: np.ndarray, duration: float,
+                         v_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance ``ds``, terminal speed and time of arrival (the stage duration, or the time the
+    motion stops) of the motion at constant ``accel`` from ``speed`` (broadcast), with the speed
+    clipped to ``[0, v_max]``: a vehicle reaching 0 stays stopped, one reaching ``v_max`` holds it,
+    and one above ``v_max`` changes its speed linearly to ``v_max``."""
+    v, a = np.broadcast_arrays(np.asarray(speed, np.float64), np.asarray(accel, np.float64))
+    tau = float(duration)
+    v_end_raw = v + a * tau
+    v_end = np.clip(v_end_raw, 0.0, v_max)
+    ds = v * tau + 0.5 * a * tau * tau
+    arrival = np.full(v.shape, tau)
+    stops = v_end_raw < 0.0
+    safe_a = np.where(a != 0.0, a, 1.0)
+    ds = np.where(stops, v * v / (2.0 * np.maximum(-safe_a, 1e-12)), ds)
+    arrival = np.where(stops, v / np.maximum(-safe_a, 1e-12), arrival)
+    caps = (v_end_raw > v_max) & (v < v_max)
+    t_cap = np.clip((v_max - v) / np.maximum(safe_a, 1e-12), 0.0, tau)
+    ds = np.where(caps, v * t_cap + 0.5 * a * t_cap * t_cap + v_max * (tau - t_cap), ds)
+    over = (v >= v_max) & (v_end_raw >= v_max)
+    ds = np.where(over, 0.5 * (v + v_max) * tau, ds)
+    return ds, v_end, arrival
+
+
+# ----------------------------------------------------------------------------------------------
+# Tree
+
+
+@dataclass
+class _Children:
+    """The kept children of one stage (flat over all nodes of the stage)."""
+
+    parent: np.ndarray  # [M] index of the parent node
+    samples: np.ndarray  # [M, K+1, 6]
+    kind: np.ndarray
+    lane: np.ndarray
+    slot: np.ndarray
+    offset: np.ndarray
+    accel: np.ndarray
+
+
+def _graph_for(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGraph:
+    if isinstance(lane_index, LaneGraph):
+        return lane_index
+    return lane_graph(scene.map, lane_index)
+
+
+def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: TreeConfig):
+    """Lane, arc length and lateral offset under each node (-1 / nan where none)."""
+    m = graph.index.lookup(pos, heading, max_heading_error=cfg.lane_max_heading_error)
+    lane, s, d = m.lane.copy(), m.s.copy(), m.d.copy()
+    miss = lane == NO_LANE
+    if miss.any() and cfg.lane_fallback_max_offset > 0:
+        f = graph.index.lookup(pos[miss], heading[miss], max_offset=cfg.lane_fallback_max_offset,
+                               max_heading_error=cfg.lane_max_heading_error)
+        lane[miss], s[miss], d[miss] = f.lane, f.s, f.d
+    return lane, s, d
+
+
+_HASH = np.array([1, 1000003, 998244353, 2654435761, 7919 * 104729], np.int64)
+
+
+def _end_samples_feasible(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, p1: np.ndarray,
+                          v1: np.ndarray, dur: np.ndarray, cfg: TreeConfig) -> np.ndarray:
+    """``[n, C]`` whether candidate edges pass the limits at their first sample (t = 0) and, for
+    edges that run the whole stage, their last one: the same values :func:`hermite_edges`
+    computes there, so a candidate failing this is infeasible."""
+    tau = cfg.stage_duration
+    d_ = np.maximum(dur, 1e-9)[..., None]
+    v0 = (speed[:, None] * u_node)[:, None, :]
+    dp = p1 - pos[:, None, :]
+    c2 = 2.0 * (3.0 * dp / d_ - 2.0 * v0 - v1) / d_  # acceleration at t = 0
+    u = u_node[:, None, :]
+    lon0 = c2[..., 0] * u[..., 0] + c2[..., 1] * u[..., 1]
+    lat0 = u[..., 0] * c2[..., 1] - u[..., 1] * c2[..., 0]
+    A, B, kmax = cfg.max_longitudinal_acceleration, cfg.max_lateral_acceleration, cfg.max_curvature
+    v0sq = (speed * speed)[:, None]
+    ok = (np.abs(lon0) <= A) & (np.abs(lat0) <= B)
+    ok &= (v0sq < cfg.curvature_min_speed ** 2) | (np.abs(lat0) <= kmax * v0sq)
+    # Last sample of full-stage edges: velocity v1, acceleration 2c + 6 d tau.
+    acc1 = c2 + 6.0 * (-2.0 * dp / d_ + v0 + v1) / (d_ * d_) * d_
+    v1sq = v1[..., 0] ** 2 + v1[..., 1] ** 2
+    dot = v1[..., 0] * acc1[..., 0] + v1[..., 1] * acc1[..., 1]
+    cr = v1[..., 0] * acc1[..., 1] - v1[..., 1] * acc1[..., 0]
+    full = (dur >= tau - 1e-9) & (v1sq > 1e-18)
+    ok_end = ((dot * dot <= A * A * v1sq) & (cr * cr <= B * B * v1sq)
+              & ((v1sq < cfg.curvature_min_speed ** 2) | (cr * cr <= kmax * kmax * v1sq ** 3)))
+    return ok & (~full | ok_end)
+
+
+def _lane_terminal_keys(lane_ok: np.ndarray, num_accels: int, offsets: np.ndarray,
+                        rng: np.random.Generator) -> np.ndarray:
+    """Ranking keys ``[n, 3, Na, No]`` of the lane terminals (smaller = kept first).
+
+    Centerline terminals (offset 0) come before the other offsets (tier 1 < tier 2). Within a
+    tier the (lane, acceleration) strata are interleaved: the present lanes take turns in a
+    random order, and lane ``r`` (its rank in that order) walks a random permutation of the
+    accelerations starting ``r * max(1, Na // lanes)`` places further, so the first strata
+    cover every lane and distinct accelerations. Tier 2 goes in rounds: each round takes one
+    (random) not yet used offset of every stratum, in the same stratum order.
+    """
+    n = lane_ok.shape[0]
+    na = int(num_accels)
+    no = len(offsets)
+    perm = np.argsort(rng.random((n, na)), axis=1)  # accel sequence per node
+    pos_of_accel = np.argsort(perm, axis=1)  # [n, Na]
+    lane_rank = np.argsort(np.argsort(np.where(lane_ok, rng.random((n, 3)), np.inf), axis=1), axis=1)
+    m = np.maximum(lane_ok.sum(axis=1), 1)[:, None]  # [n, 1]
+    step = np.maximum(1, na // m)
+    p = (pos_of_accel[:, None, :] - (lane_rank * step)[:, :, None]) % na  # [n, 3, Na]
+    j = p * m[:, :, None] + lane_rank[:, :, None]  # stratum order, < 3 Na
+    centre = offsets == 0.0
+    r = rng.random((n, 3, na, no))
+    r[..., centre] = -1.0
+    rounds = np.maximum(np.argsort(np.argsort(r, axis=-1), axis=-1) - int(centre.sum()), 0)
+    tier = np.where(centre, 1, 2)[None, None, None, :]
+    return tier * 1e6 + rounds * 1e3 + j[..., None]
+
+
+def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: np.ndarray,
+            speed: np.ndarray, rng: np.random.Generator, cfg: TreeConfig) -> _Children:
+    """Candidate terminals of every node, their ranking, and the first ``max_children``
+    feasible edges of each node in that ranking."""
+    n = len(pos)
+    mp = graph.map
+    tau = cfg.stage_duration
+    acc = np.asarray(cfg.accelerations)
+    off = np.asarray(cfg.lateral_offsets)
+    na, no = len(acc), len(off)
+    C = 2 + 3 * na * no  # 2 primitives, then [3 lanes, Na, No] lane terminals
+    u_node = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # [n, 2]
+    lane, s_lane, d_lane = _node_lanes(graph, pos, heading, cfg)
+    has = lane != NO_LANE
+    lanes = np.full((n, 3), NO_LANE, np.int64)
+    lanes[has, SLOT_CURRENT] = lane[has]
+    lanes[has, SLOT_LEFT] = mp.lane_left[lane[has]]
+    lanes[has, SLOT_RIGHT] = mp.lane_right[lane[has]]
+    lane_ok = lanes != NO_LANE  # [n, 3]
+
+    # Longitudinal motion [n, Na + 1]: the accelerations, then the comfortable stop.
+    acc_all = np.append(acc, -cfg.comfortable_deceleration)
+    ds, v_end, arrival = longitudinal_targets(speed[:, None], acc_all[None, :], tau, cfg.v_max)
+
+    p1 = np.empty((n, C, 2))
+    v1 = np.empty((n, C, 2))
+    dur = np.empty((n, C))
+    dur[:, 0], dur[:, 1], dur[:, 2:] = tau, arrival[:, -1], np.repeat(np.tile(arrival[:, :na], (1, 3)), no, axis=1)
+    valid = np.ones((n, C), bool)
+    kind = np.full((n, C), KIND_LANE, np.int8)
+    kind[:, 0], kind[:, 1] = KIND_CONSTANT_SPEED, KIND_COMFORT_STOP
+    c_lane = np.full((n, C), NO_LANE, np.int64)
+    c_slot = np.full((n, C), SLOT_NONE, np.int8)
+    c_off = np.full((n, C), np.nan)
+    c_acc = np.empty((n, C))
+    c_acc[:, 0], c_acc[:, 1] = 0.0, -cfg.comfortable_deceleration
+    c_acc[:, 2:] = np.tile(np.repeat(acc, no), 3)[None, :]
+    # Constant speed: straight ahead; comfortable stop: straight ahead unless on a lane.
+    p1[:, 0] = pos + (speed * tau)[:, None] * u_node
+    v1[:, 0] = speed[:, None] * u_node
+    p1[:, 1] = pos + ds[:, -1:] * u_node
+    v1[:, 1] = v_end[:, -1:] * u_node
+    if lane_ok.any():
+        uniq, inv = np.unique(lanes[lane_ok], return_inverse=True)
+        batch = ChainBatch([graph.chain(int(ln), cfg.chain_lookahead, int(cfg.chain_max_lanes), route)
+                            for ln in uniq])
+        chain = np.zeros((n, 3), np.int64)
+        chain[lane_ok] = inv
+        s0 = np.where(has, s_lane, 0.0)[:, None].repeat(3, axis=1)
+        nb = lane_ok.copy()
+        nb[:, SLOT_CURRENT] = False
+        if nb.any():
+            s0[nb] = batch.project(chain[nb], np.broadcast_to(pos[:, None, :], (n, 3, 2))[nb])[0]
+        # Targets [n, 3, Na + 1]: the last column (comfortable stop) is used on the current lane.
+        st = s0[:, :, None] + ds[:, None, :]
+        centre, tu = batch.interpolate_tangent(chain[:, :, None], st)
+        normal = np.stack([-tu[..., 1], tu[..., 0]], axis=-1)
+        term_lane = np.where(lane_ok[:, :, None], batch.lane_at(chain[:, :, None], st), NO_LANE)
+        lp = centre[:, :, :na, None, :] + off[None, None, None, :, None] * normal[:, :, :na, None, :]
+        p1[:, 2:] = lp.reshape(n, -1, 2)
+        lv = v_end[:, None, :na, None, None] * tu[:, :, :na, None, :]
+        v1[:, 2:] = np.broadcast_to(lv, (n, 3, na, no, 2)).reshape(n, -1, 2)
+        valid[:, 2:] = np.repeat(lane_ok, na * no, axis=1)
+        c_lane[:, 2:] = np.repeat(term_lane[:, :, :na], no, axis=2).reshape(n, -1)
+        c_slot[:, 2:] = np.repeat(np.arange(3, dtype=np.int8), na * no)[None, :]
+        c_off[:, 2:] = np.tile(off, 3 * na)[None, :]
+        # Comfortable stop along the node's lane, keeping its lateral offset.
+        h = np.flatnonzero(has)
+        p1[h, 1] = centre[h, SLOT_CURRENT, -1] + d_lane[h, None] * normal[h, SLOT_CURRENT, -1]
+        v1[h, 1] = v_end[h, -1:] * tu[h, SLOT_CURRENT, -1]
+        c_lane[h, 1] = term_lane[h, SLOT_CURRENT, -1]
+        c_slot[h, 1] = SLOT_CURRENT
+        c_off[h, 1] = d_lane[h]
+    else:
+        valid[:, 2:] = False
+
+    key = np.empty((n, C))
+    key[:, 0], key[:, 1] = 0.0, 1.0
+    key[:, 2:] = _lane_terminal_keys(lane_ok, na, off, rng).reshape(n, -1)
+    # Exact checks of the first and last samples (cheap, [n, C]) rule out most infeasible
+    # candidates before any edge is sampled.
+    key = np.where(valid & _end_samples_feasible(pos, speed, u_node, p1, v1, dur, cfg), key, np.inf)
+    # Drop duplicates (same node, terminal and arrival), keeping the best key.
+    ni, ci = np.nonzero(np.isfinite(key))
+    q = np.round(np.concatenate([p1[ni, ci], v1[ni, ci], dur[ni, ci, None]], axis=1) / _QUANTUM)
+    hsh = q.astype(np.int64) @ _HASH  # one integer per terminal (wrapping arithmetic)
+    order = np.lexsort((key[ni, ci], hsh, ni))
+    hs, ns = hsh[order], ni[order]
+    dup = np.zeros(len(order), bool)
+    dup[1:] = (ns[1:] == ns[:-1]) & (hs[1:] == hs[:-1])
+    key[ni[order[dup]], ci[order[dup]]] = np.inf
+
+    # Feasibility is evaluated lazily, in ranking order, in windows that grow with each node's
+    # deficit, until every node has max_children feasible edges or runs out of candidates.
+    rank = np.argsort(key, axis=1, kind="stable")  # [n, C]
+    finite = np.isfinite(np.take_along_axis(key, rank, axis=1))
+    kmax = min(int(cfg.max_children), C)
+    feasible = np.zeros((n, C), bool)  # by rank position
+    row_of = np.full((n, C), -1, np.int64)  # row of the evaluated edge in `parts`
+    parts: list[np.ndarray] = []
+    done = 0
+    col = np.arange(C)[None, :]
+    lo = np.zeros(n, np.int64)
+    hi = np.full(n, kmax + 2, np.int64)
+    while True:
+        deficit = kmax - feasible.sum(axis=1)
+        wn, wr = np.nonzero((col >= lo[:, None]) & (col < hi[:, None]) & (deficit > 0)[:, None] & finite)
+        if len(wn) == 0:
+            break
+        wc = rank[wn, wr]
+        e = hermite_edges(pos[wn], speed[wn, None] * u_node[wn], p1[wn, wc], v1[wn, wc], dur[wn, wc],
+                          heading[wn], cfg)
+        feasible[wn, wr] = e.feasible
+        row_of[wn, wr] = done + np.arange(len(wn))
+        parts.append(e.samples)
+        done += len(wn)
+        lo, hi = hi, hi + 2 * (kmax - feasible.sum(axis=1)) + 2
+    chosen = feasible & (np.cumsum(feasible, axis=1) <= kmax)
+    pn, pr = np.nonzero(chosen)
+    pc = rank[pn, pr]
+    samples = (parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0))[row_of[pn, pr]]
+    return _Children(parent=pn, samples=samples, kind=kind[pn, pc],
+                     lane=c_lane[pn, pc], slot=c_slot[pn, pc], offset=c_off[pn, pc], accel=c_acc[pn, pc])
+
+
+def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph | None = None) -> TreePlans:
+    """The ego's candidate plans: a tree of ``num_stages`` stages with at most ``max_children``
+    children per node, padded to ``max_plans`` (see the module docstring for every rule).
+    ``lane_index`` (a ``LaneIndex`` or ``LaneGraph`` of ``scene.map``) is reused when given."""
+    graph = _graph_for(scene, lane_index)
+    ego = scene.ego[-1]
+    x0, y0, h0 = float(ego[X]), float(ego[Y]), float(ego[HEADING])
+    v0 = float(np.hypot(ego[VX], ego[VY]))
+    route = tuple(int(r) for r in scene.route)
+    rng = np.random.default_rng([int(cfg.seed) & 0xFFFFFFFF, int(scene.seed) & 0xFFFFFFFF])
+    pos, heading, speed = np.array([[x0, y0]]), np.array([h0]), np.array([v0])
+    stages: list[_Children] = []
+    for _ in range(int(cfg.num_stages)):
+        ch = _expand(graph, route, pos, heading, speed, rng, cfg)
+        stages.append(ch)
+        end = ch.samples[:, -1]
+        pos, heading, speed = end[:, [PX, PY]], end[:, PHEADING], np.maximum(end[:, PSPEED], 0.0)
+    # Walk back from the leaves to collect each plan's edges.
+    S = len(stages)
+    n_leaves = len(stages[-1].parent)
+    idx = [np.arange(n_leaves)]
+    for s in range(S - 1, 0, -1):
+        idx.insert(0, stages[s].parent[idx[0]])
+    N, T = int(cfg.max_plans), cfg.horizon_steps
+    start = np.array([x0, y0, h0, v0, 0.0, 0.0])
+    traj = np.broadcast_to(start, (N, T + 1, PLAN_DIM)).copy()
+    mask = np.zeros(N, bool)
+    mask[:n_leaves] = True
+    K = cfg.steps_per_stage
+    traj[:n_leaves, 0, PACCEL] = stages[0].samples[idx[0], 0, PACCEL]
+    traj[:n_leaves, 0, PCURVATURE] = stages[0].samples[idx[0], 0, PCURVATURE]
+    meta = {k: [] for k in ("kind", "lane", "slot", "offset", "accel")}
+    for s, (ch, ix) in enumerate(zip(stages, idx)):
+        traj[:n_leaves, 1 + s * K:1 + (s + 1) * K] = ch.samples[ix, 1:]
+        for k in meta:
+            meta[k].append(getattr(ch, k)[ix])
+
+    def pad(name: str, fill, dtype) -> np.ndarray:
+        out = np.full((N, S), fill, dtype)
+        out[:n_leaves] = np.stack(meta[name], axis=1)
+        return out
+
+    stage1 = np.full(N, -1, np.int64)
+    stage1[:n_leaves] = idx[0]
+    return TreePlans(traj=traj, mask=mask, kind=pad("kind", KIND_PADDING, np.int8),
+                     terminal_lane=pad("lane", NO_LANE, np.int64),
+                     terminal_lane_slot=pad("slot", SLOT_NONE, np.int8),
+                     terminal_offset=pad("offset", np.nan, np.float64),
+                     terminal_accel=pad("accel", np.nan, np.float64), stage1_index=stage1)
+
+
+__all__ = [
+    "TreeConfig", "TreePlans", "Edges", "build_tree", "hermite_edges", "longitudinal_targets",
+    "KIND_PADDING", "KIND_LANE", "KIND_CONSTANT_SPEED", "KIND_COMFORT_STOP", "KIND_NAMES",
+    "SLOT_NONE", "SLOT_CURRENT", "SLOT_LEFT", "SLOT_RIGHT",
+]

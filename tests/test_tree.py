@@ -1,0 +1,462 @@
+"""The ego trajectory tree (SPEC section 5): Hermite edges, terminals, selection, feasibility."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from sparq.config import ConfigError, load_conf
+from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PSPEED, PX, PY, Plans
+from sparq.planning.tree import (
+    KIND_COMFORT_STOP, KIND_CONSTANT_SPEED, KIND_LANE, KIND_PADDING, SLOT_CURRENT, SLOT_LEFT,
+    SLOT_RIGHT, TreeConfig, TreePlans, build_tree, hermite_edges, longitudinal_targets,
+)
+from sparq.scene.model import PEDESTRIAN, VEHICLE, MapData, wrap_angle
+from sparq.scenes.handmade import make_scene, straight_road
+
+CFG = TreeConfig.from_conf(load_conf("planner/tree"))
+DT = CFG.dt
+
+
+def curved_road(radius: float = 100.0, num_lanes: int = 2, lane_width: float = 3.5,
+                sweep: float = np.pi / 2, lead_in: float = 60.0) -> MapData:
+    """A left curve: a straight lead-in along +x ending at x = 0, then concentric arcs around
+    (0, radius); lane k (0 = rightmost, outermost) is a separate lead-in lane + arc lane."""
+    lanes, succ, left, right = [], [], [], []
+    for k in range(num_lanes):
+        off = k * lane_width
+        n = int(lead_in) + 1
+        lanes.append(np.stack([np.linspace(-lead_in, 0.0, n), np.full(n, off)], axis=1))
+        r = radius - off
+        m = int(np.ceil(sweep * r / 0.5)) + 1
+        a = -np.pi / 2 + np.linspace(0.0, sweep, m)
+        lanes.append(np.stack([r * np.cos(a), radius + r * np.sin(a)], axis=1))
+    L = len(lanes)
+    for i in range(L):
+        k, is_arc = divmod(i, 2)
+        succ.append([] if is_arc else [i + 1])
+        left.append(i + 2 if k + 1 < num_lanes else -1)
+        right.append(i - 2 if k > 0 else -1)
+    return MapData.from_lists(lanes=lanes, successors=succ, lane_left=np.array(left),
+                              lane_right=np.array(right), lane_width=np.full(L, lane_width),
+                              lane_speed_limit=np.full(L, 15.0))
+
+
+def check_dynamics(plans: Plans, cfg: TreeConfig = CFG) -> None:
+    """Limits at every step of every valid plan, and stored columns consistent with the
+    positions (finite differences)."""
+    tr = plans.valid
+    x, y, h, v, a, k = (tr[..., c] for c in (PX, PY, PHEADING, PSPEED, PACCEL, PCURVATURE))
+    assert np.all(np.isfinite(tr))
+    assert np.all(v >= cfg.min_speed - 1e-9)
+    assert np.all(np.abs(a) <= cfg.max_longitudinal_acceleration + 1e-9)
+    assert np.all(np.abs(k) <= cfg.max_curvature + 1e-9)
+    assert np.all(np.abs(k * v * v) <= cfg.max_lateral_acceleration + 1e-6)
+    # Velocity: the displacement of each step equals the mean of the end velocities.
+    vx, vy = v * np.cos(h), v * np.sin(h)
+    disp = np.stack([np.diff(x, axis=1), np.diff(y, axis=1)], axis=-1) / DT
+    mean_v = np.stack([vx[:, 1:] + vx[:, :-1], vy[:, 1:] + vy[:, :-1]], axis=-1) / 2
+    np.testing.assert_array_less(np.linalg.norm(disp - mean_v, axis=-1), 0.1)
+    # Acceleration and curvature: away from the stage joint (C1 only) and standstill.
+    K = cfg.steps_per_stage
+    smooth = np.ones(tr.shape[1] - 1, bool)
+    smooth[K - 1:K + 1] = False
+    moving = (v[:, 1:] > 1.0) & (v[:, :-1] > 1.0)
+    sel = moving & smooth[None, :]
+    dv = np.diff(v, axis=1) / DT
+    np.testing.assert_array_less(np.abs(dv - (a[:, 1:] + a[:, :-1]) / 2)[sel], 0.05)
+    ds = np.hypot(np.diff(x, axis=1), np.diff(y, axis=1))
+    dh = wrap_angle(np.diff(h, axis=1))
+    kappa_fd = dh / np.maximum(ds, 1e-9)
+    np.testing.assert_array_less(np.abs(kappa_fd - (k[:, 1:] + k[:, :-1]) / 2)[sel], 0.02)
+
+
+def ego_state(plans: Plans) -> np.ndarray:
+    return plans.traj[:, 0, :4]
+
+
+# ---- basic contract --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("speed", [0.0, 4.0, 12.0, 28.0])
+def test_plans_shape_padding_and_exact_start(speed):
+    scene = make_scene(straight_road(3), (5.0, 3.3, 0.05, speed))
+    plans = build_tree(scene, CFG)
+    assert isinstance(plans, Plans) and isinstance(plans, TreePlans)
+    assert plans.traj.shape == (256, 51, 6) and plans.mask.shape == (256,)
+    assert 1 <= plans.num_valid <= 256
+    assert np.all(plans.mask[:plans.num_valid]) and not np.any(plans.mask[plans.num_valid:])
+    ego = np.array([5.0, 3.3, 0.05, speed])
+    # Every plan (valid or padded) starts exactly at the ego state.
+    assert np.array_equal(ego_state(plans), np.broadcast_to(ego, (256, 4)))
+    pad = plans.traj[~plans.mask]
+    assert np.all(pad[:, :, :4] == ego) and np.all(pad[:, :, 4:] == 0.0)
+    assert np.all(plans.kind[~plans.mask] == KIND_PADDING)
+    check_dynamics(plans)
+
+
+def test_start_uses_the_ego_velocity_magnitude_and_heading():
+    scene = make_scene(straight_road(2), (0.0, 0.0, 0.0, 10.0))
+    ego = scene.ego.copy()
+    ego[:, 3], ego[:, 4] = 6.0, 8.0  # |v| = 10 while heading stays 0
+    plans = build_tree(scene.replace(ego=ego), CFG)
+    assert np.all(plans.traj[plans.mask, 0, PSPEED] == 10.0)
+    assert np.all(plans.traj[plans.mask, 0, PHEADING] == 0.0)
+
+
+@pytest.mark.parametrize("speed", [8.0, 15.0, 25.0])
+def test_at_least_64_feasible_plans_on_a_straight_three_lane_road(speed):
+    plans = build_tree(make_scene(straight_road(3), (0.0, 3.5, 0.0, speed)), CFG)
+    assert plans.num_valid >= 64
+    check_dynamics(plans)
+
+
+@pytest.mark.parametrize("radius,speed", [(60.0, 8.0), (100.0, 12.0), (300.0, 20.0)])
+def test_at_least_64_feasible_plans_on_a_curved_road(radius, speed):
+    m = curved_road(radius)
+    scene = make_scene(m, (-10.0, 0.0, 0.0, speed), route=[0, 1])
+    plans = build_tree(scene, CFG)
+    assert plans.num_valid >= 64
+    check_dynamics(plans)
+    # The centerline plans follow the curve: the lane-keeping plans end close to radius R.
+    keep = plans.mask & np.all(plans.terminal_offset == 0.0, axis=1) \
+        & np.all(plans.terminal_lane_slot == SLOT_CURRENT, axis=1)
+    end = plans.traj[keep, -1, :2]
+    beyond = end[:, 0] > 5.0  # on the arc
+    assert beyond.any()
+    r = np.hypot(end[beyond, 0], end[beyond, 1] - radius)
+    np.testing.assert_allclose(r, radius, atol=0.15)
+
+
+def test_tree_near_the_end_of_a_lane_follows_the_route_successors():
+    m = straight_road(2, breaks=(30.0,))  # lanes 0, 1 end at x = 30; 2, 3 continue
+    plans = build_tree(make_scene(m, (20.0, 0.0, 0.0, 15.0)), CFG)
+    assert plans.num_valid >= 64
+    lanes = set(np.unique(plans.terminal_lane[plans.mask]).tolist())
+    assert {2, 3} <= lanes  # terminals on the successor lanes
+    keep = plans.mask & np.all(plans.terminal_offset == 0.0, axis=1) \
+        & np.all(plans.terminal_lane_slot == SLOT_CURRENT, axis=1)
+    np.testing.assert_allclose(plans.traj[keep, -1, PY], 0.0, atol=1e-6)
+
+
+# ---- terminals and primitives ----------------------------------------------------------------
+
+
+def test_lane_change_plans_exist_only_towards_existing_lanes():
+    m = straight_road(2)  # lane 0 (y = 0) has a left neighbour (y = 3.5), no right one
+    plans = build_tree(make_scene(m, (0.0, 0.0, 0.0, 12.0)), CFG)
+    slots = plans.terminal_lane_slot[plans.mask, 0]
+    assert np.any(slots == SLOT_LEFT)
+    assert not np.any(slots == SLOT_RIGHT)  # from lane 0 there is no lane to the right
+    lane_kind = plans.mask[:, None] & (plans.kind == KIND_LANE)
+    assert set(np.unique(plans.terminal_lane[lane_kind]).tolist()) == {0, 1}
+    # From a stage-1 node in the left lane, going right means back to lane 0.
+    back = lane_kind[:, 1] & (plans.terminal_lane_slot[:, 1] == SLOT_RIGHT)
+    assert back.any() and np.all(plans.terminal_lane[back, 1] == 0)
+    left = plans.mask & (plans.terminal_lane_slot[:, 0] == SLOT_LEFT) & (plans.terminal_offset[:, 0] == 0.0)
+    assert left.any()
+    np.testing.assert_allclose(plans.traj[left, 25, PY], 3.5, atol=1e-6)  # on the left centerline
+    assert np.all(plans.terminal_lane[plans.terminal_lane_slot == SLOT_LEFT] == 1)
+    # Nothing ends right of the road edge by more than the largest offset.
+    assert plans.traj[plans.mask, :, PY].min() >= -3.0 - 1e-6
+
+
+def test_constant_speed_and_stopping_plans_exist():
+    v = 8.0
+    plans = build_tree(make_scene(straight_road(3), (0.0, 3.5, 0.0, v)), CFG)
+    cs = plans.constant_speed_plan
+    assert cs >= 0
+    t = np.arange(51) * DT
+    np.testing.assert_allclose(plans.traj[cs, :, PX], v * t, atol=1e-9)
+    np.testing.assert_allclose(plans.traj[cs, :, PY], 3.5, atol=1e-9)
+    np.testing.assert_allclose(plans.traj[cs, :, PSPEED], v, atol=1e-9)
+    stop = plans.comfort_stop_plan
+    assert stop >= 0
+    np.testing.assert_allclose(plans.traj[stop, :, PACCEL][1:40], -CFG.comfortable_deceleration, atol=1e-6)
+    # 8 m/s at 2 m/s^2: standstill after 4 s, 16 m ahead, on the lane.
+    np.testing.assert_allclose(plans.traj[stop, 40:, PSPEED], 0.0, atol=1e-9)
+    np.testing.assert_allclose(plans.traj[stop, -1, :2], [16.0, 3.5], atol=1e-6)
+    assert plans.stopping()[stop]
+    # Harder stops exist too (e.g. -5 m/s^2 then standing still).
+    assert plans.stopping().sum() >= 3
+    assert np.all(plans.kind[cs] == KIND_CONSTANT_SPEED) and np.all(plans.kind[stop] == KIND_COMFORT_STOP)
+
+
+def test_stopped_ego_can_stay_and_pull_away():
+    plans = build_tree(make_scene(straight_road(2), (0.0, 0.0, 0.0, 0.0)), CFG)
+    check_dynamics(plans)
+    final_speed = plans.traj[plans.mask, -1, PSPEED]
+    assert np.any(final_speed == 0.0) and np.any(final_speed > 5.0)
+    # No sideways start from standstill: the heading stays along the lane at first.
+    assert np.all(np.abs(plans.traj[plans.mask, :6, PHEADING]) < 0.1)
+
+
+def test_accelerations_and_offsets_of_the_terminals():
+    v = 12.0
+    plans = build_tree(make_scene(straight_road(3), (0.0, 3.5, 0.0, v)), CFG)
+    lane = plans.mask & (plans.kind[:, 0] == KIND_LANE) & (plans.terminal_lane_slot[:, 0] == SLOT_CURRENT)
+    tau = CFG.stage_duration
+    for i in np.flatnonzero(lane)[:40]:
+        a, d = plans.terminal_accel[i, 0], plans.terminal_offset[i, 0]
+        ds, v_end, _ = longitudinal_targets(v, a, tau, CFG.v_max)
+        np.testing.assert_allclose(plans.traj[i, 25, [PX, PY]], [ds, 3.5 + d], atol=1e-6)
+        np.testing.assert_allclose(plans.traj[i, 25, PSPEED], v_end, atol=1e-6)
+    assert set(np.unique(plans.terminal_accel[lane, 0])) <= set(CFG.accelerations)
+    assert set(np.unique(plans.terminal_offset[lane, 0])) <= set(CFG.lateral_offsets)
+
+
+def test_tree_never_depends_on_agents():
+    m = straight_road(3)
+    empty = make_scene(m, (0.0, 3.5, 0.0, 10.0))
+    busy = make_scene(m, (0.0, 3.5, 0.0, 10.0), agents=[((20.0, 3.5, 0.0, 5.0), VEHICLE),
+                                                         ((10.0, 7.0, 0.0, 12.0), VEHICLE),
+                                                         ((30.0, -3.0, 1.5, 1.4), PEDESTRIAN)])
+    a, b = build_tree(empty, CFG), build_tree(busy, CFG)
+    assert np.array_equal(a.traj, b.traj) and np.array_equal(a.mask, b.mask)
+
+
+def test_tree_is_deterministic_and_seeded():
+    scene = make_scene(straight_road(3), (0.0, 3.5, 0.0, 14.0))
+    a, b = build_tree(scene, CFG), build_tree(scene, CFG)
+    for name in ("traj", "mask", "kind", "terminal_lane", "terminal_accel", "stage1_index"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True)
+    other = build_tree(scene, TreeConfig.from_conf(load_conf("planner/tree", seed=7)))
+    assert not np.array_equal(a.traj, other.traj)  # the stratified choice moved
+    check_dynamics(other)
+    reseeded = build_tree(scene.replace(seed=123), CFG)
+    assert not np.array_equal(a.traj, reseeded.traj)
+
+
+# ---- selection -------------------------------------------------------------------------------
+
+
+def test_primitives_and_centerline_terminals_are_kept_first():
+    # Accelerations that make every centerline terminal (lane changes included) feasible and
+    # none a duplicate of the comfortable stop (-2 m/s^2).
+    cfg = TreeConfig.from_conf(load_conf("planner/tree", max_children=8, max_plans=64,
+                                         accelerations=[-4.0, -3.0, -1.0, 0.0, 1.0, 2.0]))
+    # Heading slightly off the lane so that no lane terminal duplicates the constant-speed one.
+    plans = build_tree(make_scene(straight_road(3), (0.0, 3.5, 0.02, 15.0)), cfg)
+    assert plans.num_valid == 64
+    first = np.unique(plans.stage1_index[plans.mask])
+    assert len(first) == 8
+    rows = [np.flatnonzero(plans.stage1_index == j)[0] for j in first]
+    kinds = plans.kind[rows, 0]
+    assert (kinds == KIND_CONSTANT_SPEED).sum() == 1 and (kinds == KIND_COMFORT_STOP).sum() == 1
+    lane_rows = [r for r in rows if plans.kind[r, 0] == KIND_LANE]
+    assert np.all(plans.terminal_offset[lane_rows, 0] == 0.0)
+    # Stratified: the 6 centerline terminals spread over the 3 lanes and 6 accelerations.
+    slots = plans.terminal_lane_slot[lane_rows, 0]
+    assert sorted(np.bincount(slots, minlength=3).tolist()) == [2, 2, 2]
+    assert len(np.unique(plans.terminal_accel[lane_rows, 0])) == 6
+
+
+def test_off_centre_offsets_appear_when_there_is_room():
+    # One lane: 6 centerline terminals + 2 primitives leave 8 children for the +-1.5 / +-3 m offsets.
+    plans = build_tree(make_scene(straight_road(1), (0.0, 0.0, 0.0, 12.0)), CFG)
+    offsets = plans.terminal_offset[plans.mask & (plans.kind[:, 0] == KIND_LANE), 0]
+    assert np.any(offsets != 0.0)
+    assert np.any(np.abs(offsets) == 3.0)  # some plans leave the road, by design
+
+
+def test_at_most_max_children_per_node():
+    plans = build_tree(make_scene(straight_road(3), (0.0, 3.5, 0.0, 12.0)), CFG)
+    counts = np.bincount(plans.stage1_index[plans.mask])
+    assert counts.max() <= CFG.max_children and len(counts) <= CFG.max_children
+
+
+# ---- edges -----------------------------------------------------------------------------------
+
+
+def test_hermite_edges_match_end_positions_and_velocities():
+    rng = np.random.default_rng(0)
+    E = 50
+    h0 = rng.uniform(-np.pi, np.pi, E)
+    sp0 = rng.uniform(1.0, 20.0, E)
+    v0 = sp0[:, None] * np.stack([np.cos(h0), np.sin(h0)], axis=1)
+    p0 = rng.normal(0, 50, (E, 2))
+    h1 = h0 + rng.normal(0, 0.3, E)
+    sp1 = rng.uniform(1.0, 20.0, E)
+    v1 = sp1[:, None] * np.stack([np.cos(h1), np.sin(h1)], axis=1)
+    p1 = p0 + 2.5 * (v0 + v1) / 2 + rng.normal(0, 1.0, (E, 2))
+    e = hermite_edges(p0, v0, p1, v1, np.full(E, 2.5), h0, CFG)
+    s = e.samples
+    np.testing.assert_allclose(s[:, 0, :2], p0, atol=1e-9)
+    np.testing.assert_allclose(s[:, -1, :2], p1, atol=1e-9)
+    for k, v, sp in ((0, v0, sp0), (-1, v1, sp1)):
+        np.testing.assert_allclose(s[:, k, PSPEED], sp, atol=1e-9)
+        vel = s[:, k, PSPEED, None] * np.stack([np.cos(s[:, k, PHEADING]), np.sin(s[:, k, PHEADING])], axis=1)
+        np.testing.assert_allclose(vel, v, atol=1e-9)
+    # Against the polynomial itself at an interior time.
+    tau, t = 2.5, 1.3
+    c = (3 * (p1 - p0) / tau - 2 * v0 - v1) / tau
+    d = (2 * (p0 - p1) / tau + v0 + v1) / tau ** 2
+    np.testing.assert_allclose(s[:, 13, :2], p0 + v0 * t + c * t ** 2 + d * t ** 3, atol=1e-9)
+
+
+def reference_edge(p0, v0, p1, v1, duration, start_heading, cfg: TreeConfig = CFG):
+    """Plain per-sample reference of one Hermite edge: ``(samples [K+1, 6], feasible)``."""
+    p0, v0, p1, v1 = (np.asarray(a, float) for a in (p0, v0, p1, v1))
+    T = max(float(duration), 1e-9)
+    c = (3 * (p1 - p0) / T - 2 * v0 - v1) / T
+    d = (2 * (p0 - p1) / T + v0 + v1) / T ** 2
+    ref = np.array([np.cos(start_heading), np.sin(start_heading)])
+    last_dir, last_head, last_pos, sign = ref, ref, p0, 1.0
+    rows, ok = [], True
+    for k in range(cfg.steps_per_stage + 1):
+        t = k * cfg.dt
+        if t > T + 1e-9:
+            pos, vel, acc = p1, v1, np.zeros(2)
+        else:
+            pos = p0 + v0 * t + c * t ** 2 + d * t ** 3
+            vel = v0 + 2 * c * t + 3 * d * t ** 2
+            acc = 2 * c + 6 * d * t
+        sp = float(np.hypot(*vel))
+        direction = vel / sp if sp > 1e-9 else last_dir
+        if direction @ last_dir < 0:
+            sign = -sign
+        last_dir = direction
+        head = sign * direction
+        a_lon = float(acc @ head)
+        a_lat = float(head[0] * acc[1] - head[1] * acc[0])
+        kappa = a_lat / max(sp * sp, 1e-24)
+        slow = sp < cfg.curvature_min_speed
+        ok &= sign * sp >= cfg.min_speed
+        ok &= abs(a_lon) <= cfg.max_longitudinal_acceleration
+        ok &= abs(a_lat) <= cfg.max_lateral_acceleration
+        if slow or (k > 0 and rows[-1][6]):
+            turn = np.arctan2(abs(last_head[0] * head[1] - last_head[1] * head[0]), last_head @ head)
+            ok &= turn <= cfg.max_curvature * np.hypot(*(pos - last_pos)) + cfg.heading_step_tolerance
+        if slow:
+            kappa = float(np.clip(kappa, -cfg.max_curvature, cfg.max_curvature))
+        else:
+            ok &= abs(kappa) <= cfg.max_curvature
+        rows.append((pos[0], pos[1], np.arctan2(head[1], head[0]), sign * sp, a_lon, kappa, slow))
+        last_head, last_pos = head, pos
+    return np.array([r[:6] for r in rows]), bool(ok)
+
+
+def _random_edges(rng, E):
+    """Edges of every kind: cruising, braking, lane changes, stops before the stage end,
+    starts from rest (some sideways), overshooting targets that make the edge reverse."""
+    tau = 2.5
+    h0 = rng.uniform(-np.pi, np.pi, E)
+    u0 = np.stack([np.cos(h0), np.sin(h0)], axis=1)
+    n0 = np.stack([-u0[:, 1], u0[:, 0]], axis=1)
+    sp0 = np.where(rng.random(E) < 0.2, 0.0, rng.uniform(0.0, 20.0, E))
+    acc = rng.uniform(-5.0, 3.0, E)
+    sp1_raw = sp0 + acc * tau
+    stop = sp1_raw < 0
+    dur = np.where(stop, sp0 / np.maximum(-acc, 1e-9), tau)
+    sp1 = np.maximum(sp1_raw, 0.0)
+    ahead = np.where(stop, sp0 * dur / 2, (sp0 + sp1) / 2 * tau) * rng.uniform(0.9, 1.1, E)
+    ahead[rng.random(E) < 0.05] *= -0.5  # targets behind: reversing edges
+    lateral = rng.normal(0.0, 1.0, E) * (rng.random(E) < 0.6)
+    p0 = rng.normal(0, 30, (E, 2))
+    p1 = p0 + ahead[:, None] * u0 + lateral[:, None] * n0
+    h1 = h0 + rng.normal(0, 0.05, E)
+    v1 = sp1[:, None] * np.stack([np.cos(h1), np.sin(h1)], axis=1)
+    return p0, sp0[:, None] * u0, p1, v1, dur, h0
+
+
+def test_vectorised_edges_equal_the_plain_reference():
+    rng = np.random.default_rng(3)
+    E = 400
+    p0, v0, p1, v1, dur, h0 = _random_edges(rng, E)
+    e = hermite_edges(p0, v0, p1, v1, dur, h0, CFG)
+    ref = [reference_edge(p0[i], v0[i], p1[i], v1[i], dur[i], h0[i]) for i in range(E)]
+    feasible = np.array([r[1] for r in ref])
+    assert 0.1 < feasible.mean() < 0.9  # the sample exercises both outcomes
+    np.testing.assert_array_equal(e.feasible, feasible)
+    for i in np.flatnonzero(feasible):
+        np.testing.assert_allclose(e.samples[i], ref[i][0], atol=1e-7, rtol=1e-9)
+
+
+def test_stopping_edge_brakes_at_constant_deceleration_then_stands_still():
+    v0, a = 6.0, -3.0
+    ds, v_end, arrival = longitudinal_targets(v0, a, 2.5, CFG.v_max)
+    assert v_end == 0.0 and arrival == pytest.approx(2.0) and ds == pytest.approx(6.0)
+    e = hermite_edges([[0.0, 0.0]], [[v0, 0.0]], [[ds, 0.0]], [[0.0, 0.0]], [arrival], [0.0], CFG)
+    s = e.samples[0]
+    assert e.feasible[0]
+    t = np.arange(26) * DT
+    np.testing.assert_allclose(s[:, PX], np.where(t < 2.0, v0 * t + a * t ** 2 / 2, 6.0), atol=1e-9)
+    np.testing.assert_allclose(s[:20, PACCEL], a, atol=1e-9)
+    np.testing.assert_allclose(s[21:, [PSPEED, PACCEL]], 0.0, atol=1e-12)
+
+
+def test_infeasible_edges_are_rejected():
+    def edge(p1, v1, v0=(10.0, 0.0), dur=2.5):
+        return hermite_edges([[0.0, 0.0]], [v0], [p1], [v1], [dur], [0.0], CFG).feasible[0]
+    assert edge((25.0, 0.0), (10.0, 0.0))  # straight, constant speed
+    assert not edge((25.0, 8.0), (10.0, 0.0))  # 8 m sideways in 2.5 s: 7.7 m/s^2 lateral
+    assert not edge((5.0, 0.0), (0.0, 0.0))  # would have to reverse: speed < 0
+    assert not edge((45.0, 0.0), (22.0, 0.0))  # +4.8 m/s^2 then more: |a| > 6 at the end
+    assert not edge((3.0, 1.5), (2.0, 0.0), v0=(0.0, 0.0))  # sideways start from standstill
+
+
+def test_longitudinal_targets_clip_speed_to_zero_and_v_max():
+    ds, v, t = longitudinal_targets(np.array([10.0, 10.0, 34.0, 40.0]), np.array([-1.0, -5.0, 2.0, 0.0]), 2.5, 35.0)
+    np.testing.assert_allclose(v, [7.5, 0.0, 35.0, 35.0])
+    np.testing.assert_allclose(t, [2.5, 2.0, 2.5, 2.5])
+    np.testing.assert_allclose(ds, [10 * 2.5 - 0.5 * 6.25, 10.0, 34 * 0.5 + 0.5 * 2 * 0.25 + 35 * 2.0, 37.5 * 2.5])
+
+
+# ---- configuration ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("key,value", [
+    ("stage_duration", 2.55), ("max_children", 1), ("max_plans", 100), ("v_max", 0.0),
+    ("max_curvature", -0.1), ("min_speed", 0.5), ("accelerations", []), ("lateral_offsets", [0.0, 0.0]),
+])
+def test_invalid_config_raises_naming_the_key(key, value):
+    with pytest.raises(ConfigError, match=key):
+        TreeConfig.from_conf(load_conf("planner/tree", **{key: value}))
+
+
+def test_unknown_config_key_is_rejected():
+    with pytest.raises(ConfigError, match="max_chlidren"):
+        TreeConfig.from_conf(load_conf("planner/tree", max_chlidren=3))
+
+
+def test_config_changes_the_tree():
+    cfg = TreeConfig.from_conf(load_conf("planner/tree", accelerations=[0.0], lateral_offsets=[0.0],
+                                         max_children=4, max_plans=16))
+    plans = build_tree(make_scene(straight_road(3), (0.0, 3.5, 0.0, 10.0)), cfg)
+    assert plans.traj.shape == (16, 51, 6)
+    lane = plans.mask & (plans.kind == KIND_LANE).all(axis=1)
+    assert np.all(plans.terminal_accel[lane] == 0.0) and np.all(plans.terminal_offset[lane] == 0.0)
+
+
+# ---- synthetic scenes ------------------------------------------------------------------------
+
+
+def _synthetic_source():
+    if importlib.util.find_spec("sparq.scenes.synthetic") is None:
+        pytest.skip("sparq.scenes.synthetic is not available yet")
+    from hydra.utils import instantiate
+    try:
+        return instantiate(load_conf("generator/synthetic"))
+    except Exception as e:  # noqa: BLE001 - the source is another module's work in progress
+        pytest.skip(f"the synthetic source cannot be instantiated: {e}")
+
+
+def _share_with_64_plans(num_scenes: int) -> float:
+    src = _synthetic_source()
+    counts = []
+    for seed in range(num_scenes):
+        plans = build_tree(src.scene(seed), CFG)
+        check_dynamics(plans)
+        counts.append(plans.num_valid)
+    return float(np.mean(np.asarray(counts) >= 64))
+
+
+def test_synthetic_scenes_have_enough_plans_fast():
+    assert _share_with_64_plans(20) >= 0.9
+
+
+@pytest.mark.slow
+def test_synthetic_scenes_have_enough_plans():
+    assert _share_with_64_plans(200) >= 0.95
