@@ -1,0 +1,272 @@
+"""``ScenarioNetSource``: scenes cut from real driving logs in ScenarioNet format (SPEC 3.2).
+
+Each log (one ``sd_*.pkl`` file) is read with the restricted unpickler, converted once into a
+world-frame map, tracks on the 0.1 s grid and light series (:class:`LogData`), and kept in a
+small LRU cache, so that cutting many scenes from one log parses it once. Scenes are cut every
+``stride`` steps wherever the ego is valid over the ``history`` window and at least
+``min_future`` steps after t0, and a route can be derived from its logged future
+(:mod:`~sparq.scenes.scenarionet.route`); the other candidates are skipped and counted
+(:attr:`ScenarioNetSource.skipped`). The list of scenes (the index) is built on first use by one
+pass over all logs.
+
+The interface is that of the synthetic source: ``scene(seed)`` (scene number ``seed`` modulo
+``len(source)``), ``scenes(seed)`` (every scene, cycling, in a seeded order) and ``len``; plus
+``logged_future(index)``, the ego's own logged trajectory for evaluating it as a plan.
+"""
+
+from __future__ import annotations
+
+import glob
+from collections import Counter, OrderedDict
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sparq.config import ConfigError, require
+from sparq.scene.geometry import LaneIndex
+from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene
+from sparq.scenes.scenarionet.config import ScenarioNetConfig
+from sparq.scenes.scenarionet.mapconv import LogMap, convert_map
+from sparq.scenes.scenarionet.reader import read_scenario
+from sparq.scenes.scenarionet.route import derive_route
+from sparq.scenes.scenarionet.tracks import LogTracks, convert_light_series, convert_tracks, time_grid
+
+EGO_INVALID = "ego_invalid"
+
+
+@dataclass(frozen=True, eq=False)
+class LogData:
+    """One converted log: map, tracks and light series on the scene grid (world frame)."""
+
+    path: Path
+    dataset: str
+    scenario_id: str
+    map: LogMap
+    lane_index: LaneIndex
+    tracks: LogTracks
+    light_lanes: tuple[str, ...]  # raw id of the lane each light controls
+    light_states: np.ndarray  # [G, T] int8
+
+    @property
+    def num_steps(self) -> int:
+        return self.tracks.states.shape[1]
+
+
+@dataclass(frozen=True)
+class SceneEntry:
+    """Where scene number ``i`` comes from."""
+
+    file: int  # index into ScenarioNetSource.files
+    t0: int  # step of t0 on the scene grid
+    future: int  # valid logged ego steps after t0 (<= horizon)
+    route: np.ndarray  # [R] int64 lane indices
+
+
+def load_log(path: str | Path, cfg: ScenarioNetConfig) -> LogData:
+    """Read and convert one ScenarioNet file (no caching)."""
+    path = Path(path)
+    d = read_scenario(path)
+    md = d["metadata"]
+    dataset = str(md.get("dataset") or d.get("version") or "unknown").lower()
+    scenario_id = str(md.get("scenario_id") or md.get("id") or d.get("id") or path.stem)
+    T_log = len(np.asarray(next(iter(d["tracks"].values()))["state"]["valid"]))
+    grid = time_grid(md, T_log, cfg, path)
+    tracks = convert_tracks(d, cfg, path, grid)
+    light_lanes, light_states = convert_light_series(d, cfg, path, grid, T_log)
+    log_map = convert_map(d, dataset, cfg.map, light_lanes, path)
+    return LogData(path=path, dataset=dataset, scenario_id=scenario_id, map=log_map,
+                   lane_index=LaneIndex(log_map.map), tracks=tracks, light_lanes=tuple(light_lanes),
+                   light_states=light_states)
+
+
+def resolve_paths(paths: tuple[str, ...], pattern: str) -> list[Path]:
+    """Files named by ``paths``: files, directories (searched with ``pattern``) or globs."""
+    out: list[Path] = []
+    for entry in paths:
+        p = Path(entry).expanduser()
+        if any(c in entry for c in "*?["):
+            found = sorted(Path(x) for x in glob.glob(str(p), recursive=True) if Path(x).is_file())
+        elif p.is_dir():
+            found = sorted(x for x in p.glob(pattern) if x.is_file())
+        elif p.is_file():
+            found = [p]
+        else:
+            found = []
+        require(len(found) > 0, "paths", f"{entry!r} matches no file")
+        out.extend(found)
+    unique = list(dict.fromkeys(x.resolve() for x in out))
+    require(len(unique) > 0, "paths", "no ScenarioNet files given (set generator.paths=[...])")
+    return unique
+
+
+class ScenarioNetSource:
+    """Scenes from ScenarioNet logs; built from the keys of ``conf/generator/scenarionet.yaml``
+    (``hydra.utils.instantiate(cfg.generator)``) or from a :class:`ScenarioNetConfig`."""
+
+    def __init__(self, config: ScenarioNetConfig | None = None, **keys: Any) -> None:
+        if config is None:
+            config = ScenarioNetConfig.from_mapping(keys)
+        elif keys:
+            raise ConfigError(f"pass either a ScenarioNetConfig or config keys, not both ({sorted(keys)})")
+        self.cfg = config
+        self.files = resolve_paths(config.paths, config.file_pattern)
+        self._cache: OrderedDict[int, LogData] = OrderedDict()
+        self._index: list[SceneEntry] | None = None
+        self.skipped: Counter[str] = Counter()
+        self.logs_parsed = 0  # how often a file was read and converted (cache misses)
+
+    @classmethod
+    def from_conf(cls, cfg: Mapping | Any) -> ScenarioNetSource:
+        return cls(ScenarioNetConfig.from_mapping(cfg))
+
+    # ---- logs -----------------------------------------------------------------------------
+    def log(self, file: int) -> LogData:
+        """The converted log ``self.files[file]`` (cached, least recently used dropped)."""
+        if file in self._cache:
+            self._cache.move_to_end(file)
+            return self._cache[file]
+        data = load_log(self.files[file], self.cfg)
+        self.logs_parsed += 1
+        self._cache[file] = data
+        while len(self._cache) > self.cfg.cache_logs:
+            self._cache.popitem(last=False)
+        return data
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+
+    # ---- index ----------------------------------------------------------------------------
+    @property
+    def index(self) -> list[SceneEntry]:
+        if self._index is None:
+            self._index = self._build_index()
+        return self._index
+
+    def _build_index(self) -> list[SceneEntry]:
+        entries: list[SceneEntry] = []
+        for f in range(len(self.files)):
+            entries.extend(self._log_entries(f))
+        return entries
+
+    def _log_entries(self, file: int) -> list[SceneEntry]:
+        c = self.cfg
+        log = self.log(file)
+        tr = log.tracks
+        ego_valid = tr.valid[tr.ego]
+        ego = tr.states[tr.ego]
+        T = log.num_steps
+        out = []
+        for t0 in range(c.history - 1, T - c.min_future, c.stride):
+            window = ego_valid[t0 - c.history + 1:t0 + c.min_future + 1]
+            if not window.all():
+                self.skipped[EGO_INVALID] += 1
+                continue
+            after = ego_valid[t0 + 1:t0 + max(c.horizon, c.route.match_steps) + 1]
+            driven = len(after) if after.all() else int(np.argmin(after))
+            future = min(driven, c.horizon)
+            poses = ego[t0:t0 + min(driven, c.route.match_steps) + 1]
+            route, reason = derive_route(log.map.map, log.lane_index, log.map.straightest,
+                                         poses[:, X:Y + 1], poses[:, HEADING], c.min_route_length, c.route)
+            if route is None:
+                self.skipped[reason] += 1
+                continue
+            out.append(SceneEntry(file=file, t0=t0, future=future, route=route))
+        return out
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def entry(self, index: int) -> SceneEntry:
+        n = len(self)
+        if n == 0:
+            raise RuntimeError(f"no usable scenes in {len(self.files)} ScenarioNet file(s); "
+                               f"skipped: {dict(self.skipped)}")
+        return self.index[index % n]
+
+    def scenes_per_log(self) -> dict[str, int]:
+        counts = Counter(self.files[e.file].name for e in self.index)
+        return {f.name: counts.get(f.name, 0) for f in self.files}
+
+    # ---- scenes ---------------------------------------------------------------------------
+    def scene(self, seed: int) -> Scene:
+        """Scene number ``seed`` modulo ``len(self)`` (deterministic); ``scene.seed = seed``."""
+        return self._make_scene(self.entry(seed), seed)
+
+    def scenes(self, seed: int = 0) -> Iterator[Scene]:
+        """Every scene, then again (cycling). With ``shuffle``, each cycle visits the logs in a
+        seeded order and the scenes of each log in a seeded order (a log stays cached while its
+        scenes are cut). ``scene.seed`` is the scene's number, so ``scene(s.seed)`` rebuilds it."""
+        by_file: dict[int, list[int]] = {}
+        for i, e in enumerate(self.index):
+            by_file.setdefault(e.file, []).append(i)
+        if not by_file:
+            self.entry(0)  # raises with the skip counts
+        cycle = 0
+        while True:
+            files = sorted(by_file)
+            rng = np.random.default_rng([seed, cycle]) if self.cfg.shuffle else None
+            if rng is not None:
+                files = [files[i] for i in rng.permutation(len(files))]
+            for f in files:
+                ids = by_file[f]
+                if rng is not None:
+                    ids = [ids[i] for i in rng.permutation(len(ids))]
+                for i in ids:
+                    yield self._make_scene(self.index[i], i)
+            cycle += 1
+
+    def logged_future(self, index: int) -> np.ndarray:
+        """``[horizon + 1, 4]`` the ego's logged x, y, heading, speed at t0 and each plan step
+        (world frame); steps past the end of the log (or of the ego's track) are NaN."""
+        e = self.entry(index)
+        ego = self.log(e.file).tracks.states[self.log(e.file).tracks.ego]
+        out = np.full((self.cfg.horizon + 1, 4), np.nan)
+        rows = ego[e.t0:e.t0 + e.future + 1]
+        out[:len(rows), 0:2] = rows[:, X:Y + 1]
+        out[:len(rows), 2] = rows[:, HEADING]
+        out[:len(rows), 3] = np.hypot(rows[:, VX], rows[:, VY])
+        return out
+
+    def _make_scene(self, e: SceneEntry, seed: int) -> Scene:
+        c = self.cfg
+        log = self.log(e.file)
+        tr = log.tracks
+        H = c.history
+        window = slice(e.t0 - H + 1, e.t0 + 1)
+        valid = tr.valid[:, window]
+        states = tr.states[:, window] * valid[..., None]
+        ego = tr.states[tr.ego, window]
+        last = H - 1 - np.argmax(valid[:, ::-1], axis=1)
+        last_xy = states[np.arange(len(states)), last, X:Y + 1]
+        near = np.hypot(*(last_xy - ego[-1, X:Y + 1]).T) <= c.agents.radius
+        keep = valid.any(axis=1) & near
+        keep[tr.ego] = False
+        light_lane, light_state = self._lights(log, e)
+        return Scene(
+            ego=ego, route=e.route, agents=states[keep], agents_valid=valid[keep],
+            agents_type=tr.types[keep], agents_id=tr.ids[keep], map=log.map.map,
+            light_lane=light_lane, light_state=light_state, dt=c.dt,
+            source=f"scenarionet/{log.dataset}", log_id=log.scenario_id, time_index=e.t0, seed=seed)
+
+    def _lights(self, log: LogData, e: SceneEntry) -> tuple[np.ndarray, np.ndarray]:
+        """Light state of each approach lane over t0..t0+horizon. An approach lane that feeds
+        several controlled lanes takes the one the route continues into, else the one it enters
+        most straight. Past the end of the log the last state is held."""
+        T = log.num_steps
+        steps = np.minimum(np.arange(e.t0, e.t0 + self.cfg.horizon + 1), T - 1)
+        route = [int(x) for x in e.route]
+        index = {fid: i for i, fid in enumerate(log.map.lane_ids)}
+        best: dict[int, tuple[tuple, np.ndarray]] = {}
+        for g, controlled in enumerate(log.light_lanes):
+            c_idx = index.get(controlled, NO_LANE)
+            for approach, turn in log.map.approach_lanes(controlled):
+                follows = approach in route and c_idx in route and route.index(c_idx) == route.index(approach) + 1
+                key = (not follows, turn, g)  # smaller is better
+                if approach not in best or key < best[approach][0]:
+                    best[approach] = (key, log.light_states[g, steps])
+        lanes = np.array(sorted(best), np.int64)
+        states = np.array([best[int(a)][1] for a in lanes], np.int8).reshape(len(lanes), len(steps))
+        return lanes, states
