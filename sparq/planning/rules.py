@@ -38,11 +38,15 @@ well-defined heading whichever adjacent segment the search returns.
 Rules 2-7 depend only on the map, the route, the lights and the plans, never on the agents:
 :class:`MapRules` computes them once per (scene map, plans) for reuse across failures. The
 collision rule is kept per agent (:func:`collision_per_agent`, ``[N, A]``) so that removing or
-adding one agent costs one column. Its fast path never evaluates what cannot matter: agents whose
-centre stays farther than ``clip`` plus both boxes' circumradii from every plan at every step
-are dropped; for the rest, cheap lower bounds (separation along the centre line) and upper bounds
-(inscribed discs) per step leave only the steps that can hold the per-agent minimum or the first
-contact, and only those get the exact box distance. :mod:`sparq.planning.reference` computes the
+adding one agent costs one column. Its fast path never evaluates what cannot matter: (1) agents
+whose centre stays farther than ``clip`` plus both circumradii from the box of all plans' centres
+at every step are dropped; (2) per (plan, agent) and chunk of ``chunk_steps`` steps, the relative
+motion of the two centres is a line segment up to both tracks' residuals, which bounds the box
+distance over the chunk from below and above, and only chunks that can hold the pair's minimum
+(or, when contact is possible, its first contact and the minimum before it) are kept; (3) per
+remaining step, the separating-axis separation is a lower bound that is *certified exact* for
+overlaps and face-to-point configurations; (4) the corner-to-box distances are computed only for
+uncertified steps whose lower bound is below the pair's best upper bound. :mod:`sparq.planning.reference` computes the
 same definitions with plain loops.
 """
 
@@ -705,6 +709,7 @@ __all__ = [
     "RULE_NAMES", "NUM_RULES", "MAP_RULE_NAMES", "COLLISION", "OFFROAD", "TRAFFIC_LIGHT",
     "SPEED_LIMIT", "PROGRESSION", "ROUTE_CENTERLINE_DISTANCE", "ROUTE_ALIGNMENT", "RuleConfig",
     "EgoFootprints", "MapRules", "RouteFrame", "box_signed_distance", "collision_per_agent",
-    "route_frame", "drivable_area_for", "footprint_corners", "red_route_lights", "agent_sizes",
+    "route_frame", "drivable_area_for", "footprint_corners", "front_arc_length", "red_route_lights",
+    "agent_sizes", "chunk_lines",
     "rule_robustness",
 ]
