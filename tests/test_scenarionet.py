@@ -263,6 +263,19 @@ def test_scene_cutting_agents_and_types(tmp_path):
     assert late.ego.shape == (11, 7)
 
 
+def test_logged_plan_columns(tmp_path):
+    src = source([write(tmp_path, make_log(ego_speed=8.0))])
+    plan = src.logged_plan(2)  # t0 = 20, full 50-step future
+    k = np.arange(51)
+    np.testing.assert_allclose(plan[:, 0], 0.8 * k, atol=1e-9)  # ego frame: ego at the origin
+    np.testing.assert_allclose(plan[:, [1, 2, 4, 5]], 0.0, atol=1e-9)
+    np.testing.assert_allclose(plan[:, 3], 8.0)
+    world = src.logged_plan(2, ego_frame=False)
+    np.testing.assert_allclose(world[:, 0], 8.0 * (20 + k) * 0.1, atol=1e-9)
+    tail = src.logged_plan(len(src) - 1)
+    assert np.isnan(tail[-1]).all() and np.isfinite(tail[0]).all()
+
+
 def test_route_follows_successors_and_is_extended(tmp_path):
     src = source([write(tmp_path, make_log(ego_speed=0.0, ego_x0=50.0))])  # parked 10 m before a1
     log = src.log(0)
@@ -327,6 +340,13 @@ def test_sample_logs_load_with_enough_scenes(sample):
     assert datasets == {"nuscenes", "waymo"}
 
 
+def test_sample_map_filter(scenarionet_dir):
+    src = source([scenarionet_dir], maps=["boston-seaport"])
+    assert {src.files[e.file].name for e in src.index} == {
+        f"sd_nuscenes_v1.0-mini_scene-{k}.pkl" for k in ("0103", "0553", "0655")}
+    assert src.skipped["logs_other_map"] == 2
+
+
 def test_sample_scene_invariants(sample):
     raw = {f: read_scenario(sample.files[f]) for f in range(len(sample.files))}
     for i in range(len(sample)):
@@ -368,7 +388,7 @@ def test_sample_waymo_map_lights_and_sizes(sample):
     s = sample.scene(next(i for i, e in enumerate(sample.index) if e.file == f and e.t0 == 50))
     on_route = [k for k, lane in enumerate(s.light_lane) if lane in s.route]
     assert on_route and np.all(s.light_state[on_route[0], :19] == LIGHT_RED)
-    assert np.all(s.light_state[on_route[0], 20:] == 1)
+    assert np.all(s.light_state[on_route[0], 19:] == 1)
 
 
 def test_sample_nuscenes_conversion(sample):
@@ -413,7 +433,7 @@ def test_sample_logged_plans_rarely_critical(sample):
         if e.future < sample.cfg.horizon:
             continue
         s = sample.scene(i).to_ego_frame()
-        lab = labeller.label_plans(s, Plans(traj=logged_plan(sample, i)[None], mask=np.ones(1, bool)))
+        lab = labeller.label_plans(s, Plans(traj=sample.logged_plan(i)[None], mask=np.ones(1, bool)))
         classes.append(int(lab.cls[0]))
         rob.append(lab.robustness[0])
     classes = np.array(classes)
@@ -421,22 +441,6 @@ def test_sample_logged_plans_rarely_critical(sample):
     assert np.mean(classes != 2) >= 0.9, np.bincount(classes, minlength=3)
     rob = np.array(rob)
     assert np.mean(rob[:, RULES.index("offroad")] > 0) >= 0.95  # the logged ego stays on the road
-
-
-def logged_plan(src: ScenarioNetSource, index: int) -> np.ndarray:
-    """``[51, 6]`` plan (x, y, heading, speed, acceleration, curvature) of the logged future,
-    in the ego frame at t0."""
-    s = src.scene(index)
-    fut = src.logged_future(index)
-    ex, ey, eh = s.ego[-1, X], s.ego[-1, Y], s.ego[-1, HEADING]
-    c, sn = np.cos(-eh), np.sin(-eh)
-    dx, dy = fut[:, 0] - ex, fut[:, 1] - ey
-    h = wrap_angle(fut[:, 2] - eh)
-    v = fut[:, 3]
-    dt = src.cfg.dt
-    acc = np.gradient(v, dt)
-    curv = np.where(v > 0.5, np.gradient(np.unwrap(h), dt) / np.maximum(v, 0.5), 0.0)
-    return np.stack([c * dx - sn * dy, sn * dx + c * dy, h, v, acc, curv], axis=1)
 
 
 def test_sample_velocities_consistent_with_positions(sample):

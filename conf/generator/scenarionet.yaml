@@ -5,6 +5,8 @@ _target_: sparq.scenes.scenarionet.ScenarioNetSource
 
 paths: []                  # files, directories (searched with file_pattern) or glob patterns
 file_pattern: "**/sd_*.pkl"  # scenario files inside a directory (ScenarioNet names them sd_*.pkl)
+maps: []                   # keep only logs whose metadata.map is listed (e.g. nuPlan's
+                           # us-nv-las-vegas-strip); empty: every log
 dt: 0.1                    # s, scene step; logs at another rate are resampled to it
 history: 11                # steps of history in a scene (t0 is the last)
 horizon: 50                # plan steps after t0; light states and the logged future cover t0 + these
@@ -16,6 +18,8 @@ min_route_length: 20.0     # m of route ahead of the ego at t0; shorter routes a
 shuffle: true              # scenes(seed) visits logs, and scenes within a log, in a seeded order
 cache_logs: 8              # converted logs kept in memory (least recently used are dropped)
 resample_tolerance: 0.002  # s; a log whose step differs from dt by more than this is resampled
+logged_min_speed: 0.5      # m/s; below it the logged plan's curvature is 0 (a standing car's
+                           # heading jitter is not steering)
 
 agents:
   radius: 150.0            # m; agents farther than this from the ego (at their last valid

@@ -141,6 +141,7 @@ class ScenarioNetConfig:
 
     paths: tuple[str, ...]
     file_pattern: str
+    maps: tuple[str, ...]
     dt: float
     history: int
     horizon: int
@@ -150,6 +151,7 @@ class ScenarioNetConfig:
     shuffle: bool
     cache_logs: int
     resample_tolerance: float
+    logged_min_speed: float
     agents: AgentSettings
     map: MapSettings
     light_states: dict[str, int]
@@ -220,13 +222,14 @@ class ScenarioNetConfig:
             max_extend_lanes=_int(r, "max_extend_lanes", "route.", lo=0),
             max_ego_offset=_num(r, "max_ego_offset", "route.", lo=0.0, lo_open=True))
         c = ScenarioNetConfig(
-            paths=tuple(paths), file_pattern=d["file_pattern"],
+            paths=tuple(paths), file_pattern=d["file_pattern"], maps=_strs(d, "maps", ""),
             dt=_num(d, "dt", "", lo=0.0, lo_open=True, hi=1.0), history=_int(d, "history", "", lo=1),
             horizon=_int(d, "horizon", "", lo=1), stride=_int(d, "stride", "", lo=1),
             min_future=_int(d, "min_future", "", lo=1),
             min_route_length=_num(d, "min_route_length", "", lo=0.0),
             shuffle=_bool(d, "shuffle", ""), cache_logs=_int(d, "cache_logs", "", lo=1),
             resample_tolerance=_num(d, "resample_tolerance", "", lo=0.0),
+            logged_min_speed=_num(d, "logged_min_speed", "", lo=0.0, lo_open=True),
             agents=agents, map=mp, light_states=_int_map(lights, "states", "lights.", 0, 3), route=route)
         require(c.min_future <= c.horizon, "min_future", f"must be <= horizon ({c.horizon})")
         return c

@@ -27,14 +27,15 @@ import numpy as np
 
 from sparq.config import ConfigError, require
 from sparq.scene.geometry import LaneIndex
-from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene
+from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene, wrap_angle
 from sparq.scenes.scenarionet.config import ScenarioNetConfig
 from sparq.scenes.scenarionet.mapconv import LogMap, convert_map
 from sparq.scenes.scenarionet.reader import read_scenario
 from sparq.scenes.scenarionet.route import derive_route
 from sparq.scenes.scenarionet.tracks import LogTracks, convert_light_series, convert_tracks, time_grid
 
-EGO_INVALID = "ego_invalid"
+EGO_INVALID = "ego_invalid"  # skip reasons (keys of ScenarioNetSource.skipped) besides route's
+OTHER_MAP = "logs_other_map"
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +45,7 @@ class LogData:
     path: Path
     dataset: str
     scenario_id: str
+    map_name: str  # metadata.map ("" when absent)
     map: LogMap
     lane_index: LaneIndex
     tracks: LogTracks
@@ -77,7 +79,8 @@ def load_log(path: str | Path, cfg: ScenarioNetConfig) -> LogData:
     tracks = convert_tracks(d, cfg, path, grid)
     light_lanes, light_states = convert_light_series(d, cfg, path, grid, T_log)
     log_map = convert_map(d, dataset, cfg.map, light_lanes, path)
-    return LogData(path=path, dataset=dataset, scenario_id=scenario_id, map=log_map,
+    return LogData(path=path, dataset=dataset, scenario_id=scenario_id, map_name=str(md.get("map") or ""),
+                   map=log_map,
                    lane_index=LaneIndex(log_map.map), tracks=tracks, light_lanes=tuple(light_lanes),
                    light_states=light_states)
 
@@ -154,6 +157,9 @@ class ScenarioNetSource:
     def _log_entries(self, file: int) -> list[SceneEntry]:
         c = self.cfg
         log = self.log(file)
+        if c.maps and log.map_name not in c.maps:
+            self.skipped[OTHER_MAP] += 1
+            return []
         tr = log.tracks
         ego_valid = tr.valid[tr.ego]
         ego = tr.states[tr.ego]
@@ -228,6 +234,34 @@ class ScenarioNetSource:
         out[:len(rows), 0:2] = rows[:, X:Y + 1]
         out[:len(rows), 2] = rows[:, HEADING]
         out[:len(rows), 3] = np.hypot(rows[:, VX], rows[:, VY])
+        return out
+
+    def logged_plan(self, index: int, ego_frame: bool = True) -> np.ndarray:
+        """``[horizon + 1, 6]`` the logged ego future in plan columns (x, y, heading, speed,
+        acceleration, curvature; ``sparq.planning.plans``) for evaluating it as a plan: in the
+        ego frame at t0 (that of ``scene(index).to_ego_frame()``) or the world frame.
+        Acceleration and curvature are finite differences (curvature 0 below
+        ``logged_min_speed``); steps past the end of the log are NaN."""
+        fut = self.logged_future(index)
+        out = np.full((len(fut), 6), np.nan)
+        n = int(np.sum(np.isfinite(fut[:, 0])))
+        x, y, h, v = fut[:n].T
+        if ego_frame:
+            e = self.entry(index)
+            tr = self.log(e.file).tracks
+            ex, ey, eh = tr.states[tr.ego, e.t0, [X, Y, HEADING]]
+            c, s = np.cos(-eh), np.sin(-eh)
+            x, y = c * (x - ex) - s * (y - ey), s * (x - ex) + c * (y - ey)
+            h = wrap_angle(h - eh)
+        dt = self.cfg.dt
+        if n >= 2:
+            acc = np.gradient(v, dt)
+            turn = np.gradient(np.unwrap(h), dt)
+        else:
+            acc = turn = np.zeros(n)
+        moving = v >= self.cfg.logged_min_speed
+        curv = np.where(moving, turn / np.maximum(v, self.cfg.logged_min_speed), 0.0)
+        out[:n] = np.stack([x, y, h, v, acc, curv], axis=1)
         return out
 
     def _make_scene(self, e: SceneEntry, seed: int) -> Scene:
