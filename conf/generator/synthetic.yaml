@@ -6,8 +6,11 @@ _target_: sparq.scenes.synthetic.SyntheticSource
 dt: 0.1                  # s, simulation and scene step
 history: 11              # steps of history in a scene (t0 is the last)
 horizon: 50              # plan steps after t0; light states are given for t0 and these steps
-warmup_s: 2.5            # s simulated before the history window starts
-agent_radius: 150.0      # m, agents farther than this from the ego at t0 are left out
+warmup_s: 2.5            # s simulated before the history window starts ...
+warmup_dt: 0.25          # ... in steps of this length (s); the history is simulated at dt
+agent_radius: 100.0      # m, agents farther than this from the ego at t0 are left out
+spawn_margin: 30.0       # m; bodies are placed within agent_radius + this (+ half the ego's
+                         # expected travel) of where the ego will be during the history
 overlap_margin: 0.05     # m, footprints are inflated by this in the t0 overlap test
 world_offset: 500.0      # m, the map is placed at a random offset within +-this and a random yaw
 lane_spacing: 1.0        # m, largest distance between centerline points of road lanes

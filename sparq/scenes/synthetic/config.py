@@ -423,7 +423,9 @@ class SyntheticConfig:
     history: int
     horizon: int
     warmup_s: float
+    warmup_dt: float
     agent_radius: float
+    spawn_margin: float
     overlap_margin: float
     world_offset: float
     lane_spacing: float
@@ -446,7 +448,18 @@ class SyntheticConfig:
 
     @property
     def warmup_steps(self) -> int:
-        return int(round(self.warmup_s / self.dt))
+        """Coarse warm-up steps of ``warmup_dt`` before the fine (``dt``) history window."""
+        return int(round(self.warmup_s / self.warmup_dt))
+
+    def step_lengths(self) -> np.ndarray:
+        """Lengths (s) of the simulated steps: the warm-up, then ``history + 1`` steps of ``dt``
+        (the step before the first history state, the history, one step after t0)."""
+        return np.concatenate([np.full(self.warmup_steps, self.warmup_dt), np.full(self.history + 1, self.dt)])
+
+    @property
+    def t0(self) -> float:
+        """Simulation time of the scene's current time t0."""
+        return self.warmup_steps * self.warmup_dt + self.history * self.dt
 
     @staticmethod
     def from_mapping(cfg: Mapping | DictConfig) -> SyntheticConfig:
@@ -465,7 +478,9 @@ class SyntheticConfig:
         c = SyntheticConfig(
             dt=_num(d, "dt", "", lo=0.0, lo_open=True, hi=1.0), history=_int(d, "history", "", lo=2),
             horizon=_int(d, "horizon", "", lo=1), warmup_s=_num(d, "warmup_s", "", lo=0.0),
+            warmup_dt=_num(d, "warmup_dt", "", lo=0.0, lo_open=True, hi=0.5),
             agent_radius=_num(d, "agent_radius", "", lo=0.0, lo_open=True),
+            spawn_margin=_num(d, "spawn_margin", "", lo=0.0),
             overlap_margin=_num(d, "overlap_margin", "", lo=0.0), world_offset=_num(d, "world_offset", "", lo=0.0, hi=1e5),
             lane_spacing=_num(d, "lane_spacing", "", lo=0.05, hi=1.0),
             connector_spacing=_num(d, "connector_spacing", "", lo=0.05, hi=1.0),
@@ -479,7 +494,6 @@ class SyntheticConfig:
             cyclists=CyclistConfig.read(_section(d, "cyclists")),
             pedestrians=PedestrianConfig.read(_section(d, "pedestrians")),
             static=StaticConfig.read(_section(d, "static")), ego=EgoConfig.read(_section(d, "ego")))
-        require(c.warmup_steps >= 1, "warmup_s", f"must cover at least one step of dt={c.dt}")
         return c
 
 

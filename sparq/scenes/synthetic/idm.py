@@ -90,38 +90,47 @@ class IDMSimulation:
         fc = np.where(self.dummy, num_lanes, first[self.pi, self.pj])
         fc = np.where(fc < 0, num_lanes, fc)
         si, sj = start_tab[self.pi, fc], start_tab[self.pj, fc]
-        self.merge_offset = si - sj  # nan where no common lane
-        self.merge_start_j = np.where(np.isfinite(sj), sj, -np.inf)
+        # Merging pairs: j's path reaches the first shared lane from another lane than i's.
+        self.merge = np.flatnonzero(np.isfinite(sj) & (sj > 0) & (si > 0) & ~self.dummy)
+        self.merge_offset = (si - sj)[self.merge]
+        self.merge_start_j = sj[self.merge]
         self.pair_lane2 = lane2[self.pj]
+        self.pair_live = ~self.dummy
         self.half_sum = bodies.half_length[self.pi] + bodies.half_length[self.pj]
         self.lane_change = bool(np.any(bodies.lane2 >= 0))
         vc = np.append(lane_curve_speed, np.inf)  # index -1 (padding) -> no curve
         self.curve_speed = vc[np.concatenate([bodies.lanes, np.full((M, 1), -1)], axis=1)]
         self.sqrt_ab = np.sqrt(bodies.max_accel * cfg.comfort_decel)
+        self.pair_headway = bodies.headway[self.pi]
+        self.pair_inv_2sqrt_ab = 1.0 / (2 * self.sqrt_ab[self.pi])
+        self.has_events = bool(np.isfinite(bodies.event_s).any())
 
     def pair_gaps(self, s: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
         """Bumper gap of each pair ``(i, j)`` with ``j`` ahead of ``i`` (nan when ``j`` is not
         ``i``'s potential leader)."""
         b, pi, pj = self.b, self.pi, self.pj
         slocal = s - b.lane_start[self.rows, k]
+        ds = s[pj] - s[pi]
         g = self.start_tab[pi, lane[pj]] + (slocal[pj] - s[pi])
-        sj, si = s[pj], s[pi]
-        g = np.fmin(g, np.where(sj < self.merge_start_j, self.merge_offset + (sj - si), np.nan))
+        if len(self.merge):
+            m = self.merge
+            approaching = s[pj[m]] < self.merge_start_j
+            g[m] = np.fmin(g[m], np.where(approaching, self.merge_offset + ds[m], np.nan))
         if self.lane_change:
             occ = (b.lane2 >= 0) & (s < b.lane2_until)
             if occ.any():
-                g2 = self.start_tab[pi, self.pair_lane2] + (sj - si)
+                g2 = self.start_tab[pi, self.pair_lane2] + ds
                 g = np.fmin(g, np.where(occ[pj], g2, np.nan))
-        return np.where((g > 0) & ~self.dummy, g - self.half_sum, np.nan)
+        return np.where((g > 0) & self.pair_live, g - self.half_sum, np.nan)
 
     def interaction(self, s: np.ndarray, v: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
         """IDM interaction term ``max_j (s*(v_i, v_i - v_j) / gap_ij)^2`` of each body."""
         gap = self.pair_gaps(s, k, lane)
         vi = v[self.pi]
         s_star = self.cfg.min_gap + np.maximum(
-            0.0, vi * self.b.headway[self.pi] + vi * (vi - v[self.pj]) / (2 * self.sqrt_ab[self.pi]))
-        z = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
-        return np.maximum.reduceat(z, self.seg)
+            0.0, vi * (self.pair_headway + (vi - v[self.pj]) * self.pair_inv_2sqrt_ab))
+        z = (s_star / np.maximum(gap, 0.1)) ** 2
+        return np.maximum.reduceat(np.nan_to_num(z, nan=0.0), self.seg)
 
     def safe_speeds(self, s: np.ndarray, v: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
         """Largest speed of each body from which it can stop comfortably behind its leaders and
@@ -130,42 +139,52 @@ class IDMSimulation:
         gap = self.pair_gaps(s, k, lane)
         room = np.maximum(gap - c.min_gap, 0.0)
         vj = v[self.pj]
-        safe = np.minimum(np.sqrt(vj * vj + 2 * c.comfort_decel * room), room / self.b.headway[self.pi] + vj)
+        safe = np.minimum(np.sqrt(vj * vj + 2 * c.comfort_decel * room), room / self.pair_headway + vj)
         return np.minimum.reduceat(np.where(np.isfinite(gap), safe, np.inf), self.seg)
 
-    def run(self, states: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """Simulate ``steps`` steps. ``states [R, steps]`` holds the light/crossing state of each
-        event row per step. Returns arc lengths and speeds ``[M, steps + 1]``."""
-        b, c, dt = self.b, self.cfg, self.dt
+    def stop_gaps(self, t: int, s: np.ndarray, v: np.ndarray, states: np.ndarray,
+                  committed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bumper gap to the nearest stop that applies at step ``t`` (red light, yellow light the
+        body has decided to stop at, occupied crossing), and the updated yellow decisions."""
+        b, c = self.b, self.cfg
+        st = states[b.event_row, t]
+        egap = b.event_s - (s + b.half_length)[:, None]
+        yellow = st == LIGHT_YELLOW
+        committed = (committed | (yellow & (egap > (v * v / (2 * c.yellow_decel))[:, None]))) & (st != LIGHT_GREEN)
+        blocked = (egap > -0.5) & ((st == BLOCKED) | (yellow & committed))
+        return np.where(blocked, egap, np.inf).min(axis=1), committed
+
+    def run(self, states: np.ndarray, dts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Simulate steps of lengths ``dts [T]``; ``states [R, T]`` holds the light/crossing
+        state of each event row per step. Returns arc lengths and speeds ``[M, T + 1]``."""
+        b, c = self.b, self.cfg
+        steps = len(dts)
         s, v = b.s.astype(np.float64).copy(), b.v.astype(np.float64).copy()
         S, V = np.empty((self.M, steps + 1)), np.empty((self.M, steps + 1))
         S[:, 0], V[:, 0] = s, v
         committed = np.zeros(b.event_s.shape, bool)
         moving = ~b.parked
         v_des = np.maximum(b.v_des, 0.1)
-        for t in range(steps):
+        gap_e = np.full(self.M, np.inf)
+        rows = self.rows
+        for t, dt in enumerate(dts):
             k = np.sum(s[:, None] >= b.lane_start, axis=1) - 1
-            lane = b.lanes[self.rows, k]
+            lane = b.lanes[rows, k]
             z_v = self.interaction(s, v, k, lane)
-            # Stop lines and crossings ahead.
-            st = states[b.event_row, t]
-            egap = b.event_s - (s + b.half_length)[:, None]
-            yellow = st == LIGHT_YELLOW
-            committed = (committed | (yellow & (egap > (v * v / (2 * c.yellow_decel))[:, None]))) & (st != LIGHT_GREEN)
-            blocked = (egap > -0.5) & ((st == BLOCKED) | (yellow & committed))
-            gap_e = np.where(blocked, egap, np.inf).min(axis=1)
+            if self.has_events:
+                gap_e, committed = self.stop_gaps(t, s, v, states, committed)
             # Desired speed: the limit and the current curve; the next curve is reached at its
             # comfortable speed by braking at the constant deceleration that just suffices.
-            v0 = np.maximum(np.minimum(v_des, self.curve_speed[self.rows, k]), 0.1)
+            v0 = np.maximum(np.minimum(v_des, self.curve_speed[rows, k]), 0.1)
             a = self.acceleration(v, v0, z_v, gap_e)
-            vc = np.minimum(self.curve_speed[self.rows, k + 1], 1e3)
-            dist_next = np.clip(b.lane_start[self.rows, k + 1] - s, 0.5, 1e6)
+            vc = np.minimum(self.curve_speed[rows, k + 1], 1e3)
+            dist_next = np.clip(b.lane_start[rows, k + 1] - s, 0.5, 1e6)
             a = np.where(v > vc, np.maximum(np.minimum(a, (vc * vc - v * v) / (2 * dist_next)), -c.max_decel), a)
+            a = np.where(moving, a, 0.0)
             v_new = v + a * dt
-            stop = v_new < 0
-            ds = np.where(stop, v * v / (2 * np.maximum(-a, 1e-9)), 0.5 * (v + v_new) * dt)
-            v = np.where(moving, np.maximum(v_new, 0.0), 0.0)
-            s = s + np.where(moving, ds, 0.0)
+            ds = np.where(v_new < 0, v * v / (2 * np.maximum(-a, 1e-9)), 0.5 * (v + v_new) * dt)
+            v = np.maximum(v_new, 0.0)
+            s = s + ds
             S[:, t + 1], V[:, t + 1] = s, v
         return S, V
 

@@ -64,10 +64,16 @@ class Reference:
 
     def offset(self, s0: float, s1: float, lateral: float, spacing: float) -> np.ndarray:
         """The curve at constant lateral offset over ``[s0, s1]``, points <= ``spacing`` apart."""
-        stretch = 1.0 + abs(lateral) * self.max_curvature
+        return self.offsets(s0, s1, [lateral], spacing)[0]
+
+    def offsets(self, s0: float, s1: float, laterals: list[float], spacing: float) -> list[np.ndarray]:
+        """Curves at each lateral offset over ``[s0, s1]`` on one shared grid of ``sigma``,
+        fine enough that every curve's points are <= ``spacing`` apart."""
+        stretch = 1.0 + max(abs(o) for o in laterals) * self.max_curvature
         n = max(int(np.ceil((s1 - s0) * stretch / spacing)), 1) + 1
         p, h = self.evaluate(np.linspace(s0, s1, n))
-        return p + lateral * np.stack([-np.sin(h), np.cos(h)], axis=1)
+        normal = np.stack([-np.sin(h), np.cos(h)], axis=1)
+        return [p + o * normal for o in laterals]
 
 
 def hermite(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray, spacing: float) -> np.ndarray:
@@ -84,6 +90,36 @@ def hermite(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray, spac
     h00, h10, h01, h11 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t, -2 * t**3 + 3 * t**2, t**3 - t**2
     fine = h00 * p0 + h10 * m * d0 + h01 * p1 + h11 * m * d1
     return resample_polyline(fine, spacing)
+
+
+def hermite_batch(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray,
+                  spacing: float) -> tuple[list[np.ndarray], np.ndarray]:
+    """Many cubic Hermite curves at once (same tangent rule as :func:`hermite`), each sampled
+    uniformly in its parameter with points about ``0.8 * spacing`` apart; also returns each
+    curve's largest curvature (1/m), computed analytically."""
+    d0 = d0 / np.linalg.norm(d0, axis=1, keepdims=True)
+    d1 = d1 / np.linalg.norm(d1, axis=1, keepdims=True)
+    chord = np.linalg.norm(p1 - p0, axis=1)
+    phi = np.abs(np.arctan2(d0[:, 0] * d1[:, 1] - d0[:, 1] * d1[:, 0], np.sum(d0 * d1, axis=1)))
+    bent = phi > 1e-6
+    half = np.where(bent, phi / 2, 1.0)
+    scale = np.where(bent, 2.0 * np.tan(phi / 4) / np.sin(half), 1.0)
+    arc = chord * np.where(bent, half / np.sin(half), 1.0)  # length of the matching circular arc
+    m = (chord * scale)[:, None]
+    n = np.maximum(np.ceil(arc / (0.8 * spacing)).astype(np.int64), 4) + 1
+    curve = np.repeat(np.arange(len(n)), n)
+    start = np.concatenate([[0], np.cumsum(n)[:-1]])
+    t = ((np.arange(n.sum()) - start[curve]) / (n[curve] - 1))[:, None]
+    a0, b0, a1, b1 = p0[curve], m[curve] * d0[curve], p1[curve], m[curve] * d1[curve]
+    t2, t3 = t * t, t * t * t
+    xy = (2 * t3 - 3 * t2 + 1) * a0 + (t3 - 2 * t2 + t) * b0 + (-2 * t3 + 3 * t2) * a1 + (t3 - t2) * b1
+    v = (6 * t2 - 6 * t) * a0 + (3 * t2 - 4 * t + 1) * b0 + (-6 * t2 + 6 * t) * a1 + (3 * t2 - 2 * t) * b1
+    acc = (12 * t - 6) * a0 + (6 * t - 4) * b0 + (-12 * t + 6) * a1 + (6 * t - 2) * b1
+    speed = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
+    kappa = np.abs(v[:, 0] * acc[:, 1] - v[:, 1] * acc[:, 0]) / speed**3
+    xy[start] = p0  # exact end points, so lanes join without gaps
+    xy[start + n - 1] = p1
+    return np.split(xy, start[1:]), np.maximum.reduceat(kappa, start)
 
 
 def round_corners(poly: np.ndarray, radius: float, spacing: float = 0.25) -> np.ndarray:
@@ -179,6 +215,7 @@ class World:
     lane_left: list[int] = field(default_factory=list)
     lane_right: list[int] = field(default_factory=list)
     lane_turn: list[int] = field(default_factory=list)
+    lane_curvature: list[float] = field(default_factory=list)  # largest curvature of connectors
     lane_signal: list[int] = field(default_factory=list)  # signal group at the lane's end, -1 none
     successors: list[list[int]] = field(default_factory=list)
     lines: list[np.ndarray] = field(default_factory=list)
@@ -197,7 +234,7 @@ class World:
 
     # ---- construction helpers -------------------------------------------------------------
     def add_lane(self, xy: np.ndarray, width: float, limit: float, *, connector: bool = False,
-                 turn: int = TURN_NONE) -> int:
+                 turn: int = TURN_NONE, curvature: float = 0.0) -> int:
         self.lanes.append(xy)
         self.lane_width.append(width)
         self.lane_speed_limit.append(limit)
@@ -205,6 +242,7 @@ class World:
         self.lane_left.append(NO_LANE)
         self.lane_right.append(NO_LANE)
         self.lane_turn.append(turn)
+        self.lane_curvature.append(float(curvature))
         self.lane_signal.append(-1)
         self.successors.append([])
         return len(self.lanes) - 1
@@ -231,22 +269,77 @@ class World:
         cum = np.concatenate([[0.0], np.cumsum(seg)])
         first, last = self.lane_offsets[:-1], self.lane_offsets[1:] - 1
         self.lane_length = cum[last] - cum[first]
-        self.lane_cum = [cum[a:b + 1] - cum[a] for a, b in zip(first, last)]
         self.num_lanes = len(self.lanes)
-        self.width_arr = np.asarray(self.lane_width)
-        self.signal_arr = np.asarray(self.lane_signal, np.int64)
+        self.vertex_lane = np.repeat(np.arange(self.num_lanes), np.diff(self.lane_offsets))
+        self.vertex_s = cum - cum[first][self.vertex_lane]  # arc length within the vertex's lane
+        self._hits: dict[int, list[tuple[int, float, float]]] = {}
+        self._routes: dict[int, tuple[list[tuple[int, ...]], list[float]]] = {}
 
-    def connector_curvature(self) -> np.ndarray:
-        """``[L]`` largest curvature (1/m) of each connector lane, 0 for other lanes."""
-        out = np.zeros(self.num_lanes)
-        for i in np.flatnonzero(self.lane_is_connector):
-            p = self.lanes[i]
-            d = np.diff(p, axis=0)
-            h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-            ds = np.linalg.norm(d, axis=1)
-            if len(h) >= 2:
-                out[i] = float(np.max(np.abs(np.diff(h)) / (0.5 * (ds[1:] + ds[:-1]))))
-        return out
+    def routes(self, lane: int, turn_weight: dict[int, float]) -> tuple[list[tuple[int, ...]], list[float]]:
+        """Every successor chain from ``lane`` to the map's edge, with its probability when each
+        branch is chosen in proportion to ``turn_weight`` of its turn (cached)."""
+        if lane not in self._routes:
+            succ = self.successors[lane]
+            if not succ:
+                self._routes[lane] = ([(lane,)], [1.0])
+            else:
+                wts = np.array([turn_weight.get(self.lane_turn[j], 1.0) for j in succ]) + 1e-12
+                wts = wts / wts.sum()
+                chains, probs = [], []
+                for j, wj in zip(succ, wts):
+                    sub, sub_p = self.routes(j, turn_weight)
+                    chains += [(lane, *c) for c in sub]
+                    probs += [float(wj * q) for q in sub_p]
+                self._routes[lane] = (chains, probs)
+        return self._routes[lane]
+
+    def lane_ranges_in_disc(self, center: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """``[L]`` smallest and largest arc length of each lane's vertices within ``radius`` of
+        ``center`` (both nan for a lane entirely outside)."""
+        d2 = np.sum((self.lane_xy - center) ** 2, axis=1)
+        inside = d2 <= radius * radius
+        first = self.lane_offsets[:-1]
+        lo = np.minimum.reduceat(np.where(inside, self.vertex_s, np.inf), first)
+        hi = np.maximum.reduceat(np.where(inside, self.vertex_s, -np.inf), first)
+        none = ~np.isfinite(lo)
+        return np.where(none, np.nan, lo), np.where(none, np.nan, hi)
+
+    def crossing_hits(self, index: int) -> list[tuple[int, float, float]]:
+        """Where lane centerlines cross crossing ``index``: (lane, arc length in the lane,
+        distance along the crossing from its start), at most one hit per lane (cached)."""
+        if index not in self._hits:
+            self._hits[index] = _segment_hits(self, self.crossings[index])
+        return self._hits[index]
+
+
+
+def _segment_hits(w: World, c: Crossing) -> list[tuple[int, float, float]]:
+    """Intersections of the crossing line with the lane centerline segments near it."""
+    lo = np.minimum(c.start, c.end) - 1.0
+    hi = np.maximum(c.start, c.end) + 1.0
+    a, b = w.lane_xy[:-1], w.lane_xy[1:]
+    near = np.flatnonzero(np.all((np.maximum(a, b) >= lo) & (np.minimum(a, b) <= hi), axis=1))
+    near = near[w.vertex_lane[near] == w.vertex_lane[near + 1]]  # segments inside one lane
+    if len(near) == 0:
+        return []
+    a, q = a[near], b[near] - a[near]
+    p, r = c.start, c.end - c.start
+    denom = q[:, 0] * r[1] - q[:, 1] * r[0]
+    ap = p - a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (ap[:, 0] * r[1] - ap[:, 1] * r[0]) / denom  # along the lane segment
+        u = (ap[:, 0] * q[:, 1] - ap[:, 1] * q[:, 0]) / denom  # along the crossing
+    hit = (np.abs(denom) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    out: list[tuple[int, float, float]] = []
+    seen: set[int] = set()
+    L = float(np.linalg.norm(r))
+    for i in np.flatnonzero(hit):
+        seg = near[i]
+        lane = int(w.vertex_lane[seg])
+        if lane not in seen:
+            seen.add(lane)
+            out.append((lane, float(w.vertex_s[seg] + t[i] * np.linalg.norm(q[i])), float(u[i] * L)))
+    return out
 
 
 # ---- roads ------------------------------------------------------------------------------------
@@ -280,7 +373,7 @@ def add_road(w: World, ref: Reference, n_fwd: int, n_bwd: int, width: float, lim
     road = Road(ref, width, [], [], centre - n_fwd * width, n_bwd * width if n_bwd else centre)
     fb = [0.0, *sorted(fwd_breaks), L]
     for p in range(len(fb) - 1):
-        ids = [w.add_lane(ref.offset(fb[p], fb[p + 1], o, spacing), width, limit) for o in fwd_off]
+        ids = [w.add_lane(xy, width, limit) for xy in ref.offsets(fb[p], fb[p + 1], fwd_off, spacing)]
         _neighbours(w, ids)
         if p > 0:
             for a, b in zip(road.fwd[-1], ids):
@@ -290,7 +383,7 @@ def add_road(w: World, ref: Reference, n_fwd: int, n_bwd: int, width: float, lim
         road.fwd.append(ids)
     bb = [L, *sorted(bwd_breaks, reverse=True), 0.0]
     for p in range(len(bb) - 1) if n_bwd else []:
-        ids = [w.add_lane(ref.offset(bb[p + 1], bb[p], o, spacing)[::-1].copy(), width, limit) for o in bwd_off]
+        ids = [w.add_lane(xy[::-1].copy(), width, limit) for xy in ref.offsets(bb[p + 1], bb[p], bwd_off, spacing)]
         _neighbours(w, ids)
         if p > 0:
             for a, b in zip(road.bwd[-1], ids):
@@ -303,14 +396,10 @@ def add_road(w: World, ref: Reference, n_fwd: int, n_bwd: int, width: float, lim
             w.add_stop_line(a, bwd_stop_at_end)
     if draw_lines:
         sp = line_spacing if ref.max_curvature > 0 else L
-        for o in (road.right_edge, road.left_edge):
-            w.lines.append(ref.offset(0.0, L, o, sp))
-            w.line_type.append(ROAD_EDGE)
         bounds = [centre - k * width for k in range(1, n_fwd)] + [k * width for k in range(1, n_bwd)]
         bounds += [0.0] if n_bwd else []
-        for o in bounds:
-            w.lines.append(ref.offset(0.0, L, o, sp))
-            w.line_type.append(LANE_BOUNDARY)
+        w.lines.extend(ref.offsets(0.0, L, [road.right_edge, road.left_edge, *bounds], sp))
+        w.line_type.extend([ROAD_EDGE, ROAD_EDGE] + [LANE_BOUNDARY] * len(bounds))
     return road
 
 
@@ -549,30 +638,31 @@ def _rect(u: np.ndarray, n: np.ndarray, r0: float, r1: float, l0: float, l1: flo
 def _connectors(w: World, roads: dict[int, Road], approaches: list[int], u: list[np.ndarray],
                 n_in: list[int], n_out: list[int], cfg: SyntheticConfig) -> None:
     """Connector lanes through the box: straight (lane k -> lane k), left from the innermost
-    approach lane, right from the outermost one."""
+    approach lane, right from the outermost one; all curves evaluated in one batch."""
     limit = w.lane_speed_limit[roads[approaches[0]].fwd[0][0]]
     width = roads[approaches[0]].width
+    specs: list[tuple[int, int, int]] = []  # (approach lane, exit lane, turn)
     for a in approaches:
         inc = roads[a].bwd[0]
-        moves = [((a + 2) % 4, TURN_STRAIGHT), ((a + 3) % 4, TURN_LEFT), ((a + 1) % 4, TURN_RIGHT)]
-        for e, turn in moves:
+        for e, turn in (((a + 2) % 4, TURN_STRAIGHT), ((a + 3) % 4, TURN_LEFT), ((a + 1) % 4, TURN_RIGHT)):
             if e not in roads:
                 continue
             out = roads[e].fwd[0]
             if turn == TURN_STRAIGHT:
-                pairs = [(inc[k], out[min(k, len(out) - 1)]) for k in range(len(inc))]
+                specs += [(inc[k], out[min(k, len(out) - 1)], turn) for k in range(len(inc))]
             elif turn == TURN_LEFT:
-                pairs = [(inc[0], out[0])]
+                specs.append((inc[0], out[0], turn))
             else:
-                pairs = [(inc[-1], out[-1])]
-            for i, o in pairs:
-                pi, po = w.lanes[i], w.lanes[o]
-                d0 = (pi[-1] - pi[-2]) / np.linalg.norm(pi[-1] - pi[-2])
-                d1 = (po[1] - po[0]) / np.linalg.norm(po[1] - po[0])
-                xy = hermite(pi[-1], d0, po[0], d1, cfg.connector_spacing)
-                k = w.add_lane(xy, width, limit, connector=True, turn=turn)
-                w.link(i, k)
-                w.link(k, o)
+                specs.append((inc[-1], out[-1], turn))
+    p0 = np.array([w.lanes[i][-1] for i, _, _ in specs])
+    d0 = np.array([w.lanes[i][-1] - w.lanes[i][-2] for i, _, _ in specs])
+    p1 = np.array([w.lanes[o][0] for _, o, _ in specs])
+    d1 = np.array([w.lanes[o][1] - w.lanes[o][0] for _, o, _ in specs])
+    curves, curvature = hermite_batch(p0, d0, p1, d1, cfg.connector_spacing)
+    for (i, o, turn), xy, kappa in zip(specs, curves, curvature):
+        k = w.add_lane(xy, width, limit, connector=True, turn=turn, curvature=kappa)
+        w.link(i, k)
+        w.link(k, o)
 
 
 def _intersection_kerbs(w: World, approaches: list[int], u: list[np.ndarray], nrm: list[np.ndarray],

@@ -78,32 +78,32 @@ class PathSet:
 
 
 class PackedPaths:
-    """All paths concatenated on one arc-length axis (paths separated by a 1 m gap)."""
+    """All paths concatenated on one arc-length axis (consecutive paths 1 m apart)."""
 
     def __init__(self, polys: list[np.ndarray], origin: np.ndarray) -> None:
-        xs, ss, hs, hs_s = [], [], [], []
-        base = np.zeros(len(polys))
-        lengths = np.zeros(len(polys))
-        b = 0.0
-        for i, p in enumerate(polys):
-            d = np.diff(p, axis=0)
-            seg = np.linalg.norm(d, axis=1)
-            cum = np.concatenate([[0.0], np.cumsum(seg)])
-            h = np.arctan2(d[:, 1], d[:, 0])
-            mid = 0.5 * (cum[1:] + cum[:-1])
-            base[i], lengths[i] = b, cum[-1]
-            xs.append(p)
-            ss.append(cum + b)
-            hs.append(np.concatenate([h[:1], h, h[-1:]]))
-            hs_s.append(np.concatenate([[0.0], mid, [cum[-1]]]) + b)
-            b += cum[-1] + 1.0
-        self.xy = np.concatenate(xs, axis=0)
-        self.s = np.concatenate(ss)
-        self.h = np.unwrap(np.concatenate(hs))
-        self.h_s = np.concatenate(hs_s)
-        self.base = base
-        self.lengths = lengths
+        n = np.array([len(p) for p in polys])
+        first = np.concatenate([[0], np.cumsum(n)[:-1]])
+        last = first + n - 1
+        xy = np.concatenate(polys, axis=0)
+        d = np.diff(xy, axis=0)
+        seg = np.sqrt(np.sum(d * d, axis=1))
+        inner = np.ones(len(seg), bool)
+        inner[last[:-1]] = False  # the joint between one path's end and the next one's start
+        seg_gap = np.where(inner, seg, 1.0)
+        cum = np.concatenate([[0.0], np.cumsum(seg_gap)])
+        self.xy, self.s = xy, cum
+        self.base = cum[first]
+        self.lengths = cum[last] - self.base
         self.origin = origin
+        # Tangent headings at segment midpoints, plus each path's ends (so interpolation never
+        # mixes two paths), unwrapped along each path.
+        h = np.arctan2(d[:, 1], d[:, 0])
+        mids = 0.5 * (cum[1:] + cum[:-1])
+        first_seg, last_seg = first, last - 1
+        hs = np.concatenate([mids[inner], cum[first], cum[last]])
+        hv = np.concatenate([h[inner], h[first_seg], h[last_seg]])
+        order = np.argsort(hs, kind="stable")
+        self.h_s, self.h = hs[order], np.unwrap(hv[order])
 
     def pose(self, path: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """x, y, tangent heading of bodies on ``path [N]`` at arc lengths ``s [N, T]`` (from the

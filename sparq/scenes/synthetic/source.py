@@ -98,7 +98,7 @@ class SyntheticSource:
                      agents_valid=np.ones((A, H), bool), agents_type=res.kind[agents].astype(np.int8),
                      agents_id=agents.astype(np.int64), map=mp, light_lane=light_lane.astype(np.int64),
                      light_state=light_state.astype(np.int8), dt=cfg.dt, source=SOURCE_NAME,
-                     log_id=w.family, time_index=cfg.warmup_steps + H - 1, seed=seed)
+                     log_id=w.family, time_index=int(round(cfg.t0 / cfg.dt)), seed=seed)
 
     @staticmethod
     def _route(sc: Scenario, s_t0: float) -> list[int]:

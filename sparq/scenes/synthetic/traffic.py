@@ -13,13 +13,14 @@ differences of the positions (so positions and velocities agree step to step).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from sparq.scene.model import CYCLIST, LIGHT_GREEN, PEDESTRIAN, STATIC, VEHICLE
-from sparq.scenes.synthetic.config import SyntheticConfig, pick
+from sparq.scenes.synthetic.config import SyntheticConfig
 from sparq.scenes.synthetic.idm import BLOCKED, IDMBodies, IDMSimulation
-from sparq.scenes.synthetic.maps import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, Crossing, World
+from sparq.scenes.synthetic.maps import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, World
 from sparq.scenes.synthetic.paths import PathSet
 
 # Overlap-resolution priority (lower is kept first).
@@ -48,27 +49,26 @@ class Bodies:
     lc_length: list[float] = field(default_factory=list)
     lc_origin: list[int] = field(default_factory=list)
 
-    def add(self, kind: int, path: int, s: float, v: float, length: float, width: float, *,
-            v_des: float = 0.0, d: float = 0.0, idm: bool = False, parked: bool = False,
-            max_accel: float = 1.0, headway: float = 1.5, priority: int = PRIO_VEHICLE) -> int:
-        self.kind.append(kind)
-        self.path.append(path)
-        self.s.append(s)
-        self.v.append(v)
-        self.v_des.append(v_des)
-        self.length.append(length)
-        self.width.append(width)
-        self.d.append(d)
-        self.idm.append(idm)
-        self.parked.append(parked)
-        self.max_accel.append(max_accel)
-        self.headway.append(headway)
-        self.priority.append(priority)
-        self.lc_offset.append(0.0)
-        self.lc_start.append(0.0)
-        self.lc_length.append(1.0)
-        self.lc_origin.append(-1)
-        return len(self.kind) - 1
+    def __len__(self) -> int:
+        return len(self.kind)
+
+    def add(self, kind: int, path: Any, s: Any, v: Any, length: Any, width: Any, *, v_des: Any = 0.0,
+            d: Any = 0.0, idm: bool = False, parked: bool = False, max_accel: Any = 1.0,
+            headway: Any = 1.5, priority: int = PRIO_VEHICLE) -> int:
+        """Append one body (scalars) or a block of bodies (arrays, scalars broadcast); returns
+        the index of the first."""
+        first = len(self.kind)
+        values = dict(kind=kind, path=path, s=s, v=v, v_des=v_des, length=length, width=width, d=d,
+                      idm=idm, parked=parked, max_accel=max_accel, headway=headway, priority=priority,
+                      lc_offset=0.0, lc_start=0.0, lc_length=1.0, lc_origin=-1)
+        n = max(len(x) if isinstance(x, np.ndarray) else 1 for x in values.values())
+        for name, x in values.items():
+            getattr(self, name).extend(x.tolist() if isinstance(x, np.ndarray) else [x] * n)
+        return first
+
+    def drop_last(self) -> None:
+        for lst in self.__dict__.values():
+            lst.pop()
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v) for k, v in self.__dict__.items()}
@@ -88,39 +88,62 @@ class Scenario:
 
 # ---- placing ----------------------------------------------------------------------------------
 class Placer:
-    """Places bodies on a world; holds the random generator and the per-lane occupancy."""
+    """Places bodies on a world; holds the random generator, the per-lane occupancy and the
+    disc around the ego inside which bodies are placed."""
 
     def __init__(self, world: World, cfg: SyntheticConfig, rng: np.random.Generator) -> None:
         self.w, self.cfg, self.rng = world, cfg, rng
         self.paths = PathSet(world.lanes, world.lane_length, extension=300.0)
         self.bodies = Bodies()
         self.on_lane: dict[int, list[tuple[float, float, int]]] = {}  # lane -> (s, half length, body)
-        self.sim_s = (cfg.warmup_steps + cfg.history) * cfg.dt
-        self.t0 = (cfg.warmup_steps + cfg.history - 1) * cfg.dt
+        self.sim_s = float(cfg.step_lengths().sum())
+        self.t0 = cfg.t0
         turn_w = cfg.intersection.turn_weights
         self.turn_weight = {TURN_STRAIGHT: turn_w[0], TURN_LEFT: turn_w[1], TURN_RIGHT: turn_w[2]}
+        self._route_paths: dict[tuple[int, int], int] = {}
+        self.center = np.zeros(2)
+        self.radius = np.inf
+        classes = cfg.vehicles.classes
+        self._class_cum = np.cumsum([c.weight for c in classes])
+        self._class_arrays = {
+            k: np.array([getattr(getattr(c, part), attr) for c in classes])
+            for k, (part, attr) in {"lm": ("length", "mean"), "ls": ("length", "std"), "llo": ("length", "lo"),
+                                    "lhi": ("length", "hi"), "wm": ("width", "mean"), "ws": ("width", "std"),
+                                    "wlo": ("width", "lo"), "whi": ("width", "hi"), "alo": ("max_accel", "lo"),
+                                    "ahi": ("max_accel", "hi")}.items()}
 
-    # -- paths --
-    def choose_lanes(self, lane: int, need: float) -> tuple[int, ...]:
-        """``lane`` and randomly chosen successors (turns weighted) until ``need`` m are covered."""
-        lanes, total = [lane], float(self.w.lane_length[lane])
-        while total < need:
-            succ = self.w.successors[lanes[-1]]
-            if not succ:
-                break
-            if len(succ) == 1:
-                nxt = succ[0]
-            else:
-                nxt = succ[pick(self.rng, [self.turn_weight.get(self.w.lane_turn[j], 1.0) for j in succ])]
-            lanes.append(nxt)
-            total += float(self.w.lane_length[nxt])
-        return tuple(lanes)
+    # -- routes and paths --
+    def pick_routes(self, lane: int, n: int) -> tuple[list[tuple[int, ...]], np.ndarray]:
+        """``n`` random routes from ``lane`` (turns weighted): their lanes and path indices."""
+        chains, probs = self.w.routes(lane, self.turn_weight)
+        idx = np.zeros(n, np.int64) if len(chains) == 1 else \
+            np.minimum(np.searchsorted(np.cumsum(probs), self.rng.random(n) * sum(probs)), len(chains) - 1)
+        paths = np.empty(n, np.int64)
+        for r in np.unique(idx):
+            key = (lane, int(r))
+            if key not in self._route_paths:
+                self._route_paths[key] = self.paths.lane_path(chains[int(r)])
+            paths[idx == r] = self._route_paths[key]
+        return [chains[int(r)] for r in idx], paths
 
-    def vehicle_class(self) -> tuple[float, float, float]:
-        """(length, width, max acceleration) of a random vehicle class."""
-        classes = self.cfg.vehicles.classes
-        c = classes[pick(self.rng, [c.weight for c in classes])]
-        return float(c.length.sample(self.rng)), float(c.width.sample(self.rng)), float(c.max_accel.sample(self.rng))
+    def vehicle_classes(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Lengths, widths and largest accelerations of ``n`` vehicles of random classes."""
+        rng, ca = self.rng, self._class_arrays
+        c = np.minimum(np.searchsorted(self._class_cum, rng.random(n) * self._class_cum[-1], side="right"),
+                       len(self._class_cum) - 1)
+        z = rng.standard_normal((2, n))
+        length = np.clip(ca["lm"][c] + ca["ls"][c] * z[0], ca["llo"][c], ca["lhi"][c])
+        width = np.clip(ca["wm"][c] + ca["ws"][c] * z[1], ca["wlo"][c], ca["whi"][c])
+        accel = ca["alo"][c] + (ca["ahi"][c] - ca["alo"][c]) * rng.random(n)
+        return length, width, accel
+
+    def desired_speeds(self, limit: np.ndarray) -> np.ndarray:
+        """Desired speeds around ``limit``; a share of slow vehicles well below it."""
+        vc, rng = self.cfg.vehicles, self.rng
+        n = len(limit)
+        f = vc.speed_factor.sample(rng, n)
+        slow = rng.random(n) < vc.slow_prob
+        return limit * f * np.where(slow, vc.slow_factor.sample(rng, n), 1.0)
 
     # -- lane occupancy --
     def lane_free(self, lane: int, s: float, half: float, gap: float) -> bool:
@@ -130,18 +153,13 @@ class Placer:
         self.on_lane.setdefault(lane, []).append((s, half, body))
 
     def add_vehicle(self, lanes: tuple[int, ...], s: float, *, priority: int = PRIO_VEHICLE,
-                    parked: bool = False, d: float = 0.0, speed_factor: float | None = None) -> int:
-        """A vehicle of a random class at arc length ``s`` on the path along ``lanes``."""
-        vc, rng = self.cfg.vehicles, self.rng
-        length, width, amax = self.vehicle_class()
-        limit = self.w.lane_speed_limit[lanes[0]]
-        f = vc.speed_factor.sample(rng) if speed_factor is None else speed_factor
-        if not parked and rng.random() < vc.slow_prob:
-            f *= vc.slow_factor.sample(rng)
-        v_des = 0.0 if parked else float(limit * f)
-        return self.bodies.add(VEHICLE, self.paths.lane_path(lanes), s, v_des, length, width, v_des=v_des,
-                               d=d, idm=True, parked=parked, max_accel=amax,
-                               headway=float(self.cfg.idm.time_headway.sample(rng)), priority=priority)
+                    parked: bool = False, d: float = 0.0) -> int:
+        """One vehicle of a random class at arc length ``s`` on the path along ``lanes``."""
+        length, width, amax = self.vehicle_classes(1)
+        v_des = 0.0 if parked else float(self.desired_speeds(np.array([self.w.lane_speed_limit[lanes[0]]]))[0])
+        return self.bodies.add(VEHICLE, self.paths.lane_path(lanes), s, v_des, float(length[0]), float(width[0]),
+                               v_des=v_des, d=d, idm=True, parked=parked, max_accel=float(amax[0]),
+                               headway=float(self.cfg.idm.time_headway.sample(self.rng)), priority=priority)
 
     def path_point(self, lanes: tuple[int, ...], s: float) -> tuple[int, float]:
         """(index into ``lanes``, local arc length) of arc length ``s`` along the lane sequence."""
@@ -171,16 +189,21 @@ def _ego_need(pl: Placer, v: float) -> float:
 
 
 def _place_ego(pl: Placer) -> tuple[tuple[int, ...], float]:
+    """The ego on a random start lane and route; also fixes the spawn disc and signal timing."""
     w, cfg, rng = pl.w, pl.cfg, pl.rng
     lane, lo, hi = w.ego_starts[int(rng.integers(len(w.ego_starts)))]
     limit = w.lane_speed_limit[lane]
     v_des = float(limit * cfg.ego.speed_factor.sample(rng))
     need = _ego_need(pl, v_des)
-    lanes = pl.choose_lanes(lane, hi + need)
+    (lanes,), (path,) = pl.pick_routes(lane, 1)
     total = float(w.lane_length[list(lanes)].sum())
     hi_eff = min(hi, total - need, float(w.lane_length[lane]) - 1.0)
-    s = float(rng.uniform(min(lo, hi_eff), hi_eff)) if hi_eff > 0 else 0.0
-    s = max(s, 0.0)
+    s = max(float(rng.uniform(min(lo, hi_eff), hi_eff)) if hi_eff > 0 else 0.0, 0.0)
+    # Place bodies only around where the ego will be during the history.
+    ahead = 0.5 * v_des * pl.sim_s
+    k, local = pl.path_point(lanes, s + ahead)
+    pl.center = w.lanes[lanes[k]][min(int(local / cfg.lane_spacing), len(w.lanes[lanes[k]]) - 1)]
+    pl.radius = cfg.agent_radius + ahead + cfg.spawn_margin
     # Signal timing: the ego's first light starts red with the configured probability.
     plan = w.signals
     if plan.num_groups:
@@ -188,8 +211,8 @@ def _place_ego(pl: Placer) -> tuple[tuple[int, ...], float]:
         g = groups[0] if groups else int(rng.integers(plan.num_groups))
         plan.choose_offset(g, bool(rng.random() < cfg.signals.red_start_prob), rng)
     e = cfg.ego
-    ego = pl.bodies.add(VEHICLE, pl.paths.lane_path(lanes), s, v_des, e.length, e.width, v_des=v_des,
-                        idm=True, max_accel=float(cfg.vehicles.classes[0].max_accel.sample(rng)),
+    ego = pl.bodies.add(VEHICLE, path, s, v_des, e.length, e.width, v_des=v_des, idm=True,
+                        max_accel=float(cfg.vehicles.classes[0].max_accel.sample(rng)),
                         headway=float(cfg.idm.time_headway.sample(rng)), priority=PRIO_EGO)
     pl.occupy(lane, s, e.length / 2, ego)
     return lanes, s
@@ -201,11 +224,9 @@ def _place_ego_neighbours(pl: Placer, lanes: tuple[int, ...], s_ego: float) -> N
     if rng.random() < e.leader_prob:
         b = pl.add_vehicle(lanes, 0.0, priority=PRIO_KEY)
         half = pl.bodies.length[b] / 2
-        s = s_ego + half_e + e.leader_gap.sample(rng) + half
-        k, local = pl.path_point(lanes, s)
-        sub = lanes[k:]
-        pl.bodies.path[b], pl.bodies.s[b] = pl.paths.lane_path(sub), local
-        pl.occupy(sub[0], local, half, b)
+        k, local = pl.path_point(lanes, s_ego + half_e + e.leader_gap.sample(rng) + half)
+        pl.bodies.path[b], pl.bodies.s[b] = pl.paths.lane_path(lanes[k:]), local
+        pl.occupy(lanes[k], local, half, b)
     if rng.random() < e.follower_prob:
         b = pl.add_vehicle(lanes, 0.0, priority=PRIO_KEY)
         half = pl.bodies.length[b] / 2
@@ -214,7 +235,7 @@ def _place_ego_neighbours(pl: Placer, lanes: tuple[int, ...], s_ego: float) -> N
             pl.bodies.s[b] = s
             pl.occupy(lanes[0], s, half, b)
         else:
-            _drop_last(pl.bodies)
+            pl.bodies.drop_last()
 
 
 def _place_double_parked(pl: Placer, ego_lanes: tuple[int, ...], s_ego: float) -> None:
@@ -236,56 +257,70 @@ def _place_double_parked(pl: Placer, ego_lanes: tuple[int, ...], s_ego: float) -
     if pl.lane_free(lanes[0], local, half, 1.0):
         pl.occupy(lanes[0], local, half, b)
     else:
-        _drop_last(pl.bodies)
-
-
-def _drop_last(b: Bodies) -> None:
-    for lst in b.__dict__.values():
-        lst.pop()
+        pl.bodies.drop_last()
 
 
 def _spawn_traffic(pl: Placer) -> None:
-    """Vehicles on every spawn lane at a scene-wide density, with random gaps."""
+    """Vehicles on every spawn lane inside the disc at a scene-wide density (Poisson counts,
+    uniform positions); a vehicle too close to the one ahead of it, or to a body already
+    placed, is left out."""
     w, cfg, rng = pl.w, pl.cfg, pl.rng
-    density = cfg.vehicles.density_per_100m.sample(rng)
-    for lane in w.spawn_lanes:
-        length = float(w.lane_length[lane])
-        n = int(rng.poisson(density * length / 100.0))
-        if n == 0:
-            continue
-        for s in np.sort(rng.uniform(0.0, length - 3.0, n))[::-1]:
-            gap = cfg.vehicles.spawn_gap.sample(rng)
-            need = float(s) + cfg.vehicles.path_extra + 30.0 * pl.sim_s
-            lanes = pl.choose_lanes(lane, need)
-            b = pl.add_vehicle(lanes, float(s))
-            half = pl.bodies.length[b] / 2
-            if pl.lane_free(lane, float(s), half, gap):
-                pl.occupy(lane, float(s), half, b)
-            else:
-                _drop_last(pl.bodies)
+    lanes = np.asarray(w.spawn_lanes, np.int64)
+    lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
+    lo, hi = lo[lanes], np.minimum(hi[lanes], w.lane_length[lanes] - 3.0)
+    ok = np.isfinite(lo) & (hi > lo)
+    lanes, lo, hi = lanes[ok], lo[ok], hi[ok]
+    counts = rng.poisson(cfg.vehicles.density_per_100m.sample(rng) * (hi - lo) / 100.0)
+    n = int(counts.sum())
+    if n == 0:
+        return
+    lane = np.repeat(lanes, counts)
+    s = np.repeat(lo, counts) + rng.random(n) * np.repeat(hi - lo, counts)
+    order = np.lexsort((-s, lane))
+    lane, s = lane[order], s[order]
+    length, width, amax = pl.vehicle_classes(n)
+    half = length / 2
+    gap = cfg.vehicles.spawn_gap.sample(rng, n)
+    same = np.concatenate([[False], lane[1:] == lane[:-1]])  # the previous one is ahead in the lane
+    prev_s, prev_half = np.roll(s, 1), np.roll(half, 1)
+    keep = ~same | (prev_s - s >= prev_half + half + gap)
+    for ln, items in pl.on_lane.items():
+        on = lane == ln
+        for s2, h2, _ in items:
+            keep &= ~on | (np.abs(s - s2) >= half + h2 + gap)
+    lane, s, length, width, amax, half = lane[keep], s[keep], length[keep], width[keep], amax[keep], half[keep]
+    n = len(lane)
+    paths = np.empty(n, np.int64)
+    for ln in np.unique(lane):
+        sel = lane == ln
+        paths[sel] = pl.pick_routes(int(ln), int(sel.sum()))[1]
+    v_des = pl.desired_speeds(np.asarray(w.lane_speed_limit)[lane])
+    first = pl.bodies.add(VEHICLE, paths, s, v_des, length, width, v_des=v_des, idm=True, max_accel=amax,
+                          headway=cfg.idm.time_headway.sample(rng, n))
+    for i in range(n):
+        pl.occupy(int(lane[i]), float(s[i]), float(half[i]), first + i)
 
 
 def _lane_changes(pl: Placer) -> None:
     """Some moving vehicles start a smooth change to a neighbouring lane during the warm-up."""
     w, vc, rng, b = pl.w, pl.cfg.vehicles, pl.rng, pl.bodies
-    for i in range(1, len(b.kind)):
-        if b.parked[i] or b.priority[i] != PRIO_VEHICLE or rng.random() >= vc.lane_change_prob:
+    cand = np.flatnonzero(rng.random(len(b)) < vc.lane_change_prob)
+    for i in cand:
+        if i == 0 or b.parked[i] or b.priority[i] != PRIO_VEHICLE or b.v_des[i] < 3.0:
             continue
-        lanes = pl.paths.lane_seq[b.path[i]]
-        origin = lanes[0]
+        origin = pl.paths.lane_seq[b.path[i]][0]
         options = [x for x in (w.lane_left[origin], w.lane_right[origin]) if x >= 0]
-        if not options or b.v_des[i] < 3.0:
+        if not options:
             continue
         target = options[int(rng.integers(len(options)))]
         start = b.s[i] + vc.lane_change_start.sample(rng)
         dist = max(b.v_des[i] * vc.lane_change_duration_s.sample(rng), 15.0)
         if start + dist > w.lane_length[origin] or not pl.lane_free(target, b.s[i], 10.0, 10.0):
             continue
-        new = pl.choose_lanes(target, b.s[i] + vc.path_extra + 30.0 * pl.sim_s)
-        b.path[i] = pl.paths.lane_path(new)
+        b.path[i] = int(pl.pick_routes(target, 1)[1][0])
         b.lc_offset[i] = w.lane_width[origin] * (1.0 if target == w.lane_right[origin] else -1.0)
         b.lc_start[i], b.lc_length[i], b.lc_origin[i] = start, dist, origin
-        pl.occupy(target, b.s[i], b.length[i] / 2, i)
+        pl.occupy(target, b.s[i], b.length[i] / 2, int(i))
 
 
 def _place_cyclists(pl: Placer) -> None:
@@ -293,55 +328,86 @@ def _place_cyclists(pl: Placer) -> None:
     w, c, rng = pl.w, pl.cfg.cyclists, pl.rng
     if not w.curb_lanes or rng.random() >= c.prob:
         return
+    lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
     for _ in range(c.count.sample_int(rng)):
         lane = w.curb_lanes[int(rng.integers(len(w.curb_lanes)))]
+        top = min(hi[lane], w.lane_length[lane] - 10.0)
+        if not np.isfinite(lo[lane]) or top <= lo[lane]:
+            continue
         length, width = float(c.length.sample(rng)), float(c.width.sample(rng))
-        s = float(rng.uniform(0.0, max(w.lane_length[lane] - 10.0, 1.0)))
+        s = float(rng.uniform(lo[lane], top))
         if not pl.lane_free(lane, s, length / 2, 3.0):
             continue
-        lanes = pl.choose_lanes(lane, s + 20.0 * pl.sim_s + 50.0)
+        path = int(pl.pick_routes(lane, 1)[1][0])
         v = float(c.speed.sample(rng))
         d = -(w.lane_width[lane] / 2 - c.edge_clearance - width / 2)
-        b = pl.bodies.add(CYCLIST, pl.paths.lane_path(lanes), s, v, length, width, v_des=v, d=d, idm=True,
-                          max_accel=1.0, headway=1.0, priority=PRIO_SMALL)
+        b = pl.bodies.add(CYCLIST, path, s, v, length, width, v_des=v, d=d, idm=True, max_accel=1.0,
+                          headway=1.0, priority=PRIO_SMALL)
         pl.occupy(lane, s, length / 2, b)
 
 
 def _place_kerbside(pl: Placer) -> None:
     """Kerb-parked vehicles (just outside the rightmost lane) and static objects reaching into it."""
     w, cfg, rng = pl.w, pl.cfg, pl.rng
-    avoid = _crossing_lane_positions(pl)
+    avoid: dict[int, list[float]] = {}
+    for ci in range(len(w.crossings)):
+        for lane, s, _ in w.crossing_hits(ci):
+            avoid.setdefault(lane, []).append(s)
     rate = cfg.vehicles.curb_parked_per_100m.sample(rng)
+    lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
     for lane in w.curb_lanes:
-        L = float(w.lane_length[lane])
-        half_lane = w.lane_width[lane] / 2
-        taken: list[tuple[float, float]] = []
-        for s in np.sort(rng.uniform(5.0, max(L - 20.0, 5.0), int(rng.poisson(rate * L / 100.0)))):
-            length, width, _ = pl.vehicle_class()
-            if length > 6.0 or any(abs(s - a) < length / 2 + h + 1.0 for a, h in taken) or \
-                    any(abs(s - a) < 10.0 for a in avoid.get(lane, [])):
-                continue
-            taken.append((float(s), length / 2))
-            pl.bodies.add(VEHICLE, pl.paths.lane_path((lane,)), float(s), 0.0, length, width,
-                          d=-(half_lane + cfg.vehicles.curb_gap + width / 2), parked=True, priority=PRIO_SMALL)
+        a, b = max(lo[lane], 5.0), min(hi[lane], w.lane_length[lane] - 20.0)
+        if not np.isfinite(a) or b <= a:
+            continue
+        n = int(rng.poisson(rate * (b - a) / 100.0))
+        if n == 0:
+            continue
+        s = np.sort(a + rng.random(n) * (b - a))
+        length, width, _ = pl.vehicle_classes(n)
+        gap_ok = np.concatenate([[True], np.diff(s) >= 0.5 * (length[1:] + length[:-1]) + 1.0])
+        keep = gap_ok & (length <= 6.0)
+        for x in avoid.get(lane, []):
+            keep &= np.abs(s - x) >= 10.0
+        if not keep.any():
+            continue
+        d = -(w.lane_width[lane] / 2 + cfg.vehicles.curb_gap + width[keep] / 2)
+        pl.bodies.add(VEHICLE, pl.paths.lane_path((lane,)), s[keep], 0.0, length[keep], width[keep], d=d,
+                      parked=True, priority=PRIO_SMALL)
     st = cfg.static
     if not w.curb_lanes or rng.random() >= st.prob:
         return
     lane = w.curb_lanes[int(rng.integers(len(w.curb_lanes)))]
-    s = float(rng.uniform(10.0, max(w.lane_length[lane] - 20.0, 10.0)))
-    for k in range(st.count.sample_int(rng)):
-        size = float(st.size.sample(rng))
-        d = -(w.lane_width[lane] / 2 + size / 2 - st.lane_intrusion.sample(rng))
-        pl.bodies.add(STATIC, pl.paths.lane_path((lane,)), s + 2.5 * k, 0.0, size, size, d=d, parked=True,
-                      priority=PRIO_STATIC)
+    a, b = max(lo[lane], 10.0), min(hi[lane], w.lane_length[lane] - 20.0)
+    if not np.isfinite(a) or b <= a:
+        return
+    n = st.count.sample_int(rng)
+    size = st.size.sample(rng, n)
+    d = -(w.lane_width[lane] / 2 + size / 2 - st.lane_intrusion.sample(rng, n))
+    pl.bodies.add(STATIC, pl.paths.lane_path((lane,)), rng.uniform(a, b) + 2.5 * np.arange(n), 0.0, size, size,
+                  d=d, parked=True, priority=PRIO_STATIC)
 
 
-def _crossing_lane_positions(pl: Placer) -> dict[int, list[float]]:
-    out: dict[int, list[float]] = {}
-    for c in pl.w.crossings:
-        for lane, s, _ in crossing_hits(pl.w, c):
-            out.setdefault(lane, []).append(s)
-    return out
+def polyline_range_in_disc(poly: np.ndarray, center: np.ndarray, radius: float) -> tuple[float, float] | None:
+    """Smallest and largest arc length of ``poly`` within ``radius`` of ``center`` (None if none)."""
+    a, d = poly[:-1], np.diff(poly, axis=0)
+    seg = np.linalg.norm(d, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    # |a + t d - c|^2 <= r^2  <=>  A t^2 + 2 B t + C <= 0
+    f = a - center
+    A = np.maximum(np.sum(d * d, axis=1), 1e-12)
+    B = np.sum(f * d, axis=1)
+    C = np.sum(f * f, axis=1) - radius * radius
+    disc = B * B - A * C
+    ok = disc >= 0
+    if not ok.any():
+        return None
+    root = np.sqrt(np.maximum(disc, 0.0))
+    t0 = np.clip((-B - root) / A, 0.0, 1.0)
+    t1 = np.clip((-B + root) / A, 0.0, 1.0)
+    ok &= t1 > t0
+    if not ok.any():
+        return None
+    return float((cum[:-1] + t0 * seg)[ok].min()), float((cum[:-1] + t1 * seg)[ok].max())
 
 
 def _place_pedestrians(pl: Placer) -> tuple[list[list[tuple[int, bool]]], list[float]]:
@@ -350,15 +416,20 @@ def _place_pedestrians(pl: Placer) -> tuple[list[list[tuple[int, bool]]], list[f
     w, p, rng = pl.w, pl.cfg.pedestrians, pl.rng
     sw_rate = p.sidewalk_per_100m.sample(rng)
     for poly in w.sidewalks:
-        seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
-        L = float(seg.sum())
-        for _ in range(int(rng.poisson(sw_rate * L / 100.0))):
-            forward = rng.random() < 0.5
-            path = pl.paths.free_path(poly if forward else poly[::-1].copy())
-            v = 0.0 if rng.random() < p.standing_prob else float(p.speed.sample(rng))
-            s = float(rng.uniform(0.0, L)) - v * pl.t0
-            pl.bodies.add(PEDESTRIAN, path, s, v, float(p.length.sample(rng)), float(p.width.sample(rng)),
-                          priority=PRIO_PED)
+        span = polyline_range_in_disc(poly, pl.center, pl.radius)
+        if span is None:
+            continue
+        L = float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum())
+        n = int(rng.poisson(sw_rate * (span[1] - span[0]) / 100.0))
+        if n == 0:
+            continue
+        u = span[0] + rng.random(n) * (span[1] - span[0])  # position at t0 along the sidewalk
+        forward = rng.random(n) < 0.5
+        v = np.where(rng.random(n) < p.standing_prob, 0.0, p.speed.sample(rng, n))
+        fwd_path, rev_path = pl.paths.free_path(poly), pl.paths.free_path(poly[::-1].copy())
+        s_t0 = np.where(forward, u, L - u)
+        pl.bodies.add(PEDESTRIAN, np.where(forward, fwd_path, rev_path), s_t0 - v * pl.t0, v,
+                      p.length.sample(rng, n), p.width.sample(rng, n), priority=PRIO_PED)
     red_at_t0 = True
     if w.signal_crossing >= 0:
         red_at_t0 = w.signals.states(np.array([pl.t0]))[w.signal_crossing, 0] != LIGHT_GREEN
@@ -368,57 +439,31 @@ def _place_pedestrians(pl: Placer) -> tuple[list[list[tuple[int, bool]]], list[f
         L = float(np.linalg.norm(c.end - c.start))
         lengths.append(L)
         members: list[tuple[int, bool]] = []
+        crossers.append(members)
+        mid = 0.5 * (c.start + c.end)
+        if np.hypot(*(mid - pl.center)) > pl.radius:
+            continue
         n = 0
         if not c.is_crosswalk:
             n = 1
         elif rng.random() < p.crossing_prob and (red_at_t0 or w.signal_crossing < 0):
             n = p.crossing_count.sample_int(rng)
+        fwd_path = pl.paths.free_path(np.stack([c.start, c.end]))
+        rev_path = pl.paths.free_path(np.stack([c.end, c.start]))
         for _ in range(n):
-            forward = rng.random() < 0.5
+            forward = bool(rng.random() < 0.5)
             v = float(p.speed.sample(rng))
             u0 = float(p.crossing_progress.sample(rng)) * L
-            line = np.stack([c.start, c.end]) if forward else np.stack([c.end, c.start])
-            b = pl.bodies.add(PEDESTRIAN, pl.paths.free_path(line), u0 - v * pl.t0, v,
+            b = pl.bodies.add(PEDESTRIAN, fwd_path if forward else rev_path, u0 - v * pl.t0, v,
                               float(p.length.sample(rng)), float(p.width.sample(rng)),
                               d=float(rng.uniform(-0.6, 0.6) * c.half_width), priority=PRIO_PED)
             members.append((b, forward))
         if c.is_crosswalk and rng.random() < p.waiting_prob:
-            forward = rng.random() < 0.5
-            line = np.stack([c.start, c.end]) if forward else np.stack([c.end, c.start])
-            u = float(rng.uniform(0.0, 0.5))
-            pl.bodies.add(PEDESTRIAN, pl.paths.free_path(line), u, 0.0, float(p.length.sample(rng)),
-                          float(p.width.sample(rng)), d=float(rng.uniform(-0.5, 0.5) * c.half_width),
-                          priority=PRIO_PED)
-        crossers.append(members)
+            forward = bool(rng.random() < 0.5)
+            pl.bodies.add(PEDESTRIAN, fwd_path if forward else rev_path, float(rng.uniform(0.0, 0.5)), 0.0,
+                          float(p.length.sample(rng)), float(p.width.sample(rng)),
+                          d=float(rng.uniform(-0.5, 0.5) * c.half_width), priority=PRIO_PED)
     return crossers, lengths
-
-
-def crossing_hits(w: World, c: Crossing) -> list[tuple[int, float, float]]:
-    """Where lane centerlines cross the crossing line: (lane, local arc length, distance along
-    the crossing from its start), at most one hit per lane."""
-    a, b = w.lane_xy[:-1], w.lane_xy[1:]
-    p, r = c.start, c.end - c.start
-    q = b - a
-    denom = q[:, 0] * r[1] - q[:, 1] * r[0]
-    ap = p - a
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (ap[:, 0] * r[1] - ap[:, 1] * r[0]) / denom  # along the lane segment
-        u = (ap[:, 0] * q[:, 1] - ap[:, 1] * q[:, 0]) / denom  # along the crossing
-    seg_lane = np.searchsorted(w.lane_offsets, np.arange(len(a)), side="right") - 1
-    same_lane = np.searchsorted(w.lane_offsets, np.arange(1, len(a) + 1), side="right") - 1 == seg_lane
-    hit = same_lane & (np.abs(denom) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
-    out: list[tuple[int, float, float]] = []
-    seen: set[int] = set()
-    L = float(np.linalg.norm(r))
-    for i in np.flatnonzero(hit):
-        lane = int(seg_lane[i])
-        if lane in seen:
-            continue
-        seen.add(lane)
-        k = i - w.lane_offsets[lane]
-        s_local = float(w.lane_cum[lane][k] + t[i] * np.linalg.norm(q[i]))
-        out.append((lane, s_local, float(u[i] * L)))
-    return out
 
 
 # ---- simulating -------------------------------------------------------------------------------
@@ -445,7 +490,7 @@ def _event_table(sc: Scenario, cfg: SyntheticConfig, times: np.ndarray, t_pad: n
             events.setdefault(lane, []).append((float(w.lane_length[lane]) - cfg.idm.stop_buffer, w.lane_signal[lane]))
     r = G
     b = sc.bodies
-    for c, members, L in zip(w.crossings, sc.crossers, sc.crossing_length):
+    for ci, (c, members, L) in enumerate(zip(w.crossings, sc.crossers, sc.crossing_length)):
         moving = [(i, f) for i, f in members if b.v[i] > 0]
         if not moving:
             continue
@@ -455,7 +500,7 @@ def _event_table(sc: Scenario, cfg: SyntheticConfig, times: np.ndarray, t_pad: n
         s = np.asarray(b.s)[idx][:, None] + v[:, None] * t_pad[None, :]
         u = np.where(fwd[:, None], s, L - s)
         sign = np.where(fwd, 1.0, -1.0)[:, None]
-        for lane, s_hit, u_hit in crossing_hits(w, c):
+        for lane, s_hit, u_hit in w.crossing_hits(ci):
             reach = w.lane_width[lane] / 2 + p.yield_lateral
             ahead = (u_hit - u) * sign  # distance still to walk until the lane's centerline
             occ = ((ahead > -reach) & (ahead < reach + v[:, None] * p.yield_lookahead_s)).any(axis=0)
@@ -469,9 +514,9 @@ def _event_table(sc: Scenario, cfg: SyntheticConfig, times: np.ndarray, t_pad: n
 def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     """Run the warm-up and history; return the history states of every body."""
     w, b = sc.world, sc.bodies.arrays()
-    dt, H, W = cfg.dt, cfg.history, cfg.warmup_steps
-    steps = W + H  # states at steps 0..steps; t0 = steps - 1, one step after t0 for velocities
-    times = np.arange(steps + 1) * dt
+    dt, H = cfg.dt, cfg.history
+    dts = cfg.step_lengths()
+    times = np.concatenate([[0.0], np.cumsum(dts)])
     table, lane_events = _event_table(sc, cfg, times, times)
     free_row = table.shape[0] - 1
     N = len(b["kind"])
@@ -481,10 +526,9 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
         bodies = _idm_bodies(sc, b, idm, lane_events, free_row)
         sim = IDMSimulation(bodies, w.num_lanes, _curve_speeds(w, cfg), cfg.idm, dt)
         sim.b.v = _initial_speeds(sim, table[:, 0], cfg)
-        S, _ = sim.run(table, steps)
+        S, _ = sim.run(table, dts)
         s_all[idm] = S
-    window = slice(W - 1, steps + 1)  # one step before the history to one after t0
-    s_win = s_all[:, window]
+    s_win = s_all[:, -(H + 2):]  # one step before the history to one after t0
     packed = sc.paths.pack()
     path = b["path"]
     x, y, h = packed.pose(path, s_win)
@@ -500,7 +544,7 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     states[..., 3], states[..., 4] = vx, vy
     states[..., 5] = b["length"][:, None]
     states[..., 6] = b["width"][:, None]
-    return SimResult(states, b["kind"], b["priority"], float(s_all[0, steps - 1]), times[W:steps])
+    return SimResult(states, b["kind"], b["priority"], float(s_all[0, -2]), times[-(H + 1):-1])
 
 
 def _lateral_offsets(b: dict[str, np.ndarray], s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -553,7 +597,7 @@ def _idm_bodies(sc: Scenario, b: dict[str, np.ndarray], idm: np.ndarray,
 
 def _curve_speeds(w: World, cfg: SyntheticConfig) -> np.ndarray:
     """``[L]`` comfortable speed through each connector (inf elsewhere)."""
-    k = w.connector_curvature()
+    k = np.asarray(w.lane_curvature)
     with np.errstate(divide="ignore"):
         return np.where(k > 1e-4, np.sqrt(cfg.idm.curve_lateral_acc / np.maximum(k, 1e-9)), np.inf)
 
