@@ -62,7 +62,8 @@ def make_log(T: int = 80, dt: float = 0.1, ego_speed: float = 8.0, ego_x0: float
     t = np.arange(T) * dt
     mk = {}
     if links:
-        mk = {"a0": {"exit_lanes": ["a1"], "left_neighbor": [{"feature_id": "b0", "self_start_index": 0, "self_end_index": 30}]},
+        nb = {"feature_id": "b0", "self_start_index": 0, "self_end_index": 30}
+        mk = {"a0": {"exit_lanes": ["a1"], "left_neighbor": [nb]},
               "a1": {"entry_lanes": ["a0"]}, "b0": {"exit_lanes": ["b1"]}, "b1": {"entry_lanes": ["b0"]}}
         for k in mk:
             mk[k]["speed_limit_mph"] = 30.0
@@ -240,6 +241,39 @@ def test_log_connectivity_speed_limits_and_lights(tmp_path):
     assert np.all(s.light_state[0, :30] == LIGHT_RED) and np.all(s.light_state[0, 30:] == 1)
     last = src.scene(len(src) - 1)  # near the end of the log: the last state is held
     assert last.light_state.shape == (1, 51) and np.all(last.light_state[0] == 1)
+
+
+def test_approach_lane_takes_the_light_of_the_route_else_the_straightest(tmp_path):
+    T = 80
+    d = make_log(T=T, lights={"a1": ["LANE_STATE_STOP"] * T, "t1": ["LANE_STATE_GO"] * T,
+                              "b1": ["LANE_STATE_GO"] * T, "bt": ["LANE_STATE_ARROW_STOP"] * T})
+    for fid, y, h in (("t1", 0.0, -0.4), ("bt", 3.5, 0.4)):  # turning lanes from the cut at x = 60
+        r = np.arange(0, 41, 1.0)
+        d["map_features"][fid] = {"type": "LANE_SURFACE_STREET",
+                                  "polyline": np.stack([60 + r * np.cos(h), y + r * np.sin(h)], 1)}
+    src = source([write(tmp_path, d)])
+    ids = list(src.log(0).map.lane_ids)
+    a0, a1, b0, t1 = (ids.index(k) for k in ("a0", "a1", "b0", "t1"))
+    assert set(src.log(0).map.map.successors(a0)) == {a1, t1}
+    s = src.scene(0)
+    assert list(s.route[:2]) == [a0, a1]
+    state = dict(zip(s.light_lane.tolist(), s.light_state[:, 0].tolist()))
+    assert state == {a0: LIGHT_RED, b0: 1}  # a0: the route's a1 (red); b0: straight on b1 (green)
+    assert sorted(s.map.stop_line_lane.tolist()) == [a0, b0]
+
+
+def test_plain_id_neighbour_lists_and_mps(tmp_path):
+    """Newer nuPlan conversions list every lane of the block on each side and give m/s limits."""
+    d = make_log(links=True)
+    d["map_features"]["c0"] = _lane(0, 60, 7.0)
+    d["map_features"]["a0"]["left_neighbor"] = ["c0", "b0"]  # the nearer one is b0
+    d["map_features"]["c0"]["speed_limit_mps"] = 11.0
+    d["map_features"]["c0"]["type"] = "LANE_SURFACE_UNSTRUCTURE"
+    log = source([write(tmp_path, d)]).log(0)
+    m, ids = log.map.map, list(log.map.lane_ids)
+    assert m.lane_left[ids.index("a0")] == ids.index("b0")
+    assert m.lane_speed_limit[ids.index("c0")] == 11.0
+    assert m.lane_is_connector[ids.index("c0")] and m.lane_is_connector.sum() == 1
 
 
 def test_scene_cutting_agents_and_types(tmp_path):

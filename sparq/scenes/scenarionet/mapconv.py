@@ -10,10 +10,10 @@ What comes from where (every tolerance is a key of ``conf/generator/scenarionet.
   median of left + right hit distances); else the mean width of linked lanes (predecessors,
   successors, neighbours; nuScenes lane connectors have no polygon); else ``default_lane_width``.
   Widths are clipped to ``[min_lane_width, max_lane_width]``.
-- **Speed limit**: ``speed_limit_mph`` (Waymo's original field) or ``speed_limit_kmh``, converted
-  to m/s; ``default_speed_limit`` where absent, zero, above ``max_speed_limit``, or for datasets
-  in ``speed_limit_ignore_datasets`` (the nuScenes converter writes a placeholder 100 km/h on
-  lane connectors).
+- **Speed limit**: ``speed_limit_mps``, ``speed_limit_mph`` (Waymo's original field) or
+  ``speed_limit_kmh``, converted to m/s; ``default_speed_limit`` where absent, zero, above
+  ``max_speed_limit``, or for datasets in ``speed_limit_ignore_datasets`` (the nuScenes converter
+  writes a placeholder 100 km/h on lane connectors).
 - **Intersection connector**: type in ``connector_types`` (ScenarioNet's newer nuScenes converter
   marks lane connectors ``LANE_SURFACE_UNSTRUCTURE``), Waymo's ``interpolating`` flag, or (older
   nuScenes conversions) no polygon in a log whose other lanes have one. nuPlan conversions carry
@@ -21,11 +21,11 @@ What comes from where (every tolerance is a key of ``conf/generator/scenarionet.
 - **Successors/predecessors**: the log's ``exit_lanes``/``entry_lanes`` (Waymo, newer nuScenes);
   inferred where the log has none: B succeeds A when A's end lies within ``connect_distance`` of
   B's start and the heading changes by at most ``connect_heading`` at the joint.
-- **Left/right neighbours**: Waymo's ``left_neighbor``/``right_neighbor`` (the one with the
-  longest shared stretch); inferred where the log has none: the nearest lane, on each side, whose
-  centerline passes the lane's midpoint at a lateral offset of ``neighbour_min_offset`` ..
-  ``neighbour_max_offset`` times the two lanes' mean width with a heading within
-  ``neighbour_heading``.
+- **Left/right neighbours**: the log's ``left_neighbor``/``right_neighbor`` (Waymo: the one with
+  the longest shared stretch; plain id lists: the nearest); inferred where the log has none: the
+  nearest lane, on each side, whose centerline passes the lane's midpoint at a lateral offset of
+  ``neighbour_min_offset`` .. ``neighbour_max_offset`` times the two lanes' mean width with a
+  heading within ``neighbour_heading``.
 - **Road lines**: ``ROAD_LINE_*`` features are lane boundaries, ``ROAD_EDGE_*`` road edges, and so
   are the drivable-area outlines that the nuScenes/nuPlan converters store as white lines with
   ids ``boundary_<n>`` (``road_edge_id_prefixes``).
@@ -129,7 +129,7 @@ def polygon_width(center: np.ndarray, polygon: np.ndarray, probe: float) -> floa
 def _speed_limit(feat: dict, dataset: str, cfg: MapSettings) -> float | None:
     if dataset in cfg.speed_limit_ignore_datasets:
         return None
-    for key, factor in (("speed_limit_mph", _MPH), ("speed_limit_kmh", _KMH)):
+    for key, factor in (("speed_limit_mps", 1.0), ("speed_limit_mph", _MPH), ("speed_limit_kmh", _KMH)):
         v = feat.get(key)
         if v is None:
             continue
@@ -163,18 +163,26 @@ def _ids(v: object) -> list[str]:
     return [str(x) for x in v]
 
 
-def _best_neighbour(entries: object) -> str | None:
-    """Waymo neighbour lists: the neighbour sharing the longest stretch of the lane."""
-    best, best_len = None, -1
+def _log_neighbour(entries: object, lane: int, lanes: list[np.ndarray], index: dict[str, int]) -> int:
+    """The lane's neighbour on one side from the log: Waymo's entries (dicts with index ranges)
+    give the one sharing the longest stretch; plain id lists (newer nuPlan conversions list every
+    lane of the block on that side) give the one nearest to the lane's midpoint."""
+    best, best_key = NO_LANE, None
+    mid = lanes[lane][len(lanes[lane]) // 2]
     for e in entries or []:
-        if not isinstance(e, dict) or "feature_id" not in e:
+        fid = str(e["feature_id"]) if isinstance(e, dict) and "feature_id" in e else (
+            None if isinstance(e, dict) else str(e))
+        if fid is None or fid not in index or index[fid] == lane:
             continue
-        try:
-            n = int(e.get("self_end_index", 0)) - int(e.get("self_start_index", 0))
-        except (TypeError, ValueError):
-            n = 0
-        if n > best_len:
-            best, best_len = str(e["feature_id"]), n
+        if isinstance(e, dict):
+            try:
+                key = -(int(e.get("self_end_index", 0)) - int(e.get("self_start_index", 0)))
+            except (TypeError, ValueError):
+                key = 0
+        else:
+            key = float(np.min(np.linalg.norm(lanes[index[fid]] - mid, axis=1)))
+        if best_key is None or key < best_key:
+            best, best_key = index[fid], key
     return best
 
 
@@ -339,10 +347,8 @@ def convert_map(d: dict, dataset: str, cfg: MapSettings, light_lanes: list[str],
         left = np.full(L, NO_LANE, np.int64)
         right = np.full(L, NO_LANE, np.int64)
         for i, r in enumerate(kept):
-            for side, key in ((left, "left_neighbor"), (right, "right_neighbor")):
-                nb = _best_neighbour(r.feat.get(key))
-                if nb is not None and nb in index and index[nb] != i:
-                    side[i] = index[nb]
+            left[i] = _log_neighbour(r.feat.get("left_neighbor"), i, lanes, index)
+            right[i] = _log_neighbour(r.feat.get("right_neighbor"), i, lanes, index)
     else:
         left, right = infer_neighbours(lanes, width, cfg)
 
