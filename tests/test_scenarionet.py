@@ -485,3 +485,23 @@ def test_sample_velocities_consistent_with_positions(sample):
         step = np.hypot(*np.diff(ego[:, [X, Y]], axis=0).T) / sample.cfg.dt
         speed = np.hypot(ego[:-1, VX], ego[:-1, VY])
         assert np.median(np.abs(step - speed)) < 0.2
+
+
+def test_sample_waymo_resampled_from_5_hz(scenarionet_dir, tmp_path):
+    """The Waymo log thinned to 5 Hz and resampled to 10 Hz matches the original log."""
+    path = next(p for p in sorted(scenarionet_dir.glob("*.pkl")) if "waymo" in p.name)
+    d = read_scenario(path)
+    for tr in d["tracks"].values():
+        tr["state"] = {k: np.asarray(v)[::2] for k, v in tr["state"].items()}
+    d["metadata"]["ts"] = np.asarray(d["metadata"]["ts"])[::2]
+    for light in d["dynamic_map_states"].values():
+        light["state"]["object_state"] = light["state"]["object_state"][::2]
+    thin = source([write(tmp_path, d, "sd_thin.pkl")]).log(0)
+    full = load_log(path, ScenarioNetConfig.default(paths=[str(path)]))
+    assert thin.tracks.grid.resampled and not full.tracks.grid.resampled
+    n = min(thin.num_steps, full.num_steps)
+    ego_t, ego_f = (x.tracks.states[x.tracks.ego, :n] for x in (thin, full))
+    np.testing.assert_allclose(ego_t[::2, [X, Y]], ego_f[::2, [X, Y]], atol=0.05)  # ts jitter only
+    np.testing.assert_allclose(ego_t[1::2, [X, Y]], ego_f[1::2, [X, Y]], atol=0.1)
+    assert np.max(np.abs(wrap_angle(ego_t[:, HEADING] - ego_f[:, HEADING]))) < 0.02
+    assert np.mean(thin.light_states[:, :n] == full.light_states[:, :n]) > 0.95

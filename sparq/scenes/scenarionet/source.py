@@ -193,8 +193,11 @@ class ScenarioNetSource:
         return self.index[index % n]
 
     def scenes_per_log(self) -> dict[str, int]:
-        counts = Counter(self.files[e.file].name for e in self.index)
-        return {f.name: counts.get(f.name, 0) for f in self.files}
+        """Number of scenes cut from each file (keyed by file name, or path where names repeat)."""
+        names = [f.name for f in self.files]
+        keys = [str(f) if names.count(f.name) > 1 else f.name for f in self.files]
+        counts = Counter(keys[e.file] for e in self.index)
+        return {k: counts.get(k, 0) for k in keys}
 
     # ---- scenes ---------------------------------------------------------------------------
     def scene(self, seed: int) -> Scene:
