@@ -163,15 +163,19 @@ class ChainBatch:
         """Points ``[..., 2]`` and unit tangents ``[..., 2]`` at arc length ``s`` on chains ``k``
         (broadcast); straight extension along the end tangents outside ``[0, length]``.
         Tangents are interpolated between vertex tangents, so they turn continuously."""
-        k, s = np.broadcast_arrays(np.asarray(k, np.int64), np.asarray(s, np.float64))
-        first, last = self.first[k], self.last[k]
-        q = np.clip(s, 0.0, self.length[k]) + self.shift[k]
-        seg = np.clip(np.searchsorted(self.cum, q, side="right") - 1, first, last - 1)
-        along = s + self.shift[k] - self.cum[seg]  # unclamped: extrapolates at the ends
+        k = np.asarray(k, np.int64)
+        s = np.asarray(s, np.float64)
+        shift = self.shift[k]
+        q = np.minimum(np.maximum(s, 0.0), self.length[k]) + shift
+        seg = np.searchsorted(self.cum, q, side="right") - 1
+        seg = np.minimum(np.maximum(seg, self.first[k]), self.last[k] - 1)
+        along = s + shift - self.cum[seg]  # unclamped: extrapolates at the ends
         xy = self.xy[seg] + along[..., None] * self.seg_dir[seg]
-        w = np.clip(along / np.maximum(self.cum[seg + 1] - self.cum[seg], 1e-12), 0.0, 1.0)[..., None]
-        tan = (1.0 - w) * self.vertex_tangent[seg] + w * self.vertex_tangent[seg + 1]
-        tan /= np.maximum(np.sqrt(np.sum(tan * tan, axis=-1, keepdims=True)), 1e-12)
+        w = along / np.maximum(self.cum[seg + 1] - self.cum[seg], 1e-12)
+        w = np.minimum(np.maximum(w, 0.0), 1.0)[..., None]
+        tan = self.vertex_tangent[seg]
+        tan = tan + w * (self.vertex_tangent[seg + 1] - tan)
+        tan /= np.maximum(np.sqrt(tan[..., :1] ** 2 + tan[..., 1:] ** 2), 1e-12)
         return xy, tan
 
     def interpolate(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,6 +190,18 @@ class ChainBatch:
         j = np.clip(np.searchsorted(self.lane_start, q, side="right") - 1, self.lane_first[k],
                     self.lane_last[k])
         return self.lane_ids[j]
+
+    def locate(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Lane under arc length ``s`` of chains ``k``, the arc length within that lane, and
+        whether ``s`` lies on the chain at all (``0 <= s <= length``)."""
+        k = np.asarray(k, np.int64)
+        s = np.asarray(s, np.float64)
+        length, shift = self.length[k], self.shift[k]
+        q = np.minimum(np.maximum(s, 0.0), length) + shift
+        j = np.searchsorted(self.lane_start, q, side="right") - 1
+        j = np.minimum(np.maximum(j, self.lane_first[k]), self.lane_last[k])
+        inside = (s >= 0.0) & (s <= length)
+        return self.lane_ids[j], s + shift - self.lane_start[j], inside
 
     def project(self, k: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Arc length ``s [M]`` and signed lateral offset ``d [M]`` (left positive) of

@@ -14,9 +14,11 @@ Edges
     standing still.
 
 Terminals of a node (the ego at t0, then every stage-1 child)
-    The node's lane is the best ``LaneIndex.lookup`` match of its position and heading (within
-    half the lane width and ``lane_max_heading_error``; failing that within
-    ``lane_fallback_max_offset``). For that lane and its left and right neighbours (where they
+    The node's lane: for a stage-1 child built on a lane (a lane terminal or the comfortable
+    stop) whose lateral offset is within half that lane's width, that lane (so that a plan keeps
+    following the connector or successor it chose, even where lanes overlap); otherwise the
+    best ``LaneIndex.lookup`` match of its position and heading (within half the lane width
+    and ``lane_max_heading_error``; failing that within ``lane_fallback_max_offset``). For that lane and its left and right neighbours (where they
     exist) and every acceleration ``a`` of ``accelerations``: the longitudinal distance ``ds`` and
     terminal speed of the motion at constant ``a`` with the speed clipped to ``[0, v_max]``
     (a vehicle that reaches 0 stays stopped). The node is projected on each lane's *chain* (the
@@ -79,6 +81,7 @@ lanes of a stage (to fetch their memoised successor chains).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
@@ -94,6 +97,7 @@ KIND_NAMES = {KIND_LANE: "lane", KIND_CONSTANT_SPEED: "constant_speed", KIND_COM
 SLOT_NONE, SLOT_CURRENT, SLOT_LEFT, SLOT_RIGHT = -1, 0, 1, 2
 
 _QUANTUM = 1e-3  # m, m/s, s: terminals closer than this are duplicates
+_WINDOW_SLACK = 6  # candidates per node sampled beyond max_children in the first window
 
 
 @dataclass(frozen=True)
@@ -236,6 +240,20 @@ class Edges:
     feasible: np.ndarray
 
 
+@lru_cache(maxsize=8)
+def _power_matrices(steps: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Matrices that turn cubic coefficients ``[p0, v0, c, d]`` into position, velocity and
+    acceleration at ``t = 0, dt, ..., steps dt``."""
+    t = np.arange(steps + 1) * dt
+    one = np.ones_like(t)
+    m_pos = np.stack([one, t, t * t, t * t * t])
+    m_vel = np.stack([one, 2.0 * t, 3.0 * t * t])
+    m_acc = np.stack([2.0 * one, 6.0 * t])
+    for m in (m_pos, m_vel, m_acc):
+        m.flags.writeable = False
+    return m_pos, m_vel, m_acc
+
+
 def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray,
                   duration: np.ndarray, start_heading: np.ndarray, cfg: TreeConfig) -> Edges:
     """Cubic Hermite edges from ``(p0, v0)`` to ``(p1, v1)`` (all ``[E, 2]``) reached after
@@ -258,29 +276,22 @@ def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray
     dp = p1 - p0
     c = (3.0 * dp * inv - 2.0 * v0 - v1) * inv  # p(t) = p0 + v0 t + c t^2 + d t^3
     d = (-2.0 * dp * inv + v0 + v1) * (inv * inv)
-    c2, d3, d6 = 2.0 * c, 3.0 * d, 6.0 * d
-    te = np.minimum(t[None, :], dur)  # [E, K+1]
+    # Position, velocity and acceleration of both axes at the sample times as one product of
+    # the coefficients [2E, 4] (rows: x of every edge, then y) with the powers of t.
+    coef = np.empty((2 * E, 4))
+    for j, a in enumerate((p0, v0, c, d)):
+        coef[:E, j], coef[E:, j] = a[:, 0], a[:, 1]
+    m_pos, m_vel, m_acc = _power_matrices(K, float(cfg.dt))
+    pos = coef @ m_pos
+    vel = coef[:, 1:] @ m_vel
+    acc = coef[:, 2:] @ m_acc
+    px, py, vx, vy, ax, ay = pos[:E], pos[E:], vel[:E], vel[E:], acc[:E], acc[E:]
     stops = np.flatnonzero(dur_raw < t[-1] - 1e-9)
-    after = t[None, :] > dur[stops] + 1e-9  # standing still after the arrival (v1 = 0 there)
-    axes = []
-    for i in (0, 1):
-        pos = d[:, i:i + 1] * te
-        pos += c[:, i:i + 1]
-        pos *= te
-        pos += v0[:, i:i + 1]
-        pos *= te
-        pos += p0[:, i:i + 1]
-        vel = d3[:, i:i + 1] * te
-        vel += c2[:, i:i + 1]
-        vel *= te
-        vel += v0[:, i:i + 1]
-        acc = d6[:, i:i + 1] * te
-        acc += c2[:, i:i + 1]
-        if len(stops):
-            vel[stops] = np.where(after, v1[stops, i:i + 1], vel[stops])
-            acc[stops] = np.where(after, 0.0, acc[stops])
-        axes.append((pos, vel, acc))
-    (px, vx, ax), (py, vy, ay) = axes
+    if len(stops):  # standing still at p1 after the arrival (v1 = 0 there)
+        after = t[None, :] > dur[stops] + 1e-9
+        for arr, value in ((px, p1[stops, :1]), (py, p1[stops, 1:]), (vx, v1[stops, :1]),
+                           (vy, v1[stops, 1:]), (ax, 0.0), (ay, 0.0)):
+            arr[stops] = np.where(after, value, arr[stops])
     speed_abs = np.sqrt(vx * vx + vy * vy)
     inv_speed = 1.0 / np.maximum(speed_abs, 1e-12)
     ux, uy = vx * inv_speed, vy * inv_speed
@@ -290,21 +301,22 @@ def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray
     h0 = np.asarray(start_heading, np.float64).reshape(-1)
     if len(slow_rows):
         sr = slow_rows
+        R = len(sr)
         rx, ry = np.cos(h0[sr])[:, None], np.sin(h0[sr])[:, None]
         sx, sy, sp = ux[sr], uy[sr], speed_abs[sr]
-        moving = sp > 1e-9
-        # Direction of motion held where the velocity vanishes (forward fill from the start heading).
-        last = np.maximum.accumulate(np.where(moving, np.arange(K + 1)[None, :], -1), axis=1)
-        li = np.maximum(last, 0)
-        sx = np.where(last >= 0, np.take_along_axis(sx, li, axis=1), rx)
-        sy = np.where(last >= 0, np.take_along_axis(sy, li, axis=1), ry)
+        # Direction of motion held where the velocity vanishes (forward fill from the start
+        # heading, which sits in an extra column 0).
+        fx = np.concatenate([rx, sx], axis=1)
+        fy = np.concatenate([ry, sy], axis=1)
+        moving = np.concatenate([np.ones((R, 1), bool), sp > 1e-9], axis=1)
+        src = np.maximum.accumulate(np.where(moving, np.arange(K + 2)[None, :], 0), axis=1)
+        src += (np.arange(R) * (K + 2))[:, None]
+        fx, fy = fx.ravel()[src], fy.ravel()[src]
         # A reversal turns the direction of motion by more than pi/2 between samples: the
         # heading keeps pointing forward and the speed turns negative.
-        px_prev = np.concatenate([rx, sx[:, :-1]], axis=1)
-        py_prev = np.concatenate([ry, sy[:, :-1]], axis=1)
-        flips = sx * px_prev + sy * py_prev < 0.0
-        sign = np.where(np.cumsum(flips, axis=1) % 2 == 1, -1.0, 1.0)
-        sx, sy = sx * sign, sy * sign
+        flips = fx[:, 1:] * fx[:, :-1] + fy[:, 1:] * fy[:, :-1] < 0.0
+        sign = 1.0 - 2.0 * (np.cumsum(flips, axis=1) & 1)
+        sx, sy = fx[:, 1:] * sign, fy[:, 1:] * sign
         ux[sr], uy[sr] = sx, sy
         speed = speed_abs.copy()
         speed[sr] = sp * sign
@@ -324,13 +336,15 @@ def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray
         # Curvature is checked where the speed is at least curvature_min_speed; on every step
         # that touches a slower sample the geometric bound |dheading| <= kmax ds + tol instead.
         ok_k[sr] = np.where(sl, 0.0, abs_k[sr]).max(axis=1) <= kmax
-        curvature[sr] = np.clip(curvature[sr], -kmax, kmax)
+        curvature[sr] = np.minimum(np.maximum(curvature[sr], -kmax), kmax)
         hx_prev = np.concatenate([rx, sx[:, :-1]], axis=1)
         hy_prev = np.concatenate([ry, sy[:, :-1]], axis=1)
         dheading = np.arctan2(np.abs(hx_prev * sy - hy_prev * sx), hx_prev * sx + hy_prev * sy)
-        step = np.hypot(np.diff(px[sr], axis=1, prepend=p0[sr, :1]),
-                        np.diff(py[sr], axis=1, prepend=p0[sr, 1:]))
-        touches = sl | np.concatenate([sl[:, :1], sl[:, :-1]], axis=1)
+        qx, qy = px[sr], py[sr]
+        step = np.hypot(qx - np.concatenate([p0[sr, :1], qx[:, :-1]], axis=1),
+                        qy - np.concatenate([p0[sr, 1:], qy[:, :-1]], axis=1))
+        touches = sl.copy()
+        touches[:, 1:] |= sl[:, :-1]
         feasible[sr] &= (~touches | (dheading <= kmax * step + cfg.heading_step_tolerance)).all(axis=1)
         feasible[sr] &= speed[sr].min(axis=1) >= cfg.min_speed
     feasible &= ok_k
@@ -347,21 +361,22 @@ def longitudinal_targets(speed: np.ndarray, accel: np.ndarray, duration: float,
     motion stops) of the motion at constant ``accel`` from ``speed`` (broadcast), with the speed
     clipped to ``[0, v_max]``: a vehicle reaching 0 stays stopped, one reaching ``v_max`` holds it,
     and one above ``v_max`` changes its speed linearly to ``v_max``."""
-    v, a = np.broadcast_arrays(np.asarray(speed, np.float64), np.asarray(accel, np.float64))
+    v = np.asarray(speed, np.float64)
+    a = np.asarray(accel, np.float64)
     tau = float(duration)
-    v_end_raw = v + a * tau
-    v_end = np.clip(v_end_raw, 0.0, v_max)
-    ds = v * tau + 0.5 * a * tau * tau
-    arrival = np.full(v.shape, tau)
-    stops = v_end_raw < 0.0
-    safe_a = np.where(a != 0.0, a, 1.0)
-    ds = np.where(stops, v * v / (2.0 * np.maximum(-safe_a, 1e-12)), ds)
-    arrival = np.where(stops, v / np.maximum(-safe_a, 1e-12), arrival)
-    caps = (v_end_raw > v_max) & (v < v_max)
-    t_cap = np.clip((v_max - v) / np.maximum(safe_a, 1e-12), 0.0, tau)
-    ds = np.where(caps, v * t_cap + 0.5 * a * t_cap * t_cap + v_max * (tau - t_cap), ds)
-    over = (v >= v_max) & (v_end_raw >= v_max)
-    ds = np.where(over, 0.5 * (v + v_max) * tau, ds)
+    v_raw = v + a * tau
+    v_end = np.minimum(np.maximum(v_raw, 0.0), v_max)
+    ds = v * tau + (0.5 * tau * tau) * a
+    stops = v_raw < 0.0
+    t_stop = v / -np.minimum(a, -1e-12)
+    ds = np.where(stops, 0.5 * v * t_stop, ds)
+    arrival = np.where(stops, t_stop, tau)
+    caps = v_raw > v_max
+    if np.any(caps):
+        t_cap = np.minimum(np.maximum((v_max - v) / np.maximum(a, 1e-12), 0.0), tau)
+        capped = v * t_cap + 0.5 * a * t_cap * t_cap + v_max * (tau - t_cap)
+        capped = np.where(v >= v_max, 0.5 * (v + v_max) * tau, capped)
+        ds = np.where(caps, capped, ds)
     return ds, v_end, arrival
 
 
@@ -380,6 +395,9 @@ class _Children:
     slot: np.ndarray
     offset: np.ndarray
     accel: np.ndarray
+    node_lane: np.ndarray  # [M] lane the child node is known to lie on (-1: look it up)
+    node_s: np.ndarray  # [M] its arc length on that lane
+    node_d: np.ndarray  # [M] its lateral offset from that lane's centerline
 
 
 def _graph_for(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGraph:
@@ -388,10 +406,18 @@ def _graph_for(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGr
     return lane_graph(scene.map, lane_index)
 
 
-def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: TreeConfig):
-    """Lane, arc length and lateral offset under each node (-1 / nan where none)."""
-    m = graph.index.lookup(pos, heading, max_heading_error=cfg.lane_max_heading_error)
-    lane, s, d = m.lane.copy(), m.s.copy(), m.d.copy()
+def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: TreeConfig,
+                known: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
+    """Lane, arc length and lateral offset under each node (-1 / nan where none): ``known``
+    where given (lane >= 0), else the lane look-up (then its wider fallback)."""
+    if known is None:
+        lane, s, d = np.full(len(pos), NO_LANE, np.int64), np.full(len(pos), np.nan), np.full(len(pos), np.nan)
+    else:
+        lane, s, d = (np.array(a) for a in known)
+    ask = np.flatnonzero(lane == NO_LANE)
+    if len(ask):
+        m = graph.index.lookup(pos[ask], heading[ask], max_heading_error=cfg.lane_max_heading_error)
+        lane[ask], s[ask], d[ask] = m.lane, m.s, m.d
     miss = lane == NO_LANE
     if miss.any() and cfg.lane_fallback_max_offset > 0:
         f = graph.index.lookup(pos[miss], heading[miss], max_offset=cfg.lane_fallback_max_offset,
@@ -440,39 +466,54 @@ def _lane_terminal_keys(lane_ok: np.ndarray, num_accels: int, offsets: np.ndarra
     random order, and lane ``r`` (its rank in that order) walks a random permutation of the
     accelerations starting ``r * max(1, Na // lanes)`` places further, so the first strata
     cover every lane and distinct accelerations. Tier 2 goes in rounds: each round takes one
-    (random) not yet used offset of every stratum, in the same stratum order.
+    not yet used offset of every stratum (a random rotation of the offset order per stratum),
+    in the same stratum order.
     """
     n = lane_ok.shape[0]
-    na = int(num_accels)
-    no = len(offsets)
-    perm = np.argsort(rng.random((n, na)), axis=1)  # accel sequence per node
-    pos_of_accel = np.argsort(perm, axis=1)  # [n, Na]
-    lane_rank = np.argsort(np.argsort(np.where(lane_ok, rng.random((n, 3)), np.inf), axis=1), axis=1)
+    na, no = int(num_accels), len(offsets)
+    centre = offsets == 0.0
+    others = max(int((~centre).sum()), 1)
+    u = rng.random((n, na + 3 + 3 * na))
+    pos_of_accel = np.argsort(np.argsort(u[:, :na], axis=1), axis=1)  # [n, Na]
+    lane_rank = np.argsort(np.argsort(np.where(lane_ok, u[:, na:na + 3], 2.0), axis=1), axis=1)
     m = np.maximum(lane_ok.sum(axis=1), 1)[:, None]  # [n, 1]
     step = np.maximum(1, na // m)
     p = (pos_of_accel[:, None, :] - (lane_rank * step)[:, :, None]) % na  # [n, 3, Na]
     j = p * m[:, :, None] + lane_rank[:, :, None]  # stratum order, < 3 Na
-    centre = offsets == 0.0
-    r = rng.random((n, 3, na, no))
-    r[..., centre] = -1.0
-    rounds = np.maximum(np.argsort(np.argsort(r, axis=-1), axis=-1) - int(centre.sum()), 0)
-    tier = np.where(centre, 1, 2)[None, None, None, :]
+    rotation = (u[:, na + 3:] * others).astype(np.int64).reshape(n, 3, na, 1)
+    other_index = np.cumsum(~centre) - 1  # index of each offset among the non-centre ones
+    rounds = np.where(centre, 0, (other_index + rotation) % others)
+    tier = np.where(centre, 1, 2)
     return tier * 1e6 + rounds * 1e3 + j[..., None]
 
 
+@lru_cache(maxsize=16)
+def _layout(num_accels: int, num_offsets: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lane slot, acceleration index and offset index of each lane terminal, in the order
+    ``[3 lanes, Na, No]`` flattened (the primitives come before them)."""
+    na, no = num_accels, num_offsets
+    slot = np.repeat(np.arange(3), na * no)
+    accel = np.tile(np.repeat(np.arange(na), no), 3)
+    offset = np.tile(np.arange(no), 3 * na)
+    return slot, accel, offset
+
+
 def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: np.ndarray,
-            speed: np.ndarray, rng: np.random.Generator, cfg: TreeConfig) -> _Children:
+            speed: np.ndarray, rng: np.random.Generator, cfg: TreeConfig,
+            known: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> _Children:
     """Candidate terminals of every node, their ranking, and the first ``max_children``
-    feasible edges of each node in that ranking."""
+    feasible edges of each node in that ranking. ``known``: lane, arc length and offset of
+    nodes built on a lane (from the previous stage), -1 where the lane must be looked up."""
     n = len(pos)
     mp = graph.map
     tau = cfg.stage_duration
     acc = np.asarray(cfg.accelerations)
     off = np.asarray(cfg.lateral_offsets)
     na, no = len(acc), len(off)
-    C = 2 + 3 * na * no  # 2 primitives, then [3 lanes, Na, No] lane terminals
+    cs, ca, co = _layout(na, no)
+    C = 2 + len(cs)  # the 2 primitives, then the lane terminals
     u_node = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # [n, 2]
-    lane, s_lane, d_lane = _node_lanes(graph, pos, heading, cfg)
+    lane, s_lane, d_lane = _node_lanes(graph, pos, heading, cfg, known)
     has = lane != NO_LANE
     lanes = np.full((n, 3), NO_LANE, np.int64)
     lanes[has, SLOT_CURRENT] = lane[has]
@@ -481,108 +522,111 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
     lane_ok = lanes != NO_LANE  # [n, 3]
 
     # Longitudinal motion [n, Na + 1]: the accelerations, then the comfortable stop.
-    acc_all = np.append(acc, -cfg.comfortable_deceleration)
-    ds, v_end, arrival = longitudinal_targets(speed[:, None], acc_all[None, :], tau, cfg.v_max)
-
+    ds, v_end, arrival = longitudinal_targets(speed[:, None], np.append(acc, -cfg.comfortable_deceleration),
+                                              tau, cfg.v_max)
     p1 = np.empty((n, C, 2))
     v1 = np.empty((n, C, 2))
     dur = np.empty((n, C))
-    dur[:, 0], dur[:, 1], dur[:, 2:] = tau, arrival[:, -1], np.repeat(np.tile(arrival[:, :na], (1, 3)), no, axis=1)
-    valid = np.ones((n, C), bool)
-    kind = np.full((n, C), KIND_LANE, np.int8)
-    kind[:, 0], kind[:, 1] = KIND_CONSTANT_SPEED, KIND_COMFORT_STOP
-    c_lane = np.full((n, C), NO_LANE, np.int64)
-    c_slot = np.full((n, C), SLOT_NONE, np.int8)
-    c_off = np.full((n, C), np.nan)
-    c_acc = np.empty((n, C))
-    c_acc[:, 0], c_acc[:, 1] = 0.0, -cfg.comfortable_deceleration
-    c_acc[:, 2:] = np.tile(np.repeat(acc, no), 3)[None, :]
+    valid = np.empty((n, C), bool)
+    valid[:, :2] = True
     # Constant speed: straight ahead; comfortable stop: straight ahead unless on a lane.
     p1[:, 0] = pos + (speed * tau)[:, None] * u_node
     v1[:, 0] = speed[:, None] * u_node
+    dur[:, 0] = tau
     p1[:, 1] = pos + ds[:, -1:] * u_node
     v1[:, 1] = v_end[:, -1:] * u_node
-    if lane_ok.any():
+    dur[:, 1] = arrival[:, -1]
+    dur[:, 2:] = arrival[:, ca]
+    valid[:, 2:] = lane_ok[:, cs]
+    h = np.flatnonzero(has)
+    if len(h):
         uniq, inv = np.unique(lanes[lane_ok], return_inverse=True)
         batch = ChainBatch([graph.chain(int(ln), cfg.chain_lookahead, int(cfg.chain_max_lanes), route)
                             for ln in uniq])
         chain = np.zeros((n, 3), np.int64)
         chain[lane_ok] = inv
-        s0 = np.where(has, s_lane, 0.0)[:, None].repeat(3, axis=1)
+        s0 = np.repeat(np.where(has, s_lane, 0.0)[:, None], 3, axis=1)
         nb = lane_ok.copy()
         nb[:, SLOT_CURRENT] = False
         if nb.any():
-            s0[nb] = batch.project(chain[nb], np.broadcast_to(pos[:, None, :], (n, 3, 2))[nb])[0]
+            rows = np.nonzero(nb)[0]
+            s0[nb] = batch.project(chain[nb], pos[rows])[0]
         # Targets [n, 3, Na + 1]: the last column (comfortable stop) is used on the current lane.
         st = s0[:, :, None] + ds[:, None, :]
         centre, tu = batch.interpolate_tangent(chain[:, :, None], st)
         normal = np.stack([-tu[..., 1], tu[..., 0]], axis=-1)
-        term_lane = np.where(lane_ok[:, :, None], batch.lane_at(chain[:, :, None], st), NO_LANE)
-        lp = centre[:, :, :na, None, :] + off[None, None, None, :, None] * normal[:, :, :na, None, :]
-        p1[:, 2:] = lp.reshape(n, -1, 2)
-        lv = v_end[:, None, :na, None, None] * tu[:, :, :na, None, :]
-        v1[:, 2:] = np.broadcast_to(lv, (n, 3, na, no, 2)).reshape(n, -1, 2)
-        valid[:, 2:] = np.repeat(lane_ok, na * no, axis=1)
-        c_lane[:, 2:] = np.repeat(term_lane[:, :, :na], no, axis=2).reshape(n, -1)
-        c_slot[:, 2:] = np.repeat(np.arange(3, dtype=np.int8), na * no)[None, :]
-        c_off[:, 2:] = np.tile(off, 3 * na)[None, :]
+        p1[:, 2:] = centre[:, cs, ca] + off[co][None, :, None] * normal[:, cs, ca]
+        v1[:, 2:] = v_end[:, ca, None] * tu[:, cs, ca]
         # Comfortable stop along the node's lane, keeping its lateral offset.
-        h = np.flatnonzero(has)
         p1[h, 1] = centre[h, SLOT_CURRENT, -1] + d_lane[h, None] * normal[h, SLOT_CURRENT, -1]
         v1[h, 1] = v_end[h, -1:] * tu[h, SLOT_CURRENT, -1]
-        c_lane[h, 1] = term_lane[h, SLOT_CURRENT, -1]
-        c_slot[h, 1] = SLOT_CURRENT
-        c_off[h, 1] = d_lane[h]
-    else:
-        valid[:, 2:] = False
 
     key = np.empty((n, C))
     key[:, 0], key[:, 1] = 0.0, 1.0
     key[:, 2:] = _lane_terminal_keys(lane_ok, na, off, rng).reshape(n, -1)
     # Exact checks of the first and last samples (cheap, [n, C]) rule out most infeasible
     # candidates before any edge is sampled.
-    key = np.where(valid & _end_samples_feasible(pos, speed, u_node, p1, v1, dur, cfg), key, np.inf)
+    key[~(valid & _end_samples_feasible(pos, speed, u_node, p1, v1, dur, cfg))] = np.inf
     # Drop duplicates (same node, terminal and arrival), keeping the best key.
-    ni, ci = np.nonzero(np.isfinite(key))
-    q = np.round(np.concatenate([p1[ni, ci], v1[ni, ci], dur[ni, ci, None]], axis=1) / _QUANTUM)
-    hsh = q.astype(np.int64) @ _HASH  # one integer per terminal (wrapping arithmetic)
+    ni, ci = np.nonzero(key < np.inf)
+    q = np.concatenate([p1[ni, ci], v1[ni, ci], dur[ni, ci, None]], axis=1)
+    hsh = np.rint(q * (1.0 / _QUANTUM)).astype(np.int64) @ _HASH  # one integer per terminal
     order = np.lexsort((key[ni, ci], hsh, ni))
     hs, ns = hsh[order], ni[order]
-    dup = np.zeros(len(order), bool)
-    dup[1:] = (ns[1:] == ns[:-1]) & (hs[1:] == hs[:-1])
-    key[ni[order[dup]], ci[order[dup]]] = np.inf
+    dup = order[1:][(ns[1:] == ns[:-1]) & (hs[1:] == hs[:-1])]
+    key[ni[dup], ci[dup]] = np.inf
 
-    # Feasibility is evaluated lazily, in ranking order, in windows that grow with each node's
-    # deficit, until every node has max_children feasible edges or runs out of candidates.
-    rank = np.argsort(key, axis=1, kind="stable")  # [n, C]
-    finite = np.isfinite(np.take_along_axis(key, rank, axis=1))
+    # Feasibility is evaluated lazily, in ranking order: a first window of a little more than
+    # max_children candidates per node, then everything left for the nodes still short.
     kmax = min(int(cfg.max_children), C)
+    rank = np.argsort(key, axis=1, kind="stable")  # [n, C]
+    finite = np.take_along_axis(key, rank, axis=1) < np.inf
     feasible = np.zeros((n, C), bool)  # by rank position
     row_of = np.full((n, C), -1, np.int64)  # row of the evaluated edge in `parts`
     parts: list[np.ndarray] = []
-    done = 0
-    col = np.arange(C)[None, :]
-    lo = np.zeros(n, np.int64)
-    hi = np.full(n, kmax + 2, np.int64)
-    while True:
-        deficit = kmax - feasible.sum(axis=1)
-        wn, wr = np.nonzero((col >= lo[:, None]) & (col < hi[:, None]) & (deficit > 0)[:, None] & finite)
+    window = finite.copy()
+    window[:, kmax + _WINDOW_SLACK:] = False
+    for _ in range(2):
+        wn, wr = np.nonzero(window)
         if len(wn) == 0:
             break
         wc = rank[wn, wr]
         e = hermite_edges(pos[wn], speed[wn, None] * u_node[wn], p1[wn, wc], v1[wn, wc], dur[wn, wc],
                           heading[wn], cfg)
         feasible[wn, wr] = e.feasible
-        row_of[wn, wr] = done + np.arange(len(wn))
+        row_of[wn, wr] = sum(len(p) for p in parts) + np.arange(len(wn))
         parts.append(e.samples)
-        done += len(wn)
-        lo, hi = hi, hi + 2 * (kmax - feasible.sum(axis=1)) + 2
+        short = feasible.sum(axis=1) < kmax
+        window = finite & short[:, None] & (row_of < 0)
     chosen = feasible & (np.cumsum(feasible, axis=1) <= kmax)
     pn, pr = np.nonzero(chosen)
     pc = rank[pn, pr]
     samples = (parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0))[row_of[pn, pr]]
-    return _Children(parent=pn, samples=samples, kind=kind[pn, pc],
-                     lane=c_lane[pn, pc], slot=c_slot[pn, pc], offset=c_off[pn, pc], accel=c_acc[pn, pc])
+
+    # Metadata of the kept children only.
+    M = len(pn)
+    is_lane = pc >= 2
+    j = np.maximum(pc - 2, 0)
+    kind = np.where(is_lane, KIND_LANE, np.where(pc == 0, KIND_CONSTANT_SPEED, KIND_COMFORT_STOP)).astype(np.int8)
+    slot = np.where(is_lane, cs[j], np.where(pc == 1, SLOT_CURRENT, SLOT_NONE)).astype(np.int8)
+    slot[(pc == 1) & ~has[pn]] = SLOT_NONE
+    offset = np.where(is_lane, off[co[j]], np.where(pc == 1, d_lane[pn], np.nan))
+    accel = np.where(is_lane, acc[ca[j]], np.where(pc == 0, 0.0, -cfg.comfortable_deceleration))
+    t_lane = np.full(M, NO_LANE, np.int64)
+    node_lane = np.full(M, NO_LANE, np.int64)
+    node_s = np.zeros(M)
+    on = np.flatnonzero(slot != SLOT_NONE)
+    if len(on):
+        col = np.where(is_lane[on], ca[j[on]], na)  # acceleration column (na: comfortable stop)
+        sl = slot[on].astype(np.int64)
+        t_lane[on], t_s, on_chain = batch.locate(chain[pn[on], sl], st[pn[on], sl, col])
+        # A terminal within half a lane width of its lane's centerline lies on that lane.
+        inside = on_chain & (np.abs(offset[on]) <= mp.lane_width[t_lane[on]] / 2)
+        node_lane[on] = np.where(inside, t_lane[on], NO_LANE)
+        node_s[on] = t_s
+    return _Children(parent=pn, samples=samples, kind=kind, lane=t_lane, slot=slot, offset=offset,
+                     accel=accel, node_lane=node_lane, node_s=node_s,
+                     node_d=np.where(np.isnan(offset), 0.0, offset))
 
 
 def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph | None = None) -> TreePlans:
@@ -597,11 +641,13 @@ def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph 
     rng = np.random.default_rng([int(cfg.seed) & 0xFFFFFFFF, int(scene.seed) & 0xFFFFFFFF])
     pos, heading, speed = np.array([[x0, y0]]), np.array([h0]), np.array([v0])
     stages: list[_Children] = []
+    known = None
     for _ in range(int(cfg.num_stages)):
-        ch = _expand(graph, route, pos, heading, speed, rng, cfg)
+        ch = _expand(graph, route, pos, heading, speed, rng, cfg, known)
         stages.append(ch)
         end = ch.samples[:, -1]
         pos, heading, speed = end[:, [PX, PY]], end[:, PHEADING], np.maximum(end[:, PSPEED], 0.0)
+        known = (ch.node_lane, ch.node_s, ch.node_d)
     # Walk back from the leaves to collect each plan's edges.
     S = len(stages)
     n_leaves = len(stages[-1].parent)
@@ -610,30 +656,27 @@ def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph 
         idx.insert(0, stages[s].parent[idx[0]])
     N, T = int(cfg.max_plans), cfg.horizon_steps
     start = np.array([x0, y0, h0, v0, 0.0, 0.0])
-    traj = np.broadcast_to(start, (N, T + 1, PLAN_DIM)).copy()
+    traj = np.empty((N, T + 1, PLAN_DIM))
+    traj[n_leaves:] = start  # padding: the ego state at every step
+    traj[:n_leaves, 0] = start
+    first = stages[0].samples[idx[0], 0]
+    traj[:n_leaves, 0, PACCEL], traj[:n_leaves, 0, PCURVATURE] = first[:, PACCEL], first[:, PCURVATURE]
     mask = np.zeros(N, bool)
     mask[:n_leaves] = True
     K = cfg.steps_per_stage
-    traj[:n_leaves, 0, PACCEL] = stages[0].samples[idx[0], 0, PACCEL]
-    traj[:n_leaves, 0, PCURVATURE] = stages[0].samples[idx[0], 0, PCURVATURE]
-    meta = {k: [] for k in ("kind", "lane", "slot", "offset", "accel")}
+    kind = np.full((N, S), KIND_PADDING, np.int8)
+    lane = np.full((N, S), NO_LANE, np.int64)
+    slot = np.full((N, S), SLOT_NONE, np.int8)
+    offset = np.full((N, S), np.nan)
+    accel = np.full((N, S), np.nan)
     for s, (ch, ix) in enumerate(zip(stages, idx)):
         traj[:n_leaves, 1 + s * K:1 + (s + 1) * K] = ch.samples[ix, 1:]
-        for k in meta:
-            meta[k].append(getattr(ch, k)[ix])
-
-    def pad(name: str, fill, dtype) -> np.ndarray:
-        out = np.full((N, S), fill, dtype)
-        out[:n_leaves] = np.stack(meta[name], axis=1)
-        return out
-
+        kind[:n_leaves, s], lane[:n_leaves, s], slot[:n_leaves, s] = ch.kind[ix], ch.lane[ix], ch.slot[ix]
+        offset[:n_leaves, s], accel[:n_leaves, s] = ch.offset[ix], ch.accel[ix]
     stage1 = np.full(N, -1, np.int64)
     stage1[:n_leaves] = idx[0]
-    return TreePlans(traj=traj, mask=mask, kind=pad("kind", KIND_PADDING, np.int8),
-                     terminal_lane=pad("lane", NO_LANE, np.int64),
-                     terminal_lane_slot=pad("slot", SLOT_NONE, np.int8),
-                     terminal_offset=pad("offset", np.nan, np.float64),
-                     terminal_accel=pad("accel", np.nan, np.float64), stage1_index=stage1)
+    return TreePlans(traj=traj, mask=mask, kind=kind, terminal_lane=lane, terminal_lane_slot=slot,
+                     terminal_offset=offset, terminal_accel=accel, stage1_index=stage1)
 
 
 __all__ = [
