@@ -7,7 +7,7 @@ dt: 0.1                  # s, simulation and scene step
 history: 11              # steps of history in a scene (t0 is the last)
 horizon: 50              # plan steps after t0; light states are given for t0 and these steps
 warmup_s: 2.5            # s simulated before the history window starts ...
-warmup_dt: 0.25          # ... in steps of this length (s); the history is simulated at dt
+warmup_dt: 0.5           # ... in steps of this length (s); the history is simulated at dt
 agent_radius: 100.0      # m, agents farther than this from the ego at t0 are left out
 spawn_margin: 30.0       # m; bodies are placed within agent_radius + this (+ half the ego's
                          # expected travel) of where the ego will be during the history
@@ -31,7 +31,7 @@ road:
   oncoming_prob: 0.7                    # straight/curved/merge roads with opposite lanes
   oncoming_same_lanes_prob: 0.6         # else the opposite lane count is drawn independently
   urban_speed_limit: 17.0               # m/s; roads up to this get sidewalks, cyclists, parking
-  sidewalk_offset: [1.2, 3.0]           # m beyond the road edge where pedestrians walk
+  sidewalk_offset: [3.2, 5.0]           # m beyond the road edge where pedestrians walk (beyond parked cars)
 
 straight:
   speed_limit: [8.0, 30.0]              # m/s

@@ -104,6 +104,7 @@ class IDMSimulation:
         self.pair_headway = bodies.headway[self.pi]
         self.pair_inv_2sqrt_ab = 1.0 / (2 * self.sqrt_ab[self.pi])
         self.has_events = bool(np.isfinite(bodies.event_s).any())
+        self.has_curves = bool(np.isfinite(self.curve_speed).any())
 
     def pair_gaps(self, s: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
         """Bumper gap of each pair ``(i, j)`` with ``j`` ahead of ``i`` (nan when ``j`` is not
@@ -121,7 +122,7 @@ class IDMSimulation:
             if occ.any():
                 g2 = self.start_tab[pi, self.pair_lane2] + ds
                 g = np.fmin(g, np.where(occ[pj], g2, np.nan))
-        return np.where((g > 0) & self.pair_live, g - self.half_sum, np.nan)
+        return np.where((g > 0) & self.pair_live, g - self.half_sum, np.inf)
 
     def interaction(self, s: np.ndarray, v: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
         """IDM interaction term ``max_j (s*(v_i, v_i - v_j) / gap_ij)^2`` of each body."""
@@ -129,8 +130,8 @@ class IDMSimulation:
         vi = v[self.pi]
         s_star = self.cfg.min_gap + np.maximum(
             0.0, vi * (self.pair_headway + (vi - v[self.pj]) * self.pair_inv_2sqrt_ab))
-        z = (s_star / np.maximum(gap, 0.1)) ** 2
-        return np.maximum.reduceat(np.nan_to_num(z, nan=0.0), self.seg)
+        z = s_star / np.maximum(gap, 0.1)
+        return np.maximum.reduceat(z * z, self.seg)
 
     def safe_speeds(self, s: np.ndarray, v: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
         """Largest speed of each body from which it can stop comfortably behind its leaders and
@@ -140,7 +141,7 @@ class IDMSimulation:
         room = np.maximum(gap - c.min_gap, 0.0)
         vj = v[self.pj]
         safe = np.minimum(np.sqrt(vj * vj + 2 * c.comfort_decel * room), room / self.pair_headway + vj)
-        return np.minimum.reduceat(np.where(np.isfinite(gap), safe, np.inf), self.seg)
+        return np.minimum.reduceat(safe, self.seg)
 
     def stop_gaps(self, t: int, s: np.ndarray, v: np.ndarray, states: np.ndarray,
                   committed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -175,12 +176,15 @@ class IDMSimulation:
                 gap_e, committed = self.stop_gaps(t, s, v, states, committed)
             # Desired speed: the limit and the current curve; the next curve is reached at its
             # comfortable speed by braking at the constant deceleration that just suffices.
-            v0 = np.maximum(np.minimum(v_des, self.curve_speed[rows, k]), 0.1)
-            a = self.acceleration(v, v0, z_v, gap_e)
-            vc = np.minimum(self.curve_speed[rows, k + 1], 1e3)
-            dist_next = np.clip(b.lane_start[rows, k + 1] - s, 0.5, 1e6)
-            a = np.where(v > vc, np.maximum(np.minimum(a, (vc * vc - v * v) / (2 * dist_next)), -c.max_decel), a)
-            a = np.where(moving, a, 0.0)
+            if self.has_curves:
+                v0 = np.maximum(np.minimum(v_des, self.curve_speed[rows, k]), 0.1)
+                a = self.acceleration(v, v0, z_v, gap_e)
+                vc = np.minimum(self.curve_speed[rows, k + 1], 1e3)
+                dist_next = np.clip(b.lane_start[rows, k + 1] - s, 0.5, 1e6)
+                a = np.where(v > vc, np.maximum(np.minimum(a, (vc * vc - v * v) / (2 * dist_next)), -c.max_decel), a)
+            else:
+                a = self.acceleration(v, v_des, z_v, gap_e)
+            a = a * moving
             v_new = v + a * dt
             ds = np.where(v_new < 0, v * v / (2 * np.maximum(-a, 1e-9)), 0.5 * (v + v_new) * dt)
             v = np.maximum(v_new, 0.0)

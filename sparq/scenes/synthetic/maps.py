@@ -53,6 +53,9 @@ class Reference:
     def evaluate(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``[N, 2]`` and headings ``[N]`` at arc lengths ``sigma``."""
         sigma = np.asarray(sigma, dtype=np.float64)
+        if len(self.lengths) == 1 and self.curvature[0] == 0.0:  # a straight line
+            c, s = np.cos(self.h0[0]), np.sin(self.h0[0])
+            return np.stack([self.x0[0] + sigma * c, self.y0[0] + sigma * s], axis=1), np.full(len(sigma), self.h0[0])
         i = np.clip(np.searchsorted(self.starts, sigma, side="right") - 1, 0, len(self.starts) - 1)
         ds, k, h0 = sigma - self.starts[i], self.curvature[i], self.h0[i]
         h = h0 + k * ds
@@ -122,24 +125,24 @@ def hermite_batch(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray
     return np.split(xy, start[1:]), np.maximum.reduceat(kappa, start)
 
 
-def round_corners(poly: np.ndarray, radius: float, spacing: float = 0.25) -> np.ndarray:
-    """``poly`` with every interior corner replaced by a smooth fillet (quadratic Bezier between
-    the points ``radius * tan(turn / 2)`` before and after the corner, at most half a segment)."""
-    out = [poly[:1]]
-    for i in range(1, len(poly) - 1):
-        a, v, b = poly[i - 1], poly[i], poly[i + 1]
-        d0, d1 = v - a, b - v
-        l0, l1 = float(np.linalg.norm(d0)), float(np.linalg.norm(d1))
-        turn = abs(float(np.arctan2(d0[0] * d1[1] - d0[1] * d1[0], d0 @ d1)))
-        cut = min(radius * np.tan(turn / 2), 0.5 * l0, 0.5 * l1)
-        if turn < 1e-3 or cut < 1e-3:
-            out.append(v[None])
-            continue
-        p0, p2 = v - d0 / l0 * cut, v + d1 / l1 * cut
-        t = np.linspace(0.0, 1.0, max(int(np.ceil(2 * cut / spacing)), 2) + 1)[:, None]
-        out.append((1 - t) ** 2 * p0 + 2 * t * (1 - t) * v + t**2 * p2)
-    out.append(poly[-1:])
-    return np.concatenate(out, axis=0)
+def round_corners(poly: np.ndarray, radius: float, samples: int = 9) -> np.ndarray:
+    """``poly`` with every interior corner replaced by a smooth fillet: a quadratic Bezier
+    (``samples`` points) between the points ``radius * tan(turn / 2)`` before and after the
+    corner (at most half of either segment)."""
+    if len(poly) < 3:
+        return poly
+    a, v, b = poly[:-2], poly[1:-1], poly[2:]
+    d0, d1 = v - a, b - v
+    l0, l1 = np.hypot(d0[:, 0], d0[:, 1]), np.hypot(d1[:, 0], d1[:, 1])
+    turn = np.abs(np.arctan2(d0[:, 0] * d1[:, 1] - d0[:, 1] * d1[:, 0], np.sum(d0 * d1, axis=1)))
+    cut = np.minimum(radius * np.tan(turn / 2), 0.5 * np.minimum(l0, l1))[:, None, None]
+    p0 = (v - d0 / l0[:, None] * cut[:, :, 0])[:, None, :]
+    p2 = (v + d1 / l1[:, None] * cut[:, :, 0])[:, None, :]
+    t = np.linspace(0.0, 1.0, samples)[None, :, None]
+    fillets = (1 - t) ** 2 * p0 + 2 * t * (1 - t) * v[:, None, :] + t**2 * p2
+    out = np.concatenate([poly[:1], fillets.reshape(-1, 2), poly[-1:]], axis=0)
+    step = np.diff(out, axis=0)
+    return out[np.concatenate([[True], np.hypot(step[:, 0], step[:, 1]) > 1e-9])]  # no repeated points
 
 
 def unit(angle: float) -> np.ndarray:
@@ -315,14 +318,17 @@ class World:
 
 def _segment_hits(w: World, c: Crossing) -> list[tuple[int, float, float]]:
     """Intersections of the crossing line with the lane centerline segments near it."""
+    if not hasattr(w, "_seg_box"):
+        a, b = w.lane_xy[:-1], w.lane_xy[1:]
+        inside = w.vertex_lane[:-1] == w.vertex_lane[1:]  # segments within one lane
+        w._seg_box = (np.where(inside[:, None], np.minimum(a, b), np.inf), np.maximum(a, b))
+    seg_lo, seg_hi = w._seg_box
     lo = np.minimum(c.start, c.end) - 1.0
     hi = np.maximum(c.start, c.end) + 1.0
-    a, b = w.lane_xy[:-1], w.lane_xy[1:]
-    near = np.flatnonzero(np.all((np.maximum(a, b) >= lo) & (np.minimum(a, b) <= hi), axis=1))
-    near = near[w.vertex_lane[near] == w.vertex_lane[near + 1]]  # segments inside one lane
+    near = np.flatnonzero(np.all((seg_hi >= lo) & (seg_lo <= hi), axis=1))
     if len(near) == 0:
         return []
-    a, q = a[near], b[near] - a[near]
+    a, q = w.lane_xy[near], w.lane_xy[near + 1] - w.lane_xy[near]
     p, r = c.start, c.end - c.start
     denom = q[:, 0] * r[1] - q[:, 1] * r[0]
     ap = p - a

@@ -1,115 +1,140 @@
-"""Agent paths: polylines with arc length, and where many agents are along them at many times.
+"""Agent paths: where many bodies are along their paths at many times.
 
-Every simulated body follows a path: a vehicle the centerlines of a lane sequence, a pedestrian
-a sidewalk or a crossing. Bodies sharing a path share one copy. All paths are packed into one
-array so that positions and headings of all agents at all steps come from a single
-``np.interp`` each (see :meth:`PathSet.pose`).
+Every simulated body follows a path: a vehicle the centerlines of a lane sequence (a *lane
+path*), a pedestrian a sidewalk or a crossing (a *free path*). A lane path stores only its
+lanes and where each starts along it; poses come from the map's own lane polylines, packed once
+per scene, so no polyline is copied per route. Everything is evaluated for all bodies and steps
+with a few ``np.interp`` calls (:meth:`PathSet.pose`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-_JOIN_TOL = 1e-3  # m; consecutive lanes whose joint is closer than this share the point
 
+class PackedPolylines:
+    """Polylines concatenated on one arc-length axis (consecutive ones 1 m apart), each extended
+    straight by ``extension`` m past its end (and, with ``extend_start``, before its start).
 
-class PathSet:
-    """Distinct paths. Lane paths are deduplicated by their lane sequence.
-
-    Each path is extended straight beyond its end (and, for free paths, before its start) by
-    ``extension`` metres, so bodies that run past the map's end keep moving consistently.
-    ``origin[p]`` is the arc length of the path's real start (0 for lane paths).
+    ``xy`` holds all points, ``offsets [P+1]`` where each polyline starts (CSR layout).
     """
 
-    def __init__(self, lanes: list[np.ndarray], lane_length: np.ndarray, extension: float) -> None:
-        self._lanes = lanes
-        self._lane_length = lane_length
-        self.extension = float(extension)
-        self.polys: list[np.ndarray] = []
-        self.origin: list[float] = []
-        self.lane_seq: list[tuple[int, ...]] = []
-        self.lane_start: list[np.ndarray] = []  # arc length where each lane of the sequence starts
-        self._index: dict[tuple[int, ...], int] = {}
-
-    def __len__(self) -> int:
-        return len(self.polys)
-
-    def lane_path(self, lanes: tuple[int, ...]) -> int:
-        """Index of the path along ``lanes`` (created on first use)."""
-        lanes = tuple(int(x) for x in lanes)
-        if lanes in self._index:
-            return self._index[lanes]
-        parts = [self._lanes[lanes[0]]]
-        for ln in lanes[1:]:
-            p = self._lanes[ln]
-            parts.append(p[1:] if np.linalg.norm(p[0] - parts[-1][-1]) < _JOIN_TOL else p)
-        poly = np.concatenate(parts, axis=0)
-        starts = np.concatenate([[0.0], np.cumsum(self._lane_length[list(lanes[:-1])])])
-        idx = self._add(poly, 0.0, extend_start=False)
-        self.lane_seq.append(lanes)
-        self.lane_start.append(starts)
-        self._index[lanes] = idx
-        return idx
-
-    def free_path(self, poly: np.ndarray) -> int:
-        """Index of a new path along ``poly`` (extended at both ends), e.g. a sidewalk."""
-        idx = self._add(np.asarray(poly, dtype=np.float64), self.extension, extend_start=True)
-        self.lane_seq.append(())
-        self.lane_start.append(np.zeros(0))
-        return idx
-
-    def _add(self, poly: np.ndarray, origin: float, extend_start: bool) -> int:
-        d_end = poly[-1] - poly[-2]
-        pts = [poly, (poly[-1] + d_end / np.linalg.norm(d_end) * self.extension)[None]]
+    def __init__(self, xy: np.ndarray, offsets: np.ndarray, extension: float, extend_start: bool = False) -> None:
+        first, last = offsets[:-1], offsets[1:] - 1
+        d_end = xy[last] - xy[last - 1]
+        tail = xy[last] + d_end * (extension / np.hypot(d_end[:, 0], d_end[:, 1]))[:, None]
+        xy = np.insert(xy, offsets[1:], tail, axis=0)
+        n = np.diff(offsets) + 1
         if extend_start:
-            d0 = poly[1] - poly[0]
-            pts.insert(0, (poly[0] - d0 / np.linalg.norm(d0) * self.extension)[None])
-        self.polys.append(np.concatenate(pts, axis=0))
-        self.origin.append(origin)
-        return len(self.polys) - 1
-
-    def length(self, p: int) -> float:
-        """Length of path ``p`` from its real start to its real end (extensions excluded)."""
-        seg = np.linalg.norm(np.diff(self.polys[p], axis=0), axis=1)
-        return float(seg.sum() - self.extension - self.origin[p])
-
-    def pack(self) -> PackedPaths:
-        return PackedPaths(self.polys, np.asarray(self.origin))
-
-
-class PackedPaths:
-    """All paths concatenated on one arc-length axis (consecutive paths 1 m apart)."""
-
-    def __init__(self, polys: list[np.ndarray], origin: np.ndarray) -> None:
-        n = np.array([len(p) for p in polys])
+            f = first + np.arange(len(first))  # first points after inserting the tails
+            d0 = xy[f + 1] - xy[f]
+            head = xy[f] - d0 * (extension / np.hypot(d0[:, 0], d0[:, 1]))[:, None]
+            xy = np.insert(xy, f, head, axis=0)
+            n = n + 1
         first = np.concatenate([[0], np.cumsum(n)[:-1]])
         last = first + n - 1
-        xy = np.concatenate(polys, axis=0)
         d = np.diff(xy, axis=0)
         seg = np.sqrt(np.sum(d * d, axis=1))
         inner = np.ones(len(seg), bool)
-        inner[last[:-1]] = False  # the joint between one path's end and the next one's start
-        seg_gap = np.where(inner, seg, 1.0)
-        cum = np.concatenate([[0.0], np.cumsum(seg_gap)])
+        inner[last[:-1]] = False  # the joint between one polyline's end and the next one's start
+        cum = np.concatenate([[0.0], np.cumsum(np.where(inner, seg, 1.0))])
         self.xy, self.s = xy, cum
-        self.base = cum[first]
-        self.lengths = cum[last] - self.base
-        self.origin = origin
-        # Tangent headings at segment midpoints, plus each path's ends (so interpolation never
-        # mixes two paths), unwrapped along each path.
+        self.base = cum[first] + (extension if extend_start else 0.0)  # arc length of each real start
+        self.end = cum[last]  # arc length of each extended end
+        self.start = cum[first]
+        # Tangent headings at segment midpoints plus each polyline's two ends (so interpolation
+        # never mixes two polylines), unwrapped along each.
+        # Table entry per point j: the polyline's start (j first) or the midpoint of the segment
+        # ending at j; then each polyline's end inserted after its last point. Already sorted.
         h = np.arctan2(d[:, 1], d[:, 0])
-        mids = 0.5 * (cum[1:] + cum[:-1])
-        first_seg, last_seg = first, last - 1
-        hs = np.concatenate([mids[inner], cum[first], cum[last]])
-        hv = np.concatenate([h[inner], h[first_seg], h[last_seg]])
-        order = np.argsort(hs, kind="stable")
-        self.h_s, self.h = hs[order], np.unwrap(hv[order])
+        is_first = np.zeros(len(xy), bool)
+        is_first[first] = True
+        prev = np.maximum(np.arange(len(xy)) - 1, 0)
+        hs = np.where(is_first, cum, 0.5 * (cum + cum[prev]))
+        hv = np.where(is_first, np.append(h, 0.0), h[prev])
+        self.h_s = np.insert(hs, last + 1, cum[last])
+        self.h = np.unwrap(np.insert(hv, last + 1, h[last - 1]))
+
+    @staticmethod
+    def from_list(polys: list[np.ndarray], extension: float, extend_start: bool = False) -> PackedPolylines:
+        offsets = np.concatenate([[0], np.cumsum([len(p) for p in polys])])
+        return PackedPolylines(np.concatenate(polys, axis=0), offsets, extension, extend_start)
+
+    def pose(self, index: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y, tangent heading at arc lengths ``s`` (from each real start) on polylines ``index``."""
+        g = np.clip(self.base[index] + s, self.start[index], self.end[index])
+        return np.interp(g, self.s, self.xy[:, 0]), np.interp(g, self.s, self.xy[:, 1]), np.interp(g, self.h_s, self.h)
+
+
+class PathSet:
+    """Distinct paths; lane paths are deduplicated by their lane sequence.
+
+    Bodies that run past the end of a path keep going straight along its last direction (up to
+    ``extension`` m), and pedestrians may start before a free path's start (from the same
+    distance back).
+    """
+
+    def __init__(self, lane_xy: np.ndarray, lane_offsets: np.ndarray, lane_length: np.ndarray,
+                 extension: float) -> None:
+        self._lane_xy, self._lane_offsets = lane_xy, lane_offsets
+        self._lane_length = np.asarray(lane_length)
+        self.extension = float(extension)
+        self.lane_seq: list[tuple[int, ...]] = []  # () for free paths
+        self.lane_start: list[np.ndarray] = []  # arc length where each lane of the sequence starts
+        self.free_poly: list[np.ndarray | None] = []
+        self._index: dict[tuple[int, ...], int] = {}
+
+    def __len__(self) -> int:
+        return len(self.lane_seq)
+
+    def lane_path(self, lanes: tuple[int, ...]) -> int:
+        """Index of the path along ``lanes`` (consecutive successors; created on first use)."""
+        lanes = tuple(int(x) for x in lanes)
+        idx = self._index.get(lanes)
+        if idx is None:
+            idx = self._index[lanes] = len(self.lane_seq)
+            self.lane_seq.append(lanes)
+            self.lane_start.append(np.concatenate([[0.0], np.cumsum(self._lane_length[list(lanes)])]))
+            self.free_poly.append(None)
+        return idx
+
+    def free_path(self, poly: np.ndarray) -> int:
+        """Index of a new path along the polyline ``poly`` (e.g. a sidewalk or a crossing)."""
+        self.lane_seq.append(())
+        self.lane_start.append(np.zeros(1))
+        self.free_poly.append(np.asarray(poly, dtype=np.float64))
+        return len(self.lane_seq) - 1
 
     def pose(self, path: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """x, y, tangent heading of bodies on ``path [N]`` at arc lengths ``s [N, T]`` (from the
-        path's real start)."""
-        g = self.base[path][:, None] + np.clip(s + self.origin[path][:, None], 0.0, self.lengths[path][:, None])
-        x = np.interp(g, self.s, self.xy[:, 0])
-        y = np.interp(g, self.s, self.xy[:, 1])
-        h = np.interp(g, self.h_s, self.h)
+        """x, y and tangent heading ``[N, T]`` of bodies on ``path [N]`` at arc lengths ``s [N, T]``."""
+        x, y, h = np.empty(s.shape), np.empty(s.shape), np.empty(s.shape)
+        is_free = np.array([self.free_poly[p] is not None for p in path], bool)
+        on_lanes = np.flatnonzero(~is_free)
+        if len(on_lanes):
+            lanes_of, starts_of = self._lane_tables()
+            p = path[on_lanes]
+            lanes, starts = lanes_of[p], starts_of[p]  # [N, K], [N, K]
+            sl = s[on_lanes]
+            k = np.maximum(np.sum(sl[..., None] >= starts[:, None, :], axis=-1) - 1, 0)
+            row = np.arange(len(on_lanes))[:, None]
+            packed = PackedPolylines(self._lane_xy, self._lane_offsets, self.extension)
+            x[on_lanes], y[on_lanes], h[on_lanes] = packed.pose(lanes[row, k], sl - starts[row, k])
+        free = np.flatnonzero(is_free)
+        if len(free):
+            used = sorted(set(int(p) for p in path[free]))
+            packed = PackedPolylines.from_list([self.free_poly[p] for p in used], self.extension, extend_start=True)
+            where = {p: i for i, p in enumerate(used)}
+            idx = np.array([where[int(p)] for p in path[free]])[:, None]
+            x[free], y[free], h[free] = packed.pose(idx, s[free])
         return x, y, h
+
+    def _lane_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """``[P, K]`` lanes of every path (-1 padded; free paths empty) and where each starts
+        (+inf padded)."""
+        K = max(len(q) for q in self.lane_seq)
+        lanes = np.full((len(self.lane_seq), K), -1, np.int64)
+        starts = np.full((len(self.lane_seq), K), np.inf)
+        for p, q in enumerate(self.lane_seq):
+            lanes[p, :len(q)] = q
+            starts[p, :len(q)] = self.lane_start[p][:len(q)]
+        return lanes, starts

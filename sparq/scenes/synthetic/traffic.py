@@ -93,7 +93,7 @@ class Placer:
 
     def __init__(self, world: World, cfg: SyntheticConfig, rng: np.random.Generator) -> None:
         self.w, self.cfg, self.rng = world, cfg, rng
-        self.paths = PathSet(world.lanes, world.lane_length, extension=300.0)
+        self.paths = PathSet(world.lane_xy, world.lane_offsets, world.lane_length, extension=300.0)
         self.bodies = Bodies()
         self.on_lane: dict[int, list[tuple[float, float, int]]] = {}  # lane -> (s, half length, body)
         self.sim_s = float(cfg.step_lengths().sum())
@@ -529,9 +529,7 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
         S, _ = sim.run(table, dts)
         s_all[idm] = S
     s_win = s_all[:, -(H + 2):]  # one step before the history to one after t0
-    packed = sc.paths.pack()
-    path = b["path"]
-    x, y, h = packed.pose(path, s_win)
+    x, y, h = sc.paths.pose(b["path"], s_win)
     d, dd = _lateral_offsets(b, s_win)
     nx, ny = -np.sin(h), np.cos(h)
     x, y = x + d * nx, y + d * ny
@@ -574,7 +572,7 @@ def _idm_bodies(sc: Scenario, b: dict[str, np.ndarray], idm: np.ndarray,
     evs = []
     for m, (p, q) in enumerate(zip(b["path"][idm], seqs)):
         lanes[m, :len(q)] = q
-        st = paths.lane_start[p]
+        st = paths.lane_start[p][:-1]
         start[m, :len(q)] = st
         if p not in ev_cache:
             ev_cache[p] = [(st[k] + s, row) for k, ln in enumerate(q) for s, row in lane_events.get(ln, [])]
