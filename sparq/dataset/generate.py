@@ -63,6 +63,8 @@ def set_specs(ds: DictConfig) -> list[SetSpec]:
     if sets:
         out = [SetSpec(str(s["name"]), int(s["num_scenes"]), int(s["failures_per_scene"])) for s in sets]
     else:
+        require(ds.num_scenes is not None, "dataset.num_scenes",
+                "must be a number for an endless source such as generator=synthetic")
         out = [SetSpec(str(ds.get("set_name", "main")), int(ds.num_scenes), int(ds.failures_per_scene))]
     names = [s.name for s in out]
     require(len(set(names)) == len(names), "dataset.sets", f"set names must be unique, got {names}")
@@ -78,41 +80,71 @@ def _set_id(name: str) -> int:
     return zlib.crc32(name.encode())
 
 
-def split_scenes(ds: DictConfig, s: SetSpec) -> dict[str, np.ndarray]:
-    """Scene indices of each split (by scene: no scene is in two splits), exact proportions."""
+def split_scenes(ds: DictConfig, s: SetSpec, groups: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Scene indices of each split, in exact proportions of ``dataset.splits``. Splits are by
+    scene (no scene is in two splits); with ``groups`` (a group id per scene, e.g. the log a
+    real scene was cut from) whole groups are assigned, so overlapping scenes never leak."""
     fr = {k: float(ds.splits[k]) for k in SPLITS}
     require(all(v >= 0 for v in fr.values()) and abs(sum(fr.values()) - 1.0) < 1e-6, "dataset.splits",
             f"fractions must be >= 0 and sum to 1, got {fr}")
-    perm = np.random.default_rng([int(ds.seed), _set_id(s.name), 7]).permutation(s.num_scenes)
-    n_val = int(round(fr["val"] * s.num_scenes))
-    n_test = int(round(fr["test"] * s.num_scenes))
-    n_train = s.num_scenes - n_val - n_test
-    return {"train": np.sort(perm[:n_train]), "val": np.sort(perm[n_train:n_train + n_val]),
-            "test": np.sort(perm[n_train + n_val:])}
+    ids = np.arange(s.num_scenes) if groups is None else np.unique(groups[:s.num_scenes])
+    perm = ids[np.random.default_rng([int(ds.seed), _set_id(s.name), 7]).permutation(len(ids))]
+    n_val = int(round(fr["val"] * len(ids)))
+    n_test = int(round(fr["test"] * len(ids)))
+    n_train = len(ids) - n_val - n_test
+    parts = {"train": perm[:n_train], "val": perm[n_train:n_train + n_val], "test": perm[n_train + n_val:]}
+    if groups is None:
+        return {k: np.sort(v) for k, v in parts.items()}
+    g = groups[:s.num_scenes]
+    return {k: np.flatnonzero(np.isin(g, v)) for k, v in parts.items()}
 
 
-def plan_shards(ds: DictConfig) -> list[ShardSpec]:
+def plan_shards(ds: DictConfig, groups: np.ndarray | None = None) -> list[ShardSpec]:
     """Every shard of the dataset in a fixed global order."""
     per = int(ds.scenes_per_shard)
     require(per >= 1, "dataset.scenes_per_shard", f"must be >= 1, got {per}")
     out = []
     for s in set_specs(ds):
-        for split, idx in split_scenes(ds, s).items():
+        for split, idx in split_scenes(ds, s, groups).items():
             for j in range(0, len(idx), per):
                 out.append(ShardSpec(s, split, j // per, tuple(int(i) for i in idx[j:j + per])))
     return out
 
 
-def job_shards(ds: DictConfig) -> list[ShardSpec]:
+def job_shards(ds: DictConfig, groups: np.ndarray | None = None) -> list[ShardSpec]:
     """The shards of job ``dataset.job`` out of ``dataset.num_jobs`` (round robin)."""
     n, j = int(ds.num_jobs), int(ds.job)
     require(n >= 1, "dataset.num_jobs", f"must be >= 1, got {n}")
     require(0 <= j < n, "dataset.job", f"must be in [0, {n}), got {j}")
-    return [sh for i, sh in enumerate(plan_shards(ds)) if i % n == j]
+    return [sh for i, sh in enumerate(plan_shards(ds, groups)) if i % n == j]
 
 
-def scene_seed(ds: DictConfig, s: SetSpec, scene_index: int) -> int:
+def scene_seed(ds: DictConfig, s: SetSpec, scene_index: int, finite: bool = False) -> int:
+    """The seed the source builds scene ``scene_index`` of set ``s`` from. A finite source (real
+    logs, with ``__len__``) is indexed directly, so every scene is used once."""
+    if finite:
+        return scene_index
     return int(np.random.SeedSequence([int(ds.seed), _set_id(s.name), scene_index]).generate_state(1)[0])
+
+
+def fit_to_source(cfg: DictConfig, source: Any) -> tuple[DictConfig, np.ndarray | None]:
+    """For a finite source: check the dataset fits it (``dataset.num_scenes: null`` means all of
+    it) and return its split groups; an infinite source is returned unchanged."""
+    if not hasattr(source, "__len__"):
+        return cfg, None
+    n = len(source)
+    ds = cfg.dataset
+    if ds.get("sets"):
+        raise ConfigError("dataset.sets: several sets need an endless source (e.g. generator=synthetic); "
+                          f"this source has {n} scenes")
+    if ds.num_scenes is None:
+        cfg = cfg.copy()
+        OmegaConf.update(cfg, "dataset.num_scenes", n, merge=False)
+    elif int(ds.num_scenes) > n:
+        raise ConfigError(f"dataset.num_scenes: {int(ds.num_scenes)} requested but the source has only {n} "
+                          "scenes (use dataset.num_scenes=null for all of them)")
+    groups = source.split_groups() if hasattr(source, "split_groups") else None
+    return cfg, groups
 
 
 @dataclass
@@ -185,8 +217,9 @@ def code_version() -> str:
 
 def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupStats,
                   progress: Any = None) -> Iterator[dict[str, Any]]:
+    finite = hasattr(pipe.source, "__len__")
     for i in sh.scenes:
-        seed = scene_seed(ds, sh.set, i)
+        seed = scene_seed(ds, sh.set, i, finite)
         scene, plans, labels = pipe.group(seed, sh.set.failures_per_scene)
         stats.add(plans.mask, labels)
         meta = {"set": sh.set.name, "split": sh.split, "scene_index": i, "seed": seed,
@@ -197,10 +230,10 @@ def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupSta
             progress.update(sh.set.failures_per_scene)
 
 
-def build_pipeline(cfg: DictConfig) -> Pipeline:
+def build_pipeline(cfg: DictConfig, source: Any = None) -> Pipeline:
     from hydra.utils import instantiate
 
-    return Pipeline(source=instantiate(cfg.generator), tree_cfg=TreeConfig.from_conf(cfg.planner.tree),
+    return Pipeline(source=instantiate(cfg.generator) if source is None else source, tree_cfg=TreeConfig.from_conf(cfg.planner.tree),
                     labeller_cfg=LabellerConfig.from_conf(cfg.planner.rules, cfg.planner.predictor),
                     failure_cfg=FailureConfig.from_conf(cfg.failure))
 
@@ -212,11 +245,15 @@ def generate(cfg: DictConfig) -> dict[str, Any]:
 
     from sparq.dataset.manifest import write_manifest
 
+    from hydra.utils import instantiate
+
+    source = instantiate(cfg.generator)
+    cfg, groups = fit_to_source(cfg, source)
     ds = cfg.dataset
     out_dir = Path(cfg.out_dir)
-    shards = job_shards(ds)
+    shards = job_shards(ds, groups)
     todo = [sh for sh in shards if not shard_complete(sh.path(out_dir))]
-    pipe = build_pipeline(cfg) if todo else None
+    pipe = build_pipeline(cfg, source) if todo else None
     total = sum(len(sh.scenes) * sh.set.failures_per_scene for sh in todo)
     t0 = time.perf_counter()
     with tqdm(total=total, unit="sample", desc=f"job {int(ds.job)}/{int(ds.num_jobs)}",
@@ -241,7 +278,7 @@ def generate(cfg: DictConfig) -> dict[str, Any]:
     jobs_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(jobs_dir / "config.yaml", OmegaConf.to_yaml(_without_job_keys(cfg)))
     atomic_write_text(jobs_dir / f"job-{int(ds.job)}-of-{int(ds.num_jobs)}.json", json.dumps(summary, indent=1))
-    if all(shard_complete(sh.path(out_dir)) for sh in plan_shards(ds)):
+    if all(shard_complete(sh.path(out_dir)) for sh in plan_shards(ds, groups)):
         write_manifest(out_dir, cfg)
     return summary
 

@@ -192,6 +192,11 @@ class ScenarioNetSource:
                                f"skipped: {dict(self.skipped)}")
         return self.index[index % n]
 
+    def split_groups(self) -> np.ndarray:
+        """``[len]`` log number of every scene: scenes cut from one log overlap in time, so a
+        dataset puts all of them in the same split."""
+        return np.array([e.file for e in self.index], dtype=np.int64)
+
     def scenes_per_log(self) -> dict[str, int]:
         """Number of scenes cut from each file (keyed by file name, or path where names repeat)."""
         names = [f.name for f in self.files]
