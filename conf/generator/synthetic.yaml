@@ -9,8 +9,9 @@ horizon: 50              # plan steps after t0; light states are given for t0 an
 warmup_s: 2.5            # s simulated before the history window starts ...
 warmup_dt: 0.5           # ... in steps of this length (s); the history is simulated at dt
 agent_radius: 100.0      # m, agents farther than this from the ego at t0 are left out
-spawn_margin: 30.0       # m; bodies are placed within agent_radius + this (+ half the ego's
-                         # expected travel) of where the ego will be during the history
+spawn_margin: 30.0       # m; bodies are placed within agent_radius + this (+ the ego's expected
+spawn_lookahead: 0.5     # travel times this) of a point this share of that travel ahead of the ego
+path_extension: 300.0    # m; bodies that leave the map keep going straight this far
 overlap_margin: 0.05     # m, footprints are inflated by this in the t0 overlap test
 world_offset: 500.0      # m, the map is placed at a random offset within +-this and a random yaw
 lane_spacing: 1.0        # m, largest distance between centerline points of road lanes
@@ -45,6 +46,7 @@ curved:
   speed_limit: [8.0, 30.0]              # m/s, capped at sqrt(max_lateral_acc * radius)
   radius: [40.0, 400.0]                 # m
   turn_angle_deg: [20.0, 120.0]
+  left_prob: 0.5                        # the curve turns left (else right)
   max_arc_length: 260.0                 # m, the turn angle is reduced to keep the arc shorter
   lead_in: [40.0, 140.0]                # m of straight road before the arc
   lead_out: 220.0                       # m of straight road after the arc
@@ -68,6 +70,8 @@ merge:
   ramp_length: [90.0, 140.0]            # m (along the main road) of the converging curve
   ramp_lead_in: 80.0                    # m of straight ramp before the curve
   ramp_ego_prob: 0.35                   # the ego starts on the ramp
+  ego_merge_clearance: 10.0             # m; an ego on the main road starts this far before the merge
+  ego_ramp_end_clearance: 40.0          # m; an ego on the ramp starts this far before its end
 
 signals:
   green_s: [6.0, 12.0]                  # s, per approach
@@ -83,18 +87,29 @@ vehicles:
     truck: {weight: 0.08, length: {mean: 9.5, std: 1.5, min: 7.0, max: 12.5}, width: {mean: 2.5, std: 0.05, min: 2.35, max: 2.6}, max_accel: [0.6, 1.2]}
   density_per_100m: [1.0, 4.5]          # vehicles per 100 m of lane (drawn per scene)
   spawn_gap: [1.5, 4.0]                 # m, smallest bumper gap between spawned vehicles
+  spawn_end_margin: 3.0                 # m kept free before the end of a spawn lane
   speed_factor: {mean: 1.0, std: 0.08, min: 0.8, max: 1.15}   # desired speed / speed limit
   slow_prob: 0.08                       # a vehicle that drives well below the limit
   slow_factor: [0.35, 0.65]
   lane_change_prob: 0.08                # a moving vehicle on a multi-lane road changes lane
   lane_change_duration_s: [3.0, 5.0]
   lane_change_start: [0.0, 30.0]        # m after its start where the lane change begins
+  lane_change_min_speed: 3.0            # m/s, slower vehicles do not change lanes
+  lane_change_min_distance: 15.0        # m, shortest lane change
+  lane_change_clearance: 10.0           # m; the target lane must be free this far around
   double_parked_prob: 0.25              # scene has a vehicle stopped in a travel lane
   double_parked_ego_lane_prob: 0.6      # ... of which it is in the ego's lane ahead
   double_parked_ahead: [25.0, 75.0]     # m ahead of the ego's start (ego-lane case)
+  double_parked_position: [0.2, 0.8]    # share of a random lane's length (other case)
+  double_parked_lateral: [0.0, 0.4]     # m to the right of the lane centre
+  double_parked_end_clearance: 8.0      # m; not this close to the lane's end
+  double_parked_gap: 1.0                # m, smallest bumper gap to bodies already placed
   curb_parked_per_100m: [0.0, 3.0]      # parked at the kerb (urban roads), per 100 m
   curb_gap: 0.3                         # m between kerb-parked vehicles and the road edge
-  path_extra: 120.0                     # m of path beyond what the warm-up needs
+  curb_parked_max_length: 6.0           # m, longer classes do not park at the kerb
+  curb_parked_spacing: 1.0              # m, smallest gap between kerb-parked vehicles
+  kerb_clearance: [5.0, 20.0]           # m kept free after a lane's start and before its end
+  crossing_clearance: 10.0              # m kept free of kerb parking around a crossing
 
 idm:
   comfort_decel: 2.0                    # m/s^2 (b)
@@ -104,14 +119,19 @@ idm:
   exponent: 4.0                         # delta
   yellow_decel: 3.0                     # m/s^2; stop at yellow if this deceleration suffices
   curve_lateral_acc: 2.5                # m/s^2, sets the desired speed in curves
-  curve_lookahead_s: 4.0                # s, look ahead at curves at the current speed
-  stop_buffer: 1.0                      # m kept before a stop line or occupied crossing
+  stop_buffer: 0.5                      # m kept before a stop line or occupied crossing
+  stop_overshoot: 0.5                   # m; a body whose front is further past a stop ignores it
+  initial_speed_passes: 6               # passes (front to back) limiting the start speeds
 
 cyclists:
   prob: 0.3                             # urban scene has cyclists
   count: [1, 3]
   speed: [3.0, 7.0]                     # m/s
   edge_clearance: 0.4                   # m between the cyclist and the right lane edge
+  end_clearance: 10.0                   # m; not placed this close to a lane's end
+  spawn_gap: 3.0                        # m, smallest gap to bodies already in the lane
+  max_accel: 1.0                        # m/s^2 (IDM a)
+  time_headway: 1.0                     # s (IDM T)
   length: {mean: 1.8, std: 0.1, min: 1.5, max: 2.0}
   width: {mean: 0.65, std: 0.05, min: 0.5, max: 0.8}
 
@@ -126,6 +146,12 @@ pedestrians:
   crossing_progress: [-0.3, 0.8]        # where a crosser is at t0, fraction of the crossing
   yield_lateral: 1.5                    # m, vehicles yield when a crosser is this close to their lane
   yield_lookahead_s: 2.0                # s, ... or will be within this time
+  forward_prob: 0.5                     # walks in the direction the sidewalk/crossing is drawn
+  crossing_lateral: 0.6                 # share of the crosswalk half-width crossers spread over
+  waiting_position: [0.0, 0.5]          # m from the crossing's sidewalk end where one waits
+  jaywalk_position: [0.15, 0.6]         # share of the road's length where jaywalkers cross
+  jaywalk_half_width: 0.5               # m, half-width of the strip vehicles keep clear
+  corner_radius: 1.5                    # m, fillet of sidewalk corners at intersections
   length: {mean: 0.6, std: 0.08, min: 0.4, max: 0.8}
   width: {mean: 0.6, std: 0.08, min: 0.4, max: 0.8}
 
@@ -134,6 +160,8 @@ static:
   count: [1, 4]
   size: [0.4, 0.7]                      # m, square footprint
   lane_intrusion: [0.0, 0.6]            # m that the object reaches into the rightmost lane
+  spacing: 2.5                          # m between consecutive objects
+  clearance: [10.0, 20.0]               # m kept free after a lane's start and before its end
 
 ego:
   length: 4.6                           # m

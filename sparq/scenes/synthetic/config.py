@@ -187,6 +187,7 @@ class CurvedConfig:
     speed_limit: Range
     radius: Range
     turn_angle_deg: Range
+    left_prob: float
     max_arc_length: float
     lead_in: Range
     lead_out: float
@@ -197,6 +198,7 @@ class CurvedConfig:
         p = "curved."
         return CurvedConfig(_range(d, "speed_limit", p, lo=0.0, lo_open=True, hi=40.0),
                             _range(d, "radius", p, lo=20.0), _range(d, "turn_angle_deg", p, lo=0.0, hi=180.0),
+                            _prob(d, "left_prob", p),
                             _num(d, "max_arc_length", p, lo=0.0, lo_open=True), _range(d, "lead_in", p, lo=10.0),
                             _num(d, "lead_out", p, lo=100.0), _num(d, "max_lateral_acc", p, lo=0.0, lo_open=True))
 
@@ -234,6 +236,8 @@ class MergeConfig:
     ramp_length: Range
     ramp_lead_in: float
     ramp_ego_prob: float
+    ego_merge_clearance: float
+    ego_ramp_end_clearance: float
 
     @staticmethod
     def read(d: Mapping) -> MergeConfig:
@@ -241,7 +245,8 @@ class MergeConfig:
         c = MergeConfig(_range(d, "speed_limit", p, lo=0.0, lo_open=True, hi=40.0), _range(d, "length", p, lo=150.0),
                         _range(d, "merge_position", p, lo=0.0, lo_open=True), _range(d, "ramp_offset", p, lo=5.0),
                         _range(d, "ramp_length", p, lo=20.0), _num(d, "ramp_lead_in", p, lo=10.0),
-                        _prob(d, "ramp_ego_prob", p))
+                        _prob(d, "ramp_ego_prob", p), _num(d, "ego_merge_clearance", p, lo=0.0),
+                        _num(d, "ego_ramp_end_clearance", p, lo=0.0))
         require(c.merge_position.hi < c.length.lo - 100.0, p + "merge_position",
                 "must leave at least 100 m of main road after the merge")
         return c
@@ -277,18 +282,29 @@ class VehicleConfig:
     classes: tuple[VehicleClass, ...]
     density_per_100m: Range
     spawn_gap: Range
+    spawn_end_margin: float
     speed_factor: Normal
     slow_prob: float
     slow_factor: Range
     lane_change_prob: float
     lane_change_duration_s: Range
     lane_change_start: Range
+    lane_change_min_speed: float
+    lane_change_min_distance: float
+    lane_change_clearance: float
     double_parked_prob: float
     double_parked_ego_lane_prob: float
     double_parked_ahead: Range
+    double_parked_position: Range
+    double_parked_lateral: Range
+    double_parked_end_clearance: float
+    double_parked_gap: float
     curb_parked_per_100m: Range
     curb_gap: float
-    path_extra: float
+    curb_parked_max_length: float
+    curb_parked_spacing: float
+    kerb_clearance: Range
+    crossing_clearance: float
 
     @staticmethod
     def read(d: Mapping) -> VehicleConfig:
@@ -304,11 +320,18 @@ class VehicleConfig:
         require(sum(c.weight for c in classes) > 0, p + "classes", "class weights must not all be zero")
         return VehicleConfig(
             tuple(classes), _range(d, "density_per_100m", p, lo=0.0), _range(d, "spawn_gap", p, lo=0.0, lo_open=True),
+            _num(d, "spawn_end_margin", p, lo=0.0),
             _normal(d, "speed_factor", p), _prob(d, "slow_prob", p), _range(d, "slow_factor", p, lo=0.0, lo_open=True, hi=1.0),
             _prob(d, "lane_change_prob", p), _range(d, "lane_change_duration_s", p, lo=0.5),
-            _range(d, "lane_change_start", p, lo=0.0), _prob(d, "double_parked_prob", p),
+            _range(d, "lane_change_start", p, lo=0.0), _num(d, "lane_change_min_speed", p, lo=0.0),
+            _num(d, "lane_change_min_distance", p, lo=1.0), _num(d, "lane_change_clearance", p, lo=0.0),
+            _prob(d, "double_parked_prob", p),
             _prob(d, "double_parked_ego_lane_prob", p), _range(d, "double_parked_ahead", p, lo=0.0, lo_open=True),
-            _range(d, "curb_parked_per_100m", p, lo=0.0), _num(d, "curb_gap", p, lo=0.0), _num(d, "path_extra", p, lo=0.0))
+            _range(d, "double_parked_position", p, lo=0.0, hi=1.0), _range(d, "double_parked_lateral", p, lo=0.0),
+            _num(d, "double_parked_end_clearance", p, lo=0.0), _num(d, "double_parked_gap", p, lo=0.0),
+            _range(d, "curb_parked_per_100m", p, lo=0.0), _num(d, "curb_gap", p, lo=0.0),
+            _num(d, "curb_parked_max_length", p, lo=0.0, lo_open=True), _num(d, "curb_parked_spacing", p, lo=0.0),
+            _range(d, "kerb_clearance", p, lo=0.0), _num(d, "crossing_clearance", p, lo=0.0))
 
 
 @dataclass(frozen=True)
@@ -320,8 +343,9 @@ class IDMConfig:
     exponent: float
     yellow_decel: float
     curve_lateral_acc: float
-    curve_lookahead_s: float
     stop_buffer: float
+    stop_overshoot: float
+    initial_speed_passes: int
 
     @staticmethod
     def read(d: Mapping) -> IDMConfig:
@@ -329,8 +353,9 @@ class IDMConfig:
         c = IDMConfig(_num(d, "comfort_decel", p, lo=0.0, lo_open=True), _num(d, "max_decel", p, lo=0.0, lo_open=True),
                       _num(d, "min_gap", p, lo=0.0, lo_open=True), _range(d, "time_headway", p, lo=0.0, lo_open=True),
                       _num(d, "exponent", p, lo=0.0, lo_open=True), _num(d, "yellow_decel", p, lo=0.0, lo_open=True),
-                      _num(d, "curve_lateral_acc", p, lo=0.0, lo_open=True), _num(d, "curve_lookahead_s", p, lo=0.0),
-                      _num(d, "stop_buffer", p, lo=0.0))
+                      _num(d, "curve_lateral_acc", p, lo=0.0, lo_open=True),
+                      _num(d, "stop_buffer", p, lo=0.0), _num(d, "stop_overshoot", p, lo=0.0),
+                      _int(d, "initial_speed_passes", p, lo=0))
         require(c.max_decel >= c.comfort_decel, p + "max_decel", "must be >= idm.comfort_decel")
         return c
 
@@ -341,6 +366,10 @@ class CyclistConfig:
     count: Range
     speed: Range
     edge_clearance: float
+    end_clearance: float
+    spawn_gap: float
+    max_accel: float
+    time_headway: float
     length: Normal
     width: Normal
 
@@ -348,7 +377,9 @@ class CyclistConfig:
     def read(d: Mapping) -> CyclistConfig:
         p = "cyclists."
         return CyclistConfig(_prob(d, "prob", p), _range(d, "count", p, lo=0.0), _range(d, "speed", p, lo=0.0, lo_open=True),
-                             _num(d, "edge_clearance", p, lo=0.0), _normal(d, "length", p), _normal(d, "width", p))
+                             _num(d, "edge_clearance", p, lo=0.0), _num(d, "end_clearance", p, lo=0.0),
+                             _num(d, "spawn_gap", p, lo=0.0), _num(d, "max_accel", p, lo=0.0, lo_open=True),
+                             _num(d, "time_headway", p, lo=0.0, lo_open=True), _normal(d, "length", p), _normal(d, "width", p))
 
 
 @dataclass(frozen=True)
@@ -363,6 +394,12 @@ class PedestrianConfig:
     crossing_progress: Range
     yield_lateral: float
     yield_lookahead_s: float
+    forward_prob: float
+    crossing_lateral: float
+    waiting_position: Range
+    jaywalk_position: Range
+    jaywalk_half_width: float
+    corner_radius: float
     length: Normal
     width: Normal
 
@@ -374,6 +411,9 @@ class PedestrianConfig:
             _prob(d, "standing_prob", p), _prob(d, "crossing_prob", p), _range(d, "crossing_count", p, lo=1.0),
             _prob(d, "waiting_prob", p), _prob(d, "jaywalk_prob", p), _range(d, "crossing_progress", p),
             _num(d, "yield_lateral", p, lo=0.0), _num(d, "yield_lookahead_s", p, lo=0.0),
+            _prob(d, "forward_prob", p), _num(d, "crossing_lateral", p, lo=0.0, hi=1.0),
+            _range(d, "waiting_position", p, lo=0.0), _range(d, "jaywalk_position", p, lo=0.0, hi=1.0),
+            _num(d, "jaywalk_half_width", p, lo=0.0, lo_open=True), _num(d, "corner_radius", p, lo=0.0),
             _normal(d, "length", p), _normal(d, "width", p))
 
 
@@ -383,12 +423,15 @@ class StaticConfig:
     count: Range
     size: Range
     lane_intrusion: Range
+    spacing: float
+    clearance: Range
 
     @staticmethod
     def read(d: Mapping) -> StaticConfig:
         p = "static."
         return StaticConfig(_prob(d, "prob", p), _range(d, "count", p, lo=0.0), _range(d, "size", p, lo=0.0, lo_open=True),
-                            _range(d, "lane_intrusion", p, lo=0.0))
+                            _range(d, "lane_intrusion", p, lo=0.0), _num(d, "spacing", p, lo=0.0),
+                            _range(d, "clearance", p, lo=0.0))
 
 
 @dataclass(frozen=True)
@@ -426,6 +469,8 @@ class SyntheticConfig:
     warmup_dt: float
     agent_radius: float
     spawn_margin: float
+    spawn_lookahead: float
+    path_extension: float
     overlap_margin: float
     world_offset: float
     lane_spacing: float
@@ -481,6 +526,8 @@ class SyntheticConfig:
             warmup_dt=_num(d, "warmup_dt", "", lo=0.0, lo_open=True, hi=0.5),
             agent_radius=_num(d, "agent_radius", "", lo=0.0, lo_open=True),
             spawn_margin=_num(d, "spawn_margin", "", lo=0.0),
+            spawn_lookahead=_num(d, "spawn_lookahead", "", lo=0.0, hi=1.0),
+            path_extension=_num(d, "path_extension", "", lo=1.0),
             overlap_margin=_num(d, "overlap_margin", "", lo=0.0), world_offset=_num(d, "world_offset", "", lo=0.0, hi=1e5),
             lane_spacing=_num(d, "lane_spacing", "", lo=0.05, hi=1.0),
             connector_spacing=_num(d, "connector_spacing", "", lo=0.05, hi=1.0),

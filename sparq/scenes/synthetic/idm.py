@@ -152,7 +152,7 @@ class IDMSimulation:
         egap = b.event_s - (s + b.half_length)[:, None]
         yellow = st == LIGHT_YELLOW
         committed = (committed | (yellow & (egap > (v * v / (2 * c.yellow_decel))[:, None]))) & (st != LIGHT_GREEN)
-        blocked = (egap > -0.5) & ((st == BLOCKED) | (yellow & committed))
+        blocked = (egap > -c.stop_overshoot) & ((st == BLOCKED) | (yellow & committed))
         return np.where(blocked, egap, np.inf).min(axis=1), committed
 
     def run(self, states: np.ndarray, dts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -495,7 +495,7 @@ def build_curved(cfg: SyntheticConfig, rng: np.random.Generator) -> World:
     width = cfg.road.lane_width.sample(rng)
     n_fwd, n_bwd = _lane_counts(cfg, rng, rng.random() < cfg.road.oncoming_prob)
     angle = min(np.deg2rad(c.turn_angle_deg.sample(rng)), c.max_arc_length / radius)
-    sign = 1.0 if rng.random() < 0.5 else -1.0
+    sign = 1.0 if rng.random() < c.left_prob else -1.0
     pieces = [(c.lead_in.sample(rng), 0.0), (radius * angle, sign / radius), (c.lead_out, 0.0)]
     ref = Reference(np.zeros(2), 0.0, pieces)
     road = add_road(w, ref, n_fwd, n_bwd, width, limit, cfg.lane_spacing, cfg.line_spacing)
@@ -513,8 +513,8 @@ def _road_common(w: World, road: Road, cfg: SyntheticConfig, rng: np.random.Gene
     if w.urban:
         _sidewalks(w, road, sw_off, cfg)
         if rng.random() < cfg.pedestrians.jaywalk_prob:
-            sig = rng.uniform(0.15, 0.6) * road.ref.length
-            w.crossings.append(_crossing_at(road, sig, sw_off, 0.5, False))
+            sig = cfg.pedestrians.jaywalk_position.sample(rng) * road.ref.length
+            w.crossings.append(_crossing_at(road, sig, sw_off, cfg.pedestrians.jaywalk_half_width, False))
 
 
 def build_merge(cfg: SyntheticConfig, rng: np.random.Generator) -> World:
@@ -560,9 +560,9 @@ def build_merge(cfg: SyntheticConfig, rng: np.random.Generator) -> World:
     lo, hi = cfg.ego.start_s.lo, cfg.ego.start_s.hi
     if rng.random() < c.ramp_ego_prob:
         ramp_length = float(np.linalg.norm(np.diff(ramp_xy, axis=0), axis=1).sum())
-        w.ego_starts = [(ramp, 0.0, max(ramp_length - 40.0, 1.0))]
+        w.ego_starts = [(ramp, 0.0, max(ramp_length - c.ego_ramp_end_clearance, 1.0))]
     else:
-        w.ego_starts = [(i, lo, min(hi, x_m - 10.0)) for i in road.fwd[0]]
+        w.ego_starts = [(i, lo, min(hi, x_m - c.ego_merge_clearance)) for i in road.fwd[0]]
     _curb_and_spawn(w, road, w.urban)
     w.spawn_lanes.append(ramp)
     if w.urban:
@@ -631,7 +631,8 @@ def build_intersection(cfg: SyntheticConfig, rng: np.random.Generator, arms: int
                             for i in road.bwd[0])
     w.areas.append(_rect(u[0], nrm[0], -b, b, -b, b))
     _connectors(w, roads, approaches, u, n_in, n_out, cfg)
-    _intersection_kerbs(w, approaches, u, nrm, n_in, n_out, width, b, arm_len, sw_off)
+    _intersection_kerbs(w, approaches, u, nrm, n_in, n_out, width, b, arm_len, sw_off,
+                        cfg.pedestrians.corner_radius)
     w.finish()
     return w
 
@@ -673,7 +674,7 @@ def _connectors(w: World, roads: dict[int, Road], approaches: list[int], u: list
 
 def _intersection_kerbs(w: World, approaches: list[int], u: list[np.ndarray], nrm: list[np.ndarray],
                         n_in: list[int], n_out: list[int], width: float, b: float, arm_len: float,
-                        sw_off: float) -> None:
+                        sw_off: float, corner_radius: float) -> None:
     """Road edges around the box corners between consecutive arms, and the sidewalks beside them."""
     r_end = b + arm_len
     for idx, a in enumerate(approaches):
@@ -686,7 +687,7 @@ def _intersection_kerbs(w: World, approaches: list[int], u: list[np.ndarray], nr
                 q = (a + j) % 4
                 pts.append(u[q] * (b + off) + nrm[q] * (b + off))
             pts += [u[e] * (b + off) - nrm[e] * w_out, u[e] * r_end - nrm[e] * w_out]
-            store.append(np.stack(pts) if kind else round_corners(np.stack(pts), 1.5))
+            store.append(np.stack(pts) if kind else round_corners(np.stack(pts), corner_radius))
             if kind:
                 w.line_type.append(ROAD_EDGE)
 

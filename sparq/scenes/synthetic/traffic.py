@@ -93,7 +93,7 @@ class Placer:
 
     def __init__(self, world: World, cfg: SyntheticConfig, rng: np.random.Generator) -> None:
         self.w, self.cfg, self.rng = world, cfg, rng
-        self.paths = PathSet(world.lane_xy, world.lane_offsets, world.lane_length, extension=300.0)
+        self.paths = PathSet(world.lane_xy, world.lane_offsets, world.lane_length, extension=cfg.path_extension)
         self.bodies = Bodies()
         self.on_lane: dict[int, list[tuple[float, float, int]]] = {}  # lane -> (s, half length, body)
         self.sim_s = float(cfg.step_lengths().sum())
@@ -200,7 +200,7 @@ def _place_ego(pl: Placer) -> tuple[tuple[int, ...], float]:
     hi_eff = min(hi, total - need, float(w.lane_length[lane]) - 1.0)
     s = max(float(rng.uniform(min(lo, hi_eff), hi_eff)) if hi_eff > 0 else 0.0, 0.0)
     # Place bodies only around where the ego will be during the history.
-    ahead = 0.5 * v_des * pl.sim_s
+    ahead = cfg.spawn_lookahead * v_des * pl.sim_s
     k, local = pl.path_point(lanes, s + ahead)
     pl.center = w.lanes[lanes[k]][min(int(local / cfg.lane_spacing), len(w.lanes[lanes[k]]) - 1)]
     pl.radius = cfg.agent_radius + ahead + cfg.spawn_margin
@@ -243,18 +243,18 @@ def _place_double_parked(pl: Placer, ego_lanes: tuple[int, ...], s_ego: float) -
     vc, rng = pl.cfg.vehicles, pl.rng
     if rng.random() >= vc.double_parked_prob:
         return
-    d = -float(rng.uniform(0.0, 0.4))
+    d = -float(vc.double_parked_lateral.sample(rng))
     if rng.random() < vc.double_parked_ego_lane_prob:
         k, local = pl.path_point(ego_lanes, s_ego + vc.double_parked_ahead.sample(rng))
         lanes = (ego_lanes[k],)
     else:
         lane = pl.w.spawn_lanes[int(rng.integers(len(pl.w.spawn_lanes)))]
-        lanes, local = (lane,), float(rng.uniform(0.2, 0.8) * pl.w.lane_length[lane])
-    if pl.w.lane_is_connector[lanes[0]] or local > pl.w.lane_length[lanes[0]] - 8.0:
+        lanes, local = (lane,), float(vc.double_parked_position.sample(rng) * pl.w.lane_length[lane])
+    if pl.w.lane_is_connector[lanes[0]] or local > pl.w.lane_length[lanes[0]] - vc.double_parked_end_clearance:
         return
     b = pl.add_vehicle(lanes, local, priority=PRIO_KEY, parked=True, d=d)
     half = pl.bodies.length[b] / 2
-    if pl.lane_free(lanes[0], local, half, 1.0):
+    if pl.lane_free(lanes[0], local, half, vc.double_parked_gap):
         pl.occupy(lanes[0], local, half, b)
     else:
         pl.bodies.drop_last()
@@ -267,7 +267,7 @@ def _spawn_traffic(pl: Placer) -> None:
     w, cfg, rng = pl.w, pl.cfg, pl.rng
     lanes = np.asarray(w.spawn_lanes, np.int64)
     lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
-    lo, hi = lo[lanes], np.minimum(hi[lanes], w.lane_length[lanes] - 3.0)
+    lo, hi = lo[lanes], np.minimum(hi[lanes], w.lane_length[lanes] - cfg.vehicles.spawn_end_margin)
     ok = np.isfinite(lo) & (hi > lo)
     lanes, lo, hi = lanes[ok], lo[ok], hi[ok]
     counts = rng.poisson(cfg.vehicles.density_per_100m.sample(rng) * (hi - lo) / 100.0)
@@ -306,7 +306,7 @@ def _lane_changes(pl: Placer) -> None:
     w, vc, rng, b = pl.w, pl.cfg.vehicles, pl.rng, pl.bodies
     cand = np.flatnonzero(rng.random(len(b)) < vc.lane_change_prob)
     for i in cand:
-        if i == 0 or b.parked[i] or b.priority[i] != PRIO_VEHICLE or b.v_des[i] < 3.0:
+        if i == 0 or b.parked[i] or b.priority[i] != PRIO_VEHICLE or b.v_des[i] < vc.lane_change_min_speed:
             continue
         origin = pl.paths.lane_seq[b.path[i]][0]
         options = [x for x in (w.lane_left[origin], w.lane_right[origin]) if x >= 0]
@@ -314,8 +314,9 @@ def _lane_changes(pl: Placer) -> None:
             continue
         target = options[int(rng.integers(len(options)))]
         start = b.s[i] + vc.lane_change_start.sample(rng)
-        dist = max(b.v_des[i] * vc.lane_change_duration_s.sample(rng), 15.0)
-        if start + dist > w.lane_length[origin] or not pl.lane_free(target, b.s[i], 10.0, 10.0):
+        dist = max(b.v_des[i] * vc.lane_change_duration_s.sample(rng), vc.lane_change_min_distance)
+        clear = vc.lane_change_clearance
+        if start + dist > w.lane_length[origin] or not pl.lane_free(target, b.s[i], clear, clear):
             continue
         b.path[i] = int(pl.pick_routes(target, 1)[1][0])
         b.lc_offset[i] = w.lane_width[origin] * (1.0 if target == w.lane_right[origin] else -1.0)
@@ -331,32 +332,33 @@ def _place_cyclists(pl: Placer) -> None:
     lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
     for _ in range(c.count.sample_int(rng)):
         lane = w.curb_lanes[int(rng.integers(len(w.curb_lanes)))]
-        top = min(hi[lane], w.lane_length[lane] - 10.0)
+        top = min(hi[lane], w.lane_length[lane] - c.end_clearance)
         if not np.isfinite(lo[lane]) or top <= lo[lane]:
             continue
         length, width = float(c.length.sample(rng)), float(c.width.sample(rng))
         s = float(rng.uniform(lo[lane], top))
-        if not pl.lane_free(lane, s, length / 2, 3.0):
+        if not pl.lane_free(lane, s, length / 2, c.spawn_gap):
             continue
         path = int(pl.pick_routes(lane, 1)[1][0])
         v = float(c.speed.sample(rng))
         d = -(w.lane_width[lane] / 2 - c.edge_clearance - width / 2)
-        b = pl.bodies.add(CYCLIST, path, s, v, length, width, v_des=v, d=d, idm=True, max_accel=1.0,
-                          headway=1.0, priority=PRIO_SMALL)
+        b = pl.bodies.add(CYCLIST, path, s, v, length, width, v_des=v, d=d, idm=True, max_accel=c.max_accel,
+                          headway=c.time_headway, priority=PRIO_SMALL)
         pl.occupy(lane, s, length / 2, b)
 
 
 def _place_kerbside(pl: Placer) -> None:
     """Kerb-parked vehicles (just outside the rightmost lane) and static objects reaching into it."""
     w, cfg, rng = pl.w, pl.cfg, pl.rng
+    vc = cfg.vehicles
     avoid: dict[int, list[float]] = {}
     for ci in range(len(w.crossings)):
         for lane, s, _ in w.crossing_hits(ci):
             avoid.setdefault(lane, []).append(s)
-    rate = cfg.vehicles.curb_parked_per_100m.sample(rng)
+    rate = vc.curb_parked_per_100m.sample(rng)
     lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
     for lane in w.curb_lanes:
-        a, b = max(lo[lane], 5.0), min(hi[lane], w.lane_length[lane] - 20.0)
+        a, b = max(lo[lane], vc.kerb_clearance.lo), min(hi[lane], w.lane_length[lane] - vc.kerb_clearance.hi)
         if not np.isfinite(a) or b <= a:
             continue
         n = int(rng.poisson(rate * (b - a) / 100.0))
@@ -364,26 +366,26 @@ def _place_kerbside(pl: Placer) -> None:
             continue
         s = np.sort(a + rng.random(n) * (b - a))
         length, width, _ = pl.vehicle_classes(n)
-        gap_ok = np.concatenate([[True], np.diff(s) >= 0.5 * (length[1:] + length[:-1]) + 1.0])
-        keep = gap_ok & (length <= 6.0)
+        gap_ok = np.concatenate([[True], np.diff(s) >= 0.5 * (length[1:] + length[:-1]) + vc.curb_parked_spacing])
+        keep = gap_ok & (length <= vc.curb_parked_max_length)
         for x in avoid.get(lane, []):
-            keep &= np.abs(s - x) >= 10.0
+            keep &= np.abs(s - x) >= vc.crossing_clearance
         if not keep.any():
             continue
-        d = -(w.lane_width[lane] / 2 + cfg.vehicles.curb_gap + width[keep] / 2)
+        d = -(w.lane_width[lane] / 2 + vc.curb_gap + width[keep] / 2)
         pl.bodies.add(VEHICLE, pl.paths.lane_path((lane,)), s[keep], 0.0, length[keep], width[keep], d=d,
                       parked=True, priority=PRIO_SMALL)
     st = cfg.static
     if not w.curb_lanes or rng.random() >= st.prob:
         return
     lane = w.curb_lanes[int(rng.integers(len(w.curb_lanes)))]
-    a, b = max(lo[lane], 10.0), min(hi[lane], w.lane_length[lane] - 20.0)
+    a, b = max(lo[lane], st.clearance.lo), min(hi[lane], w.lane_length[lane] - st.clearance.hi)
     if not np.isfinite(a) or b <= a:
         return
     n = st.count.sample_int(rng)
     size = st.size.sample(rng, n)
     d = -(w.lane_width[lane] / 2 + size / 2 - st.lane_intrusion.sample(rng, n))
-    pl.bodies.add(STATIC, pl.paths.lane_path((lane,)), rng.uniform(a, b) + 2.5 * np.arange(n), 0.0, size, size,
+    pl.bodies.add(STATIC, pl.paths.lane_path((lane,)), rng.uniform(a, b) + st.spacing * np.arange(n), 0.0, size, size,
                   d=d, parked=True, priority=PRIO_STATIC)
 
 
@@ -424,7 +426,7 @@ def _place_pedestrians(pl: Placer) -> tuple[list[list[tuple[int, bool]]], list[f
         if n == 0:
             continue
         u = span[0] + rng.random(n) * (span[1] - span[0])  # position at t0 along the sidewalk
-        forward = rng.random(n) < 0.5
+        forward = rng.random(n) < p.forward_prob
         v = np.where(rng.random(n) < p.standing_prob, 0.0, p.speed.sample(rng, n))
         fwd_path, rev_path = pl.paths.free_path(poly), pl.paths.free_path(poly[::-1].copy())
         s_t0 = np.where(forward, u, L - u)
@@ -451,18 +453,18 @@ def _place_pedestrians(pl: Placer) -> tuple[list[list[tuple[int, bool]]], list[f
         fwd_path = pl.paths.free_path(np.stack([c.start, c.end]))
         rev_path = pl.paths.free_path(np.stack([c.end, c.start]))
         for _ in range(n):
-            forward = bool(rng.random() < 0.5)
+            forward = bool(rng.random() < p.forward_prob)
             v = float(p.speed.sample(rng))
             u0 = float(p.crossing_progress.sample(rng)) * L
             b = pl.bodies.add(PEDESTRIAN, fwd_path if forward else rev_path, u0 - v * pl.t0, v,
                               float(p.length.sample(rng)), float(p.width.sample(rng)),
-                              d=float(rng.uniform(-0.6, 0.6) * c.half_width), priority=PRIO_PED)
+                              d=float(rng.uniform(-1.0, 1.0) * p.crossing_lateral * c.half_width), priority=PRIO_PED)
             members.append((b, forward))
         if c.is_crosswalk and rng.random() < p.waiting_prob:
-            forward = bool(rng.random() < 0.5)
-            pl.bodies.add(PEDESTRIAN, fwd_path if forward else rev_path, float(rng.uniform(0.0, 0.5)), 0.0,
+            forward = bool(rng.random() < p.forward_prob)
+            pl.bodies.add(PEDESTRIAN, fwd_path if forward else rev_path, float(p.waiting_position.sample(rng)), 0.0,
                           float(p.length.sample(rng)), float(p.width.sample(rng)),
-                          d=float(rng.uniform(-0.5, 0.5) * c.half_width), priority=PRIO_PED)
+                          d=float(rng.uniform(-1.0, 1.0) * p.crossing_lateral * c.half_width), priority=PRIO_PED)
     return crossers, lengths
 
 
@@ -600,7 +602,7 @@ def _curve_speeds(w: World, cfg: SyntheticConfig) -> np.ndarray:
         return np.where(k > 1e-4, np.sqrt(cfg.idm.curve_lateral_acc / np.maximum(k, 1e-9)), np.inf)
 
 
-def _initial_speeds(sim: IDMSimulation, states0: np.ndarray, cfg: SyntheticConfig, iterations: int = 6) -> np.ndarray:
+def _initial_speeds(sim: IDMSimulation, states0: np.ndarray, cfg: SyntheticConfig) -> np.ndarray:
     """Speeds at the start of the warm-up: the desired speed, reduced so that each body can
     stop comfortably behind its leader and before a red light (a few passes front to back)."""
     b, c = sim.b, cfg.idm
@@ -616,6 +618,6 @@ def _initial_speeds(sim: IDMSimulation, states0: np.ndarray, cfg: SyntheticConfi
     dist_next = np.maximum(b.lane_start[sim.rows, k + 1] - s, 0.0)
     v = np.minimum(v, np.minimum(sim.curve_speed[sim.rows, k],
                                  np.sqrt(sim.curve_speed[sim.rows, k + 1] ** 2 + 2 * c.comfort_decel * dist_next)))
-    for _ in range(iterations):
+    for _ in range(c.initial_speed_passes):
         v = np.minimum(v, sim.safe_speeds(s, v, k, lane))
     return np.where(b.parked, 0.0, v)
