@@ -9,7 +9,9 @@ stopped / slow / fast ego) and, when ``sparq.scenes.synthetic`` is available, ``
 synthetic scenes (default 200). For each scene the map's lane graph (``LaneIndex`` + straightest
 successors, shared with the predictors and the rules) is built first and timed separately;
 ``first`` is the first ``build_tree`` call on the scene (it also builds the lane chains the tree
-needs), ``repeat`` the median of ``--repeats`` further calls.
+needs: in a dataset run, where every scene has its own map, this is the cost per scene),
+``repeat`` the median of ``--repeats`` further calls. Wall-clock and thread CPU times are both
+printed; on a shared machine the CPU time is the steadier figure.
 """
 
 from __future__ import annotations
@@ -67,24 +69,27 @@ def synthetic_scenes(n: int):
         yield f"synthetic{seed}", src.scene(seed)
 
 
+def _timed(fn):
+    """(wall ms, CPU ms of this thread) of one call; CPU time is robust to a shared machine."""
+    w, c = time.perf_counter(), time.thread_time()
+    out = fn()
+    return out, (time.perf_counter() - w) * 1e3, (time.thread_time() - c) * 1e3
+
+
 def run(scenes, cfg: TreeConfig, repeats: int) -> dict:
-    graph_ms, first_ms, repeat_ms, counts = [], [], [], []
+    r = {k: [] for k in ("graph", "first_wall", "first_cpu", "repeat_wall", "repeat_cpu", "counts", "speed")}
     for _, scene in scenes:
-        t = time.perf_counter()
-        graph = LaneGraph(scene.map)
-        graph_ms.append((time.perf_counter() - t) * 1e3)
-        t = time.perf_counter()
-        plans = build_tree(scene, cfg, graph)
-        first_ms.append((time.perf_counter() - t) * 1e3)
-        rep = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            build_tree(scene, cfg, graph)
-            rep.append((time.perf_counter() - t) * 1e3)
-        repeat_ms.append(float(np.median(rep)))
-        counts.append(plans.num_valid)
-    return {k: np.asarray(v) for k, v in
-            dict(graph_ms=graph_ms, first_ms=first_ms, repeat_ms=repeat_ms, counts=counts).items()}
+        graph, wall, _ = _timed(lambda: LaneGraph(scene.map))
+        r["graph"].append(wall)
+        plans, wall, cpu = _timed(lambda: build_tree(scene, cfg, graph))
+        r["first_wall"].append(wall)
+        r["first_cpu"].append(cpu)
+        rep = [_timed(lambda: build_tree(scene, cfg, graph))[1:] for _ in range(repeats)]
+        r["repeat_wall"].append(float(np.median([x[0] for x in rep])))
+        r["repeat_cpu"].append(float(np.median([x[1] for x in rep])))
+        r["counts"].append(plans.num_valid)
+        r["speed"].append(scene.ego_speed)
+    return {k: np.asarray(v) for k, v in r.items()}
 
 
 def report(name: str, r: dict) -> None:
@@ -92,12 +97,14 @@ def report(name: str, r: dict) -> None:
         return
     q = lambda a: f"median {np.median(a):6.2f}  p90 {np.percentile(a, 90):6.2f}"  # noqa: E731
     print(f"{name}: {len(r['counts'])} scenes")
-    print(f"  build_tree, first call (incl. lane chains) ms: {q(r['first_ms'])}")
-    print(f"  build_tree, repeated call ms:                 {q(r['repeat_ms'])}")
-    print(f"  lane graph of the map (once per map) ms:      {q(r['graph_ms'])}")
-    c = r["counts"]
-    print(f"  plans per scene: median {np.median(c):.0f}, min {c.min()}, "
-          f"share with >= 64 plans {np.mean(c >= 64):.3f}, share with 256 {np.mean(c == 256):.3f}")
+    print(f"  build_tree, first call (incl. lane chains), wall ms: {q(r['first_wall'])}   CPU ms: {q(r['first_cpu'])}")
+    print(f"  build_tree, repeated call,                  wall ms: {q(r['repeat_wall'])}   CPU ms: {q(r['repeat_cpu'])}")
+    print(f"  lane graph of the map (once per map),       wall ms: {q(r['graph'])}")
+    c, moving = r["counts"], r["speed"] >= 2.0
+    print(f"  plans per scene: median {np.median(c):.0f}, min {c.min()}; share with >= 64 plans "
+          f"{np.mean(c >= 64):.3f} (ego >= 2 m/s: {np.mean(c[moving] >= 64) if moving.any() else float('nan'):.3f} "
+          f"of {moving.sum()}; slower: {np.mean(c[~moving] >= 64) if (~moving).any() else float('nan'):.3f} "
+          f"of {(~moving).sum()}); share with 256 plans {np.mean(c == 256):.3f}")
 
 
 def main() -> None:

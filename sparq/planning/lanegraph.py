@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
@@ -62,10 +61,6 @@ class Chain:
         before = np.concatenate([d[:1], d[:-1]], axis=0)
         t = before + d
         return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
-
-    @cached_property
-    def kdtree(self) -> cKDTree:
-        return cKDTree(self.xy)
 
 
 class LaneGraph:
@@ -205,22 +200,23 @@ class ChainBatch:
 
     def project(self, k: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Arc length ``s [M]`` and signed lateral offset ``d [M]`` (left positive) of
-        ``points [M, 2]`` on chains ``k [M]``: the two nearest vertices (KD-tree per chain),
-        then the segments adjacent to them."""
+        ``points [M, 2]`` on chains ``k [M]``: the nearest vertex (brute force over the chain:
+        chains are short, and a per-chain search tree would cost more to build than it saves),
+        then the foot point on its two adjacent segments."""
         k = np.asarray(k, np.int64).reshape(-1)
         pts = np.asarray(points, np.float64).reshape(-1, 2)
         M = len(k)
         if M == 0:
             return np.zeros(0), np.zeros(0)
-        v = np.empty((M, 2), np.int64)
-        for c in np.unique(k):  # a handful of chains per call
+        v = np.empty(M, np.int64)
+        for c in set(k.tolist()):  # a handful of chains per call: brute force, nothing to build
             sel = np.flatnonzero(k == c)
-            ch = self.chains[c]
-            _, vi = ch.kdtree.query(pts[sel], k=min(2, len(ch.xy)))
-            v[sel] = self.first[c] + np.asarray(vi).reshape(len(sel), -1)[:, [0, -1]]
-        first, last = self.first[k][:, None], self.last[k][:, None]
-        a_idx = np.concatenate([np.maximum(v - 1, first), v], axis=1)
-        a_idx = np.minimum(a_idx, last - 1)  # [M, 4] segment starts
+            xy = self.chains[c].xy
+            q = pts[sel]
+            d2 = (xy[None, :, 0] - q[:, :1]) ** 2 + (xy[None, :, 1] - q[:, 1:]) ** 2
+            v[sel] = self.first[c] + np.argmin(d2, axis=1)
+        first, last = self.first[k], self.last[k]
+        a_idx = np.stack([np.maximum(v - 1, first), np.minimum(v, last - 1)], axis=1)  # [M, 2] segment starts
         A, D = self.xy[a_idx], self.seg_dir[a_idx]
         L = self.cum[a_idx + 1] - self.cum[a_idx]
         ap = pts[:, None, :] - A

@@ -585,7 +585,8 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
     row_of = np.full((n, C), -1, np.int64)  # row of the evaluated edge in `parts`
     parts: list[np.ndarray] = []
     window = finite.copy()
-    window[:, kmax + _WINDOW_SLACK:] = False
+    if n > 1:  # a single node (the ego) costs the same to check in full: no second pass then
+        window[:, kmax + _WINDOW_SLACK:] = False
     for _ in range(2):
         wn, wr = np.nonzero(window)
         if len(wn) == 0:
