@@ -38,11 +38,12 @@ Selection (at most ``max_children`` per node)
     *stratified over (lane, acceleration)*: the node's lanes take turns in a seeded random
     order, each lane walking a seeded random permutation of the accelerations from a different
     starting point (lane rank x max(1, Na // lanes)), so that a partial tier covers every lane
-    and distinct accelerations; tier 3 goes in rounds, each round taking one random unused
-    offset of every stratum in that stratum order. Edges are then sampled and checked in
-    ranking order (in windows that grow with each node's deficit, so that only a little more
-    than ``max_children`` edges per node are sampled) and the first ``max_children`` feasible
-    ones are the node's children. The random numbers come from
+    and distinct accelerations; tier 3 goes in rounds, each round taking one not yet used
+    offset of every stratum (the offsets of a stratum in a seeded random rotation) in that
+    stratum order. Edges are then sampled and checked in ranking order (for the ego node all at
+    once; for the stage-1 children a first window of ``max_children`` + a few per node, then
+    the rest for the nodes still short) and the first ``max_children`` feasible ones are the
+    node's children. The random numbers come from
     ``numpy.random.default_rng([seed, scene.seed mod 2^32])``: the same config and scene always
     give the same tree.
 
