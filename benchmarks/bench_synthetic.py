@@ -22,15 +22,17 @@ from sparq.config import load_conf  # noqa: E402
 from sparq.scenes.synthetic.stats import scene_stats, summarize  # noqa: E402
 
 
-def rate(fn, n: int, repeats: int) -> float:
-    """Median calls/s of ``fn(i)`` for i in range(n), over ``repeats`` passes."""
-    runs = []
+def rate(fn, n: int, repeats: int) -> tuple[float, float]:
+    """Median calls/s of ``fn(i)`` for i in range(n) over ``repeats`` passes, by wall-clock time
+    and by this process's CPU time (the latter is less disturbed by other work on the machine)."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for i in range(n):
             fn(i)
-        runs.append(n / (time.perf_counter() - t))
-    return statistics.median(runs)
+        wall.append(n / (time.perf_counter() - t))
+        cpu.append(n / (time.process_time() - c))
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def main() -> None:
@@ -42,11 +44,12 @@ def main() -> None:
     args = p.parse_args()
     source = instantiate(load_conf("generator/synthetic"))
     source.scene(0)  # warm caches and imports
-    print(f"synthetic source: {rate(source.scene, args.seeds, args.repeats):.1f} scenes/s "
+    wall, cpu = rate(source.scene, args.seeds, args.repeats)
+    print(f"synthetic source: {wall:.1f} scenes/s wall-clock, {cpu:.1f} scenes/s CPU time "
           f"(seeds 0..{args.seeds - 1}, median of {args.repeats}, one core)")
     for fam in source.families:
-        r = rate(lambda i, f=fam: source.scene(i, family=f), args.family_seeds, args.repeats)
-        print(f"  {fam:15s} {r:7.1f} scenes/s")
+        wall, cpu = rate(lambda i, f=fam: source.scene(i, family=f), args.family_seeds, args.repeats)
+        print(f"  {fam:15s} {wall:7.1f} scenes/s wall-clock, {cpu:7.1f} CPU time")
     if not args.no_stats:
         scenes = [source.scene(i) for i in range(args.seeds)]
         agents = sum(s.num_agents for s in scenes) / len(scenes)

@@ -205,10 +205,9 @@ def test_sidewalk_pedestrians_are_off_the_road_and_cyclists_ride_at_the_right_ed
         if len(ped):
             area = DrivableArea(m, center=scene.ego[-1, :2], radius=160.0, resolution=0.5)
             match = lanes.lookup(t0[ped, :2], max_offset=30.0, require_inside=False)
-            speed = np.hypot(t0[ped, VX], t0[ped, VY])
             along = np.abs(np.cos(t0[ped, HEADING] - match.heading)) > np.cos(np.radians(20))
-            # Pedestrians walking along the road, or standing, are on sidewalks.
-            on_sidewalk = (speed > 0.1) & along
+            # Pedestrians facing along the road (walking or standing) are on sidewalks.
+            on_sidewalk = along & (match.lane >= 0)
             margin = area.margin(t0[ped, :2])
             inside_raster = np.hypot(*(t0[ped, :2] - scene.ego[-1, :2]).T) < 150
             sel = on_sidewalk & inside_raster
@@ -229,6 +228,24 @@ def test_no_overlap_and_consistent_kinematics(source: SyntheticSource) -> None:
         scene = source.scene(seed)
         assert _overlapping_pairs(scene).shape[1] == 0, seed
         assert scene_stats(scene).max_kinematic_error < 0.5, seed
+        # Moving bodies face where they go (lane changes included).
+        states = np.concatenate([scene.ego[None], scene.agents], axis=0)
+        speed = np.hypot(states[..., VX], states[..., VY])
+        moving = speed > 2.0
+        course = np.arctan2(states[..., VY], states[..., VX])
+        assert np.all(np.abs(wrap_angle(states[..., HEADING] - course))[moving] < 0.1), seed
+
+
+def test_histories_show_motion_and_queues(source: SyntheticSource) -> None:
+    """Histories come from the simulation, not from constant velocities: over a few scenes some
+    vehicles brake, some accelerate and many stand or cruise."""
+    accel = []
+    for seed in range(40):
+        scene = source.scene(seed)
+        v = np.hypot(scene.agents[..., VX], scene.agents[..., VY])
+        accel.append(((v[:, -1] - v[:, 0]) / (scene.dt * (scene.history - 1)))[scene.agents_type == 0])
+    accel = np.concatenate(accel)
+    assert (accel < -1.0).mean() > 0.02 and (accel > 0.5).mean() > 0.02 and (np.abs(accel) < 0.05).mean() > 0.1
 
 
 def _idm_cfg() -> IDMConfig:

@@ -318,14 +318,14 @@ class World:
 
 def _segment_hits(w: World, c: Crossing) -> list[tuple[int, float, float]]:
     """Intersections of the crossing line with the lane centerline segments near it."""
-    if not hasattr(w, "_seg_box"):
-        a, b = w.lane_xy[:-1], w.lane_xy[1:]
+    if not hasattr(w, "_seg_mid"):
         inside = w.vertex_lane[:-1] == w.vertex_lane[1:]  # segments within one lane
-        w._seg_box = (np.where(inside[:, None], np.minimum(a, b), np.inf), np.maximum(a, b))
-    seg_lo, seg_hi = w._seg_box
-    lo = np.minimum(c.start, c.end) - 1.0
-    hi = np.maximum(c.start, c.end) + 1.0
-    near = np.flatnonzero(np.all((seg_hi >= lo) & (seg_lo <= hi), axis=1))
+        mid = 0.5 * (w.lane_xy[:-1] + w.lane_xy[1:])
+        w._seg_mid = (np.where(inside, mid[:, 0], np.inf), mid[:, 1].copy())
+    mx, my = w._seg_mid
+    centre, half = 0.5 * (c.start + c.end), 0.5 * np.abs(c.end - c.start) + 1.0  # segments are <= 1 m
+    near = np.flatnonzero(np.abs(mx - centre[0]) <= half[0])
+    near = near[np.abs(my[near] - centre[1]) <= half[1]]
     if len(near) == 0:
         return []
     a, q = w.lane_xy[near], w.lane_xy[near + 1] - w.lane_xy[near]

@@ -480,9 +480,10 @@ class SimResult:
     times: np.ndarray  # simulation time of each history step
 
 
-def _event_table(sc: Scenario, cfg: SyntheticConfig, times: np.ndarray, t_pad: np.ndarray) -> tuple[np.ndarray, dict]:
-    """State table ``[R, T]`` (light groups, then lane-crossing rows, then an always-free row)
-    and per-lane event lists ``lane -> [(local s, row)]``."""
+def _event_table(sc: Scenario, cfg: SyntheticConfig, times: np.ndarray) -> tuple[np.ndarray, dict]:
+    """State table ``[R, T]`` at simulation ``times`` (light groups, then one row per lane
+    crossing a pedestrian crossing, BLOCKED while a crosser is on or about to step onto that
+    lane, then an always-free row) and per-lane stop lists ``lane -> [(local s, row)]``."""
     w, p = sc.world, cfg.pedestrians
     G = w.signals.num_groups
     rows = [w.signals.states(times)] if G else []
@@ -499,7 +500,7 @@ def _event_table(sc: Scenario, cfg: SyntheticConfig, times: np.ndarray, t_pad: n
         idx = np.array([i for i, _ in moving])
         fwd = np.array([f for _, f in moving])
         v = np.asarray(b.v)[idx]
-        s = np.asarray(b.s)[idx][:, None] + v[:, None] * t_pad[None, :]
+        s = np.asarray(b.s)[idx][:, None] + v[:, None] * times[None, :]
         u = np.where(fwd[:, None], s, L - s)
         sign = np.where(fwd, 1.0, -1.0)[:, None]
         for lane, s_hit, u_hit in w.crossing_hits(ci):
@@ -519,7 +520,7 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     dt, H = cfg.dt, cfg.history
     dts = cfg.step_lengths()
     times = np.concatenate([[0.0], np.cumsum(dts)])
-    table, lane_events = _event_table(sc, cfg, times, times)
+    table, lane_events = _event_table(sc, cfg, times)
     free_row = table.shape[0] - 1
     N = len(b["kind"])
     s_all = b["s"][:, None] + b["v"][:, None] * times[None, :]  # constant-speed bodies
@@ -527,7 +528,7 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     if len(idm):
         bodies = _idm_bodies(sc, b, idm, lane_events, free_row)
         sim = IDMSimulation(bodies, w.num_lanes, _curve_speeds(w, cfg), cfg.idm, dt)
-        sim.b.v = _initial_speeds(sim, table[:, 0], cfg)
+        bodies.v = _initial_speeds(sim, table[:, 0], cfg)
         S, _ = sim.run(table, dts)
         s_all[idm] = S
     s_win = s_all[:, -(H + 2):]  # one step before the history to one after t0
