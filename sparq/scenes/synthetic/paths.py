@@ -21,17 +21,20 @@ class PackedPolylines:
 
     def __init__(self, xy: np.ndarray, offsets: np.ndarray, extension: float, extend_start: bool = False) -> None:
         first, last = offsets[:-1], offsets[1:] - 1
+        P = len(first)
         d_end = xy[last] - xy[last - 1]
         tail = xy[last] + d_end * (extension / np.hypot(d_end[:, 0], d_end[:, 1]))[:, None]
-        xy = np.insert(xy, offsets[1:], tail, axis=0)
-        n = np.diff(offsets) + 1
+        pre = 1 if extend_start else 0  # points added before / after each polyline
+        n = np.diff(offsets) + 1 + pre
+        new_first = np.concatenate([[0], np.cumsum(n)[:-1]])
+        out = np.empty((len(xy) + P * (1 + pre), 2))
+        owner = np.repeat(np.arange(P), np.diff(offsets))
+        out[np.arange(len(xy)) + (1 + pre) * owner + pre] = xy
+        out[new_first + n - 1] = tail
         if extend_start:
-            f = first + np.arange(len(first))  # first points after inserting the tails
-            d0 = xy[f + 1] - xy[f]
-            head = xy[f] - d0 * (extension / np.hypot(d0[:, 0], d0[:, 1]))[:, None]
-            xy = np.insert(xy, f, head, axis=0)
-            n = n + 1
-        first = np.concatenate([[0], np.cumsum(n)[:-1]])
+            d0 = xy[first + 1] - xy[first]
+            out[new_first] = xy[first] - d0 * (extension / np.hypot(d0[:, 0], d0[:, 1]))[:, None]
+        xy, first = out, new_first
         last = first + n - 1
         d = np.diff(xy, axis=0)
         seg = np.sqrt(np.sum(d * d, axis=1))
@@ -42,28 +45,23 @@ class PackedPolylines:
         self.base = cum[first] + (extension if extend_start else 0.0)  # arc length of each real start
         self.end = cum[last]  # arc length of each extended end
         self.start = cum[first]
-        # Tangent headings at segment midpoints plus each polyline's two ends (so interpolation
-        # never mixes two polylines), unwrapped along each.
-        # Table entry per point j: the polyline's start (j first) or the midpoint of the segment
-        # ending at j; then each polyline's end inserted after its last point. Already sorted.
-        h = np.arctan2(d[:, 1], d[:, 0])
-        is_first = np.zeros(len(xy), bool)
-        is_first[first] = True
-        prev = np.maximum(np.arange(len(xy)) - 1, 0)
-        hs = np.where(is_first, cum, 0.5 * (cum + cum[prev]))
-        hv = np.where(is_first, np.append(h, 0.0), h[prev])
-        self.h_s = np.insert(hs, last + 1, cum[last])
-        self.h = np.unwrap(np.insert(hv, last + 1, h[last - 1]))
 
     @staticmethod
     def from_list(polys: list[np.ndarray], extension: float, extend_start: bool = False) -> PackedPolylines:
         offsets = np.concatenate([[0], np.cumsum([len(p) for p in polys])])
         return PackedPolylines(np.concatenate(polys, axis=0), offsets, extension, extend_start)
 
-    def pose(self, index: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """x, y, tangent heading at arc lengths ``s`` (from each real start) on polylines ``index``."""
-        g = np.clip(self.base[index] + s, self.start[index], self.end[index])
-        return np.interp(g, self.s, self.xy[:, 0]), np.interp(g, self.s, self.xy[:, 1]), np.interp(g, self.h_s, self.h)
+    def pose(self, index: np.ndarray, s: np.ndarray, chord: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y and tangent heading at arc lengths ``s`` (from each real start) on polylines
+        ``index``; the heading is that of the chord of length ``chord`` centred on the point
+        (smooth along densely sampled curves)."""
+        lo, hi = self.start[index], self.end[index]
+        g = np.clip(self.base[index] + s, lo, hi)
+        gm, gp = np.maximum(g - 0.5 * chord, lo), np.minimum(g + 0.5 * chord, hi)
+        x, y = np.interp(g, self.s, self.xy[:, 0]), np.interp(g, self.s, self.xy[:, 1])
+        dx = np.interp(gp, self.s, self.xy[:, 0]) - np.interp(gm, self.s, self.xy[:, 0])
+        dy = np.interp(gp, self.s, self.xy[:, 1]) - np.interp(gm, self.s, self.xy[:, 1])
+        return x, y, np.arctan2(dy, dx)
 
 
 class PathSet:

@@ -100,7 +100,8 @@ class Placer:
         self.t0 = cfg.t0
         turn_w = cfg.intersection.turn_weights
         self.turn_weight = {TURN_STRAIGHT: turn_w[0], TURN_LEFT: turn_w[1], TURN_RIGHT: turn_w[2]}
-        self._route_paths: dict[tuple[int, int], int] = {}
+        self._route_paths: dict[int, tuple[list[tuple[int, ...]], np.ndarray, np.ndarray]] = {}
+        self._disc: tuple[np.ndarray, np.ndarray] | None = None
         self.center = np.zeros(2)
         self.radius = np.inf
         classes = cfg.vehicles.classes
@@ -115,16 +116,21 @@ class Placer:
     # -- routes and paths --
     def pick_routes(self, lane: int, n: int) -> tuple[list[tuple[int, ...]], np.ndarray]:
         """``n`` random routes from ``lane`` (turns weighted): their lanes and path indices."""
-        chains, probs = self.w.routes(lane, self.turn_weight)
-        idx = np.zeros(n, np.int64) if len(chains) == 1 else \
-            np.minimum(np.searchsorted(np.cumsum(probs), self.rng.random(n) * sum(probs)), len(chains) - 1)
-        paths = np.empty(n, np.int64)
-        for r in np.unique(idx):
-            key = (lane, int(r))
-            if key not in self._route_paths:
-                self._route_paths[key] = self.paths.lane_path(chains[int(r)])
-            paths[idx == r] = self._route_paths[key]
-        return [chains[int(r)] for r in idx], paths
+        if lane not in self._route_paths:
+            chains, probs = self.w.routes(lane, self.turn_weight)
+            cum = np.cumsum(probs)
+            self._route_paths[lane] = (chains, cum / cum[-1], np.array([self.paths.lane_path(c) for c in chains]))
+        chains, cum, path_ids = self._route_paths[lane]
+        if len(chains) == 1:
+            return [chains[0]] * n, np.full(n, path_ids[0])
+        idx = np.minimum(np.searchsorted(cum, self.rng.random(n)), len(chains) - 1)
+        return [chains[r] for r in idx], path_ids[idx]
+
+    def disc_ranges(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per lane, the arc-length range inside the placement disc (see World.lane_ranges_in_disc)."""
+        if self._disc is None:
+            self._disc = self.w.lane_ranges_in_disc(self.center, self.radius)
+        return self._disc
 
     def vehicle_classes(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Lengths, widths and largest accelerations of ``n`` vehicles of random classes."""
@@ -266,7 +272,7 @@ def _spawn_traffic(pl: Placer) -> None:
     placed, is left out."""
     w, cfg, rng = pl.w, pl.cfg, pl.rng
     lanes = np.asarray(w.spawn_lanes, np.int64)
-    lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
+    lo, hi = pl.disc_ranges()
     lo, hi = lo[lanes], np.minimum(hi[lanes], w.lane_length[lanes] - cfg.vehicles.spawn_end_margin)
     ok = np.isfinite(lo) & (hi > lo)
     lanes, lo, hi = lanes[ok], lo[ok], hi[ok]
@@ -329,7 +335,7 @@ def _place_cyclists(pl: Placer) -> None:
     w, c, rng = pl.w, pl.cfg.cyclists, pl.rng
     if not w.curb_lanes or rng.random() >= c.prob:
         return
-    lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
+    lo, hi = pl.disc_ranges()
     for _ in range(c.count.sample_int(rng)):
         lane = w.curb_lanes[int(rng.integers(len(w.curb_lanes)))]
         top = min(hi[lane], w.lane_length[lane] - c.end_clearance)
@@ -351,30 +357,37 @@ def _place_kerbside(pl: Placer) -> None:
     """Kerb-parked vehicles (just outside the rightmost lane) and static objects reaching into it."""
     w, cfg, rng = pl.w, pl.cfg, pl.rng
     vc = cfg.vehicles
-    avoid: dict[int, list[float]] = {}
-    for ci in range(len(w.crossings)):
-        for lane, s, _ in w.crossing_hits(ci):
-            avoid.setdefault(lane, []).append(s)
+    hits = [(lane, s) for ci in range(len(w.crossings)) for lane, s, _ in w.crossing_hits(ci)]
     rate = vc.curb_parked_per_100m.sample(rng)
-    lo, hi = w.lane_ranges_in_disc(pl.center, pl.radius)
-    for lane in w.curb_lanes:
-        a, b = max(lo[lane], vc.kerb_clearance.lo), min(hi[lane], w.lane_length[lane] - vc.kerb_clearance.hi)
-        if not np.isfinite(a) or b <= a:
-            continue
-        n = int(rng.poisson(rate * (b - a) / 100.0))
-        if n == 0:
-            continue
-        s = np.sort(a + rng.random(n) * (b - a))
+    lo, hi = pl.disc_ranges()
+    lanes = np.asarray(w.curb_lanes, np.int64)
+    if len(lanes):
+        a = np.maximum(lo[lanes], vc.kerb_clearance.lo)
+        b = np.minimum(hi[lanes], w.lane_length[lanes] - vc.kerb_clearance.hi)
+        ok = np.isfinite(a) & (b > a)
+        lanes, a, b = lanes[ok], a[ok], b[ok]
+        counts = rng.poisson(rate * (b - a) / 100.0)
+        n = int(counts.sum())
+    else:
+        n = 0
+    if n:
+        lane = np.repeat(lanes, counts)
+        s = np.repeat(a, counts) + rng.random(n) * np.repeat(b - a, counts)
+        order = np.lexsort((s, lane))
+        lane, s = lane[order], s[order]
         length, width, _ = pl.vehicle_classes(n)
-        gap_ok = np.concatenate([[True], np.diff(s) >= 0.5 * (length[1:] + length[:-1]) + vc.curb_parked_spacing])
-        keep = gap_ok & (length <= vc.curb_parked_max_length)
-        for x in avoid.get(lane, []):
-            keep &= np.abs(s - x) >= vc.crossing_clearance
-        if not keep.any():
-            continue
-        d = -(w.lane_width[lane] / 2 + vc.curb_gap + width[keep] / 2)
-        pl.bodies.add(VEHICLE, pl.paths.lane_path((lane,)), s[keep], 0.0, length[keep], width[keep], d=d,
-                      parked=True, priority=PRIO_SMALL)
+        same = np.concatenate([[False], lane[1:] == lane[:-1]])
+        spacing = np.concatenate([[np.inf], np.diff(s) - 0.5 * (length[1:] + length[:-1])])
+        keep = (~same | (spacing >= vc.curb_parked_spacing)) & (length <= vc.curb_parked_max_length)
+        if hits:
+            hl, hs = np.array(hits).T
+            near = (lane[:, None] == hl[None, :]) & (np.abs(s[:, None] - hs[None, :]) < vc.crossing_clearance)
+            keep &= ~near.any(axis=1)
+        lane, s, length, width = lane[keep], s[keep], length[keep], width[keep]
+        if len(lane):
+            paths = np.array([pl.paths.lane_path((int(x),)) for x in lane])
+            d = -(np.asarray(w.lane_width)[lane] / 2 + vc.curb_gap + width / 2)
+            pl.bodies.add(VEHICLE, paths, s, 0.0, length, width, d=d, parked=True, priority=PRIO_SMALL)
     st = cfg.static
     if not w.curb_lanes or rng.random() >= st.prob:
         return
