@@ -266,7 +266,7 @@ def test_idm_follower_stops_behind_a_stopped_vehicle() -> None:
     cfg = _idm_cfg()
     sim = IDMSimulation(_bodies([0.0, 80.0], [15.0, 0.0], [15.0, 0.0], [False, True]), 1,
                         np.array([np.inf]), cfg, 0.1)
-    S, V = sim.run(np.zeros((1, 300), np.int8), np.full(300, 0.1))
+    S, V, _ = sim.run(np.zeros((1, 300), np.int8), np.full(300, 0.1))
     gap = S[1] - S[0] - 4.6
     assert gap.min() > 0.5 and V[0, -1] < 0.05 and gap[-1] < cfg.min_gap + 1.0
     assert np.all(np.diff(V[0]) >= -cfg.max_decel * 0.1 - 1e-9)
@@ -277,7 +277,7 @@ def test_idm_stops_at_red_and_goes_at_green() -> None:
     states = np.full((1, 300), LIGHT_RED, np.int8)
     states[0, 200:] = LIGHT_GREEN
     sim = IDMSimulation(_bodies([0.0], [12.0], [12.0], [False], events=[[60.0]]), 1, np.array([np.inf]), cfg, 0.1)
-    S, V = sim.run(states, np.full(300, 0.1))
+    S, V, _ = sim.run(states, np.full(300, 0.1))
     front = S[0] + 2.3
     assert front[:200].max() <= 60.0 and V[0, 199] < 0.05
     assert front[-1] > 70.0 and V[0, -1] > 3.0
@@ -292,7 +292,7 @@ def test_idm_zipper_merge_lets_the_nearer_vehicle_go_first() -> None:
     b.event_s = np.full((2, 1), np.inf)
     b.event_row = np.zeros((2, 1), np.int64)
     sim = IDMSimulation(b, 3, np.full(3, np.inf), cfg, 0.1)
-    S, _ = sim.run(np.zeros((1, 150), np.int8), np.full(150, 0.1))
+    S, _, _ = sim.run(np.zeros((1, 150), np.int8), np.full(150, 0.1))
     assert np.all(S[1] - S[0] > 4.6 - 1e-6)  # body 1 started nearer the merge and stays ahead
 
 

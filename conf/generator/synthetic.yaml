@@ -7,7 +7,9 @@ dt: 0.1                  # s, simulation and scene step
 history: 11              # steps of history in a scene (t0 is the last)
 horizon: 50              # plan steps after t0; light states are given for t0 and these steps
 warmup_s: 2.5            # s simulated before the history window starts ...
-warmup_dt: 0.5           # ... in steps of this length (s); the history is simulated at dt
+warmup_dt: 0.5           # ... in steps of this length (s)
+history_substeps: 2      # the history window is simulated in IDM steps of this many dt, the
+                         # states in between follow exactly from the step's constant acceleration
 agent_radius: 100.0      # m, agents farther than this from the ego at t0 are left out
 spawn_margin: 30.0       # m; bodies are placed within agent_radius + this (+ the ego's expected
 spawn_lookahead: 0.5     # travel times this) of a point this share of that travel ahead of the ego

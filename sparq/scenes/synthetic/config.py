@@ -467,6 +467,7 @@ class SyntheticConfig:
     horizon: int
     warmup_s: float
     warmup_dt: float
+    history_substeps: int
     agent_radius: float
     spawn_margin: float
     spawn_lookahead: float
@@ -496,10 +497,16 @@ class SyntheticConfig:
         """Coarse warm-up steps of ``warmup_dt`` before the fine (``dt``) history window."""
         return int(round(self.warmup_s / self.warmup_dt))
 
+    @property
+    def history_macro_steps(self) -> int:
+        """IDM steps of ``history_substeps * dt`` covering the ``history + 2`` fine states (the
+        state before the first history step, the history, and one step after t0)."""
+        return -(-(self.history + 1) // self.history_substeps)
+
     def step_lengths(self) -> np.ndarray:
-        """Lengths (s) of the simulated steps: the warm-up, then ``history + 1`` steps of ``dt``
-        (the step before the first history state, the history, one step after t0)."""
-        return np.concatenate([np.full(self.warmup_steps, self.warmup_dt), np.full(self.history + 1, self.dt)])
+        """Lengths (s) of the simulated IDM steps: the warm-up, then the history macro steps."""
+        return np.concatenate([np.full(self.warmup_steps, self.warmup_dt),
+                               np.full(self.history_macro_steps, self.history_substeps * self.dt)])
 
     @property
     def t0(self) -> float:
@@ -524,6 +531,7 @@ class SyntheticConfig:
             dt=_num(d, "dt", "", lo=0.0, lo_open=True, hi=1.0), history=_int(d, "history", "", lo=2),
             horizon=_int(d, "horizon", "", lo=1), warmup_s=_num(d, "warmup_s", "", lo=0.0),
             warmup_dt=_num(d, "warmup_dt", "", lo=0.0, lo_open=True, hi=0.5),
+            history_substeps=_int(d, "history_substeps", "", lo=1),
             agent_radius=_num(d, "agent_radius", "", lo=0.0, lo_open=True),
             spawn_margin=_num(d, "spawn_margin", "", lo=0.0),
             spawn_lookahead=_num(d, "spawn_lookahead", "", lo=0.0, hi=1.0),

@@ -157,11 +157,13 @@ class IDMSimulation:
 
     def run(self, states: np.ndarray, dts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Simulate steps of lengths ``dts [T]``; ``states [R, T]`` holds the light/crossing
-        state of each event row per step. Returns arc lengths and speeds ``[M, T + 1]``."""
+        state of each event row per step. Returns arc lengths and speeds ``[M, T + 1]`` and the
+        (constant) acceleration of each step ``[M, T]`` (zero while standing)."""
         b, c = self.b, self.cfg
         steps = len(dts)
         s, v = b.s.astype(np.float64).copy(), b.v.astype(np.float64).copy()
         S, V = np.empty((self.M, steps + 1)), np.empty((self.M, steps + 1))
+        A = np.empty((self.M, steps))
         S[:, 0], V[:, 0] = s, v
         committed = np.zeros(b.event_s.shape, bool)
         moving = ~b.parked
@@ -185,12 +187,13 @@ class IDMSimulation:
             else:
                 a = self.acceleration(v, v_des, z_v, gap_e)
             a = a * moving
+            A[:, t] = a
             v_new = v + a * dt
             ds = np.where(v_new < 0, v * v / (2 * np.maximum(-a, 1e-9)), 0.5 * (v + v_new) * dt)
             v = np.maximum(v_new, 0.0)
             s = s + ds
             S[:, t + 1], V[:, t + 1] = s, v
-        return S, V
+        return S, V, A
 
     def acceleration(self, v: np.ndarray, v0: np.ndarray, z_v: np.ndarray, gap_e: np.ndarray) -> np.ndarray:
         """IDM acceleration from the free-road term, the leaders' interaction term ``z_v`` and

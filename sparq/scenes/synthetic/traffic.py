@@ -536,15 +536,19 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     table, lane_events = _event_table(sc, cfg, times)
     free_row = table.shape[0] - 1
     N = len(b["kind"])
-    s_all = b["s"][:, None] + b["v"][:, None] * times[None, :]  # constant-speed bodies
+    # Fine states: one step before the history, the history, one step after t0.
+    m, W = cfg.history_substeps, cfg.warmup_steps
+    j = np.arange(H + 2)
+    macro, tau = W + j // m, (j % m) * dt
+    t_fine = times[macro] + tau
+    s_win = b["s"][:, None] + b["v"][:, None] * t_fine[None, :]  # constant-speed bodies
     idm = np.flatnonzero(b["idm"])
     if len(idm):
         bodies = _idm_bodies(sc, b, idm, lane_events, free_row)
         sim = IDMSimulation(bodies, w.num_lanes, _curve_speeds(w, cfg), cfg.idm, dt)
         bodies.v = _initial_speeds(sim, table[:, 0], cfg)
-        S, _ = sim.run(table, dts)
-        s_all[idm] = S
-    s_win = s_all[:, -(H + 2):]  # one step before the history to one after t0
+        S, V, A = sim.run(table, dts)
+        s_win[idm] = _within_steps(S[:, macro], V[:, macro], np.pad(A, ((0, 0), (0, 1)))[:, macro], tau)
     x, y, h = sc.paths.pose(b["path"], s_win)
     d, dd = _lateral_offsets(b, s_win)
     nx, ny = -np.sin(h), np.cos(h)
@@ -558,7 +562,15 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     states[..., 3], states[..., 4] = vx, vy
     states[..., 5] = b["length"][:, None]
     states[..., 6] = b["width"][:, None]
-    return SimResult(states, b["kind"], b["priority"], float(s_all[0, -2]), times[-(H + 1):-1])
+    return SimResult(states, b["kind"], b["priority"], float(s_win[0, -2]), t_fine[1:-1])
+
+
+def _within_steps(s: np.ndarray, v: np.ndarray, a: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """Arc length ``tau`` after a step's start under its constant acceleration ``a`` (a body
+    that comes to rest within the step stays where it stopped)."""
+    t_stop = np.where(a < 0, v / np.maximum(-a, 1e-12), np.inf)
+    t = np.minimum(tau, t_stop)
+    return s + v * t + 0.5 * a * t * t
 
 
 def _lateral_offsets(b: dict[str, np.ndarray], s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
