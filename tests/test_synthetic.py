@@ -296,6 +296,81 @@ def test_idm_zipper_merge_lets_the_nearer_vehicle_go_first() -> None:
     assert np.all(S[1] - S[0] > 4.6 - 1e-6)  # body 1 started nearer the merge and stays ahead
 
 
+def _reference_leader_gaps(sim: IDMSimulation, s: np.ndarray) -> np.ndarray:
+    """Plain per-pair loop: bumper gap from each body to its nearest leader (inf when none)."""
+    b = sim.b
+    out = np.full(len(s), np.inf)
+    for i in range(len(s)):
+        lanes_i = [int(x) for x in b.lanes[i] if x >= 0]
+        start_i = {ln: b.lane_start[i, q] for q, ln in enumerate(lanes_i)}
+        for j in range(len(s)):
+            if i == j:
+                continue
+            lanes_j = [int(x) for x in b.lanes[j] if x >= 0]
+            start_j = {ln: b.lane_start[j, q] for q, ln in enumerate(lanes_j)}
+            q = int(np.sum(s[j] >= b.lane_start[j, :len(lanes_j)])) - 1
+            lane_j, local_j = lanes_j[q], s[j] - b.lane_start[j, q]
+            gaps = []
+            if lane_j in start_i:  # j drives on a lane of i's path
+                gaps.append(start_i[lane_j] + local_j - s[i])
+            shared = [ln for ln in lanes_i if ln in start_j]
+            if shared and start_i[shared[0]] > 0 and start_j[shared[0]] > 0 and s[j] < start_j[shared[0]]:
+                gaps.append((start_i[shared[0]] - s[i]) - (start_j[shared[0]] - s[j]))  # merging
+            if b.lane2[j] >= 0 and s[j] < b.lane2_until[j] and int(b.lane2[j]) in start_i:  # lane change
+                gaps.append(start_i[int(b.lane2[j])] + s[j] - s[i])
+            ahead = [g for g in gaps if g > 0]
+            if ahead:
+                out[i] = min(out[i], min(ahead) - b.half_length[i] - b.half_length[j])
+    return out
+
+
+def test_pairwise_leader_gaps_match_a_plain_reference(source: SyntheticSource) -> None:
+    from sparq.scenes.synthetic import traffic
+    from sparq.scenes.synthetic.config import pick
+    from sparq.scenes.synthetic.maps import build_world
+    cfg = source.config
+    merges = 0
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        family = FAMILIES[seed % len(FAMILIES)]
+        pick(rng, list(cfg.family_weights))
+        sc = traffic.populate(build_world(family, cfg, rng), cfg, rng)
+        b = sc.bodies.arrays()
+        idm = np.flatnonzero(b["idm"])
+        times = np.concatenate([[0.0], np.cumsum(cfg.step_lengths())])
+        table, events = traffic._event_table(sc, cfg, times)
+        bodies = traffic._idm_bodies(sc, b, idm, events, table.shape[0] - 1)
+        sim = IDMSimulation(bodies, sc.world.num_lanes, traffic._curve_speeds(sc.world, cfg), cfg.idm, cfg.dt)
+        merges += len(sim.merge)
+        for s in (bodies.s, bodies.s + rng.uniform(0, 40, len(bodies.s))):
+            k = np.sum(s[:, None] >= bodies.lane_start, axis=1) - 1
+            fast = np.minimum.reduceat(sim.pair_gaps(s, k, bodies.lanes[sim.rows, k]), sim.seg)
+            ref = _reference_leader_gaps(sim, s)
+            assert np.allclose(fast, ref, equal_nan=False), (seed, family)
+    assert merges > 0
+
+
+def test_poses_match_plain_polyline_interpolation(source: SyntheticSource) -> None:
+    from sparq.scenes.synthetic import traffic
+    from sparq.scenes.synthetic.config import pick
+    from sparq.scenes.synthetic.maps import build_world
+    cfg = source.config
+    rng = np.random.default_rng(5)
+    pick(rng, list(cfg.family_weights))
+    w = build_world("intersection4", cfg, rng)
+    sc = traffic.populate(w, cfg, rng)
+    path = np.asarray(sc.bodies.path)
+    s = np.asarray(sc.bodies.s)[:, None] + np.linspace(0.0, 30.0, 4)[None, :]
+    x, y, _ = sc.paths.pose(path, s)
+    for i, p in enumerate(path):
+        lanes = sc.paths.lane_seq[p]
+        poly = (np.concatenate([w.lanes[ln] for ln in lanes]) if lanes else sc.paths.free_poly[p])
+        cum = cumulative_length(poly)
+        inside = (s[i] >= 0) & (s[i] <= cum[-1])
+        assert np.allclose(x[i, inside], np.interp(s[i, inside], cum, poly[:, 0]), atol=1e-6)
+        assert np.allclose(y[i, inside], np.interp(s[i, inside], cum, poly[:, 1]), atol=1e-6)
+
+
 # ---- overlap test --------------------------------------------------------------------------------
 def test_box_overlap_matches_shapely() -> None:
     rng = np.random.default_rng(0)

@@ -5,7 +5,7 @@
 a short IDM warm-up, then the last ``history`` steps. Modules: ``config`` (validated settings),
 ``maps`` (map families), ``traffic`` (placing bodies, simulating), ``idm`` (the vectorised
 intelligent driver model), ``paths`` (path geometry), ``overlap`` (box overlap test),
-``source`` (the scene source).
+``source`` (the scene source), ``stats`` (per-scene interaction statistics).
 """
 
 from sparq.scenes.synthetic.config import FAMILIES, SyntheticConfig

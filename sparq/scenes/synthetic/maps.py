@@ -277,6 +277,7 @@ class World:
         self.vertex_s = cum - cum[first][self.vertex_lane]  # arc length within the vertex's lane
         self._hits: dict[int, list[tuple[int, float, float]]] = {}
         self._routes: dict[int, tuple[list[tuple[int, ...]], list[float]]] = {}
+        self._seg_mid: tuple[np.ndarray, np.ndarray] | None = None  # lane segment midpoints
 
     def routes(self, lane: int, turn_weight: dict[int, float]) -> tuple[list[tuple[int, ...]], list[float]]:
         """Every successor chain from ``lane`` to the map's edge, with its probability when each
@@ -318,7 +319,7 @@ class World:
 
 def _segment_hits(w: World, c: Crossing) -> list[tuple[int, float, float]]:
     """Intersections of the crossing line with the lane centerline segments near it."""
-    if not hasattr(w, "_seg_mid"):
+    if w._seg_mid is None:
         inside = w.vertex_lane[:-1] == w.vertex_lane[1:]  # segments within one lane
         mid = 0.5 * (w.lane_xy[:-1] + w.lane_xy[1:])
         w._seg_mid = (np.where(inside, mid[:, 0], np.inf), mid[:, 1].copy())
