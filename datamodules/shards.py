@@ -76,6 +76,7 @@ class ExpandGroups:
                 x["cls"], x["reward"] = cls, reward
                 x["candidate"] = np.int64(cand)
                 x["branch"] = np.int64(lab["branch"][k])
+                x["key"] = f"{group.key}/{k}"  # collated as a list of str
                 yield x
 
     def _subsample(self, mask: np.ndarray, cand: int, rng: np.random.Generator) -> np.ndarray:

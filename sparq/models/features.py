@@ -218,7 +218,8 @@ def _densify(xy: np.ndarray, poly: np.ndarray, spacing: float) -> tuple[np.ndarr
         return xy, poly
     same = poly[1:] == poly[:-1]
     seg_len = np.hypot(*(xy[1:] - xy[:-1]).T)
-    n_sub = np.where(same, np.maximum(np.ceil(seg_len / spacing), 1), 1).astype(np.int64)
+    # (the tolerance keeps the count stable when a length is a whole number of spacings)
+    n_sub = np.where(same, np.maximum(np.ceil(seg_len / spacing - 1e-6), 1), 1).astype(np.int64)
     # Every point except the last of each polyline emits n_sub points along its outgoing segment.
     is_last = np.append(~same, True)
     emit = np.ones(len(xy), np.int64)

@@ -33,7 +33,7 @@ def _hard_metrics() -> MetricCollection:
         "f1_macro": MulticlassF1Score(C, average="macro"),
         "f1_per_class": MulticlassF1Score(C, average="none"),
         "cm": MulticlassConfusionMatrix(C),
-    }, compute_groups=True)
+    }, compute_groups=False)  # equal collective calls on every rank, updated or not
 
 
 def _soft_metrics(thresholds: int | None) -> MetricCollection:
@@ -41,7 +41,7 @@ def _soft_metrics(thresholds: int | None) -> MetricCollection:
     return MetricCollection({
         "auroc_macro": MulticlassAUROC(C, average="macro", thresholds=thresholds),
         "auroc_per_class": MulticlassAUROC(C, average="none", thresholds=thresholds),
-    }, compute_groups=True)
+    }, compute_groups=False)  # equal collective calls on every rank, updated or not
 
 
 def _flatten(values: dict[str, Tensor], prefix: str) -> dict[str, Tensor]:
@@ -71,7 +71,7 @@ class SafetyMetrics(nn.Module):
         super().__init__()
         self.plans_hard, self.plans_soft = _hard_metrics(), _soft_metrics(auroc_thresholds)
         self.cand_hard, self.cand_soft = _hard_metrics(), _soft_metrics(auroc_thresholds)
-        self.register_buffer("count", torch.zeros((), dtype=torch.long), persistent=False)
+        self.count = 0  # plans seen since the last reset (on this rank)
 
     def update(self, preds: Tensor, probs: Tensor, target: Tensor,
                cand_preds: Tensor, cand_probs: Tensor, cand_target: Tensor) -> None:
@@ -80,7 +80,7 @@ class SafetyMetrics(nn.Module):
         if target.numel():
             self.plans_hard.update(preds, target)
             self.plans_soft.update(probs, target)
-            self.count += target.numel()
+            self.count += int(target.numel())
         if cand_target.numel():
             self.cand_hard.update(cand_preds, cand_target)
             self.cand_soft.update(cand_probs, cand_target)
@@ -94,4 +94,4 @@ class SafetyMetrics(nn.Module):
     def reset(self) -> None:
         for m in (self.plans_hard, self.plans_soft, self.cand_hard, self.cand_soft):
             m.reset()
-        self.count.zero_()
+        self.count = 0

@@ -103,9 +103,9 @@ class SparqModule(L.LightningModule):
 
     def _log_epoch(self, stage: str) -> None:
         metrics, loss = self.stage_metrics(stage), getattr(self, f"{stage}_loss")
-        count = metrics.count
+        count = torch.tensor(float(metrics.count), device=self.device)
         if self.trainer is not None and self.trainer.world_size > 1:  # same decision on every rank
-            count = self.trainer.strategy.reduce(count.float(), reduce_op="sum")
+            count = self.trainer.strategy.reduce(count, reduce_op="sum")
         if int(count) > 0:
             values = {f"{stage}/{k}": v for k, v in metrics.compute().items()}
             values[f"{stage}/loss_epoch" if stage == "train" else f"{stage}/loss"] = loss.compute()

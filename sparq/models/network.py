@@ -100,22 +100,24 @@ class FourierEncoding(nn.Module):
 
 
 class AttentionBlock(nn.Module):
-    """Pre-norm attention (self- or cross-) followed by an MLP, both residual.
+    """Pre-norm attention (self- or, with ``cross``, cross-attention) and an MLP, both residual.
 
     ``key_mask [*, S]`` (True = attend). Queries whose keys are all masked (padding rows)
     attend to everything instead of producing NaN; their outputs are never used as keys.
     """
 
-    def __init__(self, d: int, heads: int, mlp_ratio: int, dropout: float):
+    def __init__(self, d: int, heads: int, mlp_ratio: int, dropout: float, cross: bool = False):
         super().__init__()
         self.heads, self.dropout = heads, dropout
-        self.norm_q, self.norm_kv, self.norm_mlp = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.norm_q, self.norm_mlp = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.norm_kv = nn.LayerNorm(d) if cross else None  # the context's own norm
         self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(mlp(d, mlp_ratio * d, d), nn.Dropout(dropout))
 
     def forward(self, x: Tensor, context: Tensor | None = None, key_mask: Tensor | None = None) -> Tensor:
-        kv_in = self.norm_q(x) if context is None else self.norm_kv(context)
-        q = self.q(self.norm_q(x))
+        xq = self.norm_q(x)
+        kv_in = xq if context is None else self.norm_kv(context)
+        q = self.q(xq)
         k, v = self.kv(kv_in).chunk(2, dim=-1)
         split = lambda t: t.unflatten(-1, (self.heads, -1)).transpose(-3, -2)  # noqa: E731  [*, h, L, dh]
         mask = None
@@ -156,11 +158,11 @@ class SceneEncoder(nn.Module):
         self.kind = nn.Parameter(torch.zeros(len(self.KINDS), d))
         nn.init.normal_(self.time, std=0.02)
         nn.init.normal_(self.kind, std=0.02)
-        blk = lambda: AttentionBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout)  # noqa: E731
+        blk = lambda cross=False: AttentionBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout, cross)  # noqa: E731
         if cfg.backbone == "axial":
             self.time_blocks = nn.ModuleList(blk() for _ in range(cfg.scene_layers))
-            self.element_blocks = nn.ModuleList(blk() for _ in range(cfg.scene_layers))
-            self.static_blocks = nn.ModuleList(blk() for _ in range(cfg.scene_layers))
+            self.element_blocks = nn.ModuleList(blk(cross=True) for _ in range(cfg.scene_layers))
+            self.static_blocks = nn.ModuleList(blk(cross=True) for _ in range(cfg.scene_layers))
         else:
             self.full_blocks = nn.ModuleList(blk() for _ in range(cfg.scene_layers))
         self.norm = nn.LayerNorm(d)
@@ -224,9 +226,9 @@ class PlanEncoder(nn.Module):
         self.spatial = FourierEncoding(cfg.fourier_bands, d)
         self.time = nn.Parameter(torch.zeros(cfg.plan_steps, d))
         nn.init.normal_(self.time, std=0.02)
-        blk = lambda: AttentionBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout)  # noqa: E731
+        blk = lambda cross=False: AttentionBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout, cross)  # noqa: E731
         self.self_blocks = nn.ModuleList(blk() for _ in range(cfg.plan_layers))
-        self.cross_blocks = nn.ModuleList(blk() for _ in range(cfg.plan_layers))
+        self.cross_blocks = nn.ModuleList(blk(cross=True) for _ in range(cfg.plan_layers))
 
     def forward(self, plans: Tensor, memory: SceneMemory) -> Tensor:
         B, N, T, _ = plans.shape

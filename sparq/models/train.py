@@ -37,8 +37,9 @@ def _check(cfg: DictConfig) -> None:
         mode = HydraConfig.get().mode.name if HydraConfig.initialized() else "RUN"
     except Exception:  # noqa: BLE001 - outside a Hydra job
         mode = "RUN"
-    strategy = str(cfg.trainer.get("strategy", "auto"))
-    if mode == "MULTIRUN" and strategy.startswith("ddp"):
+    strategy = cfg.trainer.get("strategy", "auto")
+    strategy = str(strategy.get("_target_", "")).lower() if OmegaConf.is_dict(strategy) else str(strategy)
+    if mode == "MULTIRUN" and "ddp" in strategy:
         raise ConfigError("config key 'trainer.strategy': DDP inside a multirun relaunches the whole sweep; "
                           "run DDP jobs one at a time")
     if cfg.get("optimized_metric") is not None and not str(cfg.optimized_metric).startswith(("val/", "test/")):
@@ -75,8 +76,10 @@ def train(cfg: DictConfig) -> float | None:
     loggers: list[Logger] = _instantiate_all(cfg.get("logger"))
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     try:
+        hparams = {k: OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+                   for k, v in cfg.items() if k != "hydra"}  # (the hydra node is there in tests only)
         for lg in trainer.loggers:
-            lg.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
+            lg.log_hyperparams(hparams)
         metric_dict: dict[str, float] = {}
         if cfg.get("train", True):
             trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))

@@ -1,0 +1,136 @@
+"""The shard DataModule: epoch lengths per rank, exactly-once evaluation, plan subsampling."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections import Counter
+
+import numpy as np
+import pytest
+from model_data import write_dataset
+
+from datamodules import SparqDataModule
+from sparq.config import ConfigError, load_conf
+from sparq.dataset.shards import iter_dataset
+from sparq.dataset.manifest import shard_paths
+
+REPO_ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    # 5 val shards of 2 groups: more shards than workers, an uneven split over ranks
+    return write_dataset(tmp_path_factory.mktemp("toy"), {"train": 8, "val": 10, "test": 4},
+                         groups_per_shard=2, failures=3, num_plans=48)
+
+
+def dm(dataset, **kw) -> SparqDataModule:
+    args = dict(features=load_conf("model/features/default"), batch_size=4, num_workers=0,
+                train_batches_per_epoch=5, plans_per_sample=16, shuffle_buffer=20)
+    args.update(kw)
+    return SparqDataModule(str(dataset), **args)
+
+
+def all_keys(dataset, split):
+    return Counter(f"{g.key}/{k}" for g in iter_dataset(shard_paths(dataset, split)) for k in range(g.num_failures))
+
+
+def test_training_epoch_has_the_configured_number_of_batches(dataset):
+    loader = dm(dataset).train_dataloader()
+    assert len(loader) == 5
+    for _ in range(2):  # every epoch, the stream being endless (resampled shards)
+        batches = list(loader)
+        assert len(batches) == 5
+        assert all(b["plans"].shape[:2] == (4, 16) for b in batches)
+
+
+def test_epoch_length_defaults_to_one_pass_shared_by_the_ranks(dataset):
+    d = dm(dataset, train_batches_per_epoch=None)
+    assert d.num_samples("train") == 24
+    assert d.batches_per_epoch(world_size=1) == 6
+    assert d.batches_per_epoch(world_size=2) == 3
+    assert d.batches_per_epoch(world_size=5) == 2
+
+
+def test_subsampled_plans_keep_the_candidate_with_its_label(dataset):
+    groups = {g.key: g for g in iter_dataset(shard_paths(dataset, "train"))}
+    for b in dm(dataset, train_batches_per_epoch=3).train_dataloader():
+        assert (b["candidate"] == 0).all()
+        for i, key in enumerate(b["key"]):
+            gkey, k = key.split("/")
+            g = groups[gkey]
+            cand = int(g.labels["candidate"][int(k)])
+            assert b["cls"][i, 0] == int(g.labels["cls"][int(k), cand])
+            assert b["plans_mask"][i].sum() == min(16, g.plans.mask.sum())
+
+
+def test_subsampling_pads_when_a_scene_has_few_plans(dataset):
+    d = dm(dataset, plans_per_sample=60, train_batches_per_epoch=1)
+    b = next(iter(d.train_dataloader()))
+    assert b["plans"].shape[1] == 60
+    assert (b["plans_mask"].sum(1) <= 48).all()
+    assert not b["plans"][~b["plans_mask"]].any()
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_validation_reads_every_sample_exactly_once(dataset, workers):
+    d = dm(dataset, num_workers=workers, eval_batch_size=4)
+    for split, loader in (("val", d.val_dataloader()), ("test", d.test_dataloader())):
+        got = Counter(k for b in loader for k in b["key"])
+        assert got == all_keys(dataset, split)
+        # every plan is evaluated (no subsampling), with its stored label
+    b = next(iter(d.val_dataloader()))
+    assert b["plans"].shape[1] == 48
+
+
+def test_ranks_get_equal_training_epochs_and_disjoint_validation(dataset, monkeypatch):
+    """Two ranks as webdataset sees them (RANK / WORLD_SIZE): the DDP contract without DDP."""
+    expected = all_keys(dataset, "val")
+    seen, per_rank = [], []
+    for rank in (0, 1):
+        monkeypatch.setenv("RANK", str(rank))
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        d = dm(dataset, train_batches_per_epoch=4)
+        per_rank.append(len(list(d.train_dataloader())))
+        seen.append(Counter(k for b in d.val_dataloader() for k in b["key"]))
+    assert per_rank == [4, 4]
+    assert sum(seen[0].values()) != sum(seen[1].values())  # 5 shards over 2 ranks: uneven, and fine
+    assert not set(seen[0]) & set(seen[1])
+    assert seen[0] + seen[1] == expected
+
+
+def test_targets_follow_the_stored_labels(dataset):
+    groups = {g.key: g for g in iter_dataset(shard_paths(dataset, "test"))}
+    for b in dm(dataset).test_dataloader():
+        for i, key in enumerate(b["key"]):
+            gkey, k = key.split("/")
+            g = groups[gkey]
+            np.testing.assert_array_equal(b["cls"][i].numpy(), g.labels["cls"][int(k)])
+            assert int(b["candidate"][i]) == int(g.labels["candidate"][int(k)])
+            np.testing.assert_array_equal(b["plans_mask"][i].numpy(), g.plans.mask)
+
+
+def test_reading_works_with_wds_secure(dataset):
+    code = ("import webdataset.utils as u; assert u.enforce_security\n"
+            "from datamodules import SparqDataModule\n"
+            "from sparq.config import load_conf\n"
+            f"d = SparqDataModule({str(dataset)!r}, load_conf('model/features/default'), batch_size=4,"
+            " num_workers=0, train_batches_per_epoch=2)\n"
+            "print(sum(len(b['key']) for b in d.val_dataloader()), len(list(d.train_dataloader())))\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, env={"WDS_SECURE": "1", "PATH": "/usr/bin"},
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [str(sum(all_keys(dataset, "val").values())), "2"]
+
+
+def test_invalid_settings_name_the_key(dataset):
+    with pytest.raises(ConfigError, match="data.batch_size"):
+        dm(dataset, batch_size=0)
+    with pytest.raises(ConfigError, match="data.plans_per_sample"):
+        dm(dataset, plans_per_sample=0)
+    with pytest.raises(ConfigError, match="data.shardshuffle"):
+        dm(dataset, shardshuffle=True)
+    with pytest.raises(FileNotFoundError, match="manifest"):
+        SparqDataModule(str(dataset / "nowhere"), load_conf("model/features/default")).train_dataloader()
+

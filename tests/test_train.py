@@ -1,0 +1,175 @@
+"""The Hydra training framework: every experiment and group option, resuming, DDP, multirun."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import hydra
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from model_data import write_dataset
+from omegaconf import DictConfig, open_dict
+
+from sparq.config import ConfigError
+from sparq.models.train import train
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = REPO / "conf"
+EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+SMALL = ["data.batch_size=4", "data.eval_batch_size=8", "data.num_workers=0", "data.plans_per_sample=16",
+         "model.net.d_model=32", "model.net.num_heads=4"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("toy"), {"train": 6, "val": 2, "test": 2},
+                         groups_per_shard=2, failures=2, num_plans=32)
+
+
+def make_cfg(overrides: list[str], out: Path) -> DictConfig:
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose("train", overrides=overrides, return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(REPO)
+        cfg.paths.output_dir = str(out)
+    return cfg
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiment_runs_fast_dev_run(experiment, dataset, tmp_path):
+    cfg = make_cfg([f"+experiment={experiment}", "+debug=fdr", f"data.dir={dataset}", *SMALL], tmp_path)
+    value = train(cfg)
+    assert 0.0 <= value <= 1.0  # val/f1_macro
+
+
+def test_experiments_set_what_they_promise(tmp_path):
+    paper = make_cfg(["+experiment=sparq_paper"], tmp_path)
+    assert paper.model.optimizer._target_ == "torch.optim.Adam" and paper.model.optimizer.lr == 2e-5
+    assert paper.model.scheduler._target_.endswith("LinearLR") and paper.model.scheduler.end_factor == 0.0
+    assert paper.trainer.max_epochs == 25 and paper.data.batch_size == 256
+    att = make_cfg(["+experiment=ablation_attention"], tmp_path)
+    assert att.hydra.mode.name == "MULTIRUN" and att.hydra.sweeper.params["model/backbone"] == "axial,full"
+    head = make_cfg(["+experiment=ablation_head"], tmp_path)
+    assert head.hydra.sweeper.params["model/head"] == "classification,regression"
+    base = make_cfg([], tmp_path)
+    assert "experiment" not in base and base.logger.wandb.offline is True and "csv" in base.logger
+
+
+def _toy_batch(dataset: Path, cfg: DictConfig) -> dict:
+    dm = hydra.utils.instantiate(cfg.data)
+    return next(iter(dm.val_dataloader()))
+
+
+@pytest.mark.parametrize("backbone", sorted(p.stem for p in (CONF / "model" / "backbone").glob("*.yaml")))
+@pytest.mark.parametrize("head", sorted(p.stem for p in (CONF / "model" / "head").glob("*.yaml")))
+def test_model_options_instantiate_and_run(backbone, head, dataset, tmp_path):
+    cfg = make_cfg([f"model/backbone={backbone}", f"model/head={head}", f"data.dir={dataset}", *SMALL], tmp_path)
+    model = hydra.utils.instantiate(cfg.model)
+    batch = _toy_batch(dataset, cfg)
+    out = model(batch)
+    assert out.shape[:2] == batch["plans"].shape[:2] and torch.isfinite(out).all()
+    cls, probs = model.predict_plans(batch)
+    assert ((cls >= 0) & (cls <= 2)).all() and torch.allclose(probs.sum(-1), torch.ones(()))
+
+
+@pytest.mark.parametrize("trainer", sorted(p.stem for p in (CONF / "trainer").glob("*.yaml")))
+def test_trainer_options(trainer, tmp_path):
+    cfg = make_cfg([f"trainer={trainer}", "logger=none"], tmp_path)
+    if cfg.trainer.accelerator == "gpu" and not torch.cuda.is_available():
+        assert cfg.trainer.devices != 0
+        pytest.skip("no GPU here: composed only")
+    t = hydra.utils.instantiate(cfg.trainer, logger=False, enable_checkpointing=False)
+    assert t.max_epochs == cfg.trainer.max_epochs
+    if trainer == "ddp_cpu":
+        assert t.num_devices == 2 and type(t.strategy).__name__ == "DDPStrategy"
+
+
+@pytest.mark.parametrize("group,options", [
+    ("logger", sorted(p.stem for p in (CONF / "logger").glob("*.yaml"))),
+    ("callbacks", sorted(p.stem for p in (CONF / "callbacks").glob("*.yaml"))),
+    ("data", sorted(p.stem for p in (CONF / "data").glob("*.yaml"))),
+])
+def test_group_options_instantiate(group, options, dataset, tmp_path):
+    for option in options:
+        cfg = make_cfg([f"{group}={option}", f"data.dir={dataset}"], tmp_path)
+        node = cfg[group]
+        if group == "data":
+            assert hydra.utils.instantiate(node).batches_per_epoch(1) >= 1
+            continue
+        objs = [hydra.utils.instantiate(v) for v in (node or {}).values() if v is not None]
+        assert all(o is not None for o in objs)
+        if group == "logger" and option == "wandb":
+            assert {type(o).__name__ for o in objs} == {"WandbLogger", "CSVLogger"}
+
+
+@pytest.mark.parametrize("debug", sorted(p.stem for p in (CONF / "debug").glob("*.yaml")))
+def test_debug_options_compose(debug, tmp_path):
+    cfg = make_cfg([f"+debug={debug}"], tmp_path)
+    assert cfg.task_name == "debug" and cfg.data.num_workers == 0 and "wandb" not in cfg.logger
+
+
+def test_hparams_search_composes(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
+    cfg = make_cfg(["+hparams_search=optuna"], tmp_path)
+    assert cfg.hydra.sweeper.direction == "maximize" and cfg.optimized_metric == "val/f1_macro"
+
+
+def test_resuming_from_last_checkpoint_continues_the_step_count(dataset, tmp_path):
+    common = [f"data.dir={dataset}", "data.train_batches_per_epoch=2", "logger=csv", "callbacks=minimal",
+              "trainer.num_sanity_val_steps=0", "test=false", *SMALL]
+    train(make_cfg([*common, "trainer.max_epochs=1"], tmp_path / "a"))
+    last = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    assert torch.load(last, weights_only=False)["global_step"] == 2
+    train(make_cfg([*common, "trainer.max_epochs=2", f"ckpt_path={last}"], tmp_path / "b"))
+    resumed = torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert resumed["global_step"] == 4 and resumed["epoch"] == 1
+
+
+def test_ddp_inside_a_multirun_is_refused(tmp_path):
+    cfg = make_cfg(["trainer=ddp_cpu", "hydra.mode=MULTIRUN"], tmp_path)
+    with pytest.raises(ConfigError, match="trainer.strategy"):
+        train(cfg)
+
+
+def _run(args: list[str], out: Path, env: dict | None = None, timeout: int = 300) -> subprocess.CompletedProcess:
+    e = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1", **(env or {})}
+    r = subprocess.run([sys.executable, "train.py", *args], cwd=REPO, env=e, capture_output=True, text=True,
+                       timeout=timeout)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return r
+
+
+def test_command_line_run_prints_the_test_table(dataset, tmp_path):
+    r = _run(["+experiment=quickstart", "+debug=fdr", f"data.dir={dataset}", f"hydra.run.dir={tmp_path}", *SMALL],
+             tmp_path)
+    assert "test metrics        all plans   candidates" in r.stdout and "recall critical" in r.stdout
+
+
+@pytest.mark.slow
+def test_ddp_cpu_ranks_see_the_same_number_of_batches(dataset, tmp_path):
+    _run(["trainer=ddp_cpu", f"data.dir={dataset}", "data.train_batches_per_epoch=3", "trainer.max_epochs=2",
+          "logger=csv", "callbacks.plot_scenes=null", f"hydra.run.dir={tmp_path}", *SMALL], tmp_path)
+    stats = [json.loads((tmp_path / f"throughput_rank{r}.json").read_text()) for r in (0, 1)]
+    assert [[e["batches"] for e in s] for s in stats] == [[3, 3], [3, 3]]
+    assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+
+
+@pytest.mark.slow
+def test_multirun_jobs_get_their_own_folder_and_wandb_run(dataset, tmp_path):
+    _run(["+experiment=ablation_attention", "+debug=limit", "logger=wandb", f"data.dir={dataset}",
+          "data.train_batches_per_epoch=1", "trainer.max_epochs=1", "callbacks.plot_scenes=null",
+          f"hydra.sweep.dir={tmp_path}", *SMALL], tmp_path, env={"WANDB_MODE": "offline"}, timeout=500)
+    runs = sorted(tmp_path.glob("*/wandb/offline-run-*"))
+    assert len(runs) == 2 and runs[0].parent.parent != runs[1].parent.parent
+    backbones = sorted((p / ".hydra" / "overrides.yaml").read_text().split("model/backbone=")[1].split()[0]
+                       for p in (tmp_path / "0", tmp_path / "1"))
+    assert backbones == ["axial", "full"]
