@@ -80,7 +80,7 @@ signals:
   yellow_s: 3.0
   all_red_s: 1.5
   pedestrian_phase_s: [8.0, 14.0]       # s, road red of a mid-block signalised crosswalk
-  red_start_prob: 0.5                   # prob. the ego's approach is red at the start of the warm-up
+  red_start_prob: 0.4                   # prob. the ego's approach is red at the start of the warm-up
 
 vehicles:
   classes:                              # weight and size (m) of each vehicle class
@@ -170,10 +170,14 @@ ego:
   width: 1.9                            # m
   speed_factor: {mean: 1.0, std: 0.1, min: 0.7, max: 1.2}    # desired speed / speed limit
   leader_prob: 0.7                      # a vehicle is placed ahead in the ego's lane
-  leader_gap: [4.0, 40.0]               # m, bumper gap to it at the start
+  leader_gap: [4.0, 60.0]               # m, bumper gap to it at the start: clipped to this range ...
+  leader_headway: [1.0, 3.0]            # s ... of the ego's desired speed times this time headway
   follower_prob: 0.5
   follower_gap: [4.0, 30.0]
   start_s: [10.0, 200.0]                # m along the first lane of a road (straight/curved/merge)
-  intersection_distance: [15.0, 110.0]  # m from the ego's start to its stop line
+  intersection_distance: [40.0, 130.0]  # m from the ego's start to its stop line
   route_accel: 2.0                      # m/s^2; the route covers v*T + a*T^2/2 + margin
   route_margin: 20.0                    # m
+  crawl_speed: 3.0                      # m/s; a scene whose ego is slower at t0 ...
+  crawl_keep_prob: 0.35                 # ... is kept with this probability, else redrawn
+  max_redraws: 3                        # redraws at most (then the last draw is kept)

@@ -441,21 +441,27 @@ class EgoConfig:
     speed_factor: Normal
     leader_prob: float
     leader_gap: Range
+    leader_headway: Range
     follower_prob: float
     follower_gap: Range
     start_s: Range
     intersection_distance: Range
     route_accel: float
     route_margin: float
+    crawl_speed: float
+    crawl_keep_prob: float
+    max_redraws: int
 
     @staticmethod
     def read(d: Mapping) -> EgoConfig:
         p = "ego."
         return EgoConfig(_num(d, "length", p, lo=0.5, hi=20.0), _num(d, "width", p, lo=0.5, hi=5.0),
                          _normal(d, "speed_factor", p), _prob(d, "leader_prob", p), _range(d, "leader_gap", p, lo=0.0),
+                         _range(d, "leader_headway", p, lo=0.0),
                          _prob(d, "follower_prob", p), _range(d, "follower_gap", p, lo=0.0), _range(d, "start_s", p, lo=0.0),
                          _range(d, "intersection_distance", p, lo=0.0), _num(d, "route_accel", p, lo=0.0),
-                         _num(d, "route_margin", p, lo=0.0))
+                         _num(d, "route_margin", p, lo=0.0), _num(d, "crawl_speed", p, lo=0.0),
+                         _prob(d, "crawl_keep_prob", p), int(_num(d, "max_redraws", p, lo=0.0)))
 
 
 @dataclass(frozen=True)

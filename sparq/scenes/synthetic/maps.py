@@ -429,11 +429,15 @@ def _lane_counts(cfg: SyntheticConfig, rng: np.random.Generator, oncoming: bool)
 
 
 def _sidewalks(w: World, road: Road, offset: float, cfg: SyntheticConfig, s0: float = 0.0,
-               s1: float | None = None) -> None:
+               s1: float | None = None, right_s0: float | None = None) -> None:
+    """Sidewalks beside both edges of ``road`` over [s0, s1]; the right one starts at
+    ``right_s0`` where something (a merging ramp) occupies its side before that."""
     s1 = road.ref.length if s1 is None else s1
-    sp = cfg.line_spacing if road.ref.max_curvature > 0 else s1 - s0
-    w.sidewalks.append(road.ref.offset(s0, s1, road.right_edge - offset, sp))
-    w.sidewalks.append(road.ref.offset(s0, s1, road.left_edge + offset, sp))
+    r0 = s0 if right_s0 is None else right_s0
+    for a, side in ((r0, road.right_edge - offset), (s0, road.left_edge + offset)):
+        if s1 - a > 1.0:
+            sp = cfg.line_spacing if road.ref.max_curvature > 0 else s1 - a
+            w.sidewalks.append(road.ref.offset(a, s1, side, sp))
 
 
 def _crossing_at(road: Road, sigma: float, offset: float, half_width: float, is_crosswalk: bool) -> Crossing:
@@ -566,8 +570,8 @@ def build_merge(cfg: SyntheticConfig, rng: np.random.Generator) -> World:
         w.ego_starts = [(i, lo, min(hi, x_m - c.ego_merge_clearance)) for i in road.fwd[0]]
     _curb_and_spawn(w, road, w.urban)
     w.spawn_lanes.append(ramp)
-    if w.urban:
-        _sidewalks(w, road, cfg.road.sidewalk_offset.sample(rng), cfg)
+    if w.urban:  # no right sidewalk across the ramp
+        _sidewalks(w, road, cfg.road.sidewalk_offset.sample(rng), cfg, right_s0=x_m)
     w.finish()
     return w
 

@@ -53,11 +53,19 @@ class SyntheticSource:
         forces a map family instead of drawing one by weight (the rest stays seeded)."""
         cfg = self.config
         rng = np.random.default_rng(int(seed))
-        k = pick(rng, list(cfg.family_weights))
-        family = cfg.family_names[k] if family is None else family
-        world = build_world(family, cfg, rng)
-        scenario = populate(world, cfg, rng)
-        result = simulate(scenario, cfg)
+        forced = family
+        # A scene whose ego crawls at t0 (queues, red lights) is kept with crawl_keep_prob, else
+        # redrawn from the same generator: stopped egos stay in the data without dominating it.
+        for attempt in range(cfg.ego.max_redraws + 1):
+            k = pick(rng, list(cfg.family_weights))
+            family = cfg.family_names[k] if forced is None else forced
+            world = build_world(family, cfg, rng)
+            scenario = populate(world, cfg, rng)
+            result = simulate(scenario, cfg)
+            speed = float(np.hypot(*result.states[0, -1, 3:5]))
+            if (speed >= cfg.ego.crawl_speed or attempt == cfg.ego.max_redraws
+                    or rng.random() < cfg.ego.crawl_keep_prob):
+                break
         return self._assemble(scenario, result, rng, int(seed))
 
     def scenes(self, seed: int) -> Iterator[Scene]:

@@ -230,7 +230,9 @@ def _place_ego_neighbours(pl: Placer, lanes: tuple[int, ...], s_ego: float) -> N
     if rng.random() < e.leader_prob:
         b = pl.add_vehicle(lanes, 0.0, priority=PRIO_KEY)
         half = pl.bodies.length[b] / 2
-        k, local = pl.path_point(lanes, s_ego + half_e + e.leader_gap.sample(rng) + half)
+        # Bumper gap: a time headway at the ego's desired speed, within leader_gap.
+        gap = float(np.clip(pl.bodies.v_des[0] * e.leader_headway.sample(rng), e.leader_gap.lo, e.leader_gap.hi))
+        k, local = pl.path_point(lanes, s_ego + half_e + gap + half)
         pl.bodies.path[b], pl.bodies.s[b] = pl.paths.lane_path(lanes[k:]), local
         pl.occupy(lanes[k], local, half, b)
     if rng.random() < e.follower_prob:
