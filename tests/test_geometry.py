@@ -2,10 +2,12 @@
 
 import numpy as np
 import pytest
+import shapely
 
 from sparq.scene import MapData
 from sparq.scene.geometry import (
-    DrivableArea, LaneIndex, PolylineIndex, project_to_polyline, resample_polyline, route_centerline,
+    DrivableArea, LaneIndex, PolylineIndex, lane_polygon, lane_polygons, project_to_polyline,
+    rasterize_rings, resample_polyline, route_centerline,
 )
 from sparq.scenes.handmade import straight_road
 
@@ -82,3 +84,81 @@ def test_resample_polyline_spacing():
     r = resample_polyline(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.5]]), 1.0)
     assert np.all(np.linalg.norm(np.diff(r, axis=0), axis=1) <= 1.0 + 1e-9)
     np.testing.assert_allclose(r[-1], [10.0, 5.5])
+
+
+def _curvy_map() -> MapData:
+    """Curved and straight lanes of several widths and spacings, two areas (one crossing a lane)."""
+    lanes = [arc(30.0, 2.0, 0.7), arc(12.0, 3.0, 0.4) + [5.0, -20.0], np.array([[-40.0, -5.0], [-39.9, -5.0], [0.0, -5.0]]),
+             resample_polyline(np.array([[-30.0, 20.0], [10.0, 26.0], [25.0, 40.0]]), 0.9)]
+    areas = [np.array([[-20.0, -15.0], [-5.0, -15.0], [-5.0, -2.0], [-20.0, -2.0]]),
+             np.array([[20.0, 20.0], [34.0, 26.0], [26.0, 38.0]])]
+    return MapData.from_lists(lanes=lanes, lane_width=np.array([3.5, 3.0, 4.0, 3.0]),
+                              lane_speed_limit=np.full(4, 10.0), areas=areas)
+
+
+def test_lane_polygons_equal_lane_polygon_per_lane():
+    m = _curvy_map()
+    rings, off = lane_polygons(m)
+    for i in range(m.num_lanes):
+        np.testing.assert_array_equal(rings[off[i]:off[i + 1]], lane_polygon(m.lane(i), m.lane_width[i]))
+
+
+def test_drivable_raster_is_the_cell_centre_test_of_the_polygons():
+    m = _curvy_map()
+    polys = [shapely.Polygon(lane_polygon(m.lane(i), m.lane_width[i])) for i in range(m.num_lanes)]
+    polys += [shapely.Polygon(p) for p in m.polylines("area")]
+    assert all(p.is_valid for p in polys)
+    union = shapely.union_all(polys)
+    da = DrivableArea.covering(m, np.array([-45.0, -30.0]), np.array([40.0, 70.0]), 0.25, 10.0)
+    nx, ny = da.n
+    gx, gy = np.meshgrid(da.origin[0] + (np.arange(nx) + 0.5) * 0.25, da.origin[1] + (np.arange(ny) + 0.5) * 0.25,
+                         indexing="ij")
+    exact = shapely.intersects_xy(union, gx, gy)
+    assert exact.sum() > 12000 and (~exact).sum() > 50000
+    differ = exact != da.inside
+    # only cell centres on the boundary itself may go either way
+    assert np.all(shapely.distance(union.boundary, shapely.points(gx[differ], gy[differ])) < 1e-9)
+    # the margin is the signed distance to the boundary, to within one cell, where it is not clipped
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-35.0, -20.0], [30.0, 60.0], (3000, 2))
+    dist = shapely.distance(union.boundary, shapely.points(pts))
+    signed = np.where(shapely.intersects_xy(union, pts[:, 0], pts[:, 1]), dist, -dist)
+    sel = np.abs(signed) < 9.0
+    np.testing.assert_allclose(da.margin(pts[sel]), signed[sel], atol=0.25)
+
+
+def test_rasters_on_the_same_grid_agree_where_both_cover():
+    m = _curvy_map()
+    big = DrivableArea.covering(m, np.array([-45.0, -30.0]), np.array([40.0, 70.0]), 0.25, 10.0)
+    small = DrivableArea.covering(m, np.array([-21.3, -11.1]), np.array([19.7, 31.9]), 0.25, 10.0)
+    pts = np.random.default_rng(2).uniform([-10.0, 0.0], [9.0, 21.0], (2000, 2))  # > clip + 2 cells inside small
+    np.testing.assert_allclose(small.margin(pts), big.margin(pts), atol=1e-12)
+    assert np.all(big.margin(np.array([[500.0, 0.0], [-45.5, 0.0]])) == -10.0)  # outside the raster
+
+
+def test_rasterize_rings_winding_and_partial_cover():
+    # a square ring, listed clockwise, half outside the grid; and a self-overlapping (doubled) ring
+    sq = np.array([[-1.0, -1.0], [-1.0, 1.0], [1.0, 1.0], [1.0, -1.0]])
+    twice = np.concatenate([sq, sq]) + [3.0, 0.0]
+    xy = np.concatenate([sq, twice])
+    inside = rasterize_rings(xy, np.array([0, 4, 12]), np.array([0.0, -2.0]), (20, 16), 0.25)
+    cx = (np.arange(20) + 0.5) * 0.25
+    cy = -2.0 + (np.arange(16) + 0.5) * 0.25
+    want = (((cx < 1.0)[:, None] | ((cx > 2.0) & (cx < 4.0))[:, None]) & (np.abs(cy) < 1.0)[None, :])
+    np.testing.assert_array_equal(inside, want)
+
+
+def test_projection_is_exact_near_folds_and_uneven_spacing():
+    # a hairpin (two legs 3 m apart, points midway are exact ties) with uneven vertex spacing:
+    # many points have their nearest segment away from their nearest vertices
+    leg = np.concatenate([np.linspace(0.0, 30.0, 301)[:-1], np.linspace(30.0, 60.0, 31)])
+    turn = arc(1.5, np.pi, 0.3)
+    poly = np.concatenate([np.stack([leg, np.zeros_like(leg)], 1),
+                           np.stack([60.0 + turn[1:-1, 0], turn[1:-1, 1]], 1),
+                           np.stack([leg[::-1], np.full_like(leg, 3.0)], 1)])
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform([-5.0, -4.0], [65.0, 7.0], (3000, 2)),
+                          np.stack([rng.uniform(0, 60, 500), np.full(500, 1.5)], 1)])  # midway between legs
+    fast, ref = PolylineIndex(poly).project(pts), project_to_polyline(pts, poly)
+    np.testing.assert_allclose(fast.s, ref.s, atol=1e-9)
+    np.testing.assert_allclose(fast.d, ref.d, atol=1e-9)

@@ -237,3 +237,50 @@ def test_config_errors_name_the_key():
     with pytest.raises(ValueError, match="futures"):
         sc = make_scene(straight_road(2), (0.0, 0.0, 0.0, 10.0), agents=[((20.0, 0.0, 0.0, 0.0), VEHICLE)])
         rule_robustness(sc, stack(make_plan()), np.zeros((1, 40, 3)), CFG)
+
+
+def _tree_like_plans():
+    """Plans in two groups that share their first 25 steps, as the tree's do."""
+    plans = []
+    for accel in (0.0, -2.0):
+        base = make_plan(speed=12.0, accel=accel)
+        for lateral in (-4.0, -1.0, 0.0, 2.5, 6.0):
+            p = base.copy()
+            ramp = np.clip((np.arange(51) - 25) / 20.0, 0.0, 1.0)
+            p[:, 1] += lateral * ramp
+            p[:, 2] += np.arctan(lateral / 24.0) * (ramp > 0) * (ramp < 1)
+            plans.append(p)
+    return stack(*plans)
+
+
+def test_distinct_states_and_shared_prefixes_change_nothing():
+    from sparq.planning.rules import distinct_states
+    plans = _tree_like_plans()
+    new, index = distinct_states(plans)
+    np.testing.assert_array_equal(plans[new][index][..., :4], plans[..., :4])
+    assert new.sum() == 1 + 2 * 25 + 10 * 25  # t0, two shared prefixes of steps 1..25, then each plan
+    assert distinct_states(plans[[0, 5]])[0][:, 1:].all()  # only t0 shared
+    sc = _traffic_scene(1)
+    fut = predict_agents(sc, PRED)
+    base = rule_robustness(sc, plans, fut, CFG)
+    perm = np.random.default_rng(0).permutation(len(plans))  # breaks most of the sharing
+    np.testing.assert_allclose(rule_robustness(sc, plans[perm], fut, CFG), base[perm], atol=1e-12)
+    np.testing.assert_allclose(reference.rule_robustness(sc, plans, fut, CFG), base, atol=1e-4)
+
+
+def test_route_vertex_spacing_keeps_the_route_geometry():
+    from sparq.planning.rules import route_frame
+    from sparq.scene import MapData
+    a = np.linspace(0.0, 1.5, 40)
+    bend = np.stack([30.0 * np.sin(a), 30.0 * (1 - np.cos(a))], 1)  # spacing ~1.15 m
+    m = MapData.from_lists(lanes=[bend], lane_width=np.array([3.5]), lane_speed_limit=np.array([10.0]))
+    sc = make_scene(m, (0.0, 0.0, 0.0, 5.0))
+    coarse = route_frame(sc, RuleConfig.from_conf(load_conf("planner/rules", **{"route.vertex_spacing": 1.0})))
+    fine = route_frame(sc, CFG)
+    assert len(fine.poly) > len(coarse.poly) + 200
+    rng = np.random.default_rng(4)
+    pts = bend[rng.integers(0, 40, 3000)] + rng.uniform(-8.0, 8.0, (3000, 2))
+    for x, y in zip(coarse.project(pts), fine.project(pts)):
+        np.testing.assert_allclose(y, x, atol=1e-9)
+    with pytest.raises(ConfigError, match="route.vertex_spacing"):
+        RuleConfig.from_conf(load_conf("planner/rules", **{"route.vertex_spacing": 0.0}))

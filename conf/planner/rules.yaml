@@ -20,7 +20,9 @@ collision:
 
 offroad:
   raster_resolution: 0.25    # m per cell of the drivable-area signed-distance raster
-  raster_margin: 15.0        # m of raster around the plans' footprints (>= clip: margins saturate)
+  # m of raster around the plans' footprints (>= clip: every margin read is that of the whole
+  # map; two cells for the bilinear look-up are added on top)
+  raster_margin: 10.0
 
 traffic_light:
   # Yellow is treated like green (not enforced) unless yellow_is_red; unknown is never enforced.
@@ -38,6 +40,10 @@ route:
   alignment_min_speed: 1.0   # m/s; steps at or below this speed are not checked for alignment
   extension: 200.0           # m, the route polyline is extended straight beyond both ends
   extension_spacing: 1.0     # m between the extension's vertices
+  # Longer route segments are split into equal parts (new vertices on the segments, so the route's
+  # geometry, arc length and heading do not change): evenly short segments let the certified
+  # KD-tree projection decide nearly every point without falling back to brute force.
+  vertex_spacing: 0.5        # m
   projection_neighbours: 3   # nearest route vertices searched for each projected point
 
 reward:

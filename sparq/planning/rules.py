@@ -91,6 +91,7 @@ _RULE_KEYS = (
     ("alignment_min_speed", "route", "alignment_min_speed"),
     ("route_extension", "route", "extension"),
     ("route_extension_spacing", "route", "extension_spacing"),
+    ("route_vertex_spacing", "route", "vertex_spacing"),
     ("projection_neighbours", "route", "projection_neighbours"),
 )
 _OTHER_SECTIONS = ("reward", "classes")  # read by sparq.planning.reward
@@ -115,6 +116,7 @@ class RuleConfig:
     alignment_min_speed: float
     route_extension: float
     route_extension_spacing: float
+    route_vertex_spacing: float
     projection_neighbours: int
 
     def __post_init__(self) -> None:
@@ -145,6 +147,8 @@ class RuleConfig:
         require(self.route_extension >= 0, key["route_extension"], f"must be >= 0 m, got {self.route_extension}")
         require(0 < self.route_extension_spacing <= 1.0, key["route_extension_spacing"],
                 f"must be in (0, 1] m (route vertices are <= 1 m apart), got {self.route_extension_spacing}")
+        require(0 < self.route_vertex_spacing <= 1.0, key["route_vertex_spacing"],
+                f"must be in (0, 1] m, got {self.route_vertex_spacing}")
         require(int(self.projection_neighbours) == self.projection_neighbours and self.projection_neighbours >= 2,
                 key["projection_neighbours"], f"must be an integer >= 2, got {self.projection_neighbours}")
 
@@ -522,6 +526,7 @@ class RouteFrame:
         b = np.concatenate([[sh[0]], sh])
         a = np.concatenate([sh, [sh[-1]]])
         vh = np.arctan2(np.sin(a) + np.sin(b), np.cos(a) + np.cos(b))
+        poly, cum, vh = _split_segments(poly, cum, vh, cfg.route_vertex_spacing)
         return cls(poly=poly, cum=cum, vertex_heading=vh, lanes=route,
                    lane_start_s=cum_core[first_idx], lane_end_s=cum_core[last_idx],
                    speed_limit=np.asarray(m.lane_speed_limit)[route],
@@ -530,8 +535,8 @@ class RouteFrame:
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length, signed lateral offset (left positive) and route heading of points ``[..., 2]``."""
         pts = np.asarray(points, dtype=np.float64)
-        pr = self.index.project(pts.reshape(-1, 2))
-        return self.from_foot(pr.segment, pr.t, pr.d, pts.shape[:-1])
+        segment, t, d = self.index.foot(pts.reshape(-1, 2))
+        return self.from_foot(segment, t, d, pts.shape[:-1])
 
     def from_foot(self, segment: np.ndarray, t: np.ndarray, d: np.ndarray,
                   shape: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -547,6 +552,29 @@ class RouteFrame:
         return np.clip(k, 0, len(self.lanes) - 1)
 
 
+def _split_segments(poly: np.ndarray, cum: np.ndarray, heading: np.ndarray,
+                    spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split every segment longer than ``spacing`` into equal parts. The new vertices lie on the
+    segments, their arc length and tangent heading are interpolated linearly (heading across the
+    shorter way round), so the polyline's points, arc length and interpolated route heading are
+    unchanged; the evenly short segments let the certified projection
+    (:class:`~sparq.scene.geometry.PolylineIndex`) almost never fall back to brute force."""
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    parts = np.maximum(np.ceil(seg / spacing - 1e-9), 1).astype(np.int64)
+    if np.all(parts == 1):
+        return poly, cum, heading
+    seg_of = np.repeat(np.arange(len(seg)), parts)
+    frac = (np.arange(int(parts.sum())) - np.repeat(np.cumsum(parts) - parts, parts)) / parts[seg_of]
+    a, b = seg_of, seg_of + 1
+    new_poly = poly[a] + frac[:, None] * (poly[b] - poly[a])
+    new_cum = cum[a] + frac * (cum[b] - cum[a])
+    new_heading = wrap_angle(heading[a] + wrap_angle(heading[b] - heading[a]) * frac)
+    start = frac == 0.0  # the original vertices keep their exact values
+    new_poly[start], new_cum[start], new_heading[start] = poly[a[start]], cum[a[start]], heading[a[start]]
+    return (np.concatenate([new_poly, poly[-1:]]), np.concatenate([new_cum, cum[-1:]]),
+            np.concatenate([new_heading, heading[-1:]]))
+
+
 _ROUTES: weakref.WeakKeyDictionary[MapData, dict] = weakref.WeakKeyDictionary()
 _AREAS: weakref.WeakKeyDictionary[MapData, list] = weakref.WeakKeyDictionary()
 
@@ -555,7 +583,7 @@ def route_frame(scene: Scene, cfg: RuleConfig) -> RouteFrame:
     """The memoised :class:`RouteFrame` of the scene's route on its map."""
     per_map = _ROUTES.setdefault(scene.map, {})
     key = (tuple(int(r) for r in scene.route), cfg.route_extension, cfg.route_extension_spacing,
-           int(cfg.projection_neighbours))
+           cfg.route_vertex_spacing, int(cfg.projection_neighbours))
     rf = per_map.get(key)
     if rf is None:
         rf = per_map[key] = RouteFrame.build(scene.map, scene.route, cfg)
@@ -573,23 +601,50 @@ def footprint_corners(xy: np.ndarray, heading: np.ndarray, length: float, width:
 def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
                       cfg: RuleConfig) -> DrivableArea:
     """A drivable-area raster of map ``m`` covering every footprint of ``traj [N, T+1, 6]`` with
-    ``raster_margin`` to spare; memoised per map (a cached raster that already covers is reused)."""
-    xy = traj[..., PX:PY + 1].reshape(-1, 2)
-    reach = 0.5 * float(np.hypot(length, width)) + cfg.raster_margin
-    lo, hi = xy.min(axis=0) - reach, xy.max(axis=0) + reach
+    ``raster_margin`` to spare; memoised per map (a cached raster that already covers is reused).
+
+    The margin is read at footprint corners (within half the diagonal of a centre); a cell's
+    clipped value depends on the map within ``clip`` of it (``raster_margin >= clip``) and the
+    bilinear look-up reads cells up to 1.5 cells from the point, so two more cells are added.
+    Rasters are snapped to the map's global grid (:meth:`DrivableArea.covering`), hence a cached
+    raster gives the same margins as a fresh one: labels do not depend on what was labelled before.
+    """
+    x, y = traj[..., PX], traj[..., PY]
+    reach = 0.5 * float(np.hypot(length, width)) + cfg.raster_margin + 2 * cfg.raster_resolution
+    lo = np.array([x.min(), y.min()]) - reach
+    hi = np.array([x.max(), y.max()]) + reach
     for area in _AREAS.get(m, []):
-        a_lo = area.origin
-        a_hi = area.origin + area.n * area.resolution
         if (area.resolution == cfg.raster_resolution and area.clip == cfg.clip
-                and np.all(a_lo <= lo) and np.all(a_hi >= hi)):
+                and np.all(area.lo <= lo) and np.all(area.hi >= hi)):
             return area
-    center = 0.5 * (lo + hi)
-    radius = 0.5 * float(np.max(hi - lo)) + cfg.raster_resolution  # a cell to spare: rounding
-    area = DrivableArea(m, center=center, radius=radius, resolution=cfg.raster_resolution, clip=cfg.clip)
+    area = DrivableArea.covering(m, lo, hi, resolution=cfg.raster_resolution, clip=cfg.clip)
     cached = _AREAS.setdefault(m, [])
     cached.append(area)
     del cached[:-4]  # keep the few most recent rasters per map
     return area
+
+
+def distinct_states(traj: np.ndarray, columns: slice = slice(PX, PSPEED + 1)) -> tuple[np.ndarray, np.ndarray]:
+    """Deduplication of the plan steps that repeat the previous plan's: ``(new [N, T+1] bool,
+    index [N, T+1])``, where ``traj[new]`` are the distinct states (in C order) and
+    ``traj[new][index] == traj`` on ``columns``.
+
+    A step repeats when the plan equals the previous plan (on ``columns``) at this and every
+    earlier step: the shared prefix of a tree's plans (all plans below one stage-1 node share its
+    25 steps, so a 16 x 16 tree has ~16 instead of 256 distinct states per stage-1 step). Point
+    look-ups (route projection, drivable margin) are then done once per distinct state and
+    gathered back, which is exact; plans that share nothing are simply all distinct.
+    """
+    N, T1 = traj.shape[:2]
+    new = np.ones((N, T1), bool)
+    if N > 1:
+        same = np.ones((N - 1, T1), bool)  # [N-1, T+1]
+        for c in range(traj.shape[2])[columns]:
+            same &= traj[1:, :, c] == traj[:-1, :, c]
+        shared = np.where(same.all(axis=1), T1, np.argmin(same, axis=1))  # leading equal steps
+        new[1:] = np.arange(T1)[None, :] >= shared[:, None]
+    first = np.cumsum(new.ravel()).reshape(N, T1) - 1  # index of each new state, C order
+    return new, np.maximum.accumulate(np.where(new, first, -1), axis=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -644,34 +699,38 @@ class MapRules:
             area = drivable if drivable is not None else DrivableArea(scene.map, radius=1.0, clip=clip)
             return cls(rho, area, rf)
         area = drivable if drivable is not None else drivable_area_for(scene.map, traj, length, width, cfg)
-        xy, heading, speed = traj[..., PX:PY + 1], traj[..., PHEADING], traj[..., PSPEED]
-        # offroad
-        corners = footprint_corners(xy[:, 1:], heading[:, 1:], length, width)
-        rho[:, OFFROAD - 1] = area.margin(corners).min(axis=(1, 2))
-        # route projection of the centres, steps 0..T
-        s, d, rh = rf.project(xy)
-        lane_k = rf.lane_position(s)
-        limit = rf.speed_limit[lane_k]  # [N, T+1]
+        # Every per-step term is computed once per distinct state (plans share their prefixes,
+        # see distinct_states) and gathered back for the min over steps.
+        new, index = distinct_states(traj)
+        states = traj[new]
+        xy, heading, speed = states[:, PX:PY + 1], states[:, PHEADING], states[:, PSPEED]
+        s, d, rh = rf.project(xy)  # route projection of the centres
+        limit = rf.speed_limit[rf.lane_position(s)]
+        terms = np.empty((4, len(states)))
+        terms[0] = area.margin(footprint_corners(xy, heading, length, width)).min(axis=1)  # offroad
+        terms[1] = limit + cfg.speed_tolerance - speed  # speed limit
+        terms[2] = cfg.centerline_tolerance - np.abs(d)  # route centerline distance
+        herr = np.abs(wrap_angle(heading - rh))
+        terms[3] = np.where(speed > cfg.alignment_min_speed, cfg.alignment_tolerance - herr, np.inf)
+        worst = terms[:, index[:, 1:]].min(axis=2)  # [4, N] over the steps 1..T
+        rho[:, OFFROAD - 1] = worst[0]
+        rho[:, SPEED_LIMIT - 1] = worst[1]
+        rho[:, ROUTE_CENTERLINE_DISTANCE - 1] = worst[2]
+        rho[:, ROUTE_ALIGNMENT - 1] = worst[3]
+        # progression
+        horizon = T * float(scene.dt)
+        first, last = index[:, 0], index[:, T]
+        rho[:, PROGRESSION - 1] = s[last] - s[first] - cfg.progression_factor * limit[first] * horizon
         # traffic light
         lights = red_route_lights(scene, rf, cfg)
         if lights:
-            s_front = front_arc_length(s, heading, rh, length)
+            s_front = front_arc_length(s, heading, rh, length)[index]  # [N, T+1]
             tl = np.full(N, np.inf)
             for s_stop, enforced in lights:
                 ahead = s_front[:, 0] < s_stop  # not yet crossed at t0
                 margin = np.where(enforced[None], s_stop - s_front[:, 1:], np.inf).min(axis=1)
                 tl = np.minimum(tl, np.where(ahead, margin, np.inf))
             rho[:, TRAFFIC_LIGHT - 1] = tl
-        # speed limit
-        rho[:, SPEED_LIMIT - 1] = (limit[:, 1:] + cfg.speed_tolerance - speed[:, 1:]).min(axis=1)
-        # progression
-        horizon = T * float(scene.dt)
-        rho[:, PROGRESSION - 1] = s[:, T] - s[:, 0] - cfg.progression_factor * limit[:, 0] * horizon
-        # route centerline distance and alignment
-        rho[:, ROUTE_CENTERLINE_DISTANCE - 1] = (cfg.centerline_tolerance - np.abs(d[:, 1:])).min(axis=1)
-        herr = np.abs(wrap_angle(heading[:, 1:] - rh[:, 1:]))
-        fast = speed[:, 1:] > cfg.alignment_min_speed
-        rho[:, ROUTE_ALIGNMENT - 1] = np.where(fast, cfg.alignment_tolerance - herr, np.inf).min(axis=1)
         return cls(np.clip(rho, -clip, clip), area, rf)
 
 
@@ -709,7 +768,7 @@ __all__ = [
     "RULE_NAMES", "NUM_RULES", "MAP_RULE_NAMES", "COLLISION", "OFFROAD", "TRAFFIC_LIGHT",
     "SPEED_LIMIT", "PROGRESSION", "ROUTE_CENTERLINE_DISTANCE", "ROUTE_ALIGNMENT", "RuleConfig",
     "EgoFootprints", "MapRules", "RouteFrame", "box_signed_distance", "collision_per_agent",
-    "route_frame", "drivable_area_for", "footprint_corners", "front_arc_length", "red_route_lights",
+    "route_frame", "drivable_area_for", "distinct_states", "footprint_corners", "front_arc_length", "red_route_lights",
     "agent_sizes", "chunk_lines",
     "rule_robustness",
 ]

@@ -14,10 +14,8 @@ brute-force :func:`project_to_polyline` is the plain reference the fast paths ar
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
-import shapely
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
@@ -88,10 +86,15 @@ def project_to_polyline(points: np.ndarray, poly: np.ndarray) -> Projection:
 
 
 class PolylineIndex:
-    """Fast projection onto one densely sampled polyline (KD-tree over its vertices).
+    """Fast projection onto one polyline, equal to the brute-force :func:`project_to_polyline`.
 
-    The foot point is searched on the segments adjacent to the ``k`` nearest vertices, which is
-    exact for polylines sampled densely relative to their curvature (lanes, routes).
+    The ``k`` nearest vertices are found with a KD-tree and the foot point is searched on the
+    segments adjacent to the ``k - 1`` nearest of them. The search is *certified*: every other
+    segment has both end points at least ``r_k`` (the distance of the k-th nearest vertex) from
+    the point, hence lies at least ``sqrt(r_k^2 - L^2 / 4)`` from it (``L`` the longest segment);
+    a point whose best candidate is not strictly closer than that is projected by brute force.
+    For densely sampled polylines (routes, lanes) nearly every point is certified with ``k = 3``;
+    only points near a fold of the polyline (two parts almost equally close) fall back.
     """
 
     def __init__(self, poly: np.ndarray, k: int = 3) -> None:
@@ -101,19 +104,51 @@ class PolylineIndex:
         self.cum = cumulative_length(self.poly)
         self.length = float(self.cum[-1])
         self.tree = cKDTree(self.poly)
-        self.k = min(k, len(self.poly))
+        self.k = max(2, min(int(k), len(self.poly)))
+        ab = np.diff(self.poly, axis=0)
+        self._ax, self._ay = self.poly[:-1, 0].copy(), self.poly[:-1, 1].copy()
+        self._abx, self._aby = ab[:, 0].copy(), ab[:, 1].copy()
+        self._inv_len2 = 1.0 / np.maximum(self._abx ** 2 + self._aby ** 2, 1e-12)
+        self._quarter_max_len2 = 0.25 * float(np.max(self._abx ** 2 + self._aby ** 2))
 
     def project(self, points: np.ndarray) -> Projection:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        _, vi = self.tree.query(pts, k=self.k)
-        vi = vi.reshape(len(pts), -1)
-        nseg = len(self.poly) - 1
-        seg = np.concatenate([np.clip(vi - 1, 0, nseg - 1), np.clip(vi, 0, nseg - 1)], axis=1)  # [M, 2k]
-        t, dist2, cross = _project_on_segments(pts[:, None, :], self.poly[seg], self.poly[seg + 1])
-        j = np.argmin(dist2, axis=1)
-        idx = np.arange(len(pts))
-        return _projection_from(self.poly, self.cum, pts, seg[idx, j], t[idx, j], dist2[idx, j],
-                                cross[idx, j])
+        seg, t, d = self.foot(pts)
+        a, b = self.poly[seg], self.poly[seg + 1]
+        return Projection(s=self.cum[seg] + t * (self.cum[seg + 1] - self.cum[seg]), d=d,
+                          heading=np.arctan2(b[:, 1] - a[:, 1], b[:, 0] - a[:, 0]), segment=seg, t=t)
+
+    def foot(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Foot point of points ``[M, 2]``: segment index, position ``t`` on it in [0, 1] and the
+        signed lateral offset (positive to the left), as :meth:`project` without the rest."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        M, nseg = len(pts), len(self.poly) - 1
+        if M == 0 or self.k >= len(self.poly):
+            ref = project_to_polyline(pts, self.poly)
+            return ref.segment, ref.t, ref.d
+        dist, vi = self.tree.query(pts, k=self.k)
+        near = vi[:, :-1]
+        seg = np.concatenate([np.maximum(near - 1, 0), np.minimum(near, nseg - 1)], axis=1)  # [M, 2(k-1)]
+        apx, apy = pts[:, 0:1] - self._ax[seg], pts[:, 1:2] - self._ay[seg]
+        abx, aby = self._abx[seg], self._aby[seg]
+        t = np.minimum(np.maximum((apx * abx + apy * aby) * self._inv_len2[seg], 0.0), 1.0)
+        ex, ey = apx - t * abx, apy - t * aby
+        dist2 = ex * ex + ey * ey
+        # the closest candidate; among equally close ones the lowest segment, as the brute force
+        closest = dist2 == dist2.min(axis=1, keepdims=True)
+        j = np.argmin(np.where(closest, seg, nseg), axis=1)[:, None]
+        best_seg = np.take_along_axis(seg, j, axis=1)[:, 0]
+        best_t = np.take_along_axis(t, j, axis=1)[:, 0]
+        best_d2 = np.take_along_axis(dist2, j, axis=1)[:, 0]
+        cross = (np.take_along_axis(abx, j, axis=1) * np.take_along_axis(apy, j, axis=1)
+                 - np.take_along_axis(aby, j, axis=1) * np.take_along_axis(apx, j, axis=1))[:, 0]
+        d = np.sqrt(best_d2) * np.where(cross >= 0, 1.0, -1.0)
+        r_k = dist[:, -1]
+        unsure = np.flatnonzero(~(best_d2 < r_k * r_k - self._quarter_max_len2))
+        if len(unsure):  # near a fold: brute force over every segment
+            ref = project_to_polyline(pts[unsure], self.poly)
+            best_seg[unsure], best_t[unsure], d[unsure] = ref.segment, ref.t, ref.d
+        return best_seg, best_t, d
 
     def interpolate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``[M, 2]`` and tangent headings ``[M]`` at arc lengths ``s`` (clamped)."""
@@ -236,68 +271,198 @@ def lane_polygon(centerline: np.ndarray, width: float) -> np.ndarray:
     return np.concatenate([left, right[::-1]], axis=0)
 
 
+def lane_polygons(m: MapData) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lane_polygon` of every lane of ``m`` at once: ring vertices ``[2 P, 2]`` (lane
+    ``i``'s ring is ``xy[2 off[i]:2 off[i+1]]``, ``off = m.lane_offsets``) and ``2 off``."""
+    c = np.asarray(m.lane_xy, dtype=np.float64)
+    off = np.asarray(m.lane_offsets, dtype=np.int64)
+    first, last = off[:-1], off[1:] - 1
+    tang = np.empty_like(c)  # np.gradient within each lane: central inside, one-sided at the ends
+    tang[1:-1] = (c[2:] - c[:-2]) / 2.0
+    tang[first] = c[first + 1] - c[first]
+    tang[last] = c[last] - c[last - 1]
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
+    normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+    lane = np.repeat(np.arange(len(first)), np.diff(off))
+    half = (normal * np.asarray(m.lane_width, np.float64)[lane, None]) / 2
+    ring = np.empty((2 * len(c), 2))
+    k = np.arange(len(c))
+    ring[k + off[lane]] = c + half  # left boundary, forwards
+    ring[2 * off[lane + 1] - 1 - k + off[lane]] = c - half  # right boundary, backwards
+    return ring, 2 * off
+
+
+def rasterize_rings(xy: np.ndarray, offsets: np.ndarray, origin: np.ndarray, shape: tuple[int, int],
+                    resolution: float) -> np.ndarray:
+    """``[nx, ny]`` cells of a grid (cell ``(i, j)`` centred at ``origin + ((i, j) + 0.5) *
+    resolution``) whose centre lies inside at least one ring (non-zero winding rule, so a
+    self-overlapping ring counts its overlaps as inside). Rings ``r`` are ``xy[offsets[r]:
+    offsets[r+1]]``, implicitly closed.
+
+    Scanline fill, vectorised over every ring: each edge is intersected with the grid's column
+    lines ``x = x_i`` it spans (half-open, so shared vertices are counted once), the crossings are
+    sorted by (ring, column, y), and between consecutive crossings of a ring's column where its
+    winding number is not zero the cells are marked through a difference array summed along y.
+    """
+    nx, ny = int(shape[0]), int(shape[1])
+    inside = np.zeros((nx, ny), bool)
+    xy = np.asarray(xy, dtype=np.float64)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    sizes = np.diff(offsets)
+    if nx == 0 or ny == 0 or len(xy) == 0:
+        return inside
+    ox, oy = float(origin[0]), float(origin[1])
+    h = float(resolution)
+    # Rings whose bounding box misses the grid cannot mark a cell.
+    nonempty = np.flatnonzero(sizes >= 3)
+    starts = offsets[nonempty]
+    lo_x = np.minimum.reduceat(xy[:, 0], starts) if len(starts) else np.zeros(0)
+    hi_x = np.maximum.reduceat(xy[:, 0], starts) if len(starts) else np.zeros(0)
+    lo_y = np.minimum.reduceat(xy[:, 1], starts) if len(starts) else np.zeros(0)
+    hi_y = np.maximum.reduceat(xy[:, 1], starts) if len(starts) else np.zeros(0)
+    # (A box may also take in the vertices of dropped rings after it: harmless, it only grows.)
+    hit = (hi_x >= ox) & (lo_x <= ox + nx * h) & (hi_y >= oy) & (lo_y <= oy + ny * h)
+    rings = nonempty[hit]
+    if len(rings) == 0:
+        return inside
+    cnt = sizes[rings]
+    ring_of = np.repeat(np.arange(len(rings)), cnt)
+    vert = np.repeat(offsets[rings] - np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt) + np.arange(int(cnt.sum()))
+    nxt = vert + 1
+    ends = np.cumsum(cnt) - 1
+    nxt[ends] = offsets[rings]  # closing edge
+    a, b = xy[vert], xy[nxt]
+    # Column lines each edge crosses: x_i in [min(ax, bx), max(ax, bx)).
+    fa = np.ceil((a[:, 0] - ox) / h - 0.5)
+    fb = np.ceil((b[:, 0] - ox) / h - 0.5)
+    i_lo = np.clip(np.minimum(fa, fb), 0, nx).astype(np.int64)
+    i_hi = np.clip(np.maximum(fa, fb), 0, nx).astype(np.int64)
+    n_cross = i_hi - i_lo
+    e = np.flatnonzero(n_cross > 0)
+    n_cross = n_cross[e]
+    item_edge = np.repeat(e, n_cross)
+    col = np.repeat(i_lo[e] - np.concatenate([[0], np.cumsum(n_cross)[:-1]]), n_cross) + np.arange(int(n_cross.sum()))
+    ax, ay = a[item_edge, 0], a[item_edge, 1]
+    dx, dy = b[item_edge, 0] - ax, b[item_edge, 1] - ay
+    x_c = ox + (col + 0.5) * h
+    y = ay + (x_c - ax) * (dy / dx)
+    row = np.clip(np.ceil((y - oy) / h - 0.5), 0, ny).astype(np.int64)  # first cell centre above y
+    wind = np.where(dx > 0, 1, -1)
+    key = (ring_of[item_edge] * nx + col) * (ny + 1) + row
+    order = np.argsort(key)
+    col, row, wind = col[order], row[order], wind[order]
+    # Each (ring, column) group's windings sum to zero, so one running sum serves all groups and
+    # a non-zero value never spans into the next group.
+    w = np.cumsum(wind)[:-1]
+    span = np.flatnonzero(w != 0)
+    width = ny + 1
+    diff = (np.bincount(col[span] * width + row[span], minlength=nx * width)
+            - np.bincount(col[span] * width + row[span + 1], minlength=nx * width))
+    return np.cumsum(diff.reshape(nx, width), axis=1)[:, :ny] > 0
+
+
+def drivable_rings(m: MapData) -> tuple[np.ndarray, np.ndarray]:
+    """The polygons whose union is the drivable area: every lane strip (:func:`lane_polygons`)
+    and every area polygon of at least 3 vertices, as rings ``xy`` with ``offsets``."""
+    lane_xy, lane_off = lane_polygons(m)
+    area_off = np.asarray(m.area_offsets, dtype=np.int64)
+    return (np.concatenate([lane_xy, np.asarray(m.area_xy, np.float64).reshape(-1, 2)]),
+            np.concatenate([lane_off, lane_off[-1] + area_off[1:]]))
+
+
 class DrivableArea:
     """Signed margin (m, positive inside) to the boundary of the drivable area.
 
-    The drivable area is the union of lane strips (centerline +- width/2) and the map's extra
-    areas (intersection boxes). It is rasterised (cell centres tested with shapely) at ``resolution`` over a square of half-size
-    ``radius`` around ``center`` and turned into a signed-distance field (Euclidean distance
-    transform); :meth:`margin` interpolates it bilinearly. Points outside the raster count as
-    off-road by ``-clip``. The raster is the map's definition of the area for every consumer
-    (fast and reference rules alike), so they agree exactly; its error against the exact
-    polygon is below one cell.
+    The drivable area is the union of lane strips (:func:`lane_polygon`: centerline +- width/2)
+    and the map's extra areas (intersection boxes). It is rasterised over a rectangle: a cell is
+    inside when its centre lies inside one of those polygons (:func:`rasterize_rings`, non-zero
+    winding); the signed distance of each cell centre to the nearest cell of the other kind, less
+    half a cell (the boundary lies between the two centres), is the cell's margin (two Euclidean
+    distance transforms), clipped to ``+-clip``; :meth:`margin` interpolates it bilinearly and
+    gives ``-clip`` outside the rectangle. The raster is the map's definition of the area for
+    every consumer (fast and reference rules alike), so they agree exactly; its error against the
+    exact polygons is below one cell. A cell's margin depends only on the map within ``clip`` of
+    it, so rasters on the same grid (:meth:`covering` snaps to multiples of ``resolution``) agree
+    wherever each lies at least ``clip`` + 2 cells inside its rectangle.
+
+    ``radius`` is the half size of the rectangle around ``center``: one number (a square) or
+    ``(rx, ry)``.
     """
 
-    def __init__(self, m: MapData, center: np.ndarray = (0.0, 0.0), radius: float = 120.0,
+    def __init__(self, m: MapData, center: np.ndarray = (0.0, 0.0), radius: float | tuple = 120.0,
                  resolution: float = 0.25, clip: float = 10.0) -> None:
+        half = np.broadcast_to(np.asarray(radius, dtype=np.float64), (2,))
+        origin = np.asarray(center, dtype=np.float64) - half
+        shape = np.ceil(2 * half / float(resolution)).astype(np.int64)
+        self._build(m, origin, shape, resolution, clip)
+
+    @classmethod
+    def covering(cls, m: MapData, lo: np.ndarray, hi: np.ndarray, resolution: float,
+                 clip: float) -> DrivableArea:
+        """A raster whose rectangle covers ``[lo, hi]``, its cells on the global grid of pitch
+        ``resolution`` (so that every such raster of the map has the same cells)."""
+        h = float(resolution)
+        origin = np.floor(np.asarray(lo, dtype=np.float64) / h) * h
+        shape = np.maximum(np.ceil((np.asarray(hi, dtype=np.float64) - origin) / h), 1).astype(np.int64)
+        area = cls.__new__(cls)
+        area._build(m, origin, shape, resolution, clip)
+        return area
+
+    def _build(self, m: MapData, origin: np.ndarray, shape: np.ndarray, resolution: float,
+               clip: float) -> None:
         self.resolution = float(resolution)
         self.clip = float(clip)
-        n = int(np.ceil(2 * radius / resolution))
-        self.n = n
-        self.origin = np.asarray(center, dtype=np.float64) - radius  # world coords of cell (0,0) corner
-        centres = self.origin[0] + (np.arange(n) + 0.5) * self.resolution, \
-            self.origin[1] + (np.arange(n) + 0.5) * self.resolution
-        inside = np.zeros((n, n), dtype=bool)  # [ix, iy]
-        polys = [lane_polygon(m.lane(i), m.lane_width[i]) for i in range(m.num_lanes)]
-        polys += [p for p in m.polylines("area") if len(p) >= 3]
-        for ring in polys:
-            lo = np.searchsorted(centres[0], ring[:, 0].min()), np.searchsorted(centres[1], ring[:, 1].min())
-            hi = np.searchsorted(centres[0], ring[:, 0].max()), np.searchsorted(centres[1], ring[:, 1].max())
-            if hi[0] <= lo[0] or hi[1] <= lo[1]:
-                continue
-            poly = shapely.Polygon(ring)
-            if not poly.is_valid:
-                poly = shapely.make_valid(poly)
-            shapely.prepare(poly)
-            gx, gy = np.meshgrid(centres[0][lo[0]:hi[0]], centres[1][lo[1]:hi[1]], indexing="ij")
-            inside[lo[0]:hi[0], lo[1]:hi[1]] |= shapely.intersects_xy(poly, gx, gy)
-        self.inside = inside
-        d_in = ndimage.distance_transform_edt(inside) if inside.any() else np.zeros(inside.shape)
-        d_out = ndimage.distance_transform_edt(~inside) if (~inside).any() else np.zeros(inside.shape)
-        # Boundary lies half a cell between an inside and an outside pixel centre.
-        sdf = np.where(inside, d_in - 0.5, -(d_out - 0.5)) * self.resolution
-        self.sdf = np.clip(sdf, -self.clip, self.clip)
+        self.origin = np.asarray(origin, dtype=np.float64)  # world coords of cell (0, 0)'s corner
+        self.n = np.asarray(shape, dtype=np.int64)  # cells along x and y
+        nx, ny = int(self.n[0]), int(self.n[1])
+        xy, off = drivable_rings(m)
+        inside = rasterize_rings(xy, off, self.origin, (nx, ny), self.resolution)
+        self.inside = inside  # [ix, iy]
+        # The margin raster with a border of -clip cells (bilinear look-ups never index out).
+        padded = np.full((nx + 2, ny + 2), -self.clip)
+        has_in, has_out = inside.any(), not inside.all()
+        if has_in and has_out:
+            d_in = ndimage.distance_transform_edt(inside)
+            d_out = ndimage.distance_transform_edt(~inside)
+            sdf = np.where(inside, d_in - 0.5, 0.5 - d_out) * self.resolution
+            padded[1:-1, 1:-1] = np.clip(sdf, -self.clip, self.clip)
+        elif has_in:
+            padded[1:-1, 1:-1] = self.clip
+        self._padded = padded
+        self.sdf = padded[1:-1, 1:-1]
 
-    @cached_property
-    def _padded(self) -> np.ndarray:
-        return np.pad(self.sdf, 1, constant_values=-self.clip)
+    @property
+    def lo(self) -> np.ndarray:
+        """World coordinates of the rectangle's lower corner."""
+        return self.origin
+
+    @property
+    def hi(self) -> np.ndarray:
+        """World coordinates of the rectangle's upper corner."""
+        return self.origin + self.n * self.resolution
 
     def margin(self, points: np.ndarray) -> np.ndarray:
         """Signed margin ``[...]`` for points ``[..., 2]``, clipped to +-clip."""
         p = np.asarray(points, dtype=np.float64)
-        g = (p - self.origin) / self.resolution - 0.5 + 1.0  # +1 for the padding
-        g = np.clip(g, 0.0, self.n + 0.999)
-        i0 = np.floor(g).astype(np.int64)
-        f = g - i0
-        i1 = np.minimum(i0 + 1, self.n + 1)
-        S = self._padded
-        x0, y0, x1, y1 = i0[..., 0], i0[..., 1], i1[..., 0], i1[..., 1]
-        fx, fy = f[..., 0], f[..., 1]
-        val = ((S[x0, y0] * (1 - fx) + S[x1, y0] * fx) * (1 - fy)
-               + (S[x0, y1] * (1 - fx) + S[x1, y1] * fx) * fy)
-        rel = (p - self.origin) / (self.n * self.resolution)
-        outside = np.any((rel < 0.0) | (rel > 1.0), axis=-1)
-        return np.where(outside, -self.clip, val)
+        nx, ny = int(self.n[0]), int(self.n[1])
+        ux = (p[..., 0] - self.origin[0]) / self.resolution  # in cells from the rectangle's corner
+        uy = (p[..., 1] - self.origin[1]) / self.resolution
+        outside = (ux < 0.0) | (ux > nx) | (uy < 0.0) | (uy > ny)
+        # In cells of the padded raster, from the centre of its cell (0, 0).
+        gx = np.minimum(np.maximum(ux + 0.5, 0.0), nx + 0.999)
+        gy = np.minimum(np.maximum(uy + 0.5, 0.0), ny + 0.999)
+        ix, iy = gx.astype(np.intp), gy.astype(np.intp)  # floor (g >= 0)
+        fx, fy = gx - ix, gy - iy
+        stride = ny + 2
+        k = ix * stride + iy
+        flat = self._padded.ravel()
+        s00, s01 = flat.take(k), flat.take(k + 1)
+        s10, s11 = flat.take(k + stride), flat.take(k + (stride + 1))
+        v0 = s00 + fx * (s10 - s00)
+        v1 = s01 + fx * (s11 - s01)
+        val = v0 + fy * (v1 - v0)
+        val[outside] = -self.clip
+        return val
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         return self.margin(points) > 0
