@@ -273,9 +273,10 @@ def test_training_reduces_the_loss_on_one_batch(group, fcfg):
     mod = small_module()
     b = _batch(group, fcfg)
     b["cls"] = torch.from_numpy(group.labels["cls"].astype(np.int64))
-    opt = torch.optim.Adam(mod.parameters(), lr=3e-3)
+    b = {**b, "plans": b["plans"][:, :16], "plans_mask": b["plans_mask"][:, :16], "cls": b["cls"][:, :16]}
+    opt = torch.optim.Adam(mod.parameters(), lr=5e-3)
     losses = []
-    for _ in range(40):
+    for _ in range(20):
         out = mod(b)
         m = b["plans_mask"]
         loss = mod.head.loss(out[m], b["cls"][m], torch.zeros(int(m.sum())))

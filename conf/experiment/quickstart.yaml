@@ -10,25 +10,26 @@ data:
   batch_size: 32
   eval_batch_size: 32
   num_workers: 1
-  plans_per_sample: 32
-  train_batches_per_epoch: 150
+  plans_per_sample: 128           # the scene encoding dominates the cost: many plans per scene are cheap
+  train_batches_per_epoch: 100
 
 model:
   net:
     d_model: 64
     num_heads: 4
     mlp_ratio: 2
+    dropout: 0.1
   backbone:
     scene_layers: 1
-    plan_layers: 1
+    plan_layers: 2
     decoder_layers: 1
   head:
-    class_weights: [1.0, 1.5, 2.0]
+    class_weights: [1.0, 2.0, 1.5]
   optimizer:
-    lr: 1.0e-3
+    lr: 2.0e-3
 
 trainer:
-  max_epochs: 12
+  max_epochs: 8
 
 callbacks:
   early_stopping:
