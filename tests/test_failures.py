@@ -86,8 +86,19 @@ def test_same_seed_same_failures(cfg):
         assert x.branch == y.branch and np.array_equal(x.state, y.state)
 
 
-@pytest.mark.parametrize("key,value", [("p_near", 1.5), ("r_near", 0.0), ("mode", "bogus"),
+@pytest.mark.parametrize("key,value", [("p_near", 1.5), ("r_near", 0.0), ("mode", "bogus"), ("anchor_behind_weight", 2.0),
                                        ("failures_per_scene", 0)])
 def test_bad_config_names_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
         FailureConfig.from_conf(load_conf("failure/paper", **{key: value}))
+
+
+def test_anchor_weighting_prefers_agents_close_to_and_ahead_of_the_ego(cfg):
+    sc = road_scene([((12, 0, 0, 5), VEHICLE), ((-12, 0, 0, 5), VEHICLE), ((70, 3.5, 0, 5), VEHICLE)])
+    fs = [f for f in sample_failures(sc, np.random.default_rng(5), cfg, num=3000) if f.branch == BRANCH_MISSED_AGENT]
+    counts = np.bincount([f.agent_index for f in fs], minlength=3)
+    assert counts[0] > 10 * counts[1] and counts[0] > 10 * counts[2]
+    uniform = FailureConfig.from_conf(load_conf("failure/paper", anchor_distance_scale=None, anchor_behind_weight=1.0))
+    fs = [f for f in sample_failures(sc, np.random.default_rng(5), uniform, num=3000) if f.branch == BRANCH_MISSED_AGENT]
+    counts = np.bincount([f.agent_index for f in fs], minlength=3)
+    assert counts.min() > 0.25 * counts.sum()

@@ -465,3 +465,10 @@ def test_statistics_fast_sample(source: SyntheticSource) -> None:
 @pytest.mark.slow
 def test_statistics_over_1000_seeds(source: SyntheticSource) -> None:
     _check_statistics(source, range(1000))
+
+
+def test_scene_with_an_empty_vehicle_block_regression(source) -> None:
+    """A seed whose placement adds an empty block of vehicles (it once left the body arrays
+    with different lengths and crashed the simulation)."""
+    scene = source.scene(3246709669)
+    assert scene.num_agents > 0

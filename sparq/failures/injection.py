@@ -1,7 +1,11 @@
 """Perception-failure injection: paper Algorithm 1 (SPEC section 7).
 
 For each failure a monitor position ``p_mon`` is sampled, near an existing agent with
-probability ``p_near`` ("prioritise failures near existing agents"), else around the ego. Then
+probability ``p_near`` ("prioritise failures near existing agents"), else around the ego. The
+anchor agent is drawn uniformly, or with weights ``exp(-distance to the ego /
+anchor_distance_scale)`` when that key is set, and agents behind the ego weighted by
+``anchor_behind_weight``: a monitor's reports matter, and come, mostly close to and ahead of
+the ego. Then
 exactly one of three branches applies:
 
 1. the scene has no agents: the failure is a random plausible vehicle on a lane;
@@ -42,6 +46,8 @@ class FailureConfig:
     sigma_near: float
     sigma_far: float
     r_near: float
+    anchor_distance_scale: float | None
+    anchor_behind_weight: float
     plausible: dict
     phantom_snap_distance: float
 
@@ -62,6 +68,10 @@ class FailureConfig:
         require(0.0 <= self.p_near <= 1.0, "failure.p_near", f"must be in [0, 1], got {self.p_near}")
         for k in ("sigma_near", "sigma_far", "r_near"):
             require(getattr(self, k) > 0, f"failure.{k}", f"must be > 0, got {getattr(self, k)}")
+        require(0.0 <= self.anchor_behind_weight <= 1.0, "failure.anchor_behind_weight",
+                f"must be in [0, 1], got {self.anchor_behind_weight}")
+        require(self.anchor_distance_scale is None or self.anchor_distance_scale > 0,
+                "failure.anchor_distance_scale", f"must be > 0 or null, got {self.anchor_distance_scale}")
         p = self.plausible
         require(p["max_distance"] > 0, "failure.plausible.max_distance", "must be > 0")
         for k in ("speed_factor", "vehicle_length", "vehicle_width"):
@@ -145,9 +155,19 @@ def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
     if cfg.mode == "phantom" and lane_index is None:
         lane_index = LaneIndex(scene.map)
     out: list[Failure] = []
+    weights = None
+    if len(present) and (cfg.anchor_distance_scale is not None or cfg.anchor_behind_weight < 1.0):
+        rel = pos - ego_xy
+        w = np.ones(len(present))
+        if cfg.anchor_distance_scale is not None:
+            w *= np.exp(-np.linalg.norm(rel, axis=1) / cfg.anchor_distance_scale)
+        h = scene.ego[-1, HEADING]
+        behind = rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h) < 0
+        w = np.where(behind, w * cfg.anchor_behind_weight, w)
+        weights = w / w.sum() if w.sum() > 0 else None
     for _ in range(num):
         if len(present) and rng.random() < cfg.p_near:
-            anchor = pos[rng.integers(len(present))]
+            anchor = pos[rng.choice(len(present), p=weights)]
             p_mon = anchor + rng.normal(0.0, cfg.sigma_near, 2)
         else:
             p_mon = ego_xy + rng.normal(0.0, cfg.sigma_far, 2)

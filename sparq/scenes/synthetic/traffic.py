@@ -61,7 +61,12 @@ class Bodies:
         values = dict(kind=kind, path=path, s=s, v=v, v_des=v_des, length=length, width=width, d=d,
                       idm=idm, parked=parked, max_accel=max_accel, headway=headway, priority=priority,
                       lc_offset=0.0, lc_start=0.0, lc_length=1.0, lc_origin=-1)
-        n = max(len(x) if isinstance(x, np.ndarray) else 1 for x in values.values())
+        sizes = [len(x) for x in values.values() if isinstance(x, np.ndarray)]
+        n = max(sizes) if sizes else 1
+        if sizes and (min(sizes) != n or n == 0):
+            if n == 0 or min(sizes) == 0:
+                return first  # an empty block adds nothing
+            raise ValueError(f"Bodies.add: arrays of different lengths {sorted(set(sizes))}")
         for name, x in values.items():
             getattr(self, name).extend(x.tolist() if isinstance(x, np.ndarray) else [x] * n)
         return first
