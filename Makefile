@@ -17,8 +17,14 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
+QUICKSTART := data/quickstart
+
+# The main job on the embedded default: a gallery of the synthetic world, the quickstart
+# dataset (generated once), then training and testing SPARQ on it.
 demo: setup
 	MPLBACKEND=Agg $(PY) -m sparq.viz.gallery --out docs/images/synthetic_gallery.png
+	@test -f $(QUICKSTART)/manifest.json || $(PY) generate.py +dataset=quickstart out_dir=$(QUICKSTART)
+	MPLBACKEND=Agg $(PY) train.py +experiment=quickstart
 
 test: setup
 	$(PY) -m pytest -q -n $(JOBS)
@@ -27,7 +33,12 @@ test-slow: setup
 	$(PY) -m pytest -q -n $(JOBS) -m slow
 
 bench: setup
-	$(PY) benchmarks/bench_synthetic.py
+	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_synthetic.py
+	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_tree.py
+	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_labelling.py
+	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_scenarionet.py
+	$(PY) benchmarks/bench_generate.py
+	$(PY) benchmarks/bench_training.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis outputs multirun
