@@ -178,28 +178,50 @@ class RuleConfig:
 # ---------------------------------------------------------------------------------------------
 # collision
 # ---------------------------------------------------------------------------------------------
-def _separation(u, v, ub, vb, cr, sr, hl, hw, ql, qw):
-    """Separating-axis test of boxes A (half dims ``hl, hw``) and B (``ql, qw``) given B's centre
-    in A's frame ``(u, v)``, A's centre in B's frame ``(-ub, -vb)`` and B's heading relative to A
-    ``(cr, sr)``. Returns the largest separation over the four edge normals (a lower bound on the
-    signed distance; exact when <= 0) and whether it is certainly exact: overlap, or a corner (or
-    edge point) of one box that is extreme along a separating normal lies in front of the other
-    box's face, so that the gap is attained along that normal."""
+def _separations(u, v, ub, vb, cr, sr, hl, hw, ql, qw):
+    """Separations of boxes A (half dims ``hl, hw``) and B (``ql, qw``) along A's x and y and
+    B's x and y edge normals, and their max, given B's centre in A's frame ``(u, v)``, A's centre
+    in B's frame ``(-ub, -vb)`` and B's heading relative to A ``(cr, sr)``. The max is a lower
+    bound on the signed distance, exact when <= 0 (separating-axis test)."""
     acr, asr = np.abs(cr), np.abs(sr)
-    sgc, sgs = np.sign(cr), np.sign(sr)
     sx = np.abs(u) - hl - (ql * acr + qw * asr)
     sy = np.abs(v) - hw - (ql * asr + qw * acr)
     sxb = np.abs(ub) - ql - (hl * acr + hw * asr)
     syb = np.abs(vb) - qw - (hl * asr + hw * acr)
-    sep = np.maximum(np.maximum(sx, sy), np.maximum(sxb, syb))
-    # B's point extreme towards A along A's x (resp. y) normal, its other coordinate.
+    return sx, sy, sxb, syb, np.maximum(np.maximum(sx, sy), np.maximum(sxb, syb))
+
+
+def _gap_lower_bound(seps):
+    """A lower bound on the signed distance at least as large as the separating-axis value
+    ``seps[4]`` (equal to it for overlaps): where B's projections on both of A's axes miss A's,
+    every point pair is at least ``sx`` apart along x and ``sy`` along y, hence ``hypot(sx, sy)``
+    apart; likewise in B's frame."""
+    sx, sy, sxb, syb, sep = (np.maximum(s, 0.0) for s in seps)
+    return np.maximum(np.sqrt(sx * sx + sy * sy), np.sqrt(sxb * sxb + syb * syb)) + np.minimum(seps[4], 0.0)
+
+
+def _certified(seps, u, v, ub, vb, cr, sr, hl, hw, ql, qw):
+    """Whether the separating-axis value (``seps`` from :func:`_separations`) is certainly the
+    signed distance: overlap, or a corner (or edge point) of one box that is extreme along a
+    separating normal lies in front of the other box's face, so that the gap is attained along
+    that normal."""
+    sx, sy, sxb, syb, sep = seps
+    sgc, sgs = np.sign(cr), np.sign(sr)
     cert = sep <= 0.0
+    # B's point extreme towards A along A's x (resp. y) normal, its other coordinate.
     cert |= (sx > 0) & (np.abs(v - np.sign(u) * (sgc * ql * sr - sgs * qw * cr)) <= hw)
     cert |= (sy > 0) & (np.abs(u - np.sign(v) * (sgs * ql * cr - sgc * qw * sr)) <= hl)
     # A's point extreme towards B along B's normals (A's centre (-ub, -vb), relative heading -theta).
     cert |= (sxb > 0) & (np.abs(vb + np.sign(ub) * (sgc * hl * sr - sgs * hw * cr)) <= qw)
     cert |= (syb > 0) & (np.abs(ub + np.sign(vb) * (sgs * hl * cr - sgc * hw * sr)) <= ql)
-    return sep, cert
+    return cert
+
+
+def _separation(u, v, ub, vb, cr, sr, hl, hw, ql, qw):
+    """The separating-axis lower bound (:func:`_separations`) and whether it is certified exact
+    (:func:`_certified`)."""
+    seps = _separations(u, v, ub, vb, cr, sr, hl, hw, ql, qw)
+    return seps[4], _certified(seps, u, v, ub, vb, cr, sr, hl, hw, ql, qw)
 
 
 def _corner_gap(u, v, ub, vb, cr, sr, hl, hw, ql, qw):
@@ -243,9 +265,36 @@ def box_signed_distance(p: np.ndarray, c: np.ndarray, s: np.ndarray, hl, hw,
 
 
 @dataclass(frozen=True, eq=False)
+class EgoTracks:
+    """Ego box tracks over one range of steps, with the summaries of their chunks of steps."""
+
+    xy: np.ndarray  # [M, L, 2] box centres
+    cos: np.ndarray  # [M, L]
+    sin: np.ndarray  # [M, L]
+    heading: np.ndarray  # [M, L]
+    # Chunks of steps, laid out [C, M] (chunk first, see _segment_collision):
+    chunk_first: tuple[np.ndarray, np.ndarray]  # x, y of the centre at the first step of each chunk
+    chunk_last: tuple[np.ndarray, np.ndarray]  # x, y of the centre at the last step of each chunk
+    chunk_resid: np.ndarray  # max distance of the chunk's centres from the line first-last
+
+    @classmethod
+    def build(cls, xy: np.ndarray, heading: np.ndarray, chunk_steps: int) -> EgoTracks:
+        xy, heading = np.ascontiguousarray(xy), np.ascontiguousarray(heading)
+        first, last, resid = _chunk_planes(xy, int(chunk_steps))
+        return cls(xy=xy, cos=np.cos(heading), sin=np.sin(heading), heading=heading,
+                   chunk_first=first, chunk_last=last, chunk_resid=resid)
+
+
+@dataclass(frozen=True, eq=False)
 class EgoFootprints:
-    """The ego's box along every valid plan at the evaluated steps (1..T), for the collision rule,
-    with the bounding circles of the centres over chunks of ``chunk_steps`` steps (prefilter)."""
+    """The ego's box along every valid plan at the evaluated steps (1..T), for the collision rule.
+
+    Plans that share their first steps (a tree's plans below one stage-1 node) are split at step
+    ``split``: the ``prefix`` tracks are one per group of plans (``group [N]``) over steps
+    ``[0, split)``, the ``suffix`` tracks one per plan over ``[split, T)``; ``split`` minimises
+    the number of track steps (0 when the plans share nothing). The collision rule evaluates
+    each part once, the suffix knowing the prefix's result.
+    """
 
     xy: np.ndarray  # [N, T, 2] box centres
     cos: np.ndarray  # [N, T]
@@ -256,24 +305,29 @@ class EgoFootprints:
     step_lo: np.ndarray  # [T, 2] bounding box of the centres over the plans, per step
     step_hi: np.ndarray  # [T, 2]
     chunk_steps: int
-    chunk_first: np.ndarray  # [N, C, 2] centre at the first step of each chunk
-    chunk_last: np.ndarray  # [N, C, 2] centre at the last step of each chunk
-    chunk_resid: np.ndarray  # [N, C] max distance of the chunk's centres from the line first-last
+    split: int
+    group: np.ndarray  # [N] prefix track of each plan
+    prefix: EgoTracks  # [G, split]
+    suffix: EgoTracks  # [N, T - split]
 
     @classmethod
     def from_traj(cls, traj: np.ndarray, length: float, width: float, chunk_steps: int) -> EgoFootprints:
         """From plan trajectories ``[N, T+1, 6]`` (step 0 = t0 is not evaluated)."""
+        traj = np.asarray(traj, dtype=np.float64)
         xy = np.ascontiguousarray(traj[:, 1:, PX:PY + 1])
         h = np.ascontiguousarray(traj[:, 1:, PHEADING])
-        T = traj.shape[1] - 1
-        if len(xy):
+        N, T = h.shape
+        if N:
             lo, hi = xy.min(axis=0), xy.max(axis=0)
         else:
             lo = hi = np.zeros((T, 2))
-        first, last, resid = chunk_lines(xy, int(chunk_steps))
+        split, group = _prefix_split(traj[:, 1:])
+        reps = np.flatnonzero(np.concatenate([[True], group[1:] != group[:-1]])) if N else np.zeros(0, np.int64)
+        k = int(chunk_steps)
         return cls(xy=xy, cos=np.cos(h), sin=np.sin(h), heading=h, half_length=0.5 * float(length),
-                   half_width=0.5 * float(width), step_lo=lo, step_hi=hi, chunk_steps=int(chunk_steps),
-                   chunk_first=first, chunk_last=last, chunk_resid=resid)
+                   half_width=0.5 * float(width), step_lo=lo, step_hi=hi, chunk_steps=k, split=split,
+                   group=group, prefix=EgoTracks.build(xy[reps, :split], h[reps, :split], k),
+                   suffix=EgoTracks.build(xy[:, split:], h[:, split:], k))
 
     @property
     def num_plans(self) -> int:
@@ -284,12 +338,35 @@ class EgoFootprints:
         return self.xy.shape[1]
 
 
+def _prefix_split(steps: np.ndarray) -> tuple[int, np.ndarray]:
+    """``(split, group [N])`` for plan steps ``[N, T, 6]``: plans in one group are equal (x, y,
+    heading) to the group's first plan at the steps before ``split``; ``split`` minimises
+    ``groups * split + N * (T - split)`` (ties: the smaller split)."""
+    N, T = steps.shape[:2]
+    if N < 2 or T == 0:
+        return 0, np.zeros(N, np.int64)
+    same = np.ones((N - 1, T), bool)
+    for c in (PX, PY, PHEADING):
+        same &= steps[1:, :, c] == steps[:-1, :, c]
+    shared = np.where(same.all(axis=1), T, np.argmin(same, axis=1))  # leading steps equal to the previous plan
+    best, split = N * T, 0
+    for tau in np.unique(shared[shared > 0]):
+        cost = (1 + int(np.count_nonzero(shared < tau))) * tau + N * (T - tau)
+        if cost < best:
+            best, split = cost, int(tau)
+    group = np.concatenate([[0], np.cumsum(shared < split)]) if split else np.arange(N)
+    return split, group.astype(np.int64)
+
+
 def chunk_lines(xy: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Piecewise-linear summary of tracks ``xy [..., T, 2]`` over chunks of ``k`` steps (the last
     chunk may be shorter): the first and last point of each chunk ``[..., C, 2]`` and the largest
     distance ``[..., C]`` of the chunk's points from the constant-rate interpolation between them."""
     T = xy.shape[-2]
     C = -(-T // k)
+    if T == 0:
+        z = np.zeros((*xy.shape[:-2], 0))
+        return z[..., None].repeat(2, -1), z[..., None].repeat(2, -1), z
     pad = C * k - T
     if pad:
         xy = np.concatenate([xy, np.repeat(xy[..., -1:, :], pad, axis=-2)], axis=-2)
@@ -304,17 +381,26 @@ def chunk_lines(xy: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     return first, last, resid
 
 
+def _chunk_planes(xy: np.ndarray, k: int):
+    """:func:`chunk_lines` of tracks ``xy [M, L, 2]`` as contiguous ``[C, M]`` planes:
+    ``((first x, first y), (last x, last y), resid)``."""
+    first, last, resid = chunk_lines(xy, k)
+    t = lambda a: np.ascontiguousarray(a.T)  # noqa: E731
+    return (t(first[..., 0]), t(first[..., 1])), (t(last[..., 0]), t(last[..., 1])), t(resid)
+
+
 def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarray,
                         cfg: RuleConfig, active: np.ndarray | None = None) -> np.ndarray:
     """Collision robustness ``[N, A]`` of every plan against every agent (clipped).
 
     ``futures [A, T, 3]`` (x, y, heading at the plan steps), ``sizes [A, 2]`` (length, width);
     inactive agents (``active == False``) get ``clip``. The rule's value is the min over agents.
+    Each (plan, agent) value is computed independently of the other agents.
     """
     N, T = ego.num_plans, ego.num_steps
     futures = np.asarray(futures, dtype=np.float64)
     A = futures.shape[0]
-    clip, slack = cfg.clip, cfg.prune_slack
+    clip = cfg.clip
     out = np.full((N, A), clip)
     if A == 0 or N == 0:
         return out
@@ -323,8 +409,7 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
     sizes = np.asarray(sizes, dtype=np.float64).reshape(A, 2)
     act = np.ones(A, bool) if active is None else np.asarray(active, bool)
     act = act & (sizes[:, 0] > 0) & (sizes[:, 1] > 0)
-    hl, hw = ego.half_length, ego.half_width
-    ego_reach = float(np.hypot(hl, hw))
+    ego_reach = float(np.hypot(ego.half_length, ego.half_width))
     # 1. Agents and steps within reach of some plan: bounding circles against the per-step box
     #    of all plans' centres.
     q = futures[..., :2]
@@ -334,132 +419,195 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
     agents = np.flatnonzero(near.any(axis=1))
     if len(agents) == 0:
         return out
-    S, K = len(agents), ego.chunk_steps
-    near = near[agents]  # [S, T]
-    fut = futures[agents]
-    f_cos, f_sin = np.cos(fut[..., 2]), np.sin(fut[..., 2])  # [S, T]
-    ql, qw = 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1]
-    reach = reach[agents]
-    # 2. Chunks of steps per (plan, agent). Over a chunk the relative position of the two centres
-    #    is the line between its values at the chunk's ends, up to both residuals, so the centre
-    #    distance lies in [distance of that segment from 0 - rho, farther end + rho]. Hence bounds
-    #    on the box distance of every step of the chunk (circumscribed / inscribed circles); keep
-    #    the chunks that can hold the pair's minimum or (when contact is possible) its first
-    #    contact and the minimum before it.
-    a_first, a_last, a_resid = chunk_lines(fut[..., :2], K)  # [S, C, 2], [S, C]
-    C = a_first.shape[1]
-    pad = C * K - T
-    near_pad = np.concatenate([near, np.zeros((S, pad), bool)], axis=1) if pad else near
-    near_chunk = near_pad.reshape(S, C, K).any(axis=2)
-    r0 = a_first[None] - ego.chunk_first[:, None]  # [N, S, C, 2]
-    r1 = a_last[None] - ego.chunk_last[:, None]
-    dr = r1 - r0
-    tau = np.clip(-(r0[..., 0] * dr[..., 0] + r0[..., 1] * dr[..., 1])
-                  / np.maximum(dr[..., 0] ** 2 + dr[..., 1] ** 2, 1e-12), 0.0, 1.0)
-    cx, cy = r0[..., 0] + tau * dr[..., 0], r0[..., 1] + tau * dr[..., 1]
-    rho = ego.chunk_resid[:, None] + a_resid[None]
-    lb_c = np.sqrt(cx * cx + cy * cy) - rho - reach[None, :, None]
-    far_end = np.sqrt(np.maximum(r0[..., 0] ** 2 + r0[..., 1] ** 2, r1[..., 0] ** 2 + r1[..., 1] ** 2))
-    ub_c = far_end + rho - min(hl, hw) - np.minimum(ql, qw)[None, :, None]
-    ub_c = np.where(near_chunk[None], ub_c, np.inf)
-    lb_c = np.where(near_chunk[None], lb_c, np.inf)
-    bound_c = np.min(ub_c, axis=2, keepdims=True)
-    if cfg.ignore_rear_end:
-        maybe_c = np.min(lb_c, axis=2, keepdims=True) <= 0.0
-        bound_c = np.where(maybe_c, np.minimum.accumulate(ub_c, axis=2), bound_c)
-    n_k, s_k, c_k = np.nonzero((lb_c < clip) & (lb_c <= bound_c + slack))  # sorted by (plan, agent, chunk)
-    if len(n_k) == 0:
-        return out
-    # 3. Their steps (sorted by plan, agent, step), near ones only.
-    j = np.arange(K)
-    n_i = np.repeat(n_k, K)
-    s_i = np.repeat(s_k, K)
-    t_i = (c_k[:, None] * K + j[None]).reshape(-1)
-    keep = t_i < T
-    keep[keep] = near[s_i[keep], t_i[keep]]
-    n_i, s_i, t_i = n_i[keep], s_i[keep], t_i[keep]
-    # 4. Per step: the separating-axis lower bound, exact where certified (overlap, or a face in
-    #    front of the other box's extreme point); elsewhere the inscribed discs bound from above.
-    fe = n_i * T + t_i
-    fa = s_i * T + t_i
-    ex, ey = ego.xy[..., 0].ravel()[fe], ego.xy[..., 1].ravel()[fe]
-    ec, es = ego.cos.ravel()[fe], ego.sin.ravel()[fe]
-    dx = fut[..., 0].ravel()[fa] - ex
-    dy = fut[..., 1].ravel()[fa] - ey
-    qli, qwi = ql[s_i], qw[s_i]
-    rel = _relative(dx, dy, ec, es, f_cos.ravel()[fa], f_sin.ravel()[fa])
-    lb, cert = _separation(*rel, hl, hw, qli, qwi)
-    ub = np.where(cert, lb, np.sqrt(dx * dx + dy * dy) - min(hl, hw) - np.minimum(qli, qwi))
-    values = np.where(cert, lb, np.inf)  # exact values known so far
-
-    def exact(sel: np.ndarray) -> np.ndarray:  # uncertified items: separated, gap at a corner
-        return _corner_gap(*(x[sel] for x in rel), hl, hw, qli[sel], qwi[sel])
-
-    # 5. Per (plan, agent) pair: segments of consecutive items.
-    pair = n_i * S + s_i
-    starts = np.flatnonzero(np.concatenate([[True], pair[1:] != pair[:-1]]))
-    seg_len = np.diff(np.append(starts, len(pair)))
-    seg = np.repeat(np.arange(len(starts)), seg_len)
-    min_lb = np.minimum.reduceat(lb, starts)
-    bound = np.minimum.reduceat(ub, starts)
-    # The exact value at each pair's smallest lower bound is an upper bound on its minimum.
-    at_min = np.flatnonzero(lb == min_lb[seg])
-    first = at_min[np.concatenate([[True], seg[at_min][1:] != seg[at_min][:-1]])]
-    first = first[~cert[first]]
-    if len(first):
-        values[first] = exact(first)
-        bound[seg[first]] = np.minimum(bound[seg[first]], values[first])
-    # Every other step whose lower bound is below that bound gets its exact value.
-    sel = np.flatnonzero(~np.isfinite(values) & (lb < bound[seg] + slack))
-    if len(sel):
-        values[sel] = exact(sel)
-    value = np.minimum.reduceat(values, starts)
-    # 6. Pairs that may touch, with the rear-end rule: the first contact decides.
-    if cfg.ignore_rear_end:
-        maybe = np.flatnonzero(min_lb <= 0.0)
-        if len(maybe):
-            value[maybe] = _contact_pairs(maybe, starts, seg_len, t_i, lb, ub, values, exact, ego,
-                                          n_i, fut, s_i, clip, slack, cfg.rear_end_max_heading_diff, T)
-    out[n_i[starts], agents[s_i[starts]]] = np.clip(value, -clip, clip)  # inf (no step near) -> clip
+    agent = _Agents(futures[agents], 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1], reach[agents],
+                    near[agents])
+    S, tau = len(agents), ego.split
+    # 2. The shared prefix once per group of plans, then each plan's suffix, bounded by the
+    #    prefix's value: V = min(prefix, suffix), unless the prefix already has a contact whose
+    #    first one is a rear-end contact (then V is the prefix's value before it) or is not
+    #    (then the suffix is a plain min, without the first-contact rule).
+    inf = np.full((N, S), np.inf)
+    if tau > 0:
+        v1, c1, r1 = _segment_collision(ego.prefix, ego.half_length, ego.half_width, agent.steps(0, tau),
+                                        np.full((len(ego.prefix.xy), S), np.inf),
+                                        np.full((len(ego.prefix.xy), S), cfg.ignore_rear_end),
+                                        np.ones((len(ego.prefix.xy), S), bool), cfg)
+        v1, c1, r1 = v1[ego.group], c1[ego.group], r1[ego.group]
+        done = c1 & r1
+        bound0, logic = v1, cfg.ignore_rear_end & ~c1
+    else:
+        v1, done, bound0, logic = inf, np.zeros((N, S), bool), inf, np.full((N, S), cfg.ignore_rear_end)
+    if tau < T:
+        value, _, _ = _segment_collision(ego.suffix, ego.half_length, ego.half_width, agent.steps(tau, T),
+                                         bound0, logic, ~done, cfg)
+        value = np.where(done, v1, value)
+    else:
+        value = v1
+    out[:, agents] = np.clip(value, -clip, clip)  # inf (nothing within reach) -> clip
     return out
 
 
-def _contact_pairs(pairs, starts, seg_len, t_i, lb, ub, values, exact, ego, n_i, fut, s_i,
-                   clip, slack, max_heading_diff, T) -> np.ndarray:
-    """Collision value of (plan, agent) pairs that may touch, under the rear-end rule."""
-    P = len(pairs)
-    lens = seg_len[pairs]
-    rows = np.repeat(np.arange(P), lens)
-    items = np.repeat(starts[pairs] - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(int(lens.sum()))
-    cols = t_i[items]
-    LB = np.full((P, T), np.inf)
-    UB = np.full((P, T), np.inf)
-    LB[rows, cols] = lb[items]
-    UB[rows, cols] = ub[items]
-    # A step can hold the first contact or the minimum over the steps before it only if its
-    # lower bound is below the best upper bound up to it; those get their exact value.
-    need = (LB < clip) & (LB <= np.minimum.accumulate(UB, axis=1) + slack)
-    need_items = items[need[rows, cols]]
-    todo = need_items[~np.isfinite(values[need_items])]
-    if len(todo):
-        values[todo] = exact(todo)
-    E = np.full((P, T), np.inf)  # exact values where computed (every other step cannot matter)
-    E[rows, cols] = values[items]
-    value = E.min(axis=1)
-    contact = E <= 0.0
-    has = contact.any(axis=1)
-    if has.any():
-        r_c = np.flatnonzero(has)
-        t_c = np.argmax(contact[r_c], axis=1)  # first contact step
-        n_c = n_i[starts[pairs[r_c]]]
-        s_c = s_i[starts[pairs[r_c]]]
-        rear = _is_rear_end(ego.xy[n_c, t_c], ego.cos[n_c, t_c], ego.sin[n_c, t_c],
-                            ego.heading[n_c, t_c], ego.half_length, fut[s_c, t_c], max_heading_diff)
-        if rear.any():
-            r_r, t_r = r_c[rear], t_c[rear]
-            before = np.arange(T)[None, :] < t_r[:, None]
-            value[r_r] = np.where(before, E[r_r], np.inf).min(axis=1)
-    return value
+@dataclass(frozen=True, eq=False)
+class _Agents:
+    """The agents within reach of some plan, over some steps, as the collision rule uses them."""
+
+    fut: np.ndarray  # [S, L, 3]
+    ql: np.ndarray  # [S] half length
+    qw: np.ndarray  # [S] half width
+    reach: np.ndarray  # [S] ego's circumradius + agent's
+    near: np.ndarray  # [S, L] within reach of some plan at that step
+
+    def steps(self, a: int, b: int) -> _Agents:
+        return _Agents(self.fut[:, a:b], self.ql, self.qw, self.reach, self.near[:, a:b])
+
+
+def _segment_collision(tr: EgoTracks, hl: float, hw: float, ag: _Agents, bound0: np.ndarray,
+                       logic: np.ndarray, todo: np.ndarray,
+                       cfg: RuleConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Collision of ego tracks ``tr [M, L]`` and agents ``ag [S, L]`` over the same steps.
+
+    For each (track, agent) pair with ``todo [M, S]``: ``value = min(bound0, v)`` where ``v`` is
+    the min over the steps of the box distance or, where ``logic [M, S]`` (the first-contact
+    rule applies) and the first contact is a rear-end contact, the min over the steps before it;
+    ``bound0`` is the value already reached before these steps. Also returns whether the pair
+    has a contact and whether its first contact is a rear-end one (both only where ``logic``
+    and a contact is possible). Values of ``clip`` or more are only known to be that large.
+    Every pair is computed independently of the others, and only what can change ``value`` is
+    evaluated:
+
+    1. per chunk of ``chunk_steps`` steps, the relative motion of the two centres is a line
+       segment up to both tracks' residuals, which bounds the box distance over the chunk from
+       below and above (circumscribed / inscribed circles); only the chunks that can hold the
+       pair's minimum (or, with ``logic`` and a possible contact, its first contact and the
+       minimum before it) are kept;
+    2. per step of those, the separations along the four edge normals bound the distance from
+       below (``lb``, :func:`_gap_lower_bound`);
+    3. per pair, the step of smallest ``lb`` gets its exact value (``lb`` itself where that is
+       certified exact: overlap, or a face in front of the other box's extreme point; else the
+       corner-to-box distances), an upper bound on the pair's minimum; every other step whose
+       ``lb`` is not above it gets its exact value too;
+    4. under the first-contact rule, a pair's first contact is its first step of ``lb <= 0``
+       (overlaps are certified), and it decides which steps count.
+    """
+    M, L = tr.xy.shape[:2]
+    fut = ag.fut
+    S = fut.shape[0]
+    clip, slack, K = cfg.clip, cfg.prune_slack, int(cfg.chunk_steps)
+    value = bound0.copy()
+    contact = np.zeros((M, S), bool)
+    rear = np.zeros((M, S), bool)
+    if M == 0 or S == 0 or L == 0 or not todo.any():
+        return value, contact, rear
+    ql, qw, reach = ag.ql, ag.qw, ag.reach
+    # 1. Chunk bounds, laid out [C, M, S] (chunk first: the reductions over chunks are then
+    #    elementwise). Over a chunk the relative position of the two centres is the line between
+    #    its values at the chunk's ends, up to both residuals rho, so the centre distance lies in
+    #    [distance of that segment from 0 - rho, its farther end + rho].
+    (afx, afy), (alx, aly), a_resid = _chunk_planes(fut[..., :2], K)  # [C, S]
+    (efx, efy), (elx, ely), e_resid = tr.chunk_first, tr.chunk_last, tr.chunk_resid  # [C, M]
+    C = len(afx)
+    pad = C * K - L
+    near = ag.near
+    near_pad = np.concatenate([near, np.zeros((S, pad), bool)], axis=1) if pad else near
+    live = np.ascontiguousarray(near_pad.reshape(S, C, K).any(axis=2).T)[:, None, :] & todo[None]  # [C, M, S]
+    r0x, r0y = afx[:, None, :] - efx[:, :, None], afy[:, None, :] - efy[:, :, None]
+    r1x, r1y = alx[:, None, :] - elx[:, :, None], aly[:, None, :] - ely[:, :, None]
+    drx, dry = r1x - r0x, r1y - r0y
+    tau = np.minimum(np.maximum(-(r0x * drx + r0y * dry) / np.maximum(drx * drx + dry * dry, 1e-12), 0.0), 1.0)
+    cx, cy = r0x + tau * drx, r0y + tau * dry
+    rho = e_resid[:, :, None] + a_resid[:, None, :]
+    dead = np.where(live, 0.0, np.inf)
+    lb_c = np.sqrt(cx * cx + cy * cy) - (rho + reach) + dead
+    far = np.sqrt(np.maximum(r0x * r0x + r0y * r0y, r1x * r1x + r1y * r1y))
+    ub_c = far + rho - (min(hl, hw) + np.minimum(ql, qw)) + dead
+    bound_c = np.minimum(ub_c.min(axis=0), bound0)  # [M, S]
+    keep = (lb_c < clip) & (lb_c <= bound_c + slack)
+    maybe_c = logic & (lb_c.min(axis=0) <= 0.0)
+    if maybe_c.any():  # the first contact and the minimum before it: running bound over chunks
+        acc = np.minimum(ub_c[0], bound0)
+        for c in range(C):
+            acc = np.minimum(acc, ub_c[c])
+            keep[c] |= maybe_c & (lb_c[c] < clip) & (lb_c[c] <= acc + slack)
+    n_k, s_k, c_k = np.nonzero(keep.transpose(1, 2, 0))  # sorted by (track, agent, chunk)
+    if len(n_k) == 0:
+        return value, contact, rear
+    # 2. Their steps (sorted by track, agent, step), near ones only, and the separating-axis
+    #    lower bound of each.
+    t_i = (c_k[:, None] * K + np.arange(K)[None]).reshape(-1)
+    n_i = np.repeat(n_k, K)
+    s_i = np.repeat(s_k, K)
+    ok = t_i < L
+    ok[ok] = near[s_i[ok], t_i[ok]]
+    n_i, s_i, t_i = n_i[ok], s_i[ok], t_i[ok]
+    fe = n_i * L + t_i
+    fa = s_i * L + t_i
+    dx = fut[..., 0].ravel()[fa] - tr.xy[..., 0].ravel()[fe]
+    dy = fut[..., 1].ravel()[fa] - tr.xy[..., 1].ravel()[fe]
+    f_cos, f_sin = np.cos(fut[..., 2]).ravel()[fa], np.sin(fut[..., 2]).ravel()[fa]
+    rel = _relative(dx, dy, tr.cos.ravel()[fe], tr.sin.ravel()[fe], f_cos, f_sin)
+    qli, qwi = ql[s_i], qw[s_i]
+    seps = _separations(*rel, hl, hw, qli, qwi)
+    lb = _gap_lower_bound(seps)
+    values = np.full(len(lb), np.inf)  # exact values where computed (nowhere else can they matter)
+
+    def exact(sel: np.ndarray) -> np.ndarray:
+        """Exact values of items ``sel``, stored in ``values``; returns whether certified."""
+        r = [x[sel] for x in rel]
+        q_l, q_w = qli[sel], qwi[sel]
+        sep4 = [x[sel] for x in seps]
+        cert = _certified(sep4, *r, hl, hw, q_l, q_w)
+        out = sep4[4].copy()
+        if not cert.all():
+            u = ~cert
+            out[u] = _corner_gap(*(x[u] for x in r), hl, hw, q_l[u], q_w[u])
+        values[sel] = out
+        return cert
+
+    # 3. Per (track, agent) pair: segments of consecutive items.
+    pair = n_i * S + s_i
+    starts = np.flatnonzero(np.concatenate([[True], pair[1:] != pair[:-1]]))
+    seg = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(pair))))
+    p_n, p_s = n_i[starts], s_i[starts]
+    p_b0 = bound0[p_n, p_s]
+    min_lb = np.minimum.reduceat(lb, starts)
+    # 4. Pairs that may touch, under the first-contact rule. A contact is exactly a step with
+    #    lb <= 0 (the separating-axis value is exact for overlaps), so the first one is the
+    #    pair's first such item (every chunk that can hold it was kept). If it is a rear-end
+    #    contact, the value is the min over the steps before it (below, as for any pair);
+    #    otherwise it is the min over all steps, which is <= 0 and so the smallest lb.
+    maybe = (min_lb <= 0.0) & logic[p_n, p_s]
+    plain = ~maybe
+    touching = np.zeros(len(starts), bool)  # contact, not from behind: the deepest overlap
+    if maybe.any():
+        touch = np.flatnonzero((lb <= 0.0) & maybe[seg])
+        touch = touch[np.concatenate([[True], seg[touch][1:] != seg[touch][:-1]])]  # first per pair
+        n_c, s_c, t_c = n_i[touch], s_i[touch], t_i[touch]
+        is_rear = _is_rear_end(tr.xy[n_c, t_c], tr.cos[n_c, t_c], tr.sin[n_c, t_c], tr.heading[n_c, t_c],
+                               hl, fut[s_c, t_c], cfg.rear_end_max_heading_diff)
+        contact[n_c, s_c] = True
+        rear[n_c, s_c] = is_rear
+        hit = seg[touch]
+        plain[hit[is_rear]] = True
+        cut = np.full(len(starts), len(lb))
+        cut[hit[is_rear]] = touch[is_rear]
+        lb = np.where(np.arange(len(lb)) < cut[seg], lb, np.inf)  # rear-end pairs: steps before it
+        touching = maybe & ~plain
+        min_lb = np.where(touching, min_lb, np.minimum.reduceat(lb, starts))
+    # 5. The plain minimum: the step of smallest lb exactly (an upper bound on the pair's
+    #    minimum, usually it), then every other step whose lb is not above that bound.
+    plain &= min_lb < np.minimum(p_b0 + slack, clip)
+    at_min = np.flatnonzero((lb == min_lb[seg]) & plain[seg])
+    first = at_min[np.concatenate([[True], seg[at_min][1:] != seg[at_min][:-1]])] if len(at_min) else at_min
+    exact(first)
+    bound = np.minimum(p_b0, clip)
+    bound[seg[first]] = np.minimum(bound[seg[first]], values[first])
+    sel = np.flatnonzero(plain[seg] & (lb <= bound[seg] + slack) & ~np.isfinite(values))
+    if len(sel):
+        exact(sel)
+    v = np.minimum(np.minimum.reduceat(values, starts), p_b0)
+    v[touching] = np.minimum(min_lb[touching], p_b0[touching])
+    value[p_n, p_s] = v
+    return value, contact, rear
 
 
 def _is_rear_end(p: np.ndarray, c: np.ndarray, s: np.ndarray, heading: np.ndarray, hl: float,
@@ -486,6 +634,8 @@ class RouteFrame:
     lane_end_s: np.ndarray  # [R] arc length of each route lane's last point (its stop line)
     speed_limit: np.ndarray  # [R] m/s
     index: PolylineIndex
+    seg_ds: np.ndarray  # [P-1] arc length of each segment
+    seg_dheading: np.ndarray  # [P-1] heading change along each segment (the shorter way round)
 
     @classmethod
     def build(cls, m: MapData, route: np.ndarray, cfg: RuleConfig) -> RouteFrame:
@@ -530,7 +680,8 @@ class RouteFrame:
         return cls(poly=poly, cum=cum, vertex_heading=vh, lanes=route,
                    lane_start_s=cum_core[first_idx], lane_end_s=cum_core[last_idx],
                    speed_limit=np.asarray(m.lane_speed_limit)[route],
-                   index=PolylineIndex(poly, k=int(cfg.projection_neighbours)))
+                   index=PolylineIndex(poly, k=int(cfg.projection_neighbours)),
+                   seg_ds=np.diff(cum), seg_dheading=wrap_angle(np.diff(vh)))
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length, signed lateral offset (left positive) and route heading of points ``[..., 2]``."""
@@ -541,9 +692,8 @@ class RouteFrame:
     def from_foot(self, segment: np.ndarray, t: np.ndarray, d: np.ndarray,
                   shape: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, d, heading) from a foot point given as segment index and position ``t`` on it."""
-        s = self.cum[segment] + t * (self.cum[segment + 1] - self.cum[segment])
-        h0, h1 = self.vertex_heading[segment], self.vertex_heading[segment + 1]
-        heading = wrap_angle(h0 + wrap_angle(h1 - h0) * t)
+        s = self.cum[segment] + t * self.seg_ds[segment]
+        heading = wrap_angle(self.vertex_heading[segment] + self.seg_dheading[segment] * t)
         return s.reshape(shape), np.asarray(d).reshape(shape), heading.reshape(shape)
 
     def lane_position(self, s: np.ndarray) -> np.ndarray:
@@ -596,6 +746,15 @@ def footprint_corners(xy: np.ndarray, heading: np.ndarray, length: float, width:
     lx = 0.5 * length * np.array([1.0, 1.0, -1.0, -1.0])
     ly = 0.5 * width * np.array([1.0, -1.0, -1.0, 1.0])
     return np.stack([xy[..., 0:1] + c * lx - s * ly, xy[..., 1:2] + s * lx + c * ly], axis=-1)
+
+
+def _corner_planes(xy: np.ndarray, heading: np.ndarray, length: float,
+                   width: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`footprint_corners` of centres ``xy [M, 2]`` as coordinate planes ``x, y [4, M]``."""
+    c, s = np.cos(heading), np.sin(heading)
+    lx = (0.5 * length * np.array([1.0, 1.0, -1.0, -1.0]))[:, None]
+    ly = (0.5 * width * np.array([1.0, -1.0, -1.0, 1.0]))[:, None]
+    return xy[:, 0] + (c * lx - s * ly), xy[:, 1] + (s * lx + c * ly)
 
 
 def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
@@ -707,12 +866,12 @@ class MapRules:
         s, d, rh = rf.project(xy)  # route projection of the centres
         limit = rf.speed_limit[rf.lane_position(s)]
         terms = np.empty((4, len(states)))
-        terms[0] = area.margin(footprint_corners(xy, heading, length, width)).min(axis=1)  # offroad
+        terms[0] = area.margin_xy(*_corner_planes(xy, heading, length, width)).min(axis=0)  # offroad
         terms[1] = limit + cfg.speed_tolerance - speed  # speed limit
         terms[2] = cfg.centerline_tolerance - np.abs(d)  # route centerline distance
         herr = np.abs(wrap_angle(heading - rh))
         terms[3] = np.where(speed > cfg.alignment_min_speed, cfg.alignment_tolerance - herr, np.inf)
-        worst = terms[:, index[:, 1:]].min(axis=2)  # [4, N] over the steps 1..T
+        worst = np.take(terms, index[:, 1:], axis=1).min(axis=2)  # [4, N] over the steps 1..T
         rho[:, OFFROAD - 1] = worst[0]
         rho[:, SPEED_LIMIT - 1] = worst[1]
         rho[:, ROUTE_CENTERLINE_DISTANCE - 1] = worst[2]
@@ -767,7 +926,7 @@ def rule_robustness(scene: Scene, plans: Plans | np.ndarray, futures: np.ndarray
 __all__ = [
     "RULE_NAMES", "NUM_RULES", "MAP_RULE_NAMES", "COLLISION", "OFFROAD", "TRAFFIC_LIGHT",
     "SPEED_LIMIT", "PROGRESSION", "ROUTE_CENTERLINE_DISTANCE", "ROUTE_ALIGNMENT", "RuleConfig",
-    "EgoFootprints", "MapRules", "RouteFrame", "box_signed_distance", "collision_per_agent",
+    "EgoFootprints", "EgoTracks", "MapRules", "RouteFrame", "box_signed_distance", "collision_per_agent",
     "route_frame", "drivable_area_for", "distinct_states", "footprint_corners", "front_arc_length", "red_route_lights",
     "agent_sizes", "chunk_lines",
     "rule_robustness",

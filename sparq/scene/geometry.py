@@ -127,22 +127,22 @@ class PolylineIndex:
             ref = project_to_polyline(pts, self.poly)
             return ref.segment, ref.t, ref.d
         dist, vi = self.tree.query(pts, k=self.k)
-        near = vi[:, :-1]
-        seg = np.concatenate([np.maximum(near - 1, 0), np.minimum(near, nseg - 1)], axis=1)  # [M, 2(k-1)]
-        apx, apy = pts[:, 0:1] - self._ax[seg], pts[:, 1:2] - self._ay[seg]
+        near = np.ascontiguousarray(vi[:, :-1].T)  # [k-1, M]; candidates laid out [2(k-1), M]
+        seg = np.concatenate([np.maximum(near - 1, 0), np.minimum(near, nseg - 1)])
+        px, py = pts[:, 0], pts[:, 1]
+        apx, apy = px - self._ax[seg], py - self._ay[seg]
         abx, aby = self._abx[seg], self._aby[seg]
         t = np.minimum(np.maximum((apx * abx + apy * aby) * self._inv_len2[seg], 0.0), 1.0)
         ex, ey = apx - t * abx, apy - t * aby
         dist2 = ex * ex + ey * ey
         # the closest candidate; among equally close ones the lowest segment, as the brute force
-        closest = dist2 == dist2.min(axis=1, keepdims=True)
-        j = np.argmin(np.where(closest, seg, nseg), axis=1)[:, None]
-        best_seg = np.take_along_axis(seg, j, axis=1)[:, 0]
-        best_t = np.take_along_axis(t, j, axis=1)[:, 0]
-        best_d2 = np.take_along_axis(dist2, j, axis=1)[:, 0]
-        cross = (np.take_along_axis(abx, j, axis=1) * np.take_along_axis(apy, j, axis=1)
-                 - np.take_along_axis(aby, j, axis=1) * np.take_along_axis(apx, j, axis=1))[:, 0]
-        d = np.sqrt(best_d2) * np.where(cross >= 0, 1.0, -1.0)
+        best_seg = ((seg - nseg) * (dist2 == dist2.min(axis=0)) + nseg).min(axis=0)
+        apx, apy = px - self._ax[best_seg], py - self._ay[best_seg]
+        abx, aby = self._abx[best_seg], self._aby[best_seg]
+        best_t = np.minimum(np.maximum((apx * abx + apy * aby) * self._inv_len2[best_seg], 0.0), 1.0)
+        ex, ey = apx - best_t * abx, apy - best_t * aby
+        best_d2 = ex * ex + ey * ey
+        d = np.sqrt(best_d2) * np.where(abx * apy - aby * apx >= 0, 1.0, -1.0)
         r_k = dist[:, -1]
         unsure = np.flatnonzero(~(best_d2 < r_k * r_k - self._quarter_max_len2))
         if len(unsure):  # near a fold: brute force over every segment
@@ -444,9 +444,13 @@ class DrivableArea:
     def margin(self, points: np.ndarray) -> np.ndarray:
         """Signed margin ``[...]`` for points ``[..., 2]``, clipped to +-clip."""
         p = np.asarray(points, dtype=np.float64)
+        return self.margin_xy(p[..., 0], p[..., 1])
+
+    def margin_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """:meth:`margin` of points given as coordinate arrays ``x, y [...]``."""
         nx, ny = int(self.n[0]), int(self.n[1])
-        ux = (p[..., 0] - self.origin[0]) / self.resolution  # in cells from the rectangle's corner
-        uy = (p[..., 1] - self.origin[1]) / self.resolution
+        ux = (np.asarray(x, dtype=np.float64) - self.origin[0]) / self.resolution  # cells from the corner
+        uy = (np.asarray(y, dtype=np.float64) - self.origin[1]) / self.resolution
         outside = (ux < 0.0) | (ux > nx) | (uy < 0.0) | (uy > ny)
         # In cells of the padded raster, from the centre of its cell (0, 0).
         gx = np.minimum(np.maximum(ux + 0.5, 0.0), nx + 0.999)
