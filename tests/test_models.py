@@ -13,7 +13,7 @@ from sklearn import metrics as skm
 from sparq.config import ConfigError, load_conf
 from sparq.dataset.schema import decode_group
 from sparq.models.features import (
-    AGENT_FEATURES, MONITOR_FEATURES, ROAD_FEATURES, ROAD_KINDS, FeatureCache, FeatureConfig,
+    AGENT_FEATURES, MONITOR_FEATURES, PLAN_FEATURES, ROAD_FEATURES, ROAD_KINDS, FeatureCache, FeatureConfig,
     build_features, collate,
 )
 from sparq.models.heads import CRITICAL, RISKY, SAFE, RegressionHead, build_head
@@ -55,7 +55,7 @@ def test_feature_shapes_and_masks(group, fcfg):
     assert x["agents"].shape == (A, H, len(AGENT_FEATURES)) and x["agents_mask"].shape == (A, H)
     assert x["road"].shape == (R, P, len(ROAD_FEATURES)) and x["road_mask"].shape == (R, P)
     assert x["monitor"].shape == (len(MONITOR_FEATURES),) and x["monitor"][-1] == 1.0
-    assert x["plans"].shape == (N, fcfg.plan_steps, 7) and x["plans_mask"].sum() == group.plans.mask.sum()
+    assert x["plans"].shape == (N, fcfg.plan_steps, len(PLAN_FEATURES)) and x["plans_mask"].sum() == group.plans.mask.sum()
     assert all(v.dtype in (np.float32, np.bool_) for v in x.values())
     # padding is zero and masked
     assert not x["agents"][~x["agents_mask"]].any() and not x["road"][~x["road_mask"]].any()
@@ -68,6 +68,29 @@ def test_plan_tokens_are_every_stride_th_step(fcfg):
     steps = np.arange(5, 51, 5)
     np.testing.assert_allclose(x["plans"][..., 0] * fcfg.position_scale, plans.traj[:, steps, 0], atol=1e-4)
     np.testing.assert_allclose(x["plans"][..., 4] * fcfg.speed_scale, plans.traj[:, steps, 3], atol=1e-4)
+
+
+def test_plan_points_relative_to_route_and_road(fcfg):
+    """Route progress / offset / speed over the limit and the drivable margin of plan points."""
+    s = make_scene(straight_road(2, speed_limit=10.0), (0.0, 0.0, 0.0, 8.0))  # route: lane 0 at y = 0
+    t = np.arange(51) * 0.1
+    traj = np.zeros((2, 51, 6))
+    traj[:, :, 0] = 12.0 * t  # 12 m/s, 2 m/s over the limit
+    traj[:, :, 3] = 12.0
+    traj[0, :, 1] = 1.5  # 1.5 m left of the route centerline, on the road
+    traj[1, :, 1] = -6.0  # right of the road edge at y = -1.75
+    x = build_features(s, None, Plans(traj=traj, mask=np.ones(2, bool)), fcfg)["plans"]
+    col = {n: i for i, n in enumerate(PLAN_FEATURES)}
+    steps = np.arange(5, 51, 5)
+    np.testing.assert_allclose(x[0, :, col["route_progress"]] * fcfg.position_scale, 12.0 * t[steps], atol=1e-3)
+    np.testing.assert_allclose(x[:, :, col["route_offset"]] * fcfg.lateral_scale, [[1.5] * 10, [-6.0] * 10], atol=1e-4)
+    np.testing.assert_allclose(x[..., col["route_over_limit"]] * fcfg.speed_scale, 2.0, atol=1e-4)
+    np.testing.assert_allclose(x[..., col["route_cos_error"]], 1.0, atol=1e-6)
+    margin = x[..., col["drivable_margin"]] * fcfg.margin_clip
+    assert (margin[0] > 1.0).all() and (margin[1] < -3.0).all()
+    off = build_features(s, None, Plans(traj=traj, mask=np.ones(2, bool)),
+                         dataclasses.replace(fcfg, drivable_margin=False))["plans"]
+    assert not off[..., col["drivable_margin"]].any()
 
 
 def test_no_monitor_report_is_accepted(fcfg):
@@ -271,7 +294,7 @@ def test_monitor_report_changes_the_answer(group, fcfg):
 
 def test_training_reduces_the_loss_on_one_batch(group, fcfg):
     mod = small_module()
-    b = _batch(group, fcfg)
+    b = _batch(group, dataclasses.replace(fcfg, max_polylines=48))  # a cheaper scene
     b["cls"] = torch.from_numpy(group.labels["cls"].astype(np.int64))
     b = {**b, "plans": b["plans"][:, :16], "plans_mask": b["plans_mask"][:, :16], "cls": b["cls"][:, :16]}
     opt = torch.optim.Adam(mod.parameters(), lr=5e-3)

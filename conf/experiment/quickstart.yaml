@@ -9,9 +9,9 @@ data:
   dir: ${paths.data_dir}/quickstart
   batch_size: 32
   eval_batch_size: 32
-  num_workers: 1
-  plans_per_sample: 128           # the scene encoding dominates the cost: many plans per scene are cheap
-  train_batches_per_epoch: 100
+  num_workers: 0                  # on 2 cores a worker process only competes with training (features are ~1 ms)
+  plans_per_sample: 64
+  train_batches_per_epoch: 80
 
 model:
   net:
@@ -21,7 +21,7 @@ model:
     dropout: 0.1
   backbone:
     scene_layers: 1
-    plan_layers: 2
+    plan_layers: 1
     decoder_layers: 1
   head:
     class_weights: [1.0, 2.0, 1.5]

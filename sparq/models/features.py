@@ -20,8 +20,11 @@ key                 shape                features
 ``road_mask``       ``[R, P]``           point exists (padding polylines all False)
 ``monitor``         ``[12]``             x, y, cos h, sin h, speed, length, width, type one-hot,
                                          valid; all zero when the monitor reports nothing
-``plans``           ``[N, T_p, 7]``      x, y, cos h, sin h, speed, acceleration, curvature at
-                                         every ``plan_stride``-th step after t0
+``plans``           ``[N, T_p, 14]``     x, y, cos h, sin h, speed, acceleration, curvature at
+                                         every ``plan_stride``-th step after t0; relative to the
+                                         route centerline: progress s - s_ego, lateral offset d,
+                                         cos/sin heading error, route speed limit, speed over it;
+                                         drivable-area margin (``drivable_margin``)
 ``plans_mask``      ``[N]``              plan exists
 ==================  ===================  ======================================================
 
@@ -41,6 +44,7 @@ import numpy as np
 import torch
 
 from sparq.config import ConfigError, require
+from sparq.scene.geometry import DrivableArea, PolylineIndex
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PSPEED, PX, PY, Plans
 from sparq.scene.model import (
     AGENT_TYPES, HEADING, LANE_BOUNDARY, LENGTH, LIGHT_STATES, ROAD_EDGE, VX, VY, WIDTH, X, Y,
@@ -54,7 +58,9 @@ ROAD_FEATURES = (("x", "y", "dir_cos", "dir_sin") + tuple(f"kind_{k}" for k in R
                  + ("connector", "on_route", "speed_limit") + tuple(f"light_{s}" for s in LIGHT_STATES))
 MONITOR_FEATURES = (("x", "y", "cos_heading", "sin_heading", "speed", "length", "width")
                     + tuple(f"type_{t}" for t in AGENT_TYPES) + ("valid",))
-PLAN_FEATURES = ("x", "y", "cos_heading", "sin_heading", "speed", "acceleration", "curvature")
+PLAN_FEATURES = ("x", "y", "cos_heading", "sin_heading", "speed", "acceleration", "curvature",
+                 "route_progress", "route_offset", "route_cos_error", "route_sin_error", "route_speed_limit",
+                 "route_over_limit", "drivable_margin")
 # The raw monitor report (SPEC 7): x, y, heading, speed, length, width, type, valid.
 FAILURE_DIM = 8
 
@@ -79,6 +85,10 @@ class FeatureConfig:
     size_scale: float
     accel_scale: float
     curvature_scale: float
+    lateral_scale: float
+    drivable_margin: bool
+    margin_resolution: float
+    margin_clip: float
 
     @classmethod
     def from_conf(cls, cfg: Mapping[str, Any]) -> FeatureConfig:
@@ -86,7 +96,8 @@ class FeatureConfig:
         missing = [f.name for f in fields(cls) if f.name not in d]
         if missing:
             raise ConfigError(f"model.features: missing keys {missing}")
-        c = cls(**{f.name: (int if f.type == "int" else float)(d[f.name]) for f in fields(cls)})
+        conv = {"int": int, "float": float, "bool": bool}
+        c = cls(**{f.name: conv[f.type](d[f.name]) for f in fields(cls)})
         c.validate()
         return c
 
@@ -98,7 +109,8 @@ class FeatureConfig:
         require(self.plan_horizon % self.plan_stride == 0, "model.features.plan_stride",
                 f"must divide plan_horizon={self.plan_horizon}, got {self.plan_stride}")
         for k in ("agent_radius", "point_spacing", "map_radius", "position_scale", "speed_scale",
-                  "size_scale", "accel_scale", "curvature_scale"):
+                  "size_scale", "accel_scale", "curvature_scale", "lateral_scale", "margin_resolution",
+                  "margin_clip"):
             require(float(getattr(self, k)) > 0, f"model.features.{k}", f"must be > 0, got {getattr(self, k)}")
 
     @property
@@ -335,19 +347,67 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
     return out
 
 
-def _plan_features(plans: Plans, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+def _route_polyline(scene: Scene, pose) -> tuple[np.ndarray, np.ndarray]:
+    """The route's centerline in the ego frame ``[Q, 2]`` and the lane of each vertex ``[Q]``."""
+    m = scene.map
+    pts, lanes = [], []
+    for lane in np.asarray(scene.route, dtype=np.int64):
+        p = m.lane(int(lane))
+        if pts and np.linalg.norm(pts[-1][-1] - p[0]) < 1e-6:
+            p = p[1:]
+        pts.append(p)
+        lanes.append(np.full(len(p), lane))
+    if not pts:
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
+    return _to_frame(np.concatenate(pts), pose), np.concatenate(lanes)
+
+
+def _route_features(scene: Scene, xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, pose,
+                    cfg: FeatureConfig) -> np.ndarray:
+    """``[..., 6]`` plan points relative to the route centerline (zeros without a route)."""
+    out = np.zeros((*xy.shape[:-1], 6))
+    route, lane = _route_polyline(scene, pose)
+    if len(route) < 2:
+        return out
+    index = PolylineIndex(route)
+    proj = index.project(xy.reshape(-1, 2))
+    s0 = index.project(np.zeros((1, 2))).s[0]  # the ego at t0
+    limit = scene.map.lane_speed_limit[lane[proj.segment]].reshape(xy.shape[:-1])
+    err = heading - proj.heading.reshape(xy.shape[:-1])
+    out[..., 0] = (proj.s.reshape(xy.shape[:-1]) - s0) / cfg.position_scale
+    out[..., 1] = proj.d.reshape(xy.shape[:-1]) / cfg.lateral_scale
+    out[..., 2], out[..., 3] = np.cos(err), np.sin(err)
+    out[..., 4] = limit / cfg.speed_scale
+    out[..., 5] = (speed - limit) / cfg.speed_scale
+    return out
+
+
+def _margin_features(scene: Scene, xy: np.ndarray, pose, cfg: FeatureConfig) -> np.ndarray:
+    """``[...]`` signed margin (m, positive inside) of plan points to the drivable-area boundary."""
+    if not cfg.drivable_margin or scene.map.num_lanes == 0:
+        return np.zeros(xy.shape[:-1])
+    m = scene.map if _is_identity(pose) else scene.to_ego_frame().map
+    reach = float(np.abs(xy).max()) + 2 * cfg.margin_clip if xy.size else cfg.map_radius
+    area = DrivableArea(m, (0.0, 0.0), min(reach, 2 * cfg.map_radius), cfg.margin_resolution, cfg.margin_clip)
+    return area.margin(xy) / cfg.margin_clip
+
+
+def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
     traj = plans.traj
     steps = np.arange(cfg.plan_stride, cfg.plan_horizon + 1, cfg.plan_stride)
     if traj.shape[1] <= steps[-1]:
         raise ValueError(f"plans.traj: needs {cfg.plan_horizon + 1} steps (t0 + plan_horizon), "
                          f"got {traj.shape[1]}")
-    t = traj[:, steps]
-    xy = _to_frame(t[..., [PX, PY]], pose) / cfg.position_scale
-    h = t[..., PHEADING] - pose[2]
-    out = np.concatenate([xy, np.cos(h)[..., None], np.sin(h)[..., None],
-                          t[..., PSPEED, None] / cfg.speed_scale, t[..., PACCEL, None] / cfg.accel_scale,
-                          t[..., PCURVATURE, None] / cfg.curvature_scale], axis=-1).astype(np.float32)
     mask = np.asarray(plans.mask, bool).copy()
+    t = traj[:, steps].astype(np.float64)
+    xy_m = _to_frame(t[..., [PX, PY]], pose)
+    h = t[..., PHEADING] - pose[2]
+    route = _route_features(scene, xy_m, h, t[..., PSPEED], pose, cfg)
+    margin = _margin_features(scene, xy_m, pose, cfg)
+    out = np.concatenate([xy_m / cfg.position_scale, np.cos(h)[..., None], np.sin(h)[..., None],
+                          t[..., PSPEED, None] / cfg.speed_scale, t[..., PACCEL, None] / cfg.accel_scale,
+                          t[..., PCURVATURE, None] / cfg.curvature_scale, route, margin[..., None]],
+                         axis=-1).astype(np.float32)
     out[~mask] = 0.0
     return out, mask
 
@@ -373,10 +433,10 @@ class FeatureCache:
             self._road_key, self._road = key, _frozen(_road_features(scene, pose, cfg))
         return self._road
 
-    def plans(self, plans: Plans, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
-        key = (plans.traj, plans.mask, pose, cfg)
+    def plans(self, plans: Plans, scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+        key = (plans.traj, plans.mask, scene.map, scene.route, pose, cfg)
         if self._plans_key is None or not _same(self._plans_key, key):
-            self._plans_key, self._plans = key, _frozen(_plan_features(plans, pose, cfg))
+            self._plans_key, self._plans = key, _frozen(_plan_features(plans, scene, pose, cfg))
         return self._plans
 
 
@@ -404,7 +464,7 @@ def build_features(scene: Scene, failure: np.ndarray | Sequence[float] | None, p
     ego, ego_mask = _ego_features(scene, pose, cfg)
     agents, agents_mask = _agent_features(scene, pose, cfg)
     road, road_mask = cache.road(scene, pose, cfg)
-    plan, plan_mask = cache.plans(plans, pose, cfg)
+    plan, plan_mask = cache.plans(plans, scene, pose, cfg)
     return {"ego": ego, "ego_mask": ego_mask, "agents": agents, "agents_mask": agents_mask,
             "road": road, "road_mask": road_mask, "monitor": _monitor_features(failure, pose, cfg),
             "plans": plan, "plans_mask": plan_mask}

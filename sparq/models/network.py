@@ -108,10 +108,11 @@ class AttentionBlock(nn.Module):
 
     def __init__(self, d: int, heads: int, mlp_ratio: int, dropout: float, cross: bool = False):
         super().__init__()
-        self.heads, self.dropout = heads, dropout
+        self.heads = heads
         self.norm_q, self.norm_mlp = nn.LayerNorm(d), nn.LayerNorm(d)
         self.norm_kv = nn.LayerNorm(d) if cross else None  # the context's own norm
         self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
+        self.drop = nn.Dropout(dropout)  # on the attention output (dropout inside SDPA is slow on CPU)
         self.mlp = nn.Sequential(mlp(d, mlp_ratio * d, d), nn.Dropout(dropout))
 
     def forward(self, x: Tensor, context: Tensor | None = None, key_mask: Tensor | None = None) -> Tensor:
@@ -124,9 +125,8 @@ class AttentionBlock(nn.Module):
         if key_mask is not None:
             key_mask = key_mask | ~key_mask.any(dim=-1, keepdim=True)
             mask = key_mask[..., None, None, :]  # [*, 1, 1, S]
-        a = F.scaled_dot_product_attention(split(q), split(k), split(v), attn_mask=mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
-        x = x + self.out(a.transpose(-3, -2).flatten(-2))
+        a = F.scaled_dot_product_attention(split(q), split(k), split(v), attn_mask=mask)
+        x = x + self.drop(self.out(a.transpose(-3, -2).flatten(-2)))
         return x + self.mlp(self.norm_mlp(x))
 
 

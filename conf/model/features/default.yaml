@@ -14,3 +14,7 @@ speed_scale: 10.0        # m/s (also divides lane speed limits)
 size_scale: 5.0          # m (agent length and width)
 accel_scale: 3.0         # m/s^2
 curvature_scale: 0.2     # 1/m
+lateral_scale: 2.0       # m (plan offset from the route centerline)
+drivable_margin: true    # plan points carry their margin to the drivable-area boundary
+margin_resolution: 1.0   # m per raster cell of that margin (cost ~4 ms per scene)
+margin_clip: 5.0         # m; margins are clipped to +-margin_clip (and divided by it)
