@@ -1,12 +1,19 @@
 """Labelling speed: fast rules vs the loop-based reference, and incremental relabelling.
 
-Prints, for 256 plans x 50 steps per scene: the full labelling (predict + 7 rules + reward) median
-ms, split into its parts; the map-rule precompute (route frame + drivable raster, once per map)
-separately; the reference's time on a few of the same scenes and the ratio; and the incremental
-relabelling (remove one agent, add one agent) median ms.
+Prints, for the tree's plans (up to 256 x 50 steps) per scene, medians over the scenes of:
 
-Scenes: the synthetic source with the trajectory tree when both are importable, otherwise (or with
-``--handmade``) hand-built 3-lane roads with 64 vehicles and the tree's plans.
+- the *cold* per-scene labelling, as the dataset generator does it: a fresh copy of the scene
+  (new map object, nothing memoised but its lane graph, which the tree already built) labelled
+  once -- route frame, drivable-area raster, predict, 7 rules, reward; and the raster alone;
+- the full labelling with the map's route frame and raster memoised (predict + 7 rules + reward),
+  split into its parts;
+- the incremental relabelling (remove one agent, add one agent);
+- the reference's time on the first few scenes, the fast/reference ratio and the largest
+  difference between the two.
+
+Each timing is the median of ``--reps`` runs (the cold ones on fresh copies). Scenes: the synthetic
+source in the ego frame (as the dataset generator uses it) with the trajectory tree, or with
+``--handmade`` hand-built 3-lane roads with 64 vehicles.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 python benchmarks/bench_labelling.py
 """
@@ -21,12 +28,13 @@ import numpy as np
 from sparq.config import load_conf
 from sparq.planning import reference
 from sparq.planning.labeller import Labeller, default_config
+from sparq.planning.lanegraph import lane_graph
 from sparq.planning.predict import predict_agents, scene_states_at_t0
 from sparq.planning.rules import (
     EgoFootprints, MapRules, agent_sizes, collision_per_agent, drivable_area_for, route_frame,
 )
 from sparq.planning.tree import TreeConfig, build_tree
-from sparq.scene.model import LENGTH, VEHICLE, WIDTH
+from sparq.scene.model import LENGTH, VEHICLE, WIDTH, Scene
 from sparq.scenes.handmade import make_scene, straight_road
 
 
@@ -53,7 +61,7 @@ def synthetic_scenes(n: int) -> list | None:
     except ImportError:
         return None
     src = SyntheticSource.from_conf(load_conf("generator/synthetic"))
-    return [src.scene(seed) for seed in range(n)]
+    return [src.scene(seed).to_ego_frame() for seed in range(n)]
 
 
 def median_ms(fn, reps: int = 5) -> float:
@@ -65,52 +73,77 @@ def median_ms(fn, reps: int = 5) -> float:
     return 1e3 * float(np.median(ts))
 
 
+def cold_ms(blob: bytes, plans, cfg, reps: int) -> tuple[float, float]:
+    """Median ms of labelling a fresh copy of a scene (new map: no route frame or raster cached),
+    and of building its drivable-area raster alone."""
+    full, raster = [], []
+    traj = plans.traj[plans.mask]
+    for _ in range(reps):
+        sc = Scene.from_bytes(blob)
+        lane_graph(sc.map)  # built by the tree in the generator
+        t0 = time.perf_counter()
+        Labeller(sc, plans, cfg).labels()
+        full.append(time.perf_counter() - t0)
+        sc = Scene.from_bytes(blob)
+        t0 = time.perf_counter()
+        drivable_area_for(sc.map, traj, sc.ego[-1, LENGTH], sc.ego[-1, WIDTH], cfg.rules)
+        raster.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(full)), 1e3 * float(np.median(raster))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=30)
     ap.add_argument("--reference-scenes", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=5, help="runs per timing (median)")
     ap.add_argument("--handmade", action="store_true", help="use hand-built scenes even if synthetic exists")
     args = ap.parse_args()
     cfg = default_config()
     tree_cfg = TreeConfig.from_conf(load_conf("planner/tree"))
     scenes = None if args.handmade else synthetic_scenes(args.scenes)
-    kind = "synthetic"
+    kind = "synthetic (ego frame)"
     if scenes is None:
         scenes, kind = handmade_scenes(args.scenes), "handmade (3 lanes, 64 vehicles)"
-    rows = {k: [] for k in ("full", "predict", "map_rules", "ego", "collision", "reward", "remove", "add",
-                            "raster", "agents", "near")}
+    rows = {k: [] for k in ("cold", "raster", "full", "predict", "map_rules", "ego", "collision", "reward",
+                            "remove", "add", "agents", "near")}
     plans_all = []
+    reps = args.reps
     for sc in scenes:
         plans = build_tree(sc, tree_cfg)
         plans_all.append(plans)
         traj = plans.traj[plans.mask]
         L, W = sc.ego[-1, LENGTH], sc.ego[-1, WIDTH]
-        # Once per map: the route frame and the drivable-area raster (memoised afterwards).
-        t0 = time.perf_counter()
+        cold, raster = cold_ms(sc.to_bytes(), plans, cfg, reps)
+        rows["cold"].append(cold)
+        rows["raster"].append(raster)
+        # From here on the scene's route frame and raster are memoised.
         route_frame(sc, cfg.rules)
         drivable_area_for(sc.map, traj, L, W, cfg.rules)
-        rows["raster"].append(1e3 * (time.perf_counter() - t0))
-        rows["full"].append(median_ms(lambda: Labeller(sc, plans, cfg).labels()))
-        rows["predict"].append(median_ms(lambda: predict_agents(sc, cfg.predictor)))
-        rows["map_rules"].append(median_ms(lambda: MapRules.compute(sc, traj, cfg.rules)))
-        rows["ego"].append(median_ms(lambda: EgoFootprints.from_traj(traj, L, W, cfg.rules.chunk_steps)))
+        rows["full"].append(median_ms(lambda: Labeller(sc, plans, cfg).labels(), reps))
+        rows["predict"].append(median_ms(lambda: predict_agents(sc, cfg.predictor), reps))
+        rows["map_rules"].append(median_ms(lambda: MapRules.compute(sc, traj, cfg.rules), reps))
+        rows["ego"].append(median_ms(lambda: EgoFootprints.from_traj(traj, L, W, cfg.rules.chunk_steps), reps))
         lab = Labeller(sc, plans, cfg)
         sizes, active = agent_sizes(sc)
-        rows["collision"].append(median_ms(lambda: collision_per_agent(lab.ego, lab.futures, sizes, cfg.rules, active)))
-        rows["reward"].append(median_ms(lab.labels))
+        rows["collision"].append(median_ms(lambda: collision_per_agent(lab.ego, lab.futures, sizes, cfg.rules, active), reps))
+        rows["reward"].append(median_ms(lab.labels, reps))
         rows["agents"].append(sc.num_agents)
         rows["near"].append(int((lab.columns < cfg.rules.clip).any(axis=0).sum()))
         if sc.num_agents:
             i = sc.num_agents // 2
-            rows["remove"].append(median_ms(lambda: lab.without_agent(i)))
+            rows["remove"].append(median_ms(lambda: lab.without_agent(i), reps))
             st = scene_states_at_t0(sc)[i].copy()
             st[:2] += 3.0
-            rows["add"].append(median_ms(lambda: lab.with_agent(st, VEHICLE)))
+            rows["add"].append(median_ms(lambda: lab.with_agent(st, VEHICLE), reps))
     med = {k: float(np.median(v)) if v else float("nan") for k, v in rows.items()}
+    p90 = {k: float(np.percentile(v, 90)) if v else float("nan") for k, v in rows.items()}
     print(f"scenes: {len(scenes)} {kind}; plans per scene: 256 slots x 50 steps "
-          f"(valid median {int(np.median([p.num_valid for p in plans_all]))}); agents median {med['agents']:.0f}, "
-          f"agents within clip of some plan median {med['near']:.0f}")
-    print(f"full labelling (predict + 7 rules + reward, cold)  median {med['full']:7.2f} ms")
+          f"(valid median {int(np.median([p.num_valid for p in plans_all]))}); agents median {med['agents']:.0f} "
+          f"(max {max(rows['agents'])}), agents within clip of some plan median {med['near']:.0f}")
+    print(f"cold per-scene labelling (fresh map: route frame + raster + predict + rules + reward) "
+          f"median {med['cold']:7.2f} ms (p90 {p90['cold']:.2f})")
+    print(f"  drivable-area raster alone                        median {med['raster']:7.2f} ms (p90 {p90['raster']:.2f})")
+    print(f"full labelling, map memoised (predict + 7 rules + reward) median {med['full']:7.2f} ms (p90 {p90['full']:.2f})")
     print(f"  predict agents                                   median {med['predict']:7.2f} ms")
     print(f"  map rules (route projection, raster look-ups)     median {med['map_rules']:7.2f} ms")
     print(f"  ego footprints (once per plans)                  median {med['ego']:7.2f} ms")
@@ -118,7 +151,6 @@ def main() -> None:
     print(f"  labels from cached parts (reward, classes)       median {med['reward']:7.2f} ms")
     print(f"per-failure labelling with map rules cached         median "
           f"{med['predict'] + med['collision'] + med['reward']:7.2f} ms (predict + collision + reward)")
-    print(f"map precompute (route frame + drivable raster, first use of a map) median {med['raster']:7.1f} ms")
     print(f"incremental: remove one agent median {med['remove']:.3f} ms, add one agent median {med['add']:.3f} ms")
     # Reference on the first few scenes (same plans, same futures, all agents).
     ref_ms, fast_ms = [], []
@@ -130,7 +162,7 @@ def main() -> None:
         ref_ms.append(1e3 * (time.perf_counter() - t0))
         lab = Labeller(sc, plans, cfg, futures=fut)
         fast = lab.labels().robustness[plans.mask]
-        fast_ms.append(median_ms(lambda: Labeller(sc, plans, cfg, futures=fut).labels()))
+        fast_ms.append(median_ms(lambda: Labeller(sc, plans, cfg, futures=fut).labels(), reps))
         err = float(np.abs(ref - fast).max())
         print(f"  reference scene: {ref_ms[-1]:9.1f} ms vs fast {fast_ms[-1]:.2f} ms, max |diff| {err:.2e}")
     if ref_ms:
