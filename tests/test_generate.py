@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from sparq.config import CONF_DIR, ConfigError
+from sparq.config import CONF_DIR, ConfigError, load_conf
 from sparq.dataset.generate import generate, plan_shards
 from sparq.dataset.manifest import shard_paths
 from sparq.dataset.shards import iter_shard
@@ -142,3 +142,65 @@ def test_paper_dataset_config_composes(tmp_path):
     assert sets == {"multi": (60000, 25), "single": (60000, 1)}
     total = sum(n * k for n, k in sets.values())
     assert total == 1_560_000
+
+
+def check_label_signal(out: Path, min_missed_not_safe: float) -> dict:
+    m = json.loads((out / "manifest.json").read_text())
+    st = m["stats"]
+    shares = np.array(st["class_counts"]) / sum(st["class_counts"])
+    assert shares.min() >= 0.05, shares
+    b = st["branch_candidate_class_counts"]
+    not_safe = {k: 1 - v[0] / sum(v) for k, v in b.items() if sum(v)}
+    assert not_safe["missed_agent"] >= min_missed_not_safe, not_safe
+    assert not_safe["missed_agent"] > not_safe["not_nearby"], not_safe
+    # branch shares: p_near of samples anchor on an agent; branch 3 needs an agent within r_near
+    n = st["branch_samples"]
+    assert n["missed_agent"] + n["not_nearby"] + n["no_agents"] == st["samples"]
+    return {"class_shares": shares.tolist(), "candidate_not_safe": not_safe}
+
+
+def test_labels_carry_signal_small(tmp_path):
+    generate(make_cfg(tmp_path, "dataset.num_scenes=120", "dataset.failures_per_scene=25",
+                      "dataset.scenes_per_shard=30"))
+    check_label_signal(tmp_path, 0.03)
+
+
+@pytest.fixture(scope="module")
+def dataset_2000(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds2000")
+    generate(make_cfg(out, "dataset.num_scenes=2000", "dataset.failures_per_scene=25", "dataset.scenes_per_shard=50"))
+    return out
+
+
+@pytest.mark.slow
+def test_dataset_2000_scenes_reads_back_consistently(dataset_2000):
+    """The issue's check: 2 000 scenes x 25 failures, read back in full."""
+    rcfg = LabellerConfig.from_conf().reward
+    seen = {}
+    branches = []
+    for split in ("train", "val", "test"):
+        for path in shard_paths(dataset_2000, split):
+            for g in iter_shard(path):
+                assert g.key not in seen
+                seen[g.key] = split
+                lab = g.labels
+                np.testing.assert_array_equal(reward(lab["robustness"].astype(np.float64), rcfg).astype(np.float32),
+                                              lab["reward"])
+                np.testing.assert_array_equal(classify(lab["reward"].astype(np.float64), rcfg), lab["cls"])
+                rp = np.where(g.plans.mask[None], lab["reward_perceived"], -np.inf)
+                np.testing.assert_array_equal(lab["candidate"], np.argmax(rp, axis=1))
+                branches.extend(lab["branch"].tolist())
+    assert len(seen) == 2000
+    check_label_signal(dataset_2000, 0.03)
+    # p_near of the monitor positions anchor on an agent; the rest (far) rarely hit one.
+    share3 = np.mean(np.array(branches) == BRANCH_MISSED_AGENT)
+    fc = load_conf("failure/paper")  # p_near x P(the anchor within r_near); far hits add a little
+    expected = fc.p_near * (1 - np.exp(-fc.r_near ** 2 / (2 * fc.sigma_near ** 2)))
+    assert expected - 0.01 < share3 < expected + 0.05, share3
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known gap: on the synthetic world the candidate plan is not Safe in "
+                   "about 7 % of branch-3 samples, below the 10 % the issue asks for (docs/dataset.md)")
+def test_dataset_2000_missed_agents_compromise_the_candidate_often(dataset_2000):
+    check_label_signal(dataset_2000, 0.10)

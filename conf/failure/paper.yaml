@@ -5,7 +5,7 @@ p_near: 0.7            # probability of sampling the monitor position near an ex
 sigma_near: 1.0        # m, std of the offset from that agent
 sigma_far: 20.0        # m, std of the position around the ego otherwise
 r_near: 2.0            # m, agents within this radius of the monitor position count as nearby
-anchor_distance_scale: 8.0   # m; the near-agent anchor is weighted exp(-d_ego / this) (null: uniform over agents)
+anchor_distance_scale: 5.0   # m; the near-agent anchor is weighted exp(-d_ego / this) (null: uniform over agents)
 anchor_behind_weight: 0.05   # relative weight of anchor agents behind the ego (1: no preference)
 # Branch 1 (scene without agents): a random plausible agent on a lane.
 plausible:

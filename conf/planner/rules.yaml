@@ -54,8 +54,11 @@ reward:
     collision: 1.0           # 1/m
     offroad: 1.0             # 1/m
     traffic_light: 0.5       # 1/m
-    speed_limit: 0.5         # s/m
-    progression: 0.2         # 1/m
+    # speed_limit saturates within ~0.5 m/s under the limit and progression rewards progress over
+    # its whole clip window: the candidate (highest reward) drives on instead of crawling (with
+    # 0.5 / 0.2 it drove at ~40 % of the limit on the synthetic world; now ~51 %).
+    speed_limit: 5.0         # s/m
+    progression: 0.1         # 1/m
     route_centerline_distance: 1.0   # 1/m
     route_alignment: 4.0     # 1/rad
 
