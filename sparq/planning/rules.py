@@ -374,11 +374,14 @@ def chunk_lines(xy: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     n = np.minimum(k, T - np.arange(C) * k)  # steps in each chunk
     first = ch[..., 0, :]
     last = ch[..., np.arange(C), n - 1, :]
-    frac = np.arange(k)[None, :] / np.maximum(n - 1, 1)[:, None]  # [C, k]
-    frac = np.minimum(frac, 1.0)
-    lerp = first[..., None, :] + frac[..., None] * (last - first)[..., None, :]
-    resid = np.sqrt(((ch - lerp) ** 2).sum(axis=-1).max(axis=-1))
-    return first, last, resid
+    frac = np.minimum(np.arange(k)[None, :] / np.maximum(n - 1, 1)[:, None], 1.0)  # [C, k]
+    step = last - first
+    resid2 = np.zeros(first.shape[:-1])
+    for j in range(1, k):  # (the first step is on the line)
+        ex = ch[..., j, 0] - (first[..., 0] + frac[:, j] * step[..., 0])
+        ey = ch[..., j, 1] - (first[..., 1] + frac[:, j] * step[..., 1])
+        resid2 = np.maximum(resid2, ex * ex + ey * ey)
+    return first, last, np.sqrt(resid2)
 
 
 def _chunk_planes(xy: np.ndarray, k: int):
@@ -419,8 +422,9 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
     agents = np.flatnonzero(near.any(axis=1))
     if len(agents) == 0:
         return out
-    agent = _Agents(futures[agents], 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1], reach[agents],
-                    near[agents])
+    fut = futures[agents]
+    agent = _Agents(fut, np.cos(fut[..., 2]), np.sin(fut[..., 2]), 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1],
+                    reach[agents], near[agents])
     S, tau = len(agents), ego.split
     # 2. The shared prefix once per group of plans, then each plan's suffix, bounded by the
     #    prefix's value: V = min(prefix, suffix), unless the prefix already has a contact whose
@@ -452,13 +456,16 @@ class _Agents:
     """The agents within reach of some plan, over some steps, as the collision rule uses them."""
 
     fut: np.ndarray  # [S, L, 3]
+    cos: np.ndarray  # [S, L] of the heading
+    sin: np.ndarray  # [S, L]
     ql: np.ndarray  # [S] half length
     qw: np.ndarray  # [S] half width
     reach: np.ndarray  # [S] ego's circumradius + agent's
     near: np.ndarray  # [S, L] within reach of some plan at that step
 
     def steps(self, a: int, b: int) -> _Agents:
-        return _Agents(self.fut[:, a:b], self.ql, self.qw, self.reach, self.near[:, a:b])
+        return _Agents(self.fut[:, a:b], self.cos[:, a:b], self.sin[:, a:b], self.ql, self.qw, self.reach,
+                       self.near[:, a:b])
 
 
 def _segment_collision(tr: EgoTracks, hl: float, hw: float, ag: _Agents, bound0: np.ndarray,
@@ -543,8 +550,7 @@ def _segment_collision(tr: EgoTracks, hl: float, hw: float, ag: _Agents, bound0:
     fa = s_i * L + t_i
     dx = fut[..., 0].ravel()[fa] - tr.xy[..., 0].ravel()[fe]
     dy = fut[..., 1].ravel()[fa] - tr.xy[..., 1].ravel()[fe]
-    f_cos, f_sin = np.cos(fut[..., 2]).ravel()[fa], np.sin(fut[..., 2]).ravel()[fa]
-    rel = _relative(dx, dy, tr.cos.ravel()[fe], tr.sin.ravel()[fe], f_cos, f_sin)
+    rel = _relative(dx, dy, tr.cos.ravel()[fe], tr.sin.ravel()[fe], ag.cos.ravel()[fa], ag.sin.ravel()[fa])
     qli, qwi = ql[s_i], qw[s_i]
     seps = _separations(*rel, hl, hw, qli, qwi)
     lb = _gap_lower_bound(seps)

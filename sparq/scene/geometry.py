@@ -370,6 +370,9 @@ def drivable_rings(m: MapData) -> tuple[np.ndarray, np.ndarray]:
             np.concatenate([lane_off, lane_off[-1] + area_off[1:]]))
 
 
+_BLOCK = 4096  # points per block of the margin look-up
+
+
 class DrivableArea:
     """Signed margin (m, positive inside) to the boundary of the drivable area.
 
@@ -422,10 +425,12 @@ class DrivableArea:
         padded = np.full((nx + 2, ny + 2), -self.clip)
         has_in, has_out = inside.any(), not inside.all()
         if has_in and has_out:
-            d_in = ndimage.distance_transform_edt(inside)
-            d_out = ndimage.distance_transform_edt(~inside)
-            sdf = np.where(inside, d_in - 0.5, 0.5 - d_out) * self.resolution
-            padded[1:-1, 1:-1] = np.clip(sdf, -self.clip, self.clip)
+            # d_in is 0 on outside cells and d_out on inside ones: d_in - 0.5 inside, 0.5 - d_out outside.
+            sdf = ndimage.distance_transform_edt(inside)
+            sdf -= ndimage.distance_transform_edt(~inside)
+            sdf += 0.5 - inside
+            sdf *= self.resolution
+            np.clip(sdf, -self.clip, self.clip, out=padded[1:-1, 1:-1])
         elif has_in:
             padded[1:-1, 1:-1] = self.clip
         self._padded = padded
@@ -448,9 +453,22 @@ class DrivableArea:
 
     def margin_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """:meth:`margin` of points given as coordinate arrays ``x, y [...]``."""
+        x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+        if x.size <= _BLOCK:
+            return self._margin_block(x, y)
+        # In blocks: many temporaries of this size stay in the allocator's reused memory (large
+        # ones are mapped and unmapped by the C library on every use, which costs more than the
+        # arithmetic here).
+        xf, yf = x.ravel(), y.ravel()
+        out = np.empty(xf.shape)
+        for i in range(0, len(xf), _BLOCK):
+            out[i:i + _BLOCK] = self._margin_block(xf[i:i + _BLOCK], yf[i:i + _BLOCK])
+        return out.reshape(x.shape)
+
+    def _margin_block(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         nx, ny = int(self.n[0]), int(self.n[1])
-        ux = (np.asarray(x, dtype=np.float64) - self.origin[0]) / self.resolution  # cells from the corner
-        uy = (np.asarray(y, dtype=np.float64) - self.origin[1]) / self.resolution
+        ux = (x - self.origin[0]) / self.resolution  # in cells from the rectangle's corner
+        uy = (y - self.origin[1]) / self.resolution
         outside = (ux < 0.0) | (ux > nx) | (uy < 0.0) | (uy > ny)
         # In cells of the padded raster, from the centre of its cell (0, 0).
         gx = np.minimum(np.maximum(ux + 0.5, 0.0), nx + 0.999)
