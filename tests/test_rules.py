@@ -284,3 +284,47 @@ def test_route_vertex_spacing_keeps_the_route_geometry():
         np.testing.assert_allclose(y, x, atol=1e-9)
     with pytest.raises(ConfigError, match="route.vertex_spacing"):
         RuleConfig.from_conf(load_conf("planner/rules", **{"route.vertex_spacing": 0.0}))
+
+
+def _branching_plans(speed=12.0):
+    """A two-stage tree by hand: 3 first stages x 4 second stages, the children of a first stage
+    sharing its 25 steps exactly (positions need not be continuous for the rules)."""
+    plans = []
+    for a1 in (0.0, -3.0, -6.0):
+        base = make_plan(speed=speed, accel=a1)
+        v25 = base[25, 3]
+        for a2, lat in ((2.0, 0.0), (0.0, 3.5), (-4.0, 0.0), (1.0, -1.5)):
+            tail = make_plan(x0=base[25, 0], speed=v25, accel=a2, lateral=lat, lateral_time=2.0, steps=25)
+            p = base.copy()
+            p[26:] = tail[1:]
+            plans.append(p)
+    return stack(*plans)
+
+
+@pytest.mark.parametrize("ignore_rear_end", [True, False])
+def test_contacts_in_the_shared_prefix_and_in_the_suffixes_match_reference(ignore_rear_end):
+    cfg = RuleConfig.from_conf(load_conf("planner/rules", **{"collision.ignore_rear_end": ignore_rear_end}))
+    plans = _branching_plans()
+    ego = EgoFootprints.from_traj(plans, 4.6, 1.9, cfg.chunk_steps)
+    assert ego.split == 25 and len(ego.prefix.xy) == 3
+    # stopped car ahead (hit in some prefixes, in some suffixes), a faster car from behind
+    # (rear-end contacts), a car in the left lane, a pedestrian crossing
+    sc = make_scene(straight_road(2), (0.0, 0.0, 0.0, 12.0),
+                    agents=[((28.0, 0.0, 0.0, 0.0), VEHICLE), ((-9.0, 0.0, 0.0, 17.0), VEHICLE),
+                            ((25.0, 3.5, 0.0, 9.0), VEHICLE), ((50.0, -6.0, np.pi / 2, 1.4), PEDESTRIAN)])
+    fut = predict_agents(sc, PRED)
+    fast = rule_robustness(sc, plans, fut, cfg)
+    ref = reference.rule_robustness(sc, plans, fut, cfg)
+    np.testing.assert_allclose(fast, ref, atol=1e-9)
+    sizes = sc.agents[:, -1, 5:7]
+    cols = collision_per_agent(ego, fut, sizes, cfg)
+    assert (cols[:, 0] < 0).any() and (cols[:, 0] > 0).any()  # some plans hit the stopped car
+    # the car from behind touches braking plans, in the prefix and in suffixes: ignored or not
+    strict = RuleConfig.from_conf(load_conf("planner/rules", **{"collision.ignore_rear_end": False}))
+    touched = collision_per_agent(ego, fut, sizes, strict)[:, 1] < 0
+    assert touched.sum() >= 4
+    assert np.all((cols[touched, 1] > 0) == ignore_rear_end)
+    # the same plans without the shared structure (each plan alone) give the same columns
+    alone = np.concatenate([collision_per_agent(EgoFootprints.from_traj(p[None], 4.6, 1.9, cfg.chunk_steps),
+                                                fut, sizes, cfg) for p in plans])
+    np.testing.assert_array_equal(cols, alone)

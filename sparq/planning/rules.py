@@ -30,24 +30,36 @@ clipped to ``[-clip, clip]`` (the clip is part of the definition). Rules, most i
    (tolerance - |heading - route heading|); clip when no step is that fast.
 
 Route geometry: the route's lanes joined into one polyline, extended straight by
-``route.extension`` m beyond both ends; points are projected with a KD-tree
-(:class:`~sparq.scene.geometry.PolylineIndex`). The route heading at a foot point is interpolated
-between vertex tangents, so points whose nearest point is a vertex (outside a bend) get one
-well-defined heading whichever adjacent segment the search returns.
+``route.extension`` m beyond both ends, its segments split to at most ``route.vertex_spacing``
+(new vertices on the segments: the geometry, arc length and heading do not change). The route
+heading at a foot point is interpolated between vertex tangents, so points whose nearest point is
+a vertex (outside a bend) get one well-defined heading whichever adjacent segment holds it.
+Points are projected with a KD-tree search that is certified exact, falling back to brute force
+where it cannot be (:class:`~sparq.scene.geometry.PolylineIndex`).
 
 Rules 2-7 depend only on the map, the route, the lights and the plans, never on the agents:
-:class:`MapRules` computes them once per (scene map, plans) for reuse across failures. The
-collision rule is kept per agent (:func:`collision_per_agent`, ``[N, A]``) so that removing or
-adding one agent costs one column. Its fast path never evaluates what cannot matter: (1) agents
-whose centre stays farther than ``clip`` plus both circumradii from the box of all plans' centres
-at every step are dropped; (2) per (plan, agent) and chunk of ``chunk_steps`` steps, the relative
-motion of the two centres is a line segment up to both tracks' residuals, which bounds the box
-distance over the chunk from below and above, and only chunks that can hold the pair's minimum
-(or, when contact is possible, its first contact and the minimum before it) are kept; (3) per
-remaining step, the separating-axis separation is a lower bound that is *certified exact* for
-overlaps and face-to-point configurations; (4) the corner-to-box distances are computed only for
-uncertified steps whose lower bound is below the pair's best upper bound. :mod:`sparq.planning.reference` computes the
-same definitions with plain loops.
+:class:`MapRules` computes them once per (scene map, plans) for reuse across failures. Their
+per-step terms are evaluated once per *distinct* plan state (:func:`distinct_states`: a tree's
+plans share their first stage, ~16 instead of 256 states per stage-1 step) and gathered back.
+The drivable-area raster covers the plans' footprints (:func:`drivable_area_for`).
+
+The collision rule is kept per agent (:func:`collision_per_agent`, ``[N, A]``) so that removing or
+adding one agent costs one column, and each (plan, agent) value is computed independently of the
+other agents. Its fast path never evaluates what cannot matter: (1) agents whose centre stays
+farther than ``clip`` plus both circumradii from the box of all plans' centres at every step are
+dropped; (2) plans sharing their first steps (:class:`EgoFootprints`) are evaluated on that
+prefix once per group, then each plan on its suffix knowing the prefix's value (which bounds the
+suffix's search) and whether the prefix already had a contact; within each part (3) per (plan,
+agent) and chunk of ``chunk_steps`` steps, the relative motion of the two centres is a line
+segment up to both tracks' residuals, which bounds the box distance over the chunk from below and
+above, and only chunks that can hold the pair's minimum (or, when contact is possible, its first
+contact and the minimum before it) are kept; (4) per remaining step the axis separations bound
+the distance from below, the step with the smallest bound gets its exact value first and only
+steps whose bound is not above the best exact value follow; the separating-axis value is
+*certified exact* for overlaps and face-to-point configurations, the corner-to-box distances are
+computed for the other steps only. A contact is exactly a step whose separating-axis value is
+<= 0, so the first contact needs no exact distance at all. :mod:`sparq.planning.reference`
+computes the same definitions with plain loops.
 """
 
 from __future__ import annotations

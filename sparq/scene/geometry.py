@@ -5,10 +5,12 @@
 - :class:`LaneIndex`: which lane each of many points (with optional headings) lies on.
 - :func:`route_centerline`: the ego route's lanes joined into one polyline.
 - :class:`DrivableArea`: membership and signed margin (m, positive inside) of the union of lane
-  strips and intersection areas, as a signed-distance raster around a centre.
+  strips (:func:`lane_polygons`) and intersection areas, as a signed-distance raster over a
+  rectangle; :func:`rasterize_rings` is its vectorised scanline fill.
 
 Spatial look-ups use ``scipy.spatial.cKDTree`` over the (<= 1 m spaced) polyline vertices; the
-brute-force :func:`project_to_polyline` is the plain reference the fast paths are tested against.
+brute-force :func:`project_to_polyline` is the plain reference the fast paths are tested against
+(and the fallback of :class:`PolylineIndex` where its search cannot certify the result).
 """
 
 from __future__ import annotations
