@@ -89,6 +89,13 @@ def _as_plans(plans: Plans | np.ndarray) -> Plans:
     return Plans(traj=traj, mask=np.ones(traj.shape[0], bool))
 
 
+def _rows(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``a[rows]``; a view when ``rows`` are ``0..k-1`` (the tree pads its plans at the end)."""
+    if len(rows) and rows[-1] == len(rows) - 1:
+        return a[:len(rows)]
+    return a[rows]
+
+
 class Labeller:
     """Labels of one set of plans on one scene, with the agent-independent parts cached.
 
@@ -104,7 +111,7 @@ class Labeller:
         if _shared is not None:
             self.ego, self.map_rules = _shared
         else:
-            traj = self.plans.traj[self.valid]
+            traj = _rows(self.plans.traj, self.valid)
             self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH],
                                                self.cfg.rules.chunk_steps)
             self.map_rules = MapRules.compute(scene, traj, self.cfg.rules)

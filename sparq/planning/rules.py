@@ -309,8 +309,6 @@ class EgoFootprints:
     """
 
     xy: np.ndarray  # [N, T, 2] box centres
-    cos: np.ndarray  # [N, T]
-    sin: np.ndarray  # [N, T]
     heading: np.ndarray  # [N, T]
     half_length: float
     half_width: float
@@ -336,7 +334,7 @@ class EgoFootprints:
         split, group = _prefix_split(traj[:, 1:])
         reps = np.flatnonzero(np.concatenate([[True], group[1:] != group[:-1]])) if N else np.zeros(0, np.int64)
         k = int(chunk_steps)
-        return cls(xy=xy, cos=np.cos(h), sin=np.sin(h), heading=h, half_length=0.5 * float(length),
+        return cls(xy=xy, heading=h, half_length=0.5 * float(length),
                    half_width=0.5 * float(width), step_lo=lo, step_hi=hi, chunk_steps=k, split=split,
                    group=group, prefix=EgoTracks.build(xy[reps, :split], h[reps, :split], k),
                    suffix=EgoTracks.build(xy[:, split:], h[:, split:], k))
