@@ -5,7 +5,8 @@ It computes exactly the definitions of :mod:`sparq.planning.rules` and
 rear-end rule, the same route polyline and drivable-area raster (the map's geometric definitions)
 -- but plainly: loops over plans, steps, agents and corners; box distances by the separating-axis
 test and vertex-to-edge distances over the box polygons; route projections by brute force over
-every route segment (:func:`sparq.scene.geometry.project_to_polyline`). Nothing is pruned except
+every segment of the route polyline as joined and extended, before the fast path splits its
+segments (:func:`sparq.scene.geometry.project_to_polyline`). Nothing is pruned except
 agent steps whose centres are so far apart that the boxes' circumscribed circles are more than
 ``clip`` apart (their distance is then clipped to ``clip`` by definition).
 """
@@ -109,12 +110,15 @@ def collision_per_agent(traj: np.ndarray, ego_size: tuple[float, float], futures
 
 
 def _project(rf: RouteFrame, points: np.ndarray) -> list[tuple[float, float, float]]:
-    """(s, d, route heading) of each point ``[M, 2]``, brute force over every route segment."""
-    pr = project_to_polyline(points, rf.poly)
+    """(s, d, route heading) of each point ``[M, 2]``, brute force over every segment of the route
+    polyline as joined and extended (before the fast path splits its segments, which changes
+    neither its points nor its arc length nor its heading)."""
+    poly, cum, heading = rf.unsplit
+    pr = project_to_polyline(points, poly)
     out = []
     for seg, t, d in zip(pr.segment, pr.t, pr.d):
-        s = rf.cum[seg] + t * (rf.cum[seg + 1] - rf.cum[seg])
-        h0, h1 = rf.vertex_heading[seg], rf.vertex_heading[seg + 1]
+        s = cum[seg] + t * (cum[seg + 1] - cum[seg])
+        h0, h1 = heading[seg], heading[seg + 1]
         out.append((float(s), float(d), _wrap(h0 + _wrap(h1 - h0) * float(t))))
     return out
 

@@ -652,6 +652,7 @@ class RouteFrame:
     index: PolylineIndex
     seg_ds: np.ndarray  # [P-1] arc length of each segment
     seg_dheading: np.ndarray  # [P-1] heading change along each segment (the shorter way round)
+    unsplit: tuple[np.ndarray, np.ndarray, np.ndarray]  # (poly, cum, vertex_heading) before the split
 
     @classmethod
     def build(cls, m: MapData, route: np.ndarray, cfg: RuleConfig) -> RouteFrame:
@@ -692,12 +693,13 @@ class RouteFrame:
         b = np.concatenate([[sh[0]], sh])
         a = np.concatenate([sh, [sh[-1]]])
         vh = np.arctan2(np.sin(a) + np.sin(b), np.cos(a) + np.cos(b))
+        unsplit = (poly, cum, vh)
         poly, cum, vh = _split_segments(poly, cum, vh, cfg.route_vertex_spacing)
         return cls(poly=poly, cum=cum, vertex_heading=vh, lanes=route,
                    lane_start_s=cum_core[first_idx], lane_end_s=cum_core[last_idx],
                    speed_limit=np.asarray(m.lane_speed_limit)[route],
                    index=PolylineIndex(poly, k=int(cfg.projection_neighbours)),
-                   seg_ds=np.diff(cum), seg_dheading=wrap_angle(np.diff(vh)))
+                   seg_ds=np.diff(cum), seg_dheading=wrap_angle(np.diff(vh)), unsplit=unsplit)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length, signed lateral offset (left positive) and route heading of points ``[..., 2]``."""
