@@ -93,6 +93,25 @@ def test_plan_points_relative_to_route_and_road(fcfg):
     assert not off[..., col["drivable_margin"]].any()
 
 
+def test_agent_gaps_of_plan_points(fcfg):
+    """Clearance to a stopped car ahead (perceived) and to a reported car (the monitor)."""
+    s = make_scene(straight_road(2), (0.0, 0.0, 0.0, 10.0), agents=[((30.0, 0.0, 0.0, 0.0, 4.0, 2.0), VEHICLE)])
+    t = np.arange(51) * 0.1
+    traj = np.zeros((1, 51, 6))
+    traj[0, :, 0], traj[0, :, 3] = 10.0 * t, 10.0
+    plans = Plans(traj=traj, mask=np.ones(1, bool))
+    report = np.array([0.0, 3.5, 0.0, 10.0, 4.0, 2.0, float(VEHICLE), 1.0])  # alongside, same speed
+    x = build_features(s, report, plans, fcfg)["plans"][0]
+    col = {n: i for i, n in enumerate(PLAN_FEATURES)}
+    steps = np.arange(5, 51, 5) * 0.1
+    r = 0.5 * np.hypot(4.0, 2.0) + 0.5 * np.hypot(4.6, 1.9)
+    want = np.clip(np.abs(30.0 - 10.0 * steps) - r, -10, 10) / fcfg.gap_clip
+    np.testing.assert_allclose(x[:, col["gap_agents"]], want, atol=1e-5)
+    np.testing.assert_allclose(x[:, col["gap_monitor"]], (3.5 - r) / fcfg.gap_clip, atol=1e-5)
+    none = build_features(s, None, plans, fcfg)["plans"][0]
+    assert (none[:, col["gap_monitor"]] == 1.0).all()  # no report: as far as can be
+
+
 def test_no_monitor_report_is_accepted(fcfg):
     s, plans = scene_with([]), fan_of_plans(8.0, 8)
     off = np.array([10.0, 2.0, 0.3, 5.0, 4.5, 1.8, 0.0, 0.0])  # valid = 0
@@ -215,7 +234,8 @@ def test_cache_reuses_road_and_plans_of_a_group(group, fcfg):
     cache = FeatureCache()
     a = build_features(group.perceived_scene(0), group.labels["failure"][0], group.plans, fcfg, cache)
     b = build_features(group.perceived_scene(1), group.labels["failure"][1], group.plans, fcfg, cache)
-    assert a["road"] is b["road"] and a["plans"] is b["plans"]
+    assert a["road"] is b["road"]  # shared; the plans share all but the per-failure agent gaps
+    np.testing.assert_array_equal(a["plans"][..., :-2], b["plans"][..., :-2])
     fresh = build_features(group.perceived_scene(1), group.labels["failure"][1], group.plans, fcfg)
     for k in fresh:
         np.testing.assert_array_equal(fresh[k], b[k])

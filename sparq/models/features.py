@@ -20,11 +20,13 @@ key                 shape                features
 ``road_mask``       ``[R, P]``           point exists (padding polylines all False)
 ``monitor``         ``[12]``             x, y, cos h, sin h, speed, length, width, type one-hot,
                                          valid; all zero when the monitor reports nothing
-``plans``           ``[N, T_p, 14]``     x, y, cos h, sin h, speed, acceleration, curvature at
+``plans``           ``[N, T_p, 16]``     x, y, cos h, sin h, speed, acceleration, curvature at
                                          every ``plan_stride``-th step after t0; relative to the
                                          route centerline: progress s - s_ego, lateral offset d,
                                          cos/sin heading error, route speed limit, speed over it;
-                                         drivable-area margin (``drivable_margin``)
+                                         drivable-area margin (``drivable_margin``); gap to the
+                                         nearest perceived agent and to the reported agent, both
+                                         moved at constant velocity (``agent_gaps``)
 ``plans_mask``      ``[N]``              plan exists
 ==================  ===================  ======================================================
 
@@ -60,7 +62,7 @@ MONITOR_FEATURES = (("x", "y", "cos_heading", "sin_heading", "speed", "length", 
                     + tuple(f"type_{t}" for t in AGENT_TYPES) + ("valid",))
 PLAN_FEATURES = ("x", "y", "cos_heading", "sin_heading", "speed", "acceleration", "curvature",
                  "route_progress", "route_offset", "route_cos_error", "route_sin_error", "route_speed_limit",
-                 "route_over_limit", "drivable_margin")
+                 "route_over_limit", "drivable_margin", "gap_agents", "gap_monitor")
 # The raw monitor report (SPEC 7): x, y, heading, speed, length, width, type, valid.
 FAILURE_DIM = 8
 
@@ -89,6 +91,8 @@ class FeatureConfig:
     drivable_margin: bool
     margin_resolution: float
     margin_clip: float
+    agent_gaps: bool
+    gap_clip: float
 
     @classmethod
     def from_conf(cls, cfg: Mapping[str, Any]) -> FeatureConfig:
@@ -110,7 +114,7 @@ class FeatureConfig:
                 f"must divide plan_horizon={self.plan_horizon}, got {self.plan_stride}")
         for k in ("agent_radius", "point_spacing", "map_radius", "position_scale", "speed_scale",
                   "size_scale", "accel_scale", "curvature_scale", "lateral_scale", "margin_resolution",
-                  "margin_clip"):
+                  "margin_clip", "gap_clip"):
             require(float(getattr(self, k)) > 0, f"model.features.{k}", f"must be > 0, got {getattr(self, k)}")
 
     @property
@@ -406,10 +410,41 @@ def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig) -> tupl
     margin = _margin_features(scene, xy_m, pose, cfg)
     out = np.concatenate([xy_m / cfg.position_scale, np.cos(h)[..., None], np.sin(h)[..., None],
                           t[..., PSPEED, None] / cfg.speed_scale, t[..., PACCEL, None] / cfg.accel_scale,
-                          t[..., PCURVATURE, None] / cfg.curvature_scale, route, margin[..., None]],
+                          t[..., PCURVATURE, None] / cfg.curvature_scale, route, margin[..., None]],  # no gaps yet
                          axis=-1).astype(np.float32)
     out[~mask] = 0.0
     return out, mask
+
+
+def _gap_features(scene: Scene, failure: np.ndarray | None, plans: np.ndarray, pose,
+                  cfg: FeatureConfig) -> np.ndarray:
+    """``[N, T_p, 2]`` clearance (m, circle approximation, clipped to +-gap_clip and divided by
+    it) between each plan point and the nearest perceived agent / the reported agent, the agents
+    moved at constant velocity from t0. A plan's own footprint radius is the ego's."""
+    N, T = plans.shape[:2]
+    out = np.ones((N, T, 2))
+    if not cfg.agent_gaps:
+        return np.zeros((N, T, 2))
+    t = np.arange(1, T + 1) * cfg.plan_stride * scene.dt
+    ego_r = 0.5 * np.hypot(scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
+    xy = plans[..., :2] * cfg.position_scale  # the plan features' positions, back in m
+
+    def gap(pos: np.ndarray, vel: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        fut = pos[:, None, :] + vel[:, None, :] * t[None, :, None]  # [M, T, 2]
+        d = np.hypot(xy[:, None, :, 0] - fut[None, ..., 0], xy[:, None, :, 1] - fut[None, ..., 1])
+        return (d - radius[None, :, None] - ego_r).min(axis=1)  # [N, T]
+
+    seen = scene.agents_valid[:, -1] if scene.num_agents else np.zeros(0, bool)
+    if seen.any():
+        a = scene.agents[seen, -1]
+        out[..., 0] = gap(_to_frame(a[:, :2], pose), _rotate(a[:, VX:VY + 1], pose),
+                          0.5 * np.hypot(a[:, LENGTH], a[:, WIDTH])) / cfg.gap_clip
+    if failure is not None and float(np.asarray(failure).reshape(-1)[7]) >= 0.5:
+        f = np.asarray(failure, dtype=np.float64).reshape(-1)
+        h = f[2]
+        vel = _rotate(np.array([[f[3] * np.cos(h), f[3] * np.sin(h)]]), pose)
+        out[..., 1] = gap(_to_frame(f[None, :2], pose), vel, np.array([0.5 * np.hypot(f[4], f[5])])) / cfg.gap_clip
+    return np.clip(out, -1.0, 1.0)
 
 
 # ---- the one entry point ------------------------------------------------------------------
@@ -465,8 +500,11 @@ def build_features(scene: Scene, failure: np.ndarray | Sequence[float] | None, p
     agents, agents_mask = _agent_features(scene, pose, cfg)
     road, road_mask = cache.road(scene, pose, cfg)
     plan, plan_mask = cache.plans(plans, scene, pose, cfg)
+    monitor = _monitor_features(failure, pose, cfg)  # validates the report first
+    gaps = _gap_features(scene, failure, plan, pose, cfg) * plan_mask[:, None, None]
+    plan = np.concatenate([plan, gaps.astype(np.float32)], axis=-1)
     return {"ego": ego, "ego_mask": ego_mask, "agents": agents, "agents_mask": agents_mask,
-            "road": road, "road_mask": road_mask, "monitor": _monitor_features(failure, pose, cfg),
+            "road": road, "road_mask": road_mask, "monitor": monitor,
             "plans": plan, "plans_mask": plan_mask}
 
 

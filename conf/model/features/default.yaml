@@ -18,3 +18,5 @@ lateral_scale: 2.0       # m (plan offset from the route centerline)
 drivable_margin: true    # plan points carry their margin to the drivable-area boundary
 margin_resolution: 1.0   # m per raster cell of that margin (cost ~4 ms per scene)
 margin_clip: 5.0         # m; margins are clipped to +-margin_clip (and divided by it)
+agent_gaps: true         # plan points carry their clearance to perceived / reported agents (constant velocity)
+gap_clip: 10.0           # m; clearances are clipped to +-gap_clip (and divided by it)
