@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -52,9 +53,16 @@ class SampleError(ValueError):
     """A stored sample does not match the schema; the message names the member and key."""
 
 
+NPZ_COMPRESSLEVEL = 1  # zlib level of the .npz members: level 1 is ~4x faster than numpy's default, ~10 % larger
+
+
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """A deflate-compressed ``.npz`` (what ``np.savez_compressed`` writes, at a faster level)."""
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_COMPRESSLEVEL) as zf:
+        for name, arr in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
     return buf.getvalue()
 
 
