@@ -22,12 +22,14 @@ class WandbCheckpointArtifacts(L.Callback):
         if not trainer.is_global_zero:
             return
         loggers = [lg for lg in trainer.loggers if isinstance(lg, WandbLogger)]
-        ckpt = next((c for c in trainer.callbacks if isinstance(c, ModelCheckpoint)), None)
-        if not loggers or ckpt is None:
+        ckpt = trainer.checkpoint_callback  # the first ModelCheckpoint: the monitored one
+        if not loggers or not isinstance(ckpt, ModelCheckpoint):
             return
         import wandb
 
-        files = {"best.ckpt": ckpt.best_model_path, "last.ckpt": ckpt.last_model_path}
+        last = next((c.best_model_path for c in trainer.callbacks
+                     if isinstance(c, ModelCheckpoint) and c.monitor is None), "") or ckpt.last_model_path
+        files = {"best.ckpt": ckpt.best_model_path, "last.ckpt": last}
         files = {k: Path(v) for k, v in files.items() if v and Path(v).is_file()}
         if not files:
             return

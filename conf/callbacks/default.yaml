@@ -1,12 +1,21 @@
-model_checkpoint:          # best checkpoint on the optimised metric, plus last.ckpt for resuming
+model_checkpoint:          # the best checkpoint on the optimised metric (keep this one first)
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
   filename: epoch_{epoch:03d}
   monitor: ${optimized_metric}
   mode: max
   save_top_k: 1
-  save_last: true
+  save_last: false
   auto_insert_metric_name: false
+
+last_checkpoint:           # last.ckpt after every epoch, for resuming (ckpt_path=.../last.ckpt); Lightning's
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint   # save_last only refreshes it when the best improves
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: last
+  monitor: null
+  save_top_k: 1
+  every_n_epochs: 1
+  enable_version_counter: false
 
 early_stopping:
   _target_: lightning.pytorch.callbacks.EarlyStopping

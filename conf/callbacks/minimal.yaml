@@ -1,4 +1,4 @@
-# Checkpoints and progress only.
+# Checkpoints (best and last) and progress only.
 defaults:
   - default
   - _self_

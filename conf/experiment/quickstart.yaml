@@ -24,12 +24,12 @@ model:
     plan_layers: 1
     decoder_layers: 1
   head:
-    class_weights: [1.0, 2.0, 1.5]
+    class_weights: [1.0, 1.5, 2.5]     # Safe, Risky, Critical: Critical recall matters most
   optimizer:
     lr: 2.0e-3
 
 trainer:
-  max_epochs: 8
+  max_epochs: 6
 
 callbacks:
   early_stopping:
