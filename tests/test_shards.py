@@ -121,3 +121,14 @@ def test_label_shape_mismatch_is_named():
     del sample["plans.npz"]
     with pytest.raises(SampleError, match="plans.npz"):
         decode_group(sample)
+
+
+def test_reader_works_inside_ddp_ranks_and_secure_mode(tmp_path):
+    path = tmp_path / "r.tar"
+    write(path, n=2)
+    code = (
+        "from sparq.dataset.shards import iter_shard\n"
+        f"print(len(list(iter_shard({str(path)!r}))))\n")
+    env = {**os.environ, "WDS_SECURE": "1", "RANK": "1", "WORLD_SIZE": "2", "LOCAL_RANK": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "2"

@@ -84,24 +84,27 @@ def _check_tar(path: Path) -> None:
 
 def iter_shard(path: str | Path, check: bool = True) -> Iterator[SceneGroup]:
     """Decode every scene group of one shard, raising :class:`ShardError` with the path on any
-    corruption (a truncated tar, a missing member, a member that does not decode)."""
+    corruption (a truncated tar, a missing member, a member that does not decode).
+
+    The file is opened here and fed to webdataset's tar iterator and key grouper, so reading
+    needs no node splitter (it works inside DDP ranks) and works with ``WDS_SECURE=1``."""
+    from webdataset.tariterators import group_by_keys, tar_file_iterator
+
     path = Path(path)
     if check:
         _check_tar(path)
-
-    def handler(exn: Exception) -> bool:
-        raise ShardError(f"{path}: {type(exn).__name__}: {exn}") from exn
-
-    ds = wds.WebDataset(str(path), shardshuffle=False, handler=handler, empty_check=False)
     try:
-        for raw in ds:
-            extra = set(raw) - set(MEMBERS) - {"__key__", "__url__", "__local_path__"}
-            if extra:
-                raise ShardError(f"{path}: sample {raw.get('__key__')} has unexpected members {sorted(extra)}")
-            try:
-                yield decode_group(raw)
-            except SampleError as e:
-                raise ShardError(f"{path}: {e}") from e
+        with open(path, "rb") as f:
+            files = ({**d, "__url__": str(path)} for d in tar_file_iterator(f))
+            for raw in group_by_keys(files):
+                extra = set(raw) - set(MEMBERS) - {"__key__", "__url__", "__local_path__"}
+                if extra:
+                    raise ShardError(f"{path}: sample {raw.get('__key__')} has unexpected members {sorted(extra)}")
+                raw["__url__"] = str(path)
+                try:
+                    yield decode_group(raw)
+                except SampleError as e:
+                    raise ShardError(f"{path}: {e}") from e
     except ShardError:
         raise
     except Exception as e:  # noqa: BLE001 - name the shard on any reader failure
