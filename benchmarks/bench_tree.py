@@ -25,27 +25,7 @@ import numpy as np
 from sparq.config import load_conf
 from sparq.planning.lanegraph import LaneGraph
 from sparq.planning.tree import TreeConfig, build_tree
-from sparq.scene.model import MapData
-from sparq.scenes.handmade import make_scene, straight_road
-
-
-def curved_road(radius: float, num_lanes: int, lane_width: float = 3.5) -> MapData:
-    lanes, succ, left, right = [], [], [], []
-    for k in range(num_lanes):
-        off = k * lane_width
-        lanes.append(np.stack([np.linspace(-80.0, 0.0, 81), np.full(81, off)], axis=1))
-        r = radius - off
-        a = -np.pi / 2 + np.linspace(0.0, np.pi / 2, int(np.ceil(np.pi / 2 * r)) + 1)
-        lanes.append(np.stack([r * np.cos(a), radius + r * np.sin(a)], axis=1))
-    L = len(lanes)
-    for i in range(L):
-        k, is_arc = divmod(i, 2)
-        succ.append([] if is_arc else [i + 1])
-        left.append(i + 2 if k + 1 < num_lanes else -1)
-        right.append(i - 2 if k > 0 else -1)
-    return MapData.from_lists(lanes=lanes, successors=succ, lane_left=np.array(left),
-                              lane_right=np.array(right), lane_width=np.full(L, lane_width),
-                              lane_speed_limit=np.full(L, 15.0))
+from sparq.scenes.handmade import curved_road, make_scene, straight_road
 
 
 def handmade_scenes():

@@ -13,35 +13,11 @@ from sparq.planning.tree import (
     KIND_COMFORT_STOP, KIND_CONSTANT_SPEED, KIND_LANE, KIND_PADDING, SLOT_CURRENT, SLOT_LEFT,
     SLOT_RIGHT, TreeConfig, TreePlans, build_tree, hermite_edges, longitudinal_targets,
 )
-from sparq.scene.model import PEDESTRIAN, VEHICLE, MapData, wrap_angle
-from sparq.scenes.handmade import make_scene, straight_road
+from sparq.scene.model import PEDESTRIAN, VEHICLE, wrap_angle
+from sparq.scenes.handmade import curved_road, make_scene, straight_road
 
 CFG = TreeConfig.from_conf(load_conf("planner/tree"))
 DT = CFG.dt
-
-
-def curved_road(radius: float = 100.0, num_lanes: int = 2, lane_width: float = 3.5,
-                sweep: float = np.pi / 2, lead_in: float = 60.0) -> MapData:
-    """A left curve: a straight lead-in along +x ending at x = 0, then concentric arcs around
-    (0, radius); lane k (0 = rightmost, outermost) is a separate lead-in lane + arc lane."""
-    lanes, succ, left, right = [], [], [], []
-    for k in range(num_lanes):
-        off = k * lane_width
-        n = int(lead_in) + 1
-        lanes.append(np.stack([np.linspace(-lead_in, 0.0, n), np.full(n, off)], axis=1))
-        r = radius - off
-        m = int(np.ceil(sweep * r / 0.5)) + 1
-        a = -np.pi / 2 + np.linspace(0.0, sweep, m)
-        lanes.append(np.stack([r * np.cos(a), radius + r * np.sin(a)], axis=1))
-    L = len(lanes)
-    for i in range(L):
-        k, is_arc = divmod(i, 2)
-        succ.append([] if is_arc else [i + 1])
-        left.append(i + 2 if k + 1 < num_lanes else -1)
-        right.append(i - 2 if k > 0 else -1)
-    return MapData.from_lists(lanes=lanes, successors=succ, lane_left=np.array(left),
-                              lane_right=np.array(right), lane_width=np.full(L, lane_width),
-                              lane_speed_limit=np.full(L, 15.0))
 
 
 def check_dynamics(plans: Plans, cfg: TreeConfig = CFG) -> None:
