@@ -98,7 +98,7 @@ def test_anchor_weighting_prefers_agents_close_to_and_ahead_of_the_ego(cfg):
     fs = [f for f in sample_failures(sc, np.random.default_rng(5), cfg, num=3000) if f.branch == BRANCH_MISSED_AGENT]
     counts = np.bincount([f.agent_index for f in fs], minlength=3)
     assert counts[0] > 10 * counts[1] and counts[0] > 10 * counts[2]
-    uniform = FailureConfig.from_conf(load_conf("failure/paper", anchor_distance_scale=None, anchor_behind_weight=1.0))
+    uniform = FailureConfig.from_conf(load_conf("failure/paper", anchor_time_scale=None, anchor_behind_weight=1.0))
     fs = [f for f in sample_failures(sc, np.random.default_rng(5), uniform, num=3000) if f.branch == BRANCH_MISSED_AGENT]
     counts = np.bincount([f.agent_index for f in fs], minlength=3)
     assert counts.min() > 0.25 * counts.sum()

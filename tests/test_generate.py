@@ -200,7 +200,5 @@ def test_dataset_2000_scenes_reads_back_consistently(dataset_2000):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap: on the synthetic world the candidate plan is not Safe in "
-                   "about 7 % of branch-3 samples, below the 10 % the issue asks for (docs/dataset.md)")
 def test_dataset_2000_missed_agents_compromise_the_candidate_often(dataset_2000):
     check_label_signal(dataset_2000, 0.10)

@@ -5,7 +5,12 @@ p_near: 0.7            # probability of sampling the monitor position near an ex
 sigma_near: 1.0        # m, std of the offset from that agent
 sigma_far: 20.0        # m, std of the position around the ego otherwise
 r_near: 2.0            # m, agents within this radius of the monitor position count as nearby
-anchor_distance_scale: 5.0   # m; the near-agent anchor is weighted exp(-d_ego / this) (null: uniform over agents)
+# Near-agent anchor weights (sparq.failures.anchor_weights): an agent s m ahead along the ego's
+# route and d m beside it weighs exp(-s / (v * anchor_time_scale) - |d| / anchor_lateral_scale),
+# v = ego speed (at least anchor_min_speed); null time scale and behind weight 1: uniform.
+anchor_time_scale: 3.0       # s
+anchor_lateral_scale: 2.0    # m
+anchor_min_speed: 2.0        # m/s
 anchor_behind_weight: 0.05   # relative weight of anchor agents behind the ego (1: no preference)
 # Branch 1 (scene without agents): a random plausible agent on a lane.
 plausible:

@@ -33,6 +33,11 @@ speed_limit:
 
 progression:
   factor: 0.25               # required distance = factor * speed limit (route lane at t0) * horizon
+  # This rule's own clip bound (m; null: the global clip). With the global 10 m, progress beyond
+  # the required distance + 10 m earned nothing, so the candidate (highest reward) crawled at
+  # ~half the speed limit and a missed car ahead rarely mattered; 40 m keeps rewarding progress
+  # up to about the speed limit (a 13.9 m/s lane: required 17 m + 40 m in 5 s = 11.5 m/s).
+  clip: 40.0
 
 route:
   centerline_tolerance: 1.0  # m of lateral distance to the route centerline allowed
@@ -55,10 +60,10 @@ reward:
     offroad: 1.0             # 1/m
     traffic_light: 0.5       # 1/m
     # speed_limit saturates within ~0.5 m/s under the limit and progression rewards progress over
-    # its whole clip window: the candidate (highest reward) drives on instead of crawling (with
-    # 0.5 / 0.2 it drove at ~40 % of the limit on the synthetic world; now ~51 %).
+    # its whole clip window (progression.clip = 40 m: tanh(0.05 * 40) = 0.96), so the candidate
+    # (highest reward) drives on instead of crawling.
     speed_limit: 5.0         # s/m
-    progression: 0.1         # 1/m
+    progression: 0.05        # 1/m
     route_centerline_distance: 1.0   # 1/m
     route_alignment: 4.0     # 1/rad
 

@@ -2,11 +2,9 @@
 
 For each failure a monitor position ``p_mon`` is sampled, near an existing agent with
 probability ``p_near`` ("prioritise failures near existing agents"), else around the ego. The
-anchor agent is drawn uniformly, or with weights ``exp(-distance to the ego /
-anchor_distance_scale)`` when that key is set, and agents behind the ego weighted by
-``anchor_behind_weight``: a monitor's reports matter, and come, mostly close to and ahead of
-the ego. Then
-exactly one of three branches applies:
+anchor agent is drawn uniformly, or (:func:`anchor_weights`) weighted by how soon the ego reaches
+it along its route and how close it is to the route: a monitor's reports that matter concern
+the space the ego drives into. Then exactly one of three branches applies:
 
 1. the scene has no agents: the failure is a random plausible vehicle on a lane;
    perceived = scene, monitored = scene + failure;
@@ -27,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from sparq.config import ConfigError, require
-from sparq.scene.geometry import LaneIndex
+from sparq.scene.geometry import LaneIndex, project_to_polyline, route_centerline
 from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
 
 BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT = 1, 2, 3
@@ -46,7 +44,9 @@ class FailureConfig:
     sigma_near: float
     sigma_far: float
     r_near: float
-    anchor_distance_scale: float | None
+    anchor_time_scale: float | None
+    anchor_lateral_scale: float
+    anchor_min_speed: float
     anchor_behind_weight: float
     plausible: dict
     phantom_snap_distance: float
@@ -70,8 +70,12 @@ class FailureConfig:
             require(getattr(self, k) > 0, f"failure.{k}", f"must be > 0, got {getattr(self, k)}")
         require(0.0 <= self.anchor_behind_weight <= 1.0, "failure.anchor_behind_weight",
                 f"must be in [0, 1], got {self.anchor_behind_weight}")
-        require(self.anchor_distance_scale is None or self.anchor_distance_scale > 0,
-                "failure.anchor_distance_scale", f"must be > 0 or null, got {self.anchor_distance_scale}")
+        require(self.anchor_time_scale is None or self.anchor_time_scale > 0,
+                "failure.anchor_time_scale", f"must be > 0 s or null, got {self.anchor_time_scale}")
+        require(self.anchor_lateral_scale > 0, "failure.anchor_lateral_scale",
+                f"must be > 0 m, got {self.anchor_lateral_scale}")
+        require(self.anchor_min_speed > 0, "failure.anchor_min_speed",
+                f"must be > 0 m/s, got {self.anchor_min_speed}")
         p = self.plausible
         require(p["max_distance"] > 0, "failure.plausible.max_distance", "must be > 0")
         for k in ("speed_factor", "vehicle_length", "vehicle_width"):
@@ -145,6 +149,29 @@ def _phantom_state(scene: Scene, borrowed: np.ndarray, p_mon: np.ndarray, cfg: F
     return s
 
 
+def anchor_weights(scene: Scene, agents: np.ndarray, cfg: FailureConfig) -> np.ndarray | None:
+    """Sampling weights ``[len(agents)]`` of the near-agent anchor, or ``None`` (uniform).
+
+    With ``anchor_time_scale`` set, agent ``j`` at arc length ``s_j`` ahead of the ego along the
+    ego's route centerline and lateral offset ``d_j`` from it weighs
+    ``exp(-s_j / (v * anchor_time_scale)) * exp(-|d_j| / anchor_lateral_scale)`` (``v``: the ego's
+    speed, at least ``anchor_min_speed``): agents the ego reaches soon, on or near its path.
+    Agents behind the ego (``s_j < 0``) are further weighted by ``anchor_behind_weight``.
+    """
+    if len(agents) == 0 or (cfg.anchor_time_scale is None and cfg.anchor_behind_weight >= 1.0):
+        return None
+    ego = scene.ego[-1]
+    pts = np.vstack([ego[None, :2], scene.agents[agents, -1, :2]])
+    proj = project_to_polyline(pts, route_centerline(scene.map, scene.route))
+    ahead, lateral = proj.s[1:] - proj.s[0], proj.d[1:]
+    w = np.ones(len(agents))
+    if cfg.anchor_time_scale is not None:
+        reach = max(float(np.hypot(ego[VX], ego[VY])), cfg.anchor_min_speed) * cfg.anchor_time_scale
+        w *= np.exp(-np.maximum(ahead, 0.0) / reach - np.abs(lateral) / cfg.anchor_lateral_scale)
+    w = np.where(ahead < 0, w * cfg.anchor_behind_weight, w)
+    return w / w.sum() if w.sum() > 0 else None
+
+
 def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
                     num: int | None = None, lane_index: LaneIndex | None = None) -> list[Failure]:
     """Draw ``num`` (default ``cfg.failures_per_scene``) failures for ``scene`` (Algorithm 1)."""
@@ -155,16 +182,7 @@ def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
     if cfg.mode == "phantom" and lane_index is None:
         lane_index = LaneIndex(scene.map)
     out: list[Failure] = []
-    weights = None
-    if len(present) and (cfg.anchor_distance_scale is not None or cfg.anchor_behind_weight < 1.0):
-        rel = pos - ego_xy
-        w = np.ones(len(present))
-        if cfg.anchor_distance_scale is not None:
-            w *= np.exp(-np.linalg.norm(rel, axis=1) / cfg.anchor_distance_scale)
-        h = scene.ego[-1, HEADING]
-        behind = rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h) < 0
-        w = np.where(behind, w * cfg.anchor_behind_weight, w)
-        weights = w / w.sum() if w.sum() > 0 else None
+    weights = anchor_weights(scene, present, cfg)
     for _ in range(num):
         if len(present) and rng.random() < cfg.p_near:
             anchor = pos[rng.choice(len(present), p=weights)]

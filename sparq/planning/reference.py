@@ -175,7 +175,8 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig,
         limit0 = rf.speed_limit[_route_lane(rf, s_centre[0])]
         progression = s_centre[T] - s_centre[0] - cfg.progression_factor * limit0 * horizon
         values = (offroad, light, speed_rule, progression, centre, align)
-        out[n] = [max(-cfg.clip, min(cfg.clip, val)) for val in values]
+        bounds = cfg.rule_clips()[1:]
+        out[n] = [max(-b, min(b, val)) for val, b in zip(values, bounds)]
     return out
 
 

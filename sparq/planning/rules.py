@@ -98,6 +98,7 @@ _RULE_KEYS = (
     ("yellow_is_red", "traffic_light", "yellow_is_red"),
     ("speed_tolerance", "speed_limit", "tolerance"),
     ("progression_factor", "progression", "factor"),
+    ("progression_clip", "progression", "clip"),
     ("centerline_tolerance", "route", "centerline_tolerance"),
     ("alignment_tolerance", "route", "alignment_tolerance"),
     ("alignment_min_speed", "route", "alignment_min_speed"),
@@ -123,6 +124,7 @@ class RuleConfig:
     yellow_is_red: bool
     speed_tolerance: float
     progression_factor: float
+    progression_clip: float | None
     centerline_tolerance: float
     alignment_tolerance: float
     alignment_min_speed: float
@@ -150,6 +152,8 @@ class RuleConfig:
         require(self.speed_tolerance >= 0, key["speed_tolerance"], f"must be >= 0 m/s, got {self.speed_tolerance}")
         require(self.progression_factor >= 0, key["progression_factor"],
                 f"must be >= 0, got {self.progression_factor}")
+        require(self.progression_clip is None or self.progression_clip > 0, key["progression_clip"],
+                f"must be > 0 m or null (the global clip), got {self.progression_clip}")
         require(self.centerline_tolerance > 0, key["centerline_tolerance"],
                 f"must be > 0 m, got {self.centerline_tolerance}")
         require(self.alignment_tolerance > 0, key["alignment_tolerance"],
@@ -182,9 +186,17 @@ class RuleConfig:
             require(k in src, f"{s}.{k}" if s else k, "missing rules config key")
             kw[f] = src[k]
         for f in fields(cls):
-            if f.type in ("float", float):
+            if f.type in ("float", float) or (f.type == "float | None" and kw[f.name] is not None):
                 kw[f.name] = float(kw[f.name])
         return cls(**kw)
+
+    def rule_clips(self) -> np.ndarray:
+        """``[7]`` the clip bound of each rule (``RULE_NAMES`` order): ``clip``, except
+        ``progression.clip`` where set."""
+        out = np.full(NUM_RULES, self.clip)
+        if self.progression_clip is not None:
+            out[PROGRESSION] = self.progression_clip
+        return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -908,7 +920,8 @@ class MapRules:
                 margin = np.where(enforced[None], s_stop - s_front[:, 1:], np.inf).min(axis=1)
                 tl = np.minimum(tl, np.where(ahead, margin, np.inf))
             rho[:, TRAFFIC_LIGHT - 1] = tl
-        return cls(np.clip(rho, -clip, clip), area, rf)
+        bound = cfg.rule_clips()[1:]
+        return cls(np.clip(rho, -bound, bound), area, rf)
 
 
 # ---------------------------------------------------------------------------------------------
