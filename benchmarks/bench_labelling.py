@@ -122,7 +122,7 @@ def main() -> None:
         rows["full"].append(median_ms(lambda: Labeller(sc, plans, cfg).labels(), reps))
         rows["predict"].append(median_ms(lambda: predict_agents(sc, cfg.predictor), reps))
         rows["map_rules"].append(median_ms(lambda: MapRules.compute(sc, traj, cfg.rules), reps))
-        rows["ego"].append(median_ms(lambda: EgoFootprints.from_traj(traj, L, W, cfg.rules.chunk_steps), reps))
+        rows["ego"].append(median_ms(lambda: EgoFootprints.from_traj(traj, L, W), reps))
         lab = Labeller(sc, plans, cfg)
         sizes, active = agent_sizes(sc)
         rows["collision"].append(median_ms(lambda: collision_per_agent(lab.ego, lab.futures, sizes, cfg.rules, active), reps))

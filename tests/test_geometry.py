@@ -162,3 +162,32 @@ def test_projection_is_exact_near_folds_and_uneven_spacing():
     fast, ref = PolylineIndex(poly).project(pts), project_to_polyline(pts, poly)
     np.testing.assert_allclose(fast.s, ref.s, atol=1e-9)
     np.testing.assert_allclose(fast.d, ref.d, atol=1e-9)
+
+
+def test_compiled_distance_transform_equals_scipy():
+    from scipy import ndimage
+
+    from sparq.scene.kernels import squared_edt
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        nx, ny = rng.integers(1, 50, 2)
+        m = rng.random((nx, ny)) < rng.uniform(0.05, 0.95)
+        for value in (True, False):
+            sel = m if value else ~m
+            if sel.all() or not sel.any():
+                continue
+            np.testing.assert_array_equal(np.sqrt(squared_edt(m, value)), ndimage.distance_transform_edt(sel))
+
+
+def test_margin_lookup_is_bilinear_in_the_cell_centres():
+    from scipy.interpolate import RegularGridInterpolator
+    m = straight_road(2)
+    area = DrivableArea(m, center=(10.0, 2.0), radius=(30.0, 12.0), resolution=0.5, clip=5.0)
+    h = area.resolution
+    cx = area.origin[0] + (np.arange(area.n[0]) + 0.5) * h
+    cy = area.origin[1] + (np.arange(area.n[1]) + 0.5) * h
+    interp = RegularGridInterpolator((cx, cy), area.sdf)
+    rng = np.random.default_rng(1)
+    pts = np.stack([rng.uniform(cx[0], cx[-1], 2000), rng.uniform(cy[0], cy[-1], 2000)], 1)
+    np.testing.assert_allclose(area.margin(pts), interp(pts), atol=1e-9)
+    assert np.all(area.margin(np.array([[area.hi[0] + 1.0, 0.0], [0.0, area.lo[1] - 0.1]])) == -5.0)

@@ -150,12 +150,6 @@ def test_box_distance_matches_shapely_and_reference():
     assert apart.sum() > 300 and (~apart).sum() > 300
     np.testing.assert_allclose(fast[apart], shp[apart], atol=1e-9)
     assert np.all(shp[~apart] < 1e-9)
-    # where the separating-axis value is certified exact, it is the distance
-    from sparq.planning.rules import _relative, _separation
-    rel = _relative(pb[:, 0] - pa[:, 0], pb[:, 1] - pa[:, 1], ca, sa, cb, sb)
-    sep, cert = _separation(*rel, la, wa, lb, wb)
-    assert cert[apart].sum() > 100
-    np.testing.assert_allclose(sep[cert], ref[cert], atol=1e-9)
     # symmetric, and penetration of concentric equal boxes is their half width
     np.testing.assert_allclose(box_signed_distance(pb, cb, sb, lb, wb, pa, ca, sa, la, wa), fast, atol=1e-9)
     z = np.zeros((1, 2))
@@ -202,7 +196,7 @@ def test_per_agent_columns():
     sc = _traffic_scene(3)
     plans = _hand_plans(np.random.default_rng(3))
     fut = predict_agents(sc, PRED)
-    ego = EgoFootprints.from_traj(plans, 4.6, 1.9, CFG.chunk_steps)
+    ego = EgoFootprints.from_traj(plans, 4.6, 1.9)
     sizes = sc.agents[:, -1, 5:7]
     cols = collision_per_agent(ego, fut, sizes, CFG)
     assert cols.shape == (len(plans), sc.num_agents)
@@ -213,16 +207,6 @@ def test_per_agent_columns():
         np.testing.assert_array_equal(alone, cols[:, i])
     inactive = collision_per_agent(ego, fut, sizes, CFG, active=np.zeros(sc.num_agents, bool))
     assert np.all(inactive == CFG.clip)
-
-
-def test_chunking_does_not_change_the_result():
-    sc = _traffic_scene(5)
-    plans = _hand_plans(np.random.default_rng(5))
-    fut = predict_agents(sc, PRED)
-    base = rule_robustness(sc, plans, fut, CFG)
-    for k in (1, 7, 50):
-        cfg = RuleConfig.from_conf(load_conf("planner/rules", **{"collision.chunk_steps": k}))
-        np.testing.assert_allclose(rule_robustness(sc, plans, fut, cfg), base, atol=1e-12)
 
 
 def test_config_errors_name_the_key():
@@ -268,22 +252,23 @@ def test_distinct_states_and_shared_prefixes_change_nothing():
     np.testing.assert_allclose(reference.rule_robustness(sc, plans, fut, CFG), base, atol=1e-4)
 
 
-def test_route_vertex_spacing_keeps_the_route_geometry():
+def test_route_projection_is_exact_whatever_the_grid_cell():
+    from sparq.planning.reference import _project
     from sparq.planning.rules import route_frame
     from sparq.scene import MapData
-    a = np.linspace(0.0, 1.5, 40)
-    bend = np.stack([30.0 * np.sin(a), 30.0 * (1 - np.cos(a))], 1)  # spacing ~1.15 m
+    a = np.linspace(0.0, 3.0, 80)
+    bend = np.stack([30.0 * np.sin(a), 30.0 * (1 - np.cos(a))], 1)  # a U-turn: near folds
     m = MapData.from_lists(lanes=[bend], lane_width=np.array([3.5]), lane_speed_limit=np.array([10.0]))
     sc = make_scene(m, (0.0, 0.0, 0.0, 5.0))
-    coarse = route_frame(sc, RuleConfig.from_conf(load_conf("planner/rules", **{"route.vertex_spacing": 1.0})))
-    fine = route_frame(sc, CFG)
-    assert len(fine.poly) > len(coarse.poly) + 200
     rng = np.random.default_rng(4)
-    pts = bend[rng.integers(0, 40, 3000)] + rng.uniform(-8.0, 8.0, (3000, 2))
-    for x, y in zip(coarse.project(pts), fine.project(pts)):
-        np.testing.assert_allclose(y, x, atol=1e-9)
-    with pytest.raises(ConfigError, match="route.vertex_spacing"):
-        RuleConfig.from_conf(load_conf("planner/rules", **{"route.vertex_spacing": 0.0}))
+    pts = np.concatenate([bend[rng.integers(0, 80, 3000)] + rng.uniform(-8.0, 8.0, (3000, 2)),
+                          rng.uniform(-400.0, 400.0, (200, 2))])  # some far outside the route
+    ref = np.array(_project(route_frame(sc, CFG), pts))
+    for cell in (0.3, 2.0, 50.0):
+        rf = route_frame(sc, RuleConfig.from_conf(load_conf("planner/rules", **{"route.projection_cell": cell})))
+        np.testing.assert_allclose(np.stack(rf.project(pts), 1), ref, atol=1e-9)
+    with pytest.raises(ConfigError, match="route.projection_cell"):
+        RuleConfig.from_conf(load_conf("planner/rules", **{"route.projection_cell": 0.0}))
 
 
 def _branching_plans(speed=12.0):
@@ -305,8 +290,8 @@ def _branching_plans(speed=12.0):
 def test_contacts_in_the_shared_prefix_and_in_the_suffixes_match_reference(ignore_rear_end):
     cfg = RuleConfig.from_conf(load_conf("planner/rules", **{"collision.ignore_rear_end": ignore_rear_end}))
     plans = _branching_plans()
-    ego = EgoFootprints.from_traj(plans, 4.6, 1.9, cfg.chunk_steps)
-    assert ego.split == 25 and len(ego.prefix.xy) == 3
+    ego = EgoFootprints.from_traj(plans, 4.6, 1.9)
+    assert ego.split == 25 and len(ego.reps) == 3
     # stopped car ahead (hit in some prefixes, in some suffixes), a faster car from behind
     # (rear-end contacts), a car in the left lane, a pedestrian crossing
     sc = make_scene(straight_road(2), (0.0, 0.0, 0.0, 12.0),
@@ -325,6 +310,6 @@ def test_contacts_in_the_shared_prefix_and_in_the_suffixes_match_reference(ignor
     assert touched.sum() >= 4
     assert np.all((cols[touched, 1] > 0) == ignore_rear_end)
     # the same plans without the shared structure (each plan alone) give the same columns
-    alone = np.concatenate([collision_per_agent(EgoFootprints.from_traj(p[None], 4.6, 1.9, cfg.chunk_steps),
+    alone = np.concatenate([collision_per_agent(EgoFootprints.from_traj(p[None], 4.6, 1.9),
                                                 fut, sizes, cfg) for p in plans])
     np.testing.assert_array_equal(cols, alone)

@@ -14,9 +14,6 @@ collision:
   # Rounding guard of the fast path: a step is skipped only when its lower bound on the box
   # distance exceeds the best upper bound by more than this (it never changes the result).
   prune_slack: 1.0e-9        # m
-  # Prefilter granularity: plans and agents are first compared by the bounding circles of their
-  # centres over chunks of this many steps (speed only; the result does not depend on it).
-  chunk_steps: 5
 
 offroad:
   raster_resolution: 0.25    # m per cell of the drivable-area signed-distance raster
@@ -45,11 +42,8 @@ route:
   alignment_min_speed: 1.0   # m/s; steps at or below this speed are not checked for alignment
   extension: 200.0           # m, the route polyline is extended straight beyond both ends
   extension_spacing: 1.0     # m between the extension's vertices
-  # Longer route segments are split into equal parts (new vertices on the segments, so the route's
-  # geometry, arc length and heading do not change): evenly short segments let the certified
-  # KD-tree projection decide nearly every point without falling back to brute force.
-  vertex_spacing: 0.5        # m
-  projection_neighbours: 3   # nearest route vertices searched for each projected point
+  # m, grid cell of the exact route projection (speed only; the result does not depend on it)
+  projection_cell: 2.0
 
 reward:
   # R = sum_i base^(8-i) 1[rho_i > 0] + (1/7) sum_i tanh(scale_i rho_i), i = 1..7.

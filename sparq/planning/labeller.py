@@ -112,8 +112,7 @@ class Labeller:
             self.ego, self.map_rules = _shared
         else:
             traj = _rows(self.plans.traj, self.valid)
-            self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH],
-                                               self.cfg.rules.chunk_steps)
+            self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
             self.map_rules = MapRules.compute(scene, traj, self.cfg.rules)
         T = self.plans.traj.shape[1] - 1
         if int(self.cfg.predictor.horizon_steps) != T:

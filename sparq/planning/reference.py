@@ -111,9 +111,8 @@ def collision_per_agent(traj: np.ndarray, ego_size: tuple[float, float], futures
 
 def _project(rf: RouteFrame, points: np.ndarray) -> list[tuple[float, float, float]]:
     """(s, d, route heading) of each point ``[M, 2]``, brute force over every segment of the route
-    polyline as joined and extended (before the fast path splits its segments, which changes
-    neither its points nor its arc length nor its heading)."""
-    poly, cum, heading = rf.unsplit
+    polyline as joined and extended."""
+    poly, cum, heading = rf.poly, rf.cum, rf.vertex_heading
     pr = project_to_polyline(points, poly)
     out = []
     for seg, t, d in zip(pr.segment, pr.t, pr.d):

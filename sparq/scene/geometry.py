@@ -8,9 +8,9 @@
   strips (:func:`lane_polygons`) and intersection areas, as a signed-distance raster over a
   rectangle; :func:`rasterize_rings` is its vectorised scanline fill.
 
-Spatial look-ups use ``scipy.spatial.cKDTree`` over the (<= 1 m spaced) polyline vertices; the
-brute-force :func:`project_to_polyline` is the plain reference the fast paths are tested against
-(and the fallback of :class:`PolylineIndex` where its search cannot certify the result).
+Lane look-ups use ``scipy.spatial.cKDTree`` over the (<= 1 m spaced) centerline vertices;
+polyline projection uses a compiled grid search (:mod:`sparq.scene.kernels`); the brute-force
+:func:`project_to_polyline` is the plain reference the fast paths are tested against.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from sparq.scene.kernels import bilinear, nearest_segments, segment_grid, squared_edt
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
 
@@ -90,28 +90,29 @@ def project_to_polyline(points: np.ndarray, poly: np.ndarray) -> Projection:
 class PolylineIndex:
     """Fast projection onto one polyline, equal to the brute-force :func:`project_to_polyline`.
 
-    The ``k`` nearest vertices are found with a KD-tree and the foot point is searched on the
-    segments adjacent to the ``k - 1`` nearest of them. The search is *certified*: every other
-    segment has both end points at least ``r_k`` (the distance of the k-th nearest vertex) from
-    the point, hence lies at least ``sqrt(r_k^2 - L^2 / 4)`` from it (``L`` the longest segment);
-    a point whose best candidate is not strictly closer than that is projected by brute force.
-    For densely sampled polylines (routes, lanes) nearly every point is certified with ``k = 3``;
-    only points near a fold of the polyline (two parts almost equally close) fall back.
+    The segments are bucketed on a uniform grid of ``cell`` m (grown where needed so that there
+    are at most four cells per segment) and each point searches the cells in square rings around
+    its own until no unseen segment can be nearer (:func:`sparq.scene.kernels.nearest_segments`):
+    exact, with the brute force's tie rule (the lowest segment among equally near ones).
     """
 
-    def __init__(self, poly: np.ndarray, k: int = 3) -> None:
-        self.poly = np.asarray(poly, dtype=np.float64)
+    def __init__(self, poly: np.ndarray, cell: float = 2.0) -> None:
+        self.poly = np.ascontiguousarray(poly, dtype=np.float64)
         if len(self.poly) < 2:
             raise ValueError(f"polyline needs at least 2 points, got {len(self.poly)}")
+        if not cell > 0:
+            raise ValueError(f"cell must be > 0 m, got {cell}")
         self.cum = cumulative_length(self.poly)
         self.length = float(self.cum[-1])
-        self.tree = cKDTree(self.poly)
-        self.k = max(2, min(int(k), len(self.poly)))
-        ab = np.diff(self.poly, axis=0)
-        self._ax, self._ay = self.poly[:-1, 0].copy(), self.poly[:-1, 1].copy()
-        self._abx, self._aby = ab[:, 0].copy(), ab[:, 1].copy()
-        self._inv_len2 = 1.0 / np.maximum(self._abx ** 2 + self._aby ** 2, 1e-12)
-        self._quarter_max_len2 = 0.25 * float(np.max(self._abx ** 2 + self._aby ** 2))
+        self._a = (np.ascontiguousarray(self.poly[:-1, 0]), np.ascontiguousarray(self.poly[:-1, 1]))
+        self._b = (np.ascontiguousarray(self.poly[1:, 0]), np.ascontiguousarray(self.poly[1:, 1]))
+        lo, hi = self.poly.min(axis=0), self.poly.max(axis=0)
+        ext = hi - lo
+        cell = max(float(cell), float(np.sqrt(ext[0] * ext[1] / (4.0 * (len(self.poly) - 1)))))
+        self.cell = cell
+        self.origin = lo
+        self.shape = (int(ext[0] // cell) + 1, int(ext[1] // cell) + 1)
+        self._grid = segment_grid(*self._a, *self._b, float(lo[0]), float(lo[1]), cell, *self.shape)
 
     def project(self, points: np.ndarray) -> Projection:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -124,33 +125,9 @@ class PolylineIndex:
         """Foot point of points ``[M, 2]``: segment index, position ``t`` on it in [0, 1] and the
         signed lateral offset (positive to the left), as :meth:`project` without the rest."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        M, nseg = len(pts), len(self.poly) - 1
-        if M == 0 or self.k >= len(self.poly):
-            ref = project_to_polyline(pts, self.poly)
-            return ref.segment, ref.t, ref.d
-        dist, vi = self.tree.query(pts, k=self.k)
-        near = np.ascontiguousarray(vi[:, :-1].T)  # [k-1, M]; candidates laid out [2(k-1), M]
-        seg = np.concatenate([np.maximum(near - 1, 0), np.minimum(near, nseg - 1)])
-        px, py = pts[:, 0], pts[:, 1]
-        apx, apy = px - self._ax[seg], py - self._ay[seg]
-        abx, aby = self._abx[seg], self._aby[seg]
-        t = np.minimum(np.maximum((apx * abx + apy * aby) * self._inv_len2[seg], 0.0), 1.0)
-        ex, ey = apx - t * abx, apy - t * aby
-        dist2 = ex * ex + ey * ey
-        # the closest candidate; among equally close ones the lowest segment, as the brute force
-        best_seg = ((seg - nseg) * (dist2 == dist2.min(axis=0)) + nseg).min(axis=0)
-        apx, apy = px - self._ax[best_seg], py - self._ay[best_seg]
-        abx, aby = self._abx[best_seg], self._aby[best_seg]
-        best_t = np.minimum(np.maximum((apx * abx + apy * aby) * self._inv_len2[best_seg], 0.0), 1.0)
-        ex, ey = apx - best_t * abx, apy - best_t * aby
-        best_d2 = ex * ex + ey * ey
-        d = np.sqrt(best_d2) * np.where(abx * apy - aby * apx >= 0, 1.0, -1.0)
-        r_k = dist[:, -1]
-        unsure = np.flatnonzero(~(best_d2 < r_k * r_k - self._quarter_max_len2))
-        if len(unsure):  # near a fold: brute force over every segment
-            ref = project_to_polyline(pts[unsure], self.poly)
-            best_seg[unsure], best_t[unsure], d[unsure] = ref.segment, ref.t, ref.d
-        return best_seg, best_t, d
+        return nearest_segments(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), *self._a,
+                                *self._b, float(self.origin[0]), float(self.origin[1]), self.cell, *self.shape,
+                                *self._grid)
 
     def interpolate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``[M, 2]`` and tangent headings ``[M]`` at arc lengths ``s`` (clamped)."""
@@ -372,9 +349,6 @@ def drivable_rings(m: MapData) -> tuple[np.ndarray, np.ndarray]:
             np.concatenate([lane_off, lane_off[-1] + area_off[1:]]))
 
 
-_BLOCK = 4096  # points per block of the margin look-up
-
-
 class DrivableArea:
     """Signed margin (m, positive inside) to the boundary of the drivable area.
 
@@ -428,8 +402,8 @@ class DrivableArea:
         has_in, has_out = inside.any(), not inside.all()
         if has_in and has_out:
             # d_in is 0 on outside cells and d_out on inside ones: d_in - 0.5 inside, 0.5 - d_out outside.
-            sdf = ndimage.distance_transform_edt(inside)
-            sdf -= ndimage.distance_transform_edt(~inside)
+            sdf = np.sqrt(squared_edt(inside, True))  # == ndimage.distance_transform_edt(inside)
+            sdf -= np.sqrt(squared_edt(inside, False))  # == ndimage.distance_transform_edt(~inside)
             sdf += 0.5 - inside
             sdf *= self.resolution
             np.clip(sdf, -self.clip, self.clip, out=padded[1:-1, 1:-1])
@@ -454,39 +428,13 @@ class DrivableArea:
         return self.margin_xy(p[..., 0], p[..., 1])
 
     def margin_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """:meth:`margin` of points given as coordinate arrays ``x, y [...]``."""
+        """:meth:`margin` of points given as coordinate arrays ``x, y [...]``: bilinear in the
+        cell-centre values (:func:`sparq.scene.kernels.bilinear`), ``-clip`` outside the rectangle."""
         x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
-        if x.size <= _BLOCK:
-            return self._margin_block(x, y)
-        # In blocks: many temporaries of this size stay in the allocator's reused memory (large
-        # ones are mapped and unmapped by the C library on every use, which costs more than the
-        # arithmetic here).
-        xf, yf = x.ravel(), y.ravel()
-        out = np.empty(xf.shape)
-        for i in range(0, len(xf), _BLOCK):
-            out[i:i + _BLOCK] = self._margin_block(xf[i:i + _BLOCK], yf[i:i + _BLOCK])
-        return out.reshape(x.shape)
-
-    def _margin_block(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        nx, ny = int(self.n[0]), int(self.n[1])
-        ux = (x - self.origin[0]) / self.resolution  # in cells from the rectangle's corner
-        uy = (y - self.origin[1]) / self.resolution
-        outside = (ux < 0.0) | (ux > nx) | (uy < 0.0) | (uy > ny)
-        # In cells of the padded raster, from the centre of its cell (0, 0).
-        gx = np.minimum(np.maximum(ux + 0.5, 0.0), nx + 0.999)
-        gy = np.minimum(np.maximum(uy + 0.5, 0.0), ny + 0.999)
-        ix, iy = gx.astype(np.intp), gy.astype(np.intp)  # floor (g >= 0)
-        fx, fy = gx - ix, gy - iy
-        stride = ny + 2
-        k = ix * stride + iy
-        flat = self._padded.ravel()
-        s00, s01 = flat.take(k), flat.take(k + 1)
-        s10, s11 = flat.take(k + stride), flat.take(k + (stride + 1))
-        v0 = s00 + fx * (s10 - s00)
-        v1 = s01 + fx * (s11 - s01)
-        val = v0 + fy * (v1 - v0)
-        val[outside] = -self.clip
-        return val
+        val = bilinear(self._padded, float(self.origin[0]), float(self.origin[1]), self.resolution,
+                       int(self.n[0]), int(self.n[1]), np.ascontiguousarray(x).ravel(),
+                       np.ascontiguousarray(y).ravel(), -self.clip)
+        return val.reshape(x.shape)
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         return self.margin(points) > 0

@@ -1,0 +1,195 @@
+"""Compiled loops of the map geometry: exact nearest-segment search on a uniform grid, and the
+bilinear look-up of a raster. Their plain counterparts are :func:`sparq.scene.geometry.project_to_polyline`
+(brute force over every segment) and the numpy formulas they are tested against."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def segment_grid(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray, x0: float, y0: float,
+                 cell: float, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bucket segments ``a -> b`` by the grid cells (``cell`` m, ``nx x ny`` from ``(x0, y0)``)
+    their bounding boxes touch: CSR ``(start [nx * ny + 1], items)``, cell ``i * ny + j``."""
+    n = ax.shape[0]
+    lo_i, hi_i = np.empty(n, np.int64), np.empty(n, np.int64)
+    lo_j, hi_j = np.empty(n, np.int64), np.empty(n, np.int64)
+    count = np.zeros(nx * ny + 1, np.int64)
+    for s in range(n):
+        lo_i[s] = max(int(math.floor((min(ax[s], bx[s]) - x0) / cell)), 0)
+        hi_i[s] = min(int(math.floor((max(ax[s], bx[s]) - x0) / cell)), nx - 1)
+        lo_j[s] = max(int(math.floor((min(ay[s], by[s]) - y0) / cell)), 0)
+        hi_j[s] = min(int(math.floor((max(ay[s], by[s]) - y0) / cell)), ny - 1)
+        for i in range(lo_i[s], hi_i[s] + 1):
+            for j in range(lo_j[s], hi_j[s] + 1):
+                count[i * ny + j + 1] += 1
+    start = np.cumsum(count)
+    items = np.empty(start[-1], np.int64)
+    fill = start[:-1].copy()
+    for s in range(n):
+        for i in range(lo_i[s], hi_i[s] + 1):
+            for j in range(lo_j[s], hi_j[s] + 1):
+                c = i * ny + j
+                items[fill[c]] = s
+                fill[c] += 1
+    return start, items
+
+
+@njit(cache=True, inline="always")
+def _segment_d2(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> tuple[float, float]:
+    """Squared distance of a point to a segment and the foot's position ``t`` on it, computed as
+    the brute-force projection does (so that ties resolve the same way)."""
+    abx, aby = bx - ax, by - ay
+    apx, apy = px - ax, py - ay
+    L2 = max(abx * abx + aby * aby, 1e-12)
+    t = min(max((apx * abx + apy * aby) / L2, 0.0), 1.0)
+    ex, ey = px - (ax + t * abx), py - (ay + t * aby)
+    return ex * ex + ey * ey, t
+
+
+@njit(cache=True)
+def _check_cell(c: int, px: float, py: float, ax, ay, bx, by, start, items, best: float, best_s: int):
+    for k in range(start[c], start[c + 1]):
+        s = items[k]
+        d2, _ = _segment_d2(px, py, ax[s], ay[s], bx[s], by[s])
+        if d2 < best or (d2 == best and s < best_s):
+            best, best_s = d2, s
+    return best, best_s
+
+
+@njit(cache=True)
+def nearest_segments(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndarray, bx: np.ndarray,
+                     by: np.ndarray, x0: float, y0: float, cell: float, nx: int, ny: int, start: np.ndarray,
+                     items: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Foot point of each point on the nearest segment (the lowest index among equally near
+    ones, as the brute force): ``(segment, t, signed offset)``, positive to the left.
+
+    Cells are searched in square rings around the point's cell until the best distance is
+    below the ring's distance (every segment in a farther ring is farther than that), so the
+    result is exact."""
+    m = px.shape[0]
+    seg = np.empty(m, np.int64)
+    tt = np.empty(m)
+    dd = np.empty(m)
+    for q in range(m):
+        x, y = px[q], py[q]
+        ci = int(math.floor((x - x0) / cell))
+        cj = int(math.floor((y - y0) / cell))
+        # rings closer than the grid are empty
+        r = max(max(-ci, ci - (nx - 1)), max(-cj, cj - (ny - 1)), 0)
+        best, best_s = math.inf, -1
+        while True:
+            i_lo, i_hi = max(ci - r, 0), min(ci + r, nx - 1)
+            j_lo, j_hi = max(cj - r, 0), min(cj + r, ny - 1)
+            if r == 0:
+                best, best_s = _check_cell(ci * ny + cj, x, y, ax, ay, bx, by, start, items, best, best_s)
+            else:
+                for j in (cj - r, cj + r):  # bottom and top rows
+                    if 0 <= j < ny:
+                        for i in range(i_lo, i_hi + 1):
+                            best, best_s = _check_cell(i * ny + j, x, y, ax, ay, bx, by, start, items, best, best_s)
+                for i in (ci - r, ci + r):  # left and right columns, without the corners
+                    if 0 <= i < nx:
+                        for j in range(max(cj - r + 1, 0), min(cj + r - 1, ny - 1) + 1):
+                            best, best_s = _check_cell(i * ny + j, x, y, ax, ay, bx, by, start, items, best, best_s)
+            reach = r * cell
+            if best_s >= 0 and best < reach * reach:
+                break  # every segment not yet seen is at least `reach` away
+            if ci - r <= 0 and ci + r >= nx - 1 and cj - r <= 0 and cj + r >= ny - 1:
+                break  # the whole grid was searched
+            r += 1
+        d2, t = _segment_d2(x, y, ax[best_s], ay[best_s], bx[best_s], by[best_s])
+        abx, aby = bx[best_s] - ax[best_s], by[best_s] - ay[best_s]
+        cross = abx * (y - ay[best_s]) - aby * (x - ax[best_s])
+        seg[q], tt[q] = best_s, t
+        dd[q] = math.sqrt(d2) * (1.0 if cross >= 0 else -1.0)
+    return seg, tt, dd
+
+
+@njit(cache=True)
+def bilinear(padded: np.ndarray, ox: float, oy: float, h: float, nx: int, ny: int, x: np.ndarray, y: np.ndarray,
+             outside_value: float) -> np.ndarray:
+    """Bilinear look-up of raster cells ``padded [nx + 2, ny + 2]`` (a one-cell border around
+    ``nx x ny`` cells of size ``h`` from ``(ox, oy)``) at points ``x, y [M]``; points outside the
+    ``nx x ny`` rectangle get ``outside_value``."""
+    m = x.shape[0]
+    out = np.empty(m)
+    for k in range(m):
+        ux = (x[k] - ox) / h
+        uy = (y[k] - oy) / h
+        if ux < 0.0 or ux > nx or uy < 0.0 or uy > ny:
+            out[k] = outside_value
+            continue
+        gx = min(max(ux + 0.5, 0.0), nx + 0.999)
+        gy = min(max(uy + 0.5, 0.0), ny + 0.999)
+        ix, iy = int(gx), int(gy)
+        fx, fy = gx - ix, gy - iy
+        s00, s01 = padded[ix, iy], padded[ix, iy + 1]
+        s10, s11 = padded[ix + 1, iy], padded[ix + 1, iy + 1]
+        v0 = s00 + fx * (s10 - s00)
+        v1 = s01 + fx * (s11 - s01)
+        out[k] = v0 + fy * (v1 - v0)
+    return out
+
+
+_FAR = 1e12  # a squared distance larger than any on a raster (exact in float64 with the squares added)
+
+
+@njit(cache=True)
+def _lower_envelope(f: np.ndarray, n: int, d: np.ndarray, v: np.ndarray, z: np.ndarray) -> None:
+    """``d[q] = min_p (q - p)^2 + f[p]`` over ``q, p < n`` (Felzenszwalb & Huttenlocher's lower
+    envelope of parabolas, linear time)."""
+    k = 0
+    v[0] = 0
+    z[0] = -math.inf
+    z[1] = math.inf
+    for q in range(1, n):
+        s = ((f[q] + q * q) - (f[v[k]] + v[k] * v[k])) / (2.0 * (q - v[k]))
+        while s <= z[k]:
+            k -= 1
+            s = ((f[q] + q * q) - (f[v[k]] + v[k] * v[k])) / (2.0 * (q - v[k]))
+        k += 1
+        v[k] = q
+        z[k] = s
+        z[k + 1] = math.inf
+    k = 0
+    for q in range(n):
+        while z[k + 1] < q:
+            k += 1
+        d[q] = (q - v[k]) * (q - v[k]) + f[v[k]]
+
+
+@njit(cache=True)
+def squared_edt(mask: np.ndarray, value: bool) -> np.ndarray:
+    """``[nx, ny]`` squared Euclidean distance (in cells) of every cell whose ``mask`` equals
+    ``value`` to the nearest cell where it does not (0 on those cells; about ``1e12`` when there
+    is none), exactly as ``scipy.ndimage.distance_transform_edt`` squared."""
+    nx, ny = mask.shape
+    g = np.empty((nx, ny))
+    for i in range(nx):  # along y: distance to the nearest other cell in the same column
+        run = _FAR
+        for j in range(ny):
+            run = 0.0 if mask[i, j] != value else run + 1.0
+            g[i, j] = run
+        run = _FAR
+        for j in range(ny - 1, -1, -1):
+            run = 0.0 if mask[i, j] != value else run + 1.0
+            if run < g[i, j]:
+                g[i, j] = run
+        for j in range(ny):
+            g[i, j] = g[i, j] * g[i, j] if g[i, j] < _FAR else _FAR
+    out = np.empty((nx, ny))
+    n = nx
+    f, d = np.empty(n), np.empty(n)
+    v, z = np.empty(n, np.int64), np.empty(n + 1)
+    for j in range(ny):  # along x: the lower envelope of the column distances
+        for i in range(nx):
+            f[i] = g[i, j]
+        _lower_envelope(f, n, d, v, z)
+        for i in range(nx):
+            out[i, j] = d[i]
+    return out
