@@ -69,16 +69,18 @@ def nearest_segments(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndar
     ones, as the brute force): ``(segment, t, signed offset)``, positive to the left.
 
     Cells are searched in square rings around the point's cell until the best distance is
-    below the ring's distance (every segment in a farther ring is farther than that), so the
-    result is exact."""
+    below the distance from the point to the searched block's boundary (every segment not yet
+    seen lies beyond it), so the result is exact."""
     m = px.shape[0]
     seg = np.empty(m, np.int64)
     tt = np.empty(m)
     dd = np.empty(m)
     for q in range(m):
         x, y = px[q], py[q]
-        ci = int(math.floor((x - x0) / cell))
-        cj = int(math.floor((y - y0) / cell))
+        gx, gy = (x - x0) / cell, (y - y0) / cell
+        ci, cj = int(math.floor(gx)), int(math.floor(gy))
+        fx, fy = gx - ci, gy - cj
+        wall = min(min(fx, 1.0 - fx), min(fy, 1.0 - fy)) * cell  # to the point's own cell's walls
         # rings closer than the grid are empty
         r = max(max(-ci, ci - (nx - 1)), max(-cj, cj - (ny - 1)), 0)
         best, best_s = math.inf, -1
@@ -96,7 +98,7 @@ def nearest_segments(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndar
                     if 0 <= i < nx:
                         for j in range(max(cj - r + 1, 0), min(cj + r - 1, ny - 1) + 1):
                             best, best_s = _check_cell(i * ny + j, x, y, ax, ay, bx, by, start, items, best, best_s)
-            reach = r * cell
+            reach = r * cell + wall
             if best_s >= 0 and best < reach * reach:
                 break  # every segment not yet seen is at least `reach` away
             if ci - r <= 0 and ci + r >= nx - 1 and cj - r <= 0 and cj + r >= ny - 1:
