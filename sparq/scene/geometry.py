@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sparq.scene.kernels import bilinear, nearest_segments, segment_grid, squared_edt
+from sparq.scene.kernels import bilinear, fill_rings, nearest_segments, segment_grid, squared_edt
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
 
@@ -278,10 +278,10 @@ def rasterize_rings(xy: np.ndarray, offsets: np.ndarray, origin: np.ndarray, sha
     self-overlapping ring counts its overlaps as inside). Rings ``r`` are ``xy[offsets[r]:
     offsets[r+1]]``, implicitly closed.
 
-    Scanline fill, vectorised over every ring: each edge is intersected with the grid's column
-    lines ``x = x_i`` it spans (half-open, so shared vertices are counted once), the crossings are
-    sorted by (ring, column, y), and between consecutive crossings of a ring's column where its
-    winding number is not zero the cells are marked through a difference array summed along y.
+    Scanline fill, one ring at a time (:func:`sparq.scene.kernels.fill_rings`): each edge is
+    intersected with the grid's column lines ``x = x_i`` it spans (half-open, so shared vertices
+    are counted once), the crossings are sorted by (column, y), and between consecutive crossings
+    of a column where the ring's winding number is not zero the cells are marked.
     """
     nx, ny = int(shape[0]), int(shape[1])
     inside = np.zeros((nx, ny), bool)
@@ -304,40 +304,7 @@ def rasterize_rings(xy: np.ndarray, offsets: np.ndarray, origin: np.ndarray, sha
     rings = nonempty[hit]
     if len(rings) == 0:
         return inside
-    cnt = sizes[rings]
-    ring_of = np.repeat(np.arange(len(rings)), cnt)
-    vert = np.repeat(offsets[rings] - np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt) + np.arange(int(cnt.sum()))
-    nxt = vert + 1
-    ends = np.cumsum(cnt) - 1
-    nxt[ends] = offsets[rings]  # closing edge
-    a, b = xy[vert], xy[nxt]
-    # Column lines each edge crosses: x_i in [min(ax, bx), max(ax, bx)).
-    fa = np.ceil((a[:, 0] - ox) / h - 0.5)
-    fb = np.ceil((b[:, 0] - ox) / h - 0.5)
-    i_lo = np.clip(np.minimum(fa, fb), 0, nx).astype(np.int64)
-    i_hi = np.clip(np.maximum(fa, fb), 0, nx).astype(np.int64)
-    n_cross = i_hi - i_lo
-    e = np.flatnonzero(n_cross > 0)
-    n_cross = n_cross[e]
-    item_edge = np.repeat(e, n_cross)
-    col = np.repeat(i_lo[e] - np.concatenate([[0], np.cumsum(n_cross)[:-1]]), n_cross) + np.arange(int(n_cross.sum()))
-    ax, ay = a[item_edge, 0], a[item_edge, 1]
-    dx, dy = b[item_edge, 0] - ax, b[item_edge, 1] - ay
-    x_c = ox + (col + 0.5) * h
-    y = ay + (x_c - ax) * (dy / dx)
-    row = np.clip(np.ceil((y - oy) / h - 0.5), 0, ny).astype(np.int64)  # first cell centre above y
-    wind = np.where(dx > 0, 1, -1)
-    key = (ring_of[item_edge] * nx + col) * (ny + 1) + row
-    order = np.argsort(key)
-    col, row, wind = col[order], row[order], wind[order]
-    # Each (ring, column) group's windings sum to zero, so one running sum serves all groups and
-    # a non-zero value never spans into the next group.
-    w = np.cumsum(wind)[:-1]
-    span = np.flatnonzero(w != 0)
-    width = ny + 1
-    diff = (np.bincount(col[span] * width + row[span], minlength=nx * width)
-            - np.bincount(col[span] * width + row[span + 1], minlength=nx * width))
-    return np.cumsum(diff.reshape(nx, width), axis=1)[:, :ny] > 0
+    return fill_rings(np.ascontiguousarray(xy), offsets, rings.astype(np.int64), ox, oy, h, nx, ny)
 
 
 def drivable_rings(m: MapData) -> tuple[np.ndarray, np.ndarray]:

@@ -195,3 +195,51 @@ def squared_edt(mask: np.ndarray, value: bool) -> np.ndarray:
         for i in range(nx):
             out[i, j] = d[i]
     return out
+
+
+@njit(cache=True)
+def fill_rings(xy: np.ndarray, offsets: np.ndarray, rings: np.ndarray, ox: float, oy: float, h: float,
+               nx: int, ny: int) -> np.ndarray:
+    """``[nx, ny]`` cells whose centre lies inside at least one of ``rings`` (non-zero winding),
+    ring ``r`` being ``xy[offsets[r]:offsets[r + 1]]``: the scanline fill of
+    :func:`sparq.scene.geometry.rasterize_rings`, one ring at a time (same crossings, same spans)."""
+    inside = np.zeros((nx, ny), np.bool_)
+    width = ny + 1
+    for r in rings:
+        a0, n = offsets[r], offsets[r + 1] - offsets[r]
+        total = 0
+        for e in range(n):
+            ax, bx = xy[a0 + e, 0], xy[a0 + (e + 1) % n, 0]
+            fa = math.ceil((ax - ox) / h - 0.5)
+            fb = math.ceil((bx - ox) / h - 0.5)
+            total += int(min(max(max(fa, fb), 0), nx)) - int(min(max(min(fa, fb), 0), nx))
+        if total == 0:
+            continue
+        keys = np.empty(total, np.int64)
+        winds = np.empty(total, np.int64)
+        k = 0
+        for e in range(n):
+            ax, ay = xy[a0 + e, 0], xy[a0 + e, 1]
+            bx, by = xy[a0 + (e + 1) % n, 0], xy[a0 + (e + 1) % n, 1]
+            fa = math.ceil((ax - ox) / h - 0.5)
+            fb = math.ceil((bx - ox) / h - 0.5)
+            i_lo = int(min(max(min(fa, fb), 0), nx))
+            i_hi = int(min(max(max(fa, fb), 0), nx))
+            dx, dy = bx - ax, by - ay
+            for col in range(i_lo, i_hi):
+                x_c = ox + (col + 0.5) * h
+                y = ay + (x_c - ax) * (dy / dx)
+                row = int(min(max(math.ceil((y - oy) / h - 0.5), 0), ny))  # first cell centre above y
+                keys[k] = col * width + row
+                winds[k] = 1 if dx > 0 else -1
+                k += 1
+        order = np.argsort(keys)
+        w = 0
+        for q in range(total - 1):  # a column's windings sum to zero: non-zero spans stay in it
+            w += winds[order[q]]
+            if w != 0:
+                key0, key1 = keys[order[q]], keys[order[q + 1]]
+                col = key0 // width
+                for row in range(key0 - col * width, key1 - col * width):
+                    inside[col, row] = True
+    return inside
