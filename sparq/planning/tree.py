@@ -74,9 +74,12 @@ Result
     right), ``terminal_offset``, ``terminal_accel``, and ``stage1_index`` (the plan's stage-1
     child). Padded rows carry kind -1.
 
-Everything is vectorised over the candidate terminals of all nodes of a stage
-(``[nodes, candidates, steps]``); Python loops run only over stages and over the few distinct
-lanes of a stage (to fetch their memoised successor chains).
+Every stage is computed at once for the candidate terminals of all its nodes (``[nodes,
+candidates, steps]``); Python loops run only over stages and over the few distinct lanes of a
+stage (to fetch their memoised successor chains). The per-element work (terminals, first/last
+sample checks, ranking, edge sampling, chain look-ups) runs in compiled loops
+(:mod:`sparq.planning._tree_kernels`) that compute the same values as the vectorised numpy
+definitions, operation for operation.
 """
 
 from __future__ import annotations
@@ -88,6 +91,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from sparq.config import require
+from sparq.planning import _tree_kernels as _kernels
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PLAN_DIM, PSPEED, PX, PY, Plans
 from sparq.scene.geometry import LaneIndex
@@ -255,6 +259,14 @@ def _power_matrices(steps: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.n
     return m_pos, m_vel, m_acc
 
 
+@lru_cache(maxsize=8)
+def _sample_times(steps: int, dt: float) -> np.ndarray:
+    """``[steps + 1]`` sample times ``0, dt, ..., steps dt`` of an edge."""
+    t = np.arange(steps + 1) * dt
+    t.flags.writeable = False
+    return t
+
+
 def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray,
                   duration: np.ndarray, start_heading: np.ndarray, cfg: TreeConfig) -> Edges:
     """Cubic Hermite edges from ``(p0, v0)`` to ``(p1, v1)`` (all ``[E, 2]``) reached after
@@ -267,92 +279,23 @@ def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray
     ``curvature_min_speed``: at higher speed a turn of the velocity by more than pi/2 between
     samples needs ``|acceleration| > sqrt(max_lon^2 + max_lat^2)`` at a sample, which the
     acceleration limits reject anyway."""
-    p0, v0, p1, v1 = (np.asarray(a, np.float64).reshape(-1, 2) for a in (p0, v0, p1, v1))
-    E = len(p0)
+    p0, v0, p1, v1 = (np.ascontiguousarray(a, np.float64).reshape(-1, 2) for a in (p0, v0, p1, v1))
     K = cfg.steps_per_stage
-    t = np.arange(K + 1) * cfg.dt  # [K+1]
-    dur_raw = np.asarray(duration, np.float64).reshape(-1)
-    dur = np.maximum(dur_raw, 1e-9)[:, None]  # [E, 1]
-    inv = 1.0 / dur
-    dp = p1 - p0
-    c = (3.0 * dp * inv - 2.0 * v0 - v1) * inv  # p(t) = p0 + v0 t + c t^2 + d t^3
-    d = (-2.0 * dp * inv + v0 + v1) * (inv * inv)
+    dur_raw = np.ascontiguousarray(duration, np.float64).reshape(-1)
+    dur = np.maximum(dur_raw, 1e-9)
+    h0 = np.asarray(start_heading, np.float64).reshape(-1)
     # Position, velocity and acceleration of both axes at the sample times as one product of
     # the coefficients [2E, 4] (rows: x of every edge, then y) with the powers of t.
-    coef = np.empty((2 * E, 4))
-    for j, a in enumerate((p0, v0, c, d)):
-        coef[:E, j], coef[E:, j] = a[:, 0], a[:, 1]
+    coef = _kernels.hermite_coefficients(p0, v0, p1, v1, dur)
     m_pos, m_vel, m_acc = _power_matrices(K, float(cfg.dt))
-    pos = coef @ m_pos
-    vel = coef[:, 1:] @ m_vel
-    acc = coef[:, 2:] @ m_acc
-    px, py, vx, vy, ax, ay = pos[:E], pos[E:], vel[:E], vel[E:], acc[:E], acc[E:]
-    stops = np.flatnonzero(dur_raw < t[-1] - 1e-9)
-    if len(stops):  # standing still at p1 after the arrival (v1 = 0 there)
-        after = t[None, :] > dur[stops] + 1e-9
-        for arr, value in ((px, p1[stops, :1]), (py, p1[stops, 1:]), (vx, v1[stops, :1]),
-                           (vy, v1[stops, 1:]), (ax, 0.0), (ay, 0.0)):
-            arr[stops] = np.where(after, value, arr[stops])
-    speed_abs = np.sqrt(vx * vx + vy * vy)
-    inv_speed = 1.0 / np.maximum(speed_abs, 1e-12)
-    ux, uy = vx * inv_speed, vy * inv_speed
-    slow = speed_abs < cfg.curvature_min_speed
-    slow_rows = np.flatnonzero(slow.any(axis=1))
-    speed = speed_abs
-    h0 = np.asarray(start_heading, np.float64).reshape(-1)
+    samples, ux, uy, feasible, slow_rows, turn_y, turn_x, turn_limit = _kernels.edge_samples(
+        coef @ m_pos, coef[:, 1:] @ m_vel, coef[:, 2:] @ m_acc, p0, p1, v1, dur_raw, dur,
+        _sample_times(K, float(cfg.dt)), np.cos(h0), np.sin(h0), float(cfg.min_speed),
+        float(cfg.max_longitudinal_acceleration), float(cfg.max_lateral_acceleration),
+        float(cfg.max_curvature), float(cfg.curvature_min_speed), float(cfg.heading_step_tolerance))
+    np.arctan2(uy, ux, out=samples[..., PHEADING])
     if len(slow_rows):
-        sr = slow_rows
-        R = len(sr)
-        rx, ry = np.cos(h0[sr])[:, None], np.sin(h0[sr])[:, None]
-        sx, sy, sp = ux[sr], uy[sr], speed_abs[sr]
-        # Direction of motion held where the velocity vanishes (forward fill from the start
-        # heading, which sits in an extra column 0).
-        fx = np.concatenate([rx, sx], axis=1)
-        fy = np.concatenate([ry, sy], axis=1)
-        moving = np.concatenate([np.ones((R, 1), bool), sp > 1e-9], axis=1)
-        src = np.maximum.accumulate(np.where(moving, np.arange(K + 2)[None, :], 0), axis=1)
-        src += (np.arange(R) * (K + 2))[:, None]
-        fx, fy = fx.ravel()[src], fy.ravel()[src]
-        # A reversal turns the direction of motion by more than pi/2 between samples: the
-        # heading keeps pointing forward and the speed turns negative.
-        flips = fx[:, 1:] * fx[:, :-1] + fy[:, 1:] * fy[:, :-1] < 0.0
-        sign = 1.0 - 2.0 * (np.cumsum(flips, axis=1) & 1)
-        sx, sy = fx[:, 1:] * sign, fy[:, 1:] * sign
-        ux[sr], uy[sr] = sx, sy
-        speed = speed_abs.copy()
-        speed[sr] = sp * sign
-    a_lon = ax * ux
-    a_lon += ay * uy
-    a_lat = ux * ay
-    a_lat -= uy * ax
-    curvature = a_lat * (inv_speed * inv_speed)
-    kmax = cfg.max_curvature
-    abs_k = np.abs(curvature)
-    feasible = ((np.abs(a_lon).max(axis=1) <= cfg.max_longitudinal_acceleration)
-                & (np.abs(a_lat).max(axis=1) <= cfg.max_lateral_acceleration))
-    ok_k = abs_k.max(axis=1) <= kmax
-    if len(slow_rows):
-        sr = slow_rows
-        sl = slow[sr]
-        # Curvature is checked where the speed is at least curvature_min_speed; on every step
-        # that touches a slower sample the geometric bound |dheading| <= kmax ds + tol instead.
-        ok_k[sr] = np.where(sl, 0.0, abs_k[sr]).max(axis=1) <= kmax
-        curvature[sr] = np.minimum(np.maximum(curvature[sr], -kmax), kmax)
-        hx_prev = np.concatenate([rx, sx[:, :-1]], axis=1)
-        hy_prev = np.concatenate([ry, sy[:, :-1]], axis=1)
-        dheading = np.arctan2(np.abs(hx_prev * sy - hy_prev * sx), hx_prev * sx + hy_prev * sy)
-        qx, qy = px[sr], py[sr]
-        step = np.hypot(qx - np.concatenate([p0[sr, :1], qx[:, :-1]], axis=1),
-                        qy - np.concatenate([p0[sr, 1:], qy[:, :-1]], axis=1))
-        touches = sl.copy()
-        touches[:, 1:] |= sl[:, :-1]
-        feasible[sr] &= (~touches | (dheading <= kmax * step + cfg.heading_step_tolerance)).all(axis=1)
-        feasible[sr] &= speed[sr].min(axis=1) >= cfg.min_speed
-    feasible &= ok_k
-    samples = np.empty((E, K + 1, PLAN_DIM))
-    samples[..., PX], samples[..., PY] = px, py
-    samples[..., PHEADING], samples[..., PSPEED] = np.arctan2(uy, ux), speed
-    samples[..., PACCEL], samples[..., PCURVATURE] = a_lon, curvature
+        feasible[slow_rows] &= np.all(np.arctan2(turn_y, turn_x) <= turn_limit, axis=1)
     return Edges(samples=samples, feasible=feasible)
 
 
@@ -430,64 +373,6 @@ def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: Tre
 _HASH = np.array([1, 1000003, 998244353, 2654435761, 7919 * 104729], np.int64)
 
 
-def _end_samples_feasible(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, p1: np.ndarray,
-                          v1: np.ndarray, dur: np.ndarray, cfg: TreeConfig) -> np.ndarray:
-    """``[n, C]`` whether candidate edges pass the limits at their first sample (t = 0) and, for
-    edges that run the whole stage, their last one: the same values :func:`hermite_edges`
-    computes there, so a candidate failing this is infeasible."""
-    tau = cfg.stage_duration
-    d_ = np.maximum(dur, 1e-9)[..., None]
-    v0 = (speed[:, None] * u_node)[:, None, :]
-    dp = p1 - pos[:, None, :]
-    c2 = 2.0 * (3.0 * dp / d_ - 2.0 * v0 - v1) / d_  # acceleration at t = 0
-    u = u_node[:, None, :]
-    lon0 = c2[..., 0] * u[..., 0] + c2[..., 1] * u[..., 1]
-    lat0 = u[..., 0] * c2[..., 1] - u[..., 1] * c2[..., 0]
-    A, B, kmax = cfg.max_longitudinal_acceleration, cfg.max_lateral_acceleration, cfg.max_curvature
-    v0sq = (speed * speed)[:, None]
-    ok = (np.abs(lon0) <= A) & (np.abs(lat0) <= B)
-    ok &= (v0sq < cfg.curvature_min_speed ** 2) | (np.abs(lat0) <= kmax * v0sq)
-    # Last sample of full-stage edges: velocity v1, acceleration 2c + 6 d tau.
-    acc1 = c2 + 6.0 * (-2.0 * dp / d_ + v0 + v1) / (d_ * d_) * d_
-    v1sq = v1[..., 0] ** 2 + v1[..., 1] ** 2
-    dot = v1[..., 0] * acc1[..., 0] + v1[..., 1] * acc1[..., 1]
-    cr = v1[..., 0] * acc1[..., 1] - v1[..., 1] * acc1[..., 0]
-    full = (dur >= tau - 1e-9) & (v1sq > 1e-18)
-    ok_end = ((dot * dot <= A * A * v1sq) & (cr * cr <= B * B * v1sq)
-              & ((v1sq < cfg.curvature_min_speed ** 2) | (cr * cr <= kmax * kmax * v1sq ** 3)))
-    return ok & (~full | ok_end)
-
-
-def _lane_terminal_keys(lane_ok: np.ndarray, num_accels: int, offsets: np.ndarray,
-                        rng: np.random.Generator) -> np.ndarray:
-    """Ranking keys ``[n, 3, Na, No]`` of the lane terminals (smaller = kept first).
-
-    Centerline terminals (offset 0) come before the other offsets (tier 1 < tier 2). Within a
-    tier the (lane, acceleration) strata are interleaved: the present lanes take turns in a
-    random order, and lane ``r`` (its rank in that order) walks a random permutation of the
-    accelerations starting ``r * max(1, Na // lanes)`` places further, so the first strata
-    cover every lane and distinct accelerations. Tier 2 goes in rounds: each round takes one
-    not yet used offset of every stratum (a random rotation of the offset order per stratum),
-    in the same stratum order.
-    """
-    n = lane_ok.shape[0]
-    na, no = int(num_accels), len(offsets)
-    centre = offsets == 0.0
-    others = max(int((~centre).sum()), 1)
-    u = rng.random((n, na + 3 + 3 * na))
-    pos_of_accel = np.argsort(np.argsort(u[:, :na], axis=1), axis=1)  # [n, Na]
-    lane_rank = np.argsort(np.argsort(np.where(lane_ok, u[:, na:na + 3], 2.0), axis=1), axis=1)
-    m = np.maximum(lane_ok.sum(axis=1), 1)[:, None]  # [n, 1]
-    step = np.maximum(1, na // m)
-    p = (pos_of_accel[:, None, :] - (lane_rank * step)[:, :, None]) % na  # [n, 3, Na]
-    j = p * m[:, :, None] + lane_rank[:, :, None]  # stratum order, < 3 Na
-    rotation = (u[:, na + 3:] * others).astype(np.int64).reshape(n, 3, na, 1)
-    other_index = np.cumsum(~centre) - 1  # index of each offset among the non-centre ones
-    rounds = np.where(centre, 0, (other_index + rotation) % others)
-    tier = np.where(centre, 1, 2)
-    return tier * 1e6 + rounds * 1e3 + j[..., None]
-
-
 @lru_cache(maxsize=16)
 def _layout(num_accels: int, num_offsets: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lane slot, acceleration index and offset index of each lane terminal, in the order
@@ -507,11 +392,11 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
     nodes built on a lane (from the previous stage), -1 where the lane must be looked up."""
     n = len(pos)
     mp = graph.map
-    tau = cfg.stage_duration
+    tau = float(cfg.stage_duration)
     acc = np.asarray(cfg.accelerations)
     off = np.asarray(cfg.lateral_offsets)
-    na, no = len(acc), len(off)
-    cs, ca, co = _layout(na, no)
+    na = len(acc)
+    cs, ca, co = _layout(na, len(off))
     C = 2 + len(cs)  # the 2 primitives, then the lane terminals
     u_node = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # [n, 2]
     lane, s_lane, d_lane = _node_lanes(graph, pos, heading, cfg, known)
@@ -525,110 +410,81 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
     # Longitudinal motion [n, Na + 1]: the accelerations, then the comfortable stop.
     ds, v_end, arrival = longitudinal_targets(speed[:, None], np.append(acc, -cfg.comfortable_deceleration),
                                               tau, cfg.v_max)
-    p1 = np.empty((n, C, 2))
-    v1 = np.empty((n, C, 2))
-    dur = np.empty((n, C))
-    valid = np.empty((n, C), bool)
-    valid[:, :2] = True
-    # Constant speed: straight ahead; comfortable stop: straight ahead unless on a lane.
-    p1[:, 0] = pos + (speed * tau)[:, None] * u_node
-    v1[:, 0] = speed[:, None] * u_node
-    dur[:, 0] = tau
-    p1[:, 1] = pos + ds[:, -1:] * u_node
-    v1[:, 1] = v_end[:, -1:] * u_node
-    dur[:, 1] = arrival[:, -1]
-    dur[:, 2:] = arrival[:, ca]
-    valid[:, 2:] = lane_ok[:, cs]
-    h = np.flatnonzero(has)
-    if len(h):
+    # Chain arc length st [n, 3, Na + 1] of every (lane, acceleration) target, its point and
+    # tangent (the last column, the comfortable stop, is used on the current lane).
+    chain = np.zeros((n, 3), np.int64)
+    st = np.zeros((n, 3, na + 1))
+    centre = tangent = np.zeros((n, 3, na + 1, 2))
+    lanes_of = _no_chains()
+    if has.any():
         uniq, inv = np.unique(lanes[lane_ok], return_inverse=True)
         batch = ChainBatch([graph.chain(int(ln), cfg.chain_lookahead, int(cfg.chain_max_lanes), route)
                             for ln in uniq])
-        chain = np.zeros((n, 3), np.int64)
         chain[lane_ok] = inv
         s0 = np.repeat(np.where(has, s_lane, 0.0)[:, None], 3, axis=1)
         nb = lane_ok.copy()
         nb[:, SLOT_CURRENT] = False
         if nb.any():
             rows = np.nonzero(nb)[0]
-            s0[nb] = batch.project(chain[nb], pos[rows])[0]
-        # Targets [n, 3, Na + 1]: the last column (comfortable stop) is used on the current lane.
+            s0[nb] = _kernels.chain_project(batch.xy, batch.seg_dir, batch.cum, batch.first, batch.last,
+                                            batch.shift, chain[nb], pos[rows])[0]
         st = s0[:, :, None] + ds[:, None, :]
-        centre, tu = batch.interpolate_tangent(chain[:, :, None], st)
-        normal = np.stack([-tu[..., 1], tu[..., 0]], axis=-1)
-        p1[:, 2:] = centre[:, cs, ca] + off[co][None, :, None] * normal[:, cs, ca]
-        v1[:, 2:] = v_end[:, ca, None] * tu[:, cs, ca]
-        # Comfortable stop along the node's lane, keeping its lateral offset.
-        p1[h, 1] = centre[h, SLOT_CURRENT, -1] + d_lane[h, None] * normal[h, SLOT_CURRENT, -1]
-        v1[h, 1] = v_end[h, -1:] * tu[h, SLOT_CURRENT, -1]
-
-    key = np.empty((n, C))
-    key[:, 0], key[:, 1] = 0.0, 1.0
-    key[:, 2:] = _lane_terminal_keys(lane_ok, na, off, rng).reshape(n, -1)
+        centre, tangent = _kernels.chain_interpolate_tangent(
+            batch.xy, batch.seg_dir, batch.vertex_tangent, batch.cum, batch.first, batch.last, batch.length,
+            batch.shift, np.repeat(chain.ravel(), na + 1), st.ravel())
+        centre, tangent = centre.reshape(n, 3, na + 1, 2), tangent.reshape(n, 3, na + 1, 2)
+        lanes_of = (batch.lane_start, batch.lane_ids, batch.lane_first, batch.lane_last, batch.length,
+                    batch.shift)
+    p1, v1, dur, valid = _kernels.candidate_terminals(pos, speed, u_node, ds, v_end, arrival, has, lane_ok,
+                                                      d_lane, centre, tangent, off, cs, ca, co, tau)
     # Exact checks of the first and last samples (cheap, [n, C]) rule out most infeasible
     # candidates before any edge is sampled.
-    key[~(valid & _end_samples_feasible(pos, speed, u_node, p1, v1, dur, cfg))] = np.inf
-    # Drop duplicates (same node, terminal and arrival), keeping the best key.
-    ni, ci = np.nonzero(key < np.inf)
-    q = np.concatenate([p1[ni, ci], v1[ni, ci], dur[ni, ci, None]], axis=1)
-    hsh = np.rint(q * (1.0 / _QUANTUM)).astype(np.int64) @ _HASH  # one integer per terminal
-    order = np.lexsort((key[ni, ci], hsh, ni))
-    hs, ns = hsh[order], ni[order]
-    dup = order[1:][(ns[1:] == ns[:-1]) & (hs[1:] == hs[:-1])]
-    key[ni[dup], ci[dup]] = np.inf
+    kmax = float(cfg.max_curvature)
+    ok, pending, cross_sq, v1_sq = _kernels.end_samples_feasible(
+        pos, speed, u_node, p1, v1, dur, valid, tau, float(cfg.max_longitudinal_acceleration),
+        float(cfg.max_lateral_acceleration), kmax, float(cfg.curvature_min_speed) ** 2)
+    if len(pending):
+        ok.ravel()[pending[~(cross_sq <= kmax * kmax * v1_sq ** 3)]] = False
+    # Ranking, duplicates (same node, terminal and arrival: the best key is kept) dropped.
+    u = rng.random((n, na + 3 + 3 * na))
+    rank, kept = _kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, off, cs, ca, co, 1.0 / _QUANTUM, _HASH)
 
     # Feasibility is evaluated lazily, in ranking order: a first window of a little more than
     # max_children candidates per node, then everything left for the nodes still short.
-    kmax = min(int(cfg.max_children), C)
-    rank = np.argsort(key, axis=1, kind="stable")  # [n, C]
-    finite = np.take_along_axis(key, rank, axis=1) < np.inf
+    kids = min(int(cfg.max_children), C)
+    first_window = C if n == 1 else kids + _WINDOW_SLACK  # one node (the ego): all at once
     feasible = np.zeros((n, C), bool)  # by rank position
     row_of = np.full((n, C), -1, np.int64)  # row of the evaluated edge in `parts`
     parts: list[np.ndarray] = []
-    window = finite.copy()
-    if n > 1:  # a single node (the ego) costs the same to check in full: no second pass then
-        window[:, kmax + _WINDOW_SLACK:] = False
+    nodes, lo, hi, done = np.arange(n), 0, first_window, 0
     for _ in range(2):
-        wn, wr = np.nonzero(window)
+        wn, wr, wc = _kernels.window(rank, kept, lo, hi, nodes)
         if len(wn) == 0:
             break
-        wc = rank[wn, wr]
         e = hermite_edges(pos[wn], speed[wn, None] * u_node[wn], p1[wn, wc], v1[wn, wc], dur[wn, wc],
                           heading[wn], cfg)
         feasible[wn, wr] = e.feasible
-        row_of[wn, wr] = sum(len(p) for p in parts) + np.arange(len(wn))
+        row_of[wn, wr] = done + np.arange(len(wn))
+        done += len(wn)
         parts.append(e.samples)
-        short = feasible.sum(axis=1) < kmax
-        window = finite & short[:, None] & (row_of < 0)
-    chosen = feasible & (np.cumsum(feasible, axis=1) <= kmax)
-    pn, pr = np.nonzero(chosen)
-    pc = rank[pn, pr]
-    samples = (parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0))[row_of[pn, pr]]
+        nodes, lo, hi = np.flatnonzero(feasible.sum(axis=1) < kids), first_window, C
+    pn, pc, rows = _kernels.choose(feasible, row_of, rank, kids)
+    samples = (parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0))[rows]
 
     # Metadata of the kept children only.
-    M = len(pn)
-    is_lane = pc >= 2
-    j = np.maximum(pc - 2, 0)
-    kind = np.where(is_lane, KIND_LANE, np.where(pc == 0, KIND_CONSTANT_SPEED, KIND_COMFORT_STOP)).astype(np.int8)
-    slot = np.where(is_lane, cs[j], np.where(pc == 1, SLOT_CURRENT, SLOT_NONE)).astype(np.int8)
-    slot[(pc == 1) & ~has[pn]] = SLOT_NONE
-    offset = np.where(is_lane, off[co[j]], np.where(pc == 1, d_lane[pn], np.nan))
-    accel = np.where(is_lane, acc[ca[j]], np.where(pc == 0, 0.0, -cfg.comfortable_deceleration))
-    t_lane = np.full(M, NO_LANE, np.int64)
-    node_lane = np.full(M, NO_LANE, np.int64)
-    node_s = np.zeros(M)
-    on = np.flatnonzero(slot != SLOT_NONE)
-    if len(on):
-        col = np.where(is_lane[on], ca[j[on]], na)  # acceleration column (na: comfortable stop)
-        sl = slot[on].astype(np.int64)
-        t_lane[on], t_s, on_chain = batch.locate(chain[pn[on], sl], st[pn[on], sl, col])
-        # A terminal within half a lane width of its lane's centerline lies on that lane.
-        inside = on_chain & (np.abs(offset[on]) <= mp.lane_width[t_lane[on]] / 2)
-        node_lane[on] = np.where(inside, t_lane[on], NO_LANE)
-        node_s[on] = t_s
+    kind, slot, offset, accel, t_lane, node_lane, node_s, node_d = _kernels.children_metadata(
+        pn, pc, has, d_lane, cs, ca, co, off, acc, float(cfg.comfortable_deceleration), chain, st,
+        mp.lane_width, *lanes_of)
     return _Children(parent=pn, samples=samples, kind=kind, lane=t_lane, slot=slot, offset=offset,
-                     accel=accel, node_lane=node_lane, node_s=node_s,
-                     node_d=np.where(np.isnan(offset), 0.0, offset))
+                     accel=accel, node_lane=node_lane, node_s=node_s, node_d=node_d)
+
+
+@lru_cache(maxsize=1)
+def _no_chains() -> tuple[np.ndarray, ...]:
+    """Stand-ins for the chain arrays of :func:`_kernels.children_metadata` when no node has a
+    lane (no child then needs them)."""
+    return (np.zeros(1), np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1),
+            np.zeros(1))
 
 
 def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph | None = None) -> TreePlans:
