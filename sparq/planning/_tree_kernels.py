@@ -554,3 +554,65 @@ def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: n
             node_lane[m] = lane
         node_s[m] = s_lane
     return kind, slot, offset, accel, t_lane, node_lane, node_s, node_d
+
+
+# ----------------------------------------------------------------------------------------------
+# Lane look-up
+
+
+@njit(cache=True, inline="always")
+def _wrap_angle(a: float) -> float:
+    """``a`` wrapped to (-pi, pi], as :func:`sparq.scene.model.wrap_angle` (numpy's floating
+    remainder: the sign of the divisor)."""
+    w = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if w == -math.pi else w
+
+
+@njit(cache=True)
+def lane_lookup(pts: np.ndarray, headings: np.ndarray, vi: np.ndarray, vertex_lane: np.ndarray,
+                lane_first: np.ndarray, lane_last: np.ndarray, xy: np.ndarray, seg_heading: np.ndarray,
+                vertex_s: np.ndarray, lane_width: np.ndarray, max_offset: float,
+                max_heading_error: float, heading_weight: float):
+    """Best lane, arc length and signed offset ``[M]`` of points with headings (-1 / nan where
+    none): the same values as :meth:`sparq.scene.geometry.LaneIndex.lookup` (foot point inside
+    the lane) given the same nearest vertices ``vi [M, k]``. ``max_offset`` nan: half the lane
+    width. ``seg_heading [V]``: heading of the segment from each vertex to the next."""
+    M, k = vi.shape
+    lane = np.full(M, -1, np.int64)
+    s_out = np.full(M, np.nan)
+    d_out = np.full(M, np.nan)
+    for i in range(M):
+        px, py, h = pts[i, 0], pts[i, 1], headings[i]
+        best = math.inf
+        for side in range(2):  # the segment before, then after, each vertex (in that order)
+            for kk in range(k):
+                v = vi[i, kk]
+                ln = vertex_lane[v]
+                first, last = lane_first[ln], lane_last[ln]
+                a, b = (max(v - 1, first), v) if side == 0 else (v, min(v + 1, last))
+                degenerate = a == b
+                if degenerate and a > first:
+                    a -= 1
+                if degenerate and a == b:
+                    b += 1
+                abx, aby = xy[b, 0] - xy[a, 0], xy[b, 1] - xy[a, 1]
+                apx, apy = px - xy[a, 0], py - xy[a, 1]
+                L2 = max(abx * abx + aby * aby, 1e-12)
+                t_raw = (apx * abx + apy * aby) / L2
+                t = min(max(t_raw, 0.0), 1.0)
+                dx, dy = apx - t * abx, apy - t * aby
+                dist = math.sqrt(dx * dx + dy * dy)
+                if (a == first and t_raw < -1e-9) or (b == last and t_raw > 1 + 1e-9):
+                    continue
+                if not dist <= (lane_width[ln] / 2 if math.isnan(max_offset) else max_offset):
+                    continue
+                herr = abs(_wrap_angle(h - seg_heading[a]))
+                if not herr <= max_heading_error:
+                    continue
+                cost = dist + heading_weight * herr
+                if cost < best:
+                    best = cost
+                    lane[i] = ln
+                    s_out[i] = vertex_s[a] + t * math.sqrt(L2)
+                    d_out[i] = dist * (1.0 if abx * apy - aby * apx >= 0 else -1.0)
+    return lane, s_out, d_out

@@ -88,6 +88,13 @@ class LaneGraph:
         self.straightest[src_o[first]] = dst_o[first]
         self._chains: dict[tuple, Chain] = {}
 
+    @cached_property
+    def segment_heading(self) -> np.ndarray:
+        """``[V]`` heading (rad) of the centerline segment from each vertex of ``map.lane_xy``
+        to the next (the last entry, after which no segment starts, is 0)."""
+        d = np.diff(self.map.lane_xy, axis=0)
+        return np.append(np.arctan2(d[:, 1], d[:, 0]), 0.0)
+
     def next_lane(self, lane: int, route: tuple[int, ...] = ()) -> int:
         """The lane after ``lane``: the route's next lane when the route continues through
         ``lane`` to one of its successors, else the straightest successor (-1 at a dead end)."""

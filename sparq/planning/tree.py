@@ -84,6 +84,7 @@ definitions, operation for operation.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -103,6 +104,8 @@ SLOT_NONE, SLOT_CURRENT, SLOT_LEFT, SLOT_RIGHT = -1, 0, 1, 2
 
 _QUANTUM = 1e-3  # m, m/s, s: terminals closer than this are duplicates
 _WINDOW_SLACK = 6  # candidates per node sampled beyond max_children in the first window
+# LaneIndex.lookup's own weight of the heading error (m per rad): the tree uses the look-up as is
+_HEADING_WEIGHT = float(inspect.signature(LaneIndex.lookup).parameters["heading_weight"].default)
 
 
 @dataclass(frozen=True)
@@ -353,20 +356,29 @@ def _graph_for(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGr
 def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: TreeConfig,
                 known: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
     """Lane, arc length and lateral offset under each node (-1 / nan where none): ``known``
-    where given (lane >= 0), else the lane look-up (then its wider fallback)."""
+    where given (lane >= 0), else the lane look-up (then its wider fallback).
+
+    The look-up is ``LaneIndex.lookup`` (with the node headings), compiled: both passes share
+    one nearest-vertex query."""
     if known is None:
         lane, s, d = np.full(len(pos), NO_LANE, np.int64), np.full(len(pos), np.nan), np.full(len(pos), np.nan)
     else:
         lane, s, d = (np.array(a) for a in known)
     ask = np.flatnonzero(lane == NO_LANE)
-    if len(ask):
-        m = graph.index.lookup(pos[ask], heading[ask], max_heading_error=cfg.lane_max_heading_error)
-        lane[ask], s[ask], d[ask] = m.lane, m.s, m.d
-    miss = lane == NO_LANE
-    if miss.any() and cfg.lane_fallback_max_offset > 0:
-        f = graph.index.lookup(pos[miss], heading[miss], max_offset=cfg.lane_fallback_max_offset,
-                               max_heading_error=cfg.lane_max_heading_error)
-        lane[miss], s[miss], d[miss] = f.lane, f.s, f.d
+    if len(ask) == 0:
+        return lane, s, d
+    index, mp = graph.index, graph.map
+    pts, hdg = pos[ask], heading[ask]
+    vi = np.asarray(index.tree.query(pts, k=index.k)[1], np.int64).reshape(len(ask), -1)
+    tables = (index.vertex_lane, index.lane_first, index.lane_last, mp.lane_xy, graph.segment_heading,
+              index.vertex_s, mp.lane_width)
+    err = float(cfg.lane_max_heading_error)
+    lane[ask], s[ask], d[ask] = _kernels.lane_lookup(pts, hdg, vi, *tables, np.nan, err, _HEADING_WEIGHT)
+    miss = np.flatnonzero(lane[ask] == NO_LANE)
+    if len(miss) and cfg.lane_fallback_max_offset > 0:
+        rows = ask[miss]
+        lane[rows], s[rows], d[rows] = _kernels.lane_lookup(
+            pts[miss], hdg[miss], vi[miss], *tables, float(cfg.lane_fallback_max_offset), err, _HEADING_WEIGHT)
     return lane, s, d
 
 
