@@ -19,11 +19,13 @@ scenes that share a map -- edits such as ``remove_agent``/``add_agent`` do -- sh
 
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
@@ -61,6 +63,59 @@ class Chain:
         before = np.concatenate([d[:1], d[:-1]], axis=0)
         t = before + d
         return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+
+
+@njit(cache=True)
+def _chain_polyline(lane_xy: np.ndarray, lane_offsets: np.ndarray, lanes: np.ndarray):
+    """The polyline of the lanes ``lanes`` joined end to end: vertices ``xy [P, 2]`` (a lane's
+    first vertex dropped where it repeats the previous lane's last one within 1e-6 m, then
+    every vertex within 1e-9 m of its predecessor), arc length ``cum [P]``, and the
+    :attr:`Chain.seg_dir` and :attr:`Chain.vertex_tangent` of that polyline (the same values
+    as those properties compute)."""
+    total = 0
+    for ln in lanes:
+        total += lane_offsets[ln + 1] - lane_offsets[ln]
+    raw = np.empty((total, 2))
+    R = 0
+    for idx in range(lanes.shape[0]):
+        a, b = lane_offsets[lanes[idx]], lane_offsets[lanes[idx] + 1]
+        if idx > 0:
+            dx, dy = raw[R - 1, 0] - lane_xy[a, 0], raw[R - 1, 1] - lane_xy[a, 1]
+            if math.sqrt(dx * dx + dy * dy) < 1e-6:
+                a += 1
+        for v in range(a, b):
+            raw[R, 0], raw[R, 1] = lane_xy[v, 0], lane_xy[v, 1]
+            R += 1
+    xy = np.empty((R, 2))
+    P = 0
+    for v in range(R):
+        if v > 0:
+            dx, dy = raw[v, 0] - raw[v - 1, 0], raw[v, 1] - raw[v - 1, 1]
+            if not math.sqrt(dx * dx + dy * dy) > 1e-9:
+                continue
+        xy[P, 0], xy[P, 1] = raw[v, 0], raw[v, 1]
+        P += 1
+    xy = xy[:P].copy()
+    cum = np.empty(P)
+    seg_dir = np.empty((P, 2))
+    tangent = np.empty((P, 2))
+    if P == 0:
+        return xy, cum, seg_dir, tangent
+    cum[0] = 0.0
+    for v in range(P - 1):
+        dx, dy = xy[v + 1, 0] - xy[v, 0], xy[v + 1, 1] - xy[v, 1]
+        norm = math.sqrt(dx * dx + dy * dy)
+        cum[v + 1] = cum[v] + norm
+        norm = max(norm, 1e-12)
+        seg_dir[v, 0], seg_dir[v, 1] = dx / norm, dy / norm
+    if P >= 2:
+        seg_dir[P - 1] = seg_dir[P - 2]
+        for v in range(P):
+            b = v - 1 if v > 0 else 0
+            tx, ty = seg_dir[b, 0] + seg_dir[v, 0], seg_dir[b, 1] + seg_dir[v, 1]
+            norm = max(math.sqrt(tx * tx + ty * ty), 1e-12)
+            tangent[v, 0], tangent[v, 1] = tx / norm, ty / norm
+    return xy, cum, seg_dir, tangent
 
 
 class LaneGraph:
@@ -122,20 +177,15 @@ class LaneGraph:
                 break
             lanes.append(nxt)
             total += self.lane_length[nxt]
-        parts, starts, s = [], [], 0.0
+        starts, s = [], 0.0
         for ln in lanes:
-            p = m.lane(ln)
-            if parts and np.linalg.norm(parts[-1][-1] - p[0]) < 1e-6:
-                p = p[1:]
             starts.append(s)
             s += float(self.lane_length[ln])
-            parts.append(p)
-        xy = np.concatenate(parts, axis=0)
-        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-        keep = np.concatenate([[True], seg > 1e-9])
-        xy = xy[keep]
-        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-        ch = Chain(xy=xy, cum=cum, lanes=np.asarray(lanes, np.int64), lane_start=np.asarray(starts))
+        lanes_arr = np.asarray(lanes, np.int64)
+        xy, cum, seg_dir, tangent = _chain_polyline(m.lane_xy, m.lane_offsets, lanes_arr)
+        ch = Chain(xy=xy, cum=cum, lanes=lanes_arr, lane_start=np.asarray(starts))
+        if len(xy) >= 2:  # the cached properties, computed in the same pass
+            ch.__dict__["seg_dir"], ch.__dict__["vertex_tangent"] = seg_dir, tangent
         self._chains[key] = ch
         return ch
 
