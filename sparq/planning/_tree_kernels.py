@@ -150,6 +150,67 @@ def edge_samples(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, p0: np.ndarr
     return samples, ux, uy, feasible, slow_rows[:R], turn_y[:R], turn_x[:R], turn_limit[:R]
 
 
+@njit(cache=True)
+def longitudinal(speed: np.ndarray, accel: np.ndarray, tau: float, v_max: float):
+    """:func:`sparq.planning.tree.longitudinal_targets` for every speed ``[n]`` and
+    acceleration ``[A]``: ``ds, v_end, arrival [n, A]``, the same values."""
+    n, A = speed.shape[0], accel.shape[0]
+    ds = np.empty((n, A))
+    v_end = np.empty((n, A))
+    arrival = np.empty((n, A))
+    for i in range(n):
+        v = speed[i]
+        for j in range(A):
+            a = accel[j]
+            v_raw = v + a * tau
+            v_end[i, j] = min(max(v_raw, 0.0), v_max)
+            if v_raw < 0.0:  # stops after t_stop and stays stopped
+                t_stop = v / -min(a, -1e-12)
+                ds[i, j], arrival[i, j] = 0.5 * v * t_stop, t_stop
+                continue
+            arrival[i, j] = tau
+            if not v_raw > v_max:
+                ds[i, j] = v * tau + (0.5 * tau * tau) * a
+            elif v >= v_max:  # above v_max: linearly to v_max
+                ds[i, j] = 0.5 * (v + v_max) * tau
+            else:  # reaches v_max at t_cap and holds it
+                t_cap = min(max((v_max - v) / max(a, 1e-12), 0.0), tau)
+                ds[i, j] = v * t_cap + 0.5 * a * t_cap * t_cap + v_max * (tau - t_cap)
+    return ds, v_end, arrival
+
+
+@njit(cache=True)
+def lane_chains(lanes: np.ndarray):
+    """The distinct lanes (ascending) among ``lanes [n, 3]`` (-1: none) and, per entry, the
+    index of its lane among them (0 where none): ``np.unique(..., return_inverse=True)``."""
+    flat = np.sort(lanes.ravel())
+    uniq = np.empty(flat.shape[0], np.int64)
+    U = 0
+    for x in flat:
+        if x >= 0 and (U == 0 or uniq[U - 1] != x):
+            uniq[U] = x
+            U += 1
+    uniq = uniq[:U].copy()
+    chain = np.zeros(lanes.shape, np.int64)
+    for i in range(lanes.shape[0]):
+        for j in range(lanes.shape[1]):
+            if lanes[i, j] >= 0:
+                chain[i, j] = np.searchsorted(uniq, lanes[i, j])
+    return uniq, chain
+
+
+@njit(cache=True)
+def gather_stage(traj: np.ndarray, samples: np.ndarray, rows: np.ndarray, start: int) -> None:
+    """``traj[p, start:start + K] = samples[rows[p], 1:]`` for every plan ``p < len(rows)``
+    (one stage of the plans, without a temporary copy)."""
+    K = samples.shape[1] - 1
+    for p in range(rows.shape[0]):
+        r = rows[p]
+        for k in range(K):
+            for c in range(samples.shape[2]):
+                traj[p, start + k, c] = samples[r, k + 1, c]
+
+
 # ----------------------------------------------------------------------------------------------
 # Lane chains (the arrays of a :class:`sparq.planning.lanegraph.ChainBatch`)
 
@@ -409,6 +470,8 @@ def rank_candidates(u: np.ndarray, lane_ok: np.ndarray, ok: np.ndarray, p1: np.n
     accel_pos = np.empty(na, np.int64)
     lane_rank = np.empty(3, np.int64)
     q = np.empty(5)
+    cand = np.empty(C, np.int64)
+    taken = np.full(C, -1, np.int64)  # node whose kept candidates include it
     for i in range(n):
         # Strata: lanes in a random order, each walking a random permutation of the
         # accelerations from its own starting point.
@@ -432,38 +495,36 @@ def rank_candidates(u: np.ndarray, lane_ok: np.ndarray, ok: np.ndarray, p1: np.n
                 rotation = np.int64(u[i, na + 3 + sl * na + a] * others)
                 rounds = (other_index[o] + rotation) % others
                 key[j + 2] = 2e6 + rounds * 1e3 + stratum
+        # Kept: the existing candidates in key order (stable), each unless an
+        # earlier one has the same hash (duplicates keep the smallest key).
+        f = 0
         for c in range(C):
-            if not ok[i, c]:
-                key[c] = math.inf
-                hsh[c] = 0
-                continue
+            if ok[i, c]:
+                cand[f] = c
+                f += 1
+        order = np.argsort(key[cand[:f]], kind="mergesort")
+        cnt = 0
+        for x in range(f):
+            c = cand[order[x]]
             q[0], q[1], q[2], q[3], q[4] = p1[i, c, 0], p1[i, c, 1], v1[i, c, 0], v1[i, c, 1], dur[i, c]
             h = np.int64(0)
-            for f in range(5):
-                h += np.int64(np.rint(q[f] * inv_quantum)) * hash_weights[f]
-            hsh[c] = h
-        # Duplicates: among the candidates of equal hash, only the smallest key (first
-        # candidate on ties) stays.
-        order = np.argsort(hsh, kind="mergesort")
-        r = 0
-        while r < C:
-            e = r
-            best = -1
-            while e < C and hsh[order[e]] == hsh[order[r]]:
-                c = order[e]
-                if key[c] < math.inf and (best < 0 or key[c] < key[best]):
-                    best = c
-                e += 1
-            for x in range(r, e):
-                c = order[x]
-                if c != best:
-                    key[c] = math.inf
-            r = e
-        rank[i] = np.argsort(key, kind="mergesort")
-        cnt = 0
-        for c in range(C):
-            cnt += key[c] < math.inf
+            for e in range(5):
+                h += np.int64(np.rint(q[e] * inv_quantum)) * hash_weights[e]
+            duplicate = False
+            for y in range(cnt):
+                if hsh[y] == h:
+                    duplicate = True
+                    break
+            if not duplicate:
+                hsh[cnt] = h
+                rank[i, cnt] = c
+                taken[c] = i
+                cnt += 1
         kept[i] = cnt
+        for c in range(C):  # the others after them, in candidate order
+            if taken[c] != i:
+                rank[i, cnt] = c
+                cnt += 1
     return rank, kept
 
 

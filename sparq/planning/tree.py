@@ -420,19 +420,17 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
     lane_ok = lanes != NO_LANE  # [n, 3]
 
     # Longitudinal motion [n, Na + 1]: the accelerations, then the comfortable stop.
-    ds, v_end, arrival = longitudinal_targets(speed[:, None], np.append(acc, -cfg.comfortable_deceleration),
-                                              tau, cfg.v_max)
+    ds, v_end, arrival = _kernels.longitudinal(speed, np.append(acc, -cfg.comfortable_deceleration), tau,
+                                               float(cfg.v_max))
     # Chain arc length st [n, 3, Na + 1] of every (lane, acceleration) target, its point and
     # tangent (the last column, the comfortable stop, is used on the current lane).
-    chain = np.zeros((n, 3), np.int64)
+    uniq, chain = _kernels.lane_chains(lanes)  # chain [n, 3]: index of the lane's chain in the batch
     st = np.zeros((n, 3, na + 1))
     centre = tangent = np.zeros((n, 3, na + 1, 2))
     lanes_of = _no_chains()
-    if has.any():
-        uniq, inv = np.unique(lanes[lane_ok], return_inverse=True)
+    if len(uniq):
         batch = ChainBatch([graph.chain(int(ln), cfg.chain_lookahead, int(cfg.chain_max_lanes), route)
                             for ln in uniq])
-        chain[lane_ok] = inv
         s0 = np.repeat(np.where(has, s_lane, 0.0)[:, None], 3, axis=1)
         nb = lane_ok.copy()
         nb[:, SLOT_CURRENT] = False
@@ -540,7 +538,7 @@ def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph 
     offset = np.full((N, S), np.nan)
     accel = np.full((N, S), np.nan)
     for s, (ch, ix) in enumerate(zip(stages, idx)):
-        traj[:n_leaves, 1 + s * K:1 + (s + 1) * K] = ch.samples[ix, 1:]
+        _kernels.gather_stage(traj, ch.samples, ix, 1 + s * K)
         kind[:n_leaves, s], lane[:n_leaves, s], slot[:n_leaves, s] = ch.kind[ix], ch.lane[ix], ch.slot[ix]
         offset[:n_leaves, s], accel[:n_leaves, s] = ch.offset[ix], ch.accel[ix]
     stage1 = np.full(N, -1, np.int64)
