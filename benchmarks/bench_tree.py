@@ -11,7 +11,10 @@ successors, shared with the predictors and the rules) is built first and timed s
 ``first`` is the first ``build_tree`` call on the scene (it also builds the lane chains the tree
 needs: in a dataset run, where every scene has its own map, this is the cost per scene),
 ``repeat`` the median of ``--repeats`` further calls. Wall-clock and thread CPU times are both
-printed; on a shared machine the CPU time is the steadier figure.
+printed; on a shared machine the CPU time is the steadier figure. Before the timed calls of a
+set, one untimed call per scene (each with a lane graph of its own, dropped afterwards) loads
+the tree's compiled kernels for every case the set reaches; the time of the very first call is
+printed as the once-per-process warm-up (kernels loaded from the cache, or compiled without one).
 """
 
 from __future__ import annotations
@@ -57,7 +60,10 @@ def _timed(fn):
 
 
 def run(scenes, cfg: TreeConfig, repeats: int) -> dict:
-    r = {k: [] for k in ("graph", "first_wall", "first_cpu", "repeat_wall", "repeat_cpu", "counts", "speed")}
+    r = {k: [] for k in ("graph", "first_wall", "first_cpu", "repeat_wall", "repeat_cpu", "counts", "speed",
+                         "warmup")}
+    for _, scene in scenes:  # loads (or compiles) the compiled kernels: once per process
+        r["warmup"].append(_timed(lambda: build_tree(scene, cfg, LaneGraph(scene.map)))[1])
     for _, scene in scenes:
         graph, wall, _ = _timed(lambda: LaneGraph(scene.map))
         r["graph"].append(wall)
@@ -77,6 +83,7 @@ def report(name: str, r: dict) -> None:
         return
     q = lambda a: f"median {np.median(a):6.2f}  p90 {np.percentile(a, 90):6.2f}"  # noqa: E731
     print(f"{name}: {len(r['counts'])} scenes")
+    print(f"  warm-up (untimed pass), first build_tree of the set, wall ms: {r['warmup'][0]:.1f}")
     print(f"  build_tree, first call (incl. lane chains), wall ms: {q(r['first_wall'])}   CPU ms: {q(r['first_cpu'])}")
     print(f"  build_tree, repeated call,                  wall ms: {q(r['repeat_wall'])}   CPU ms: {q(r['repeat_cpu'])}")
     print(f"  lane graph of the map (once per map),       wall ms: {q(r['graph'])}")

@@ -25,7 +25,7 @@ from numba import njit
 _PX, _PY, _PHEADING, _PSPEED, _PACCEL, _PCURVATURE = 0, 1, 2, 3, 4, 5
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def hermite_coefficients(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray,
                          dur: np.ndarray) -> np.ndarray:
     """``[2E, 4]`` cubic coefficients ``[p0, v0, c, d]`` (rows: x of every edge, then y) of the
@@ -44,7 +44,7 @@ def hermite_coefficients(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.
     return coef
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def edge_samples(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, p0: np.ndarray, p1: np.ndarray,
                  v1: np.ndarray, dur_raw: np.ndarray, dur: np.ndarray, t: np.ndarray,
                  cos_h0: np.ndarray, sin_h0: np.ndarray, min_speed: float, max_lon: float,
@@ -150,7 +150,7 @@ def edge_samples(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, p0: np.ndarr
     return samples, ux, uy, feasible, slow_rows[:R], turn_y[:R], turn_x[:R], turn_limit[:R]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def longitudinal(speed: np.ndarray, accel: np.ndarray, tau: float, v_max: float):
     """:func:`sparq.planning.tree.longitudinal_targets` for every speed ``[n]`` and
     acceleration ``[A]``: ``ds, v_end, arrival [n, A]``, the same values."""
@@ -179,27 +179,34 @@ def longitudinal(speed: np.ndarray, accel: np.ndarray, tau: float, v_max: float)
     return ds, v_end, arrival
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def lane_chains(lanes: np.ndarray):
     """The distinct lanes (ascending) among ``lanes [n, 3]`` (-1: none) and, per entry, the
     index of its lane among them (0 where none): ``np.unique(..., return_inverse=True)``."""
-    flat = np.sort(lanes.ravel())
-    uniq = np.empty(flat.shape[0], np.int64)
+    uniq = np.empty(lanes.size, np.int64)
     U = 0
-    for x in flat:
-        if x >= 0 and (U == 0 or uniq[U - 1] != x):
-            uniq[U] = x
-            U += 1
-    uniq = uniq[:U].copy()
+    for x in lanes.ravel():
+        if x < 0:
+            continue
+        p = 0
+        while p < U and uniq[p] < x:
+            p += 1
+        if p < U and uniq[p] == x:
+            continue
+        for q in range(U, p, -1):  # insert x at p
+            uniq[q] = uniq[q - 1]
+        uniq[p] = x
+        U += 1
     chain = np.zeros(lanes.shape, np.int64)
     for i in range(lanes.shape[0]):
         for j in range(lanes.shape[1]):
             if lanes[i, j] >= 0:
-                chain[i, j] = np.searchsorted(uniq, lanes[i, j])
-    return uniq, chain
+                while uniq[chain[i, j]] != lanes[i, j]:
+                    chain[i, j] += 1
+    return uniq[:U], chain
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def gather_stage(traj: np.ndarray, samples: np.ndarray, rows: np.ndarray, start: int) -> None:
     """``traj[p, start:start + K] = samples[rows[p], 1:]`` for every plan ``p < len(rows)``
     (one stage of the plans, without a temporary copy)."""
@@ -215,7 +222,7 @@ def gather_stage(traj: np.ndarray, samples: np.ndarray, rows: np.ndarray, start:
 # Lane chains (the arrays of a :class:`sparq.planning.lanegraph.ChainBatch`)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def chain_project(xy: np.ndarray, seg_dir: np.ndarray, cum: np.ndarray, first: np.ndarray,
                   last: np.ndarray, shift: np.ndarray, k: np.ndarray, pts: np.ndarray):
     """Arc length and signed lateral offset of ``pts [M, 2]`` on chains ``k [M]``: the same
@@ -249,16 +256,30 @@ def chain_project(xy: np.ndarray, seg_dir: np.ndarray, cum: np.ndarray, first: n
     return s_out, d_out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy")
+def _bisect_right(a: np.ndarray, x: float) -> int:
+    """Number of entries of the ascending array ``a`` that are <= ``x``:
+    ``np.searchsorted(a, x, side="right")`` (a loop compiles much faster)."""
+    lo, hi = 0, a.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < a[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _chain_segment(cum: np.ndarray, first: np.ndarray, last: np.ndarray, length: np.ndarray,
                    shift: np.ndarray, c: int, s: float) -> int:
     """Segment of chain ``c`` under arc length ``s`` (clamped to the chain)."""
     q = min(max(s, 0.0), length[c]) + shift[c]
-    seg = np.searchsorted(cum, q, side="right") - 1
+    seg = _bisect_right(cum, q) - 1
     return min(max(seg, first[c]), last[c] - 1)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def chain_interpolate_tangent(xy: np.ndarray, seg_dir: np.ndarray, vertex_tangent: np.ndarray,
                               cum: np.ndarray, first: np.ndarray, last: np.ndarray,
                               length: np.ndarray, shift: np.ndarray, k: np.ndarray, s: np.ndarray):
@@ -282,18 +303,18 @@ def chain_interpolate_tangent(xy: np.ndarray, seg_dir: np.ndarray, vertex_tangen
     return out_xy, out_tan
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _locate(lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.ndarray,
             lane_last: np.ndarray, length: np.ndarray, shift: np.ndarray, c: int, s: float):
     """Lane under arc length ``s`` of chain ``c``, the arc length within it, and whether ``s``
     lies on the chain."""
     q = min(max(s, 0.0), length[c]) + shift[c]
-    j = np.searchsorted(lane_start, q, side="right") - 1
+    j = _bisect_right(lane_start, q) - 1
     j = min(max(j, lane_first[c]), lane_last[c])
     return lane_ids[j], s + shift[c] - lane_start[j], (s >= 0.0) and (s <= length[c])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def chain_locate(lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.ndarray,
                  lane_last: np.ndarray, length: np.ndarray, shift: np.ndarray, k: np.ndarray,
                  s: np.ndarray):
@@ -313,7 +334,7 @@ def chain_locate(lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.nd
 # Candidate terminals, their ranking, and the choice of children
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def candidate_terminals(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, ds: np.ndarray,
                         v_end: np.ndarray, arrival: np.ndarray, has: np.ndarray, lane_ok: np.ndarray,
                         d_lane: np.ndarray, centre: np.ndarray, tangent: np.ndarray,
@@ -372,7 +393,7 @@ def candidate_terminals(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, 
     return p1, v1, dur, valid
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def end_samples_feasible(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, p1: np.ndarray,
                          v1: np.ndarray, dur: np.ndarray, valid: np.ndarray, tau: float,
                          max_lon: float, max_lat: float, kmax: float, curvature_min_speed_sq: float):
@@ -427,7 +448,7 @@ def end_samples_feasible(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray,
     return ok, pending[:P], cross_sq[:P], v1_sq[:P]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rank_of(values: np.ndarray, i: int) -> int:
     """Position of ``values[i]`` in a stable ascending sort of ``values``."""
     r = 0
@@ -437,7 +458,7 @@ def _rank_of(values: np.ndarray, i: int) -> int:
     return r
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rank_candidates(u: np.ndarray, lane_ok: np.ndarray, ok: np.ndarray, p1: np.ndarray,
                     v1: np.ndarray, dur: np.ndarray, offsets: np.ndarray, slot_of: np.ndarray,
                     accel_of: np.ndarray, offset_of: np.ndarray, inv_quantum: float,
@@ -502,10 +523,16 @@ def rank_candidates(u: np.ndarray, lane_ok: np.ndarray, ok: np.ndarray, p1: np.n
             if ok[i, c]:
                 cand[f] = c
                 f += 1
-        order = np.argsort(key[cand[:f]], kind="mergesort")
+        for x in range(1, f):  # stable insertion sort by key (a few dozen candidates)
+            c = cand[x]
+            y = x - 1
+            while y >= 0 and key[cand[y]] > key[c]:
+                cand[y + 1] = cand[y]
+                y -= 1
+            cand[y + 1] = c
         cnt = 0
         for x in range(f):
-            c = cand[order[x]]
+            c = cand[x]
             q[0], q[1], q[2], q[3], q[4] = p1[i, c, 0], p1[i, c, 1], v1[i, c, 0], v1[i, c, 1], dur[i, c]
             h = np.int64(0)
             for e in range(5):
@@ -528,7 +555,7 @@ def rank_candidates(u: np.ndarray, lane_ok: np.ndarray, ok: np.ndarray, p1: np.n
     return rank, kept
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def window(rank: np.ndarray, kept: np.ndarray, lo: int, hi: int, nodes: np.ndarray):
     """Nodes, rank positions and candidates ``[W]`` of the kept candidates at rank positions
     ``lo <= r < hi`` of ``nodes`` (in node, then rank order)."""
@@ -546,14 +573,17 @@ def window(rank: np.ndarray, kept: np.ndarray, lo: int, hi: int, nodes: np.ndarr
     return wn, wr, wc
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def choose(feasible: np.ndarray, row_of: np.ndarray, rank: np.ndarray, max_children: int):
     """The first ``max_children`` feasible candidates of each node in rank order: their node,
     candidate and row among the evaluated edges ``[M]``."""
     n, C = feasible.shape
     M = 0
     for i in range(n):
-        M += min(feasible[i].sum(), max_children)
+        f = 0
+        for r in range(C):
+            f += feasible[i, r]
+        M += min(f, max_children)
     pn = np.empty(M, np.int64)
     pc = np.empty(M, np.int64)
     rows = np.empty(M, np.int64)
@@ -570,7 +600,7 @@ def choose(feasible: np.ndarray, row_of: np.ndarray, rank: np.ndarray, max_child
     return pn, pc, rows
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: np.ndarray,
                       slot_of: np.ndarray, accel_of: np.ndarray, offset_of: np.ndarray,
                       offsets: np.ndarray, accels: np.ndarray, comfortable_deceleration: float,
@@ -621,7 +651,7 @@ def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: n
 # Lane look-up
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _wrap_angle(a: float) -> float:
     """``a`` wrapped to (-pi, pi], as :func:`sparq.scene.model.wrap_angle` (numpy's floating
     remainder: the sign of the divisor)."""
@@ -629,7 +659,7 @@ def _wrap_angle(a: float) -> float:
     return math.pi if w == -math.pi else w
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def lane_lookup(pts: np.ndarray, headings: np.ndarray, vi: np.ndarray, vertex_lane: np.ndarray,
                 lane_first: np.ndarray, lane_last: np.ndarray, xy: np.ndarray, seg_heading: np.ndarray,
                 vertex_s: np.ndarray, lane_width: np.ndarray, max_offset: float,

@@ -65,7 +65,7 @@ class Chain:
         return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _chain_polyline(lane_xy: np.ndarray, lane_offsets: np.ndarray, lanes: np.ndarray):
     """The polyline of the lanes ``lanes`` joined end to end: vertices ``xy [P, 2]`` (a lane's
     first vertex dropped where it repeats the previous lane's last one within 1e-6 m, then
@@ -95,7 +95,7 @@ def _chain_polyline(lane_xy: np.ndarray, lane_offsets: np.ndarray, lanes: np.nda
                 continue
         xy[P, 0], xy[P, 1] = raw[v, 0], raw[v, 1]
         P += 1
-    xy = xy[:P].copy()
+    xy = xy[:P]
     cum = np.empty(P)
     seg_dir = np.empty((P, 2))
     tangent = np.empty((P, 2))
@@ -109,7 +109,7 @@ def _chain_polyline(lane_xy: np.ndarray, lane_offsets: np.ndarray, lanes: np.nda
         norm = max(norm, 1e-12)
         seg_dir[v, 0], seg_dir[v, 1] = dx / norm, dy / norm
     if P >= 2:
-        seg_dir[P - 1] = seg_dir[P - 2]
+        seg_dir[P - 1, 0], seg_dir[P - 1, 1] = seg_dir[P - 2, 0], seg_dir[P - 2, 1]
         for v in range(P):
             b = v - 1 if v > 0 else 0
             tx, ty = seg_dir[b, 0] + seg_dir[v, 0], seg_dir[b, 1] + seg_dir[v, 1]
