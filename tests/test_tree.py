@@ -381,6 +381,273 @@ def test_longitudinal_targets_clip_speed_to_zero_and_v_max():
     np.testing.assert_allclose(ds, [10 * 2.5 - 0.5 * 6.25, 10.0, 34 * 0.5 + 0.5 * 2 * 0.25 + 35 * 2.0, 37.5 * 2.5])
 
 
+# ---- compiled kernels = the vectorised numpy definitions (bit for bit) -----------------------
+# The tree runs compiled loops (sparq.planning._tree_kernels); these are the numpy array
+# programs they replaced, kept here as the definitions the loops must reproduce exactly.
+
+
+def _numpy_hermite_edges(p0, v0, p1, v1, duration, start_heading, cfg: TreeConfig = CFG):
+    """``(samples, feasible)`` of :func:`hermite_edges` as whole-array numpy operations."""
+    p0, v0, p1, v1 = (np.asarray(a, np.float64).reshape(-1, 2) for a in (p0, v0, p1, v1))
+    E, K = len(p0), cfg.steps_per_stage
+    t = np.arange(K + 1) * cfg.dt
+    dur_raw = np.asarray(duration, np.float64).reshape(-1)
+    dur = np.maximum(dur_raw, 1e-9)[:, None]
+    inv = 1.0 / dur
+    dp = p1 - p0
+    c = (3.0 * dp * inv - 2.0 * v0 - v1) * inv
+    d = (-2.0 * dp * inv + v0 + v1) * (inv * inv)
+    coef = np.empty((2 * E, 4))
+    for j, a in enumerate((p0, v0, c, d)):
+        coef[:E, j], coef[E:, j] = a[:, 0], a[:, 1]
+    one = np.ones_like(t)
+    pos = coef @ np.stack([one, t, t * t, t * t * t])
+    vel = coef[:, 1:] @ np.stack([one, 2.0 * t, 3.0 * t * t])
+    acc = coef[:, 2:] @ np.stack([2.0 * one, 6.0 * t])
+    px, py, vx, vy, ax, ay = pos[:E], pos[E:], vel[:E], vel[E:], acc[:E], acc[E:]
+    stops = np.flatnonzero(dur_raw < t[-1] - 1e-9)
+    after = t[None, :] > dur[stops] + 1e-9
+    for arr, value in ((px, p1[stops, :1]), (py, p1[stops, 1:]), (vx, v1[stops, :1]),
+                       (vy, v1[stops, 1:]), (ax, 0.0), (ay, 0.0)):
+        arr[stops] = np.where(after, value, arr[stops])
+    speed_abs = np.sqrt(vx * vx + vy * vy)
+    inv_speed = 1.0 / np.maximum(speed_abs, 1e-12)
+    ux, uy = vx * inv_speed, vy * inv_speed
+    slow = speed_abs < cfg.curvature_min_speed
+    sr = np.flatnonzero(slow.any(axis=1))
+    h0 = np.asarray(start_heading, np.float64).reshape(-1)
+    R = len(sr)
+    rx, ry = np.cos(h0[sr])[:, None], np.sin(h0[sr])[:, None]
+    fx, fy = np.concatenate([rx, ux[sr]], axis=1), np.concatenate([ry, uy[sr]], axis=1)
+    moving = np.concatenate([np.ones((R, 1), bool), speed_abs[sr] > 1e-9], axis=1)
+    src = np.maximum.accumulate(np.where(moving, np.arange(K + 2)[None, :], 0), axis=1)
+    src += (np.arange(R) * (K + 2))[:, None]
+    fx, fy = fx.ravel()[src], fy.ravel()[src]
+    sign = 1.0 - 2.0 * (np.cumsum(fx[:, 1:] * fx[:, :-1] + fy[:, 1:] * fy[:, :-1] < 0.0, axis=1) & 1)
+    sx, sy = fx[:, 1:] * sign, fy[:, 1:] * sign
+    ux[sr], uy[sr] = sx, sy
+    speed = speed_abs.copy()
+    speed[sr] = speed_abs[sr] * sign
+    a_lon = ax * ux
+    a_lon += ay * uy
+    a_lat = ux * ay
+    a_lat -= uy * ax
+    curvature = a_lat * (inv_speed * inv_speed)
+    kmax = cfg.max_curvature
+    abs_k = np.abs(curvature)
+    feasible = ((np.abs(a_lon).max(axis=1) <= cfg.max_longitudinal_acceleration)
+                & (np.abs(a_lat).max(axis=1) <= cfg.max_lateral_acceleration))
+    ok_k = abs_k.max(axis=1) <= kmax
+    sl = slow[sr]
+    ok_k[sr] = np.where(sl, 0.0, abs_k[sr]).max(axis=1) <= kmax
+    curvature[sr] = np.minimum(np.maximum(curvature[sr], -kmax), kmax)
+    hx_prev, hy_prev = np.concatenate([rx, sx[:, :-1]], axis=1), np.concatenate([ry, sy[:, :-1]], axis=1)
+    dheading = np.arctan2(np.abs(hx_prev * sy - hy_prev * sx), hx_prev * sx + hy_prev * sy)
+    qx, qy = px[sr], py[sr]
+    step = np.hypot(qx - np.concatenate([p0[sr, :1], qx[:, :-1]], axis=1),
+                    qy - np.concatenate([p0[sr, 1:], qy[:, :-1]], axis=1))
+    touches = sl.copy()
+    touches[:, 1:] |= sl[:, :-1]
+    feasible[sr] &= (~touches | (dheading <= kmax * step + cfg.heading_step_tolerance)).all(axis=1)
+    feasible[sr] &= speed[sr].min(axis=1) >= cfg.min_speed
+    feasible &= ok_k
+    samples = np.stack([px, py, np.arctan2(uy, ux), speed, a_lon, curvature], axis=-1)
+    return samples, feasible
+
+
+def test_compiled_edges_equal_the_numpy_definition():
+    rng = np.random.default_rng(5)
+    for E in (1, 7, 400):
+        args = _random_edges(rng, E)
+        e = hermite_edges(*args, CFG)
+        samples, feasible = _numpy_hermite_edges(*args)
+        np.testing.assert_array_equal(e.feasible, feasible)
+        np.testing.assert_array_equal(e.samples, samples)
+
+
+def test_compiled_longitudinal_targets_equal_the_numpy_definition():
+    from sparq.planning import _tree_kernels
+    rng = np.random.default_rng(6)
+    speed = np.concatenate([[0.0, 35.0, 40.0, 34.9], rng.uniform(0.0, 45.0, 60)])
+    accel = np.array([-5.0, -3.0, -1.5, 0.0, 1.0, 2.0, -2.0, 1e-14])
+    for got, want in zip(_tree_kernels.longitudinal(speed, accel, 2.5, 35.0),
+                         longitudinal_targets(speed[:, None], accel, 2.5, 35.0)):
+        np.testing.assert_array_equal(got, want)
+
+
+def _numpy_lane_keys(lane_ok, na, offsets, u):
+    """Ranking keys ``[n, 3, Na, No]`` of the lane terminals from the random numbers ``u``."""
+    n = lane_ok.shape[0]
+    centre = offsets == 0.0
+    others = max(int((~centre).sum()), 1)
+    pos_of_accel = np.argsort(np.argsort(u[:, :na], axis=1), axis=1)
+    lane_rank = np.argsort(np.argsort(np.where(lane_ok, u[:, na:na + 3], 2.0), axis=1), axis=1)
+    m = np.maximum(lane_ok.sum(axis=1), 1)[:, None]
+    step = np.maximum(1, na // m)
+    j = ((pos_of_accel[:, None, :] - (lane_rank * step)[:, :, None]) % na) * m[:, :, None] + lane_rank[:, :, None]
+    rotation = (u[:, na + 3:] * others).astype(np.int64).reshape(n, 3, na, 1)
+    rounds = np.where(centre, 0, (np.cumsum(~centre) - 1 + rotation) % others)
+    return np.where(centre, 1, 2) * 1e6 + rounds * 1e3 + j[..., None]
+
+
+@pytest.mark.parametrize("offsets", [CFG.lateral_offsets, (2.0, -2.0), (0.0,)])
+def test_compiled_ranking_equals_the_numpy_definition(offsets):
+    """Keys, duplicates (same rounded terminal and arrival: the smallest key stays) and the
+    stable order of the kept candidates."""
+    from sparq.planning import _tree_kernels
+    from sparq.planning.tree import _HASH, _QUANTUM, _layout
+    rng = np.random.default_rng(7)
+    n, na, off = 12, len(CFG.accelerations), np.asarray(offsets)
+    cs, ca, co = _layout(na, len(off))
+    C = 2 + len(cs)
+    lane_ok = rng.random((n, 3)) < 0.7
+    lane_ok[:, 0] |= rng.random(n) < 0.8
+    ok = rng.random((n, C)) < 0.8
+    ok[:, 2:] &= lane_ok[:, cs]  # lane terminals exist only on existing lanes
+    p1 = rng.integers(0, 3, (n, C, 2)) * 0.5  # coarse values: many duplicates
+    v1 = rng.integers(0, 2, (n, C, 2)) * 0.25
+    dur = np.where(rng.random((n, C)) < 0.8, 2.5, 1.5)
+    u = rng.random((n, na + 3 + 3 * na))
+    rank, kept = _tree_kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, off, cs, ca, co,
+                                               1.0 / _QUANTUM, _HASH)
+    key = np.empty((n, C))
+    key[:, 0], key[:, 1] = 0.0, 1.0
+    key[:, 2:] = _numpy_lane_keys(lane_ok, na, off, u).reshape(n, -1)
+    key[~ok] = np.inf
+    ni, ci = np.nonzero(key < np.inf)
+    q = np.concatenate([p1[ni, ci], v1[ni, ci], dur[ni, ci, None]], axis=1)
+    hsh = np.rint(q * (1.0 / _QUANTUM)).astype(np.int64) @ _HASH
+    order = np.lexsort((key[ni, ci], hsh, ni))
+    hs, ns = hsh[order], ni[order]
+    dup = order[1:][(ns[1:] == ns[:-1]) & (hs[1:] == hs[:-1])]
+    key[ni[dup], ci[dup]] = np.inf
+    want = np.argsort(key, axis=1, kind="stable")
+    np.testing.assert_array_equal(kept, (key < np.inf).sum(axis=1))
+    assert 0 < kept.min() and kept.max() < ok.sum(axis=1).max()  # duplicates were dropped
+    for i in range(n):
+        np.testing.assert_array_equal(rank[i, :kept[i]], want[i, :kept[i]])
+        assert sorted(rank[i]) == list(range(C))
+
+
+def _numpy_end_samples_feasible(pos, speed, u_node, p1, v1, dur, cfg: TreeConfig = CFG):
+    tau = cfg.stage_duration
+    d_ = np.maximum(dur, 1e-9)[..., None]
+    v0 = (speed[:, None] * u_node)[:, None, :]
+    dp = p1 - pos[:, None, :]
+    c2 = 2.0 * (3.0 * dp / d_ - 2.0 * v0 - v1) / d_
+    u = u_node[:, None, :]
+    lon0 = c2[..., 0] * u[..., 0] + c2[..., 1] * u[..., 1]
+    lat0 = u[..., 0] * c2[..., 1] - u[..., 1] * c2[..., 0]
+    A, B, kmax = cfg.max_longitudinal_acceleration, cfg.max_lateral_acceleration, cfg.max_curvature
+    v0sq = (speed * speed)[:, None]
+    ok = (np.abs(lon0) <= A) & (np.abs(lat0) <= B)
+    ok &= (v0sq < cfg.curvature_min_speed ** 2) | (np.abs(lat0) <= kmax * v0sq)
+    acc1 = c2 + 6.0 * (-2.0 * dp / d_ + v0 + v1) / (d_ * d_) * d_
+    v1sq = v1[..., 0] ** 2 + v1[..., 1] ** 2
+    dot = v1[..., 0] * acc1[..., 0] + v1[..., 1] * acc1[..., 1]
+    cr = v1[..., 0] * acc1[..., 1] - v1[..., 1] * acc1[..., 0]
+    full = (dur >= tau - 1e-9) & (v1sq > 1e-18)
+    ok_end = ((dot * dot <= A * A * v1sq) & (cr * cr <= B * B * v1sq)
+              & ((v1sq < cfg.curvature_min_speed ** 2) | (cr * cr <= kmax * kmax * v1sq ** 3)))
+    return ok & (~full | ok_end)
+
+
+def test_compiled_end_sample_checks_equal_the_numpy_definition():
+    from sparq.planning.tree import _end_samples_feasible
+    rng = np.random.default_rng(8)
+    n, C = 20, 92
+    pos = rng.normal(0.0, 50.0, (n, 2))
+    heading = rng.uniform(-np.pi, np.pi, n)
+    u_node = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    speed = np.where(rng.random(n) < 0.2, rng.uniform(0.0, 0.6, n), rng.uniform(0.0, 30.0, n))
+    dur = np.where(rng.random((n, C)) < 0.7, 2.5, rng.uniform(0.1, 2.5, (n, C)))
+    ahead = speed[:, None] * dur * rng.uniform(0.8, 1.2, (n, C))
+    side = rng.normal(0.0, 1.0, (n, C))
+    normal = np.stack([-u_node[:, 1], u_node[:, 0]], axis=-1)
+    p1 = pos[:, None] + ahead[..., None] * u_node[:, None] + side[..., None] * normal[:, None]
+    turn = heading[:, None] + rng.normal(0.0, 0.1, (n, C))
+    v1 = (speed[:, None] * rng.uniform(0.7, 1.3, (n, C)))[..., None] * np.stack([np.cos(turn), np.sin(turn)], axis=-1)
+    valid = rng.random((n, C)) < 0.9
+    got = _end_samples_feasible(pos, speed, u_node, p1, v1, dur, valid, CFG)
+    want = valid & _numpy_end_samples_feasible(pos, speed, u_node, p1, v1, dur)
+    assert 0.1 < want.mean() < 0.9
+    np.testing.assert_array_equal(got, want)
+
+
+def _chain_maps():
+    return [straight_road(3, breaks=(40.0, 90.0)), curved_road(60.0, 2), curved_road(300.0, 3)]
+
+
+def test_lane_chains_equal_the_numpy_definition():
+    """Chain polylines (duplicate joints dropped), arc lengths and the cached directions."""
+    from sparq.planning.lanegraph import Chain, LaneGraph
+    for m in _chain_maps():
+        graph = LaneGraph(m)
+        for lane in range(m.num_lanes):
+            ch = graph.chain(lane, CFG.chain_lookahead, CFG.chain_max_lanes)
+            parts = []
+            for ln in ch.lanes:
+                p = m.lane(ln)
+                if parts and np.linalg.norm(parts[-1][-1] - p[0]) < 1e-6:
+                    p = p[1:]
+                parts.append(p)
+            xy = np.concatenate(parts, axis=0)
+            xy = xy[np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-9])]
+            cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+            plain = Chain(xy=xy, cum=cum, lanes=ch.lanes, lane_start=ch.lane_start)  # properties in numpy
+            for name in ("xy", "cum", "seg_dir", "vertex_tangent"):
+                np.testing.assert_array_equal(getattr(ch, name), getattr(plain, name))
+
+
+def test_compiled_chain_look_ups_equal_the_chain_batch():
+    from sparq.planning import _tree_kernels as K
+    from sparq.planning.lanegraph import ChainBatch, LaneGraph
+    rng = np.random.default_rng(9)
+    for m in _chain_maps():
+        graph = LaneGraph(m)
+        b = ChainBatch([graph.chain(ln, CFG.chain_lookahead, CFG.chain_max_lanes) for ln in range(m.num_lanes)])
+        k = rng.integers(0, len(b.chains), 500)
+        s = rng.uniform(-30.0, 1.1 * b.length.max(), 500)
+        s[:5] = [0.0, b.length[k[1]], -1e-12, b.length[k[3]] + 1e-9, 1.0]
+        xy, tan = K.chain_interpolate_tangent(b.xy, b.seg_dir, b.vertex_tangent, b.cum, b.first, b.last,
+                                              b.length, b.shift, k, s)
+        want_xy, want_tan = b.interpolate_tangent(k, s)
+        np.testing.assert_array_equal(xy, want_xy)
+        np.testing.assert_array_equal(tan, want_tan)
+        for got, want in zip(K.chain_locate(b.lane_start, b.lane_ids, b.lane_first, b.lane_last, b.length,
+                                            b.shift, k, s), b.locate(k, s)):
+            np.testing.assert_array_equal(got, want)
+        pts = xy + rng.normal(0.0, 3.0, xy.shape)
+        for got, want in zip(K.chain_project(b.xy, b.seg_dir, b.cum, b.first, b.last, b.shift, k, pts),
+                             b.project(k, pts)):
+            np.testing.assert_array_equal(got, want)
+
+
+def test_compiled_lane_lookup_equals_the_lane_index():
+    """The node lanes: ``LaneIndex.lookup`` with the node headings, then its fallback."""
+    from sparq.planning.lanegraph import LaneGraph
+    from sparq.planning.tree import _node_lanes
+    rng = np.random.default_rng(10)
+    for m in _chain_maps():
+        graph = LaneGraph(m)
+        v = rng.integers(0, len(m.lane_xy), 400)
+        pts = m.lane_xy[v] + rng.normal(0.0, 3.0, (400, 2))
+        pts[:20] = m.lane_xy[v[:20]]  # on the vertices (lane joints included)
+        heading = graph.segment_heading[v] + rng.normal(0.0, 0.6, 400)
+        heading[20:40] += np.pi  # against the lane
+        lane, s, d = _node_lanes(graph, pts, heading, CFG)
+        err = CFG.lane_max_heading_error
+        want = graph.index.lookup(pts, heading, max_heading_error=err)
+        miss = want.lane < 0
+        wide = graph.index.lookup(pts[miss], heading[miss], max_offset=CFG.lane_fallback_max_offset,
+                                  max_heading_error=err)
+        for got, w, f in ((lane, want.lane, wide.lane), (s, want.s, wide.s), (d, want.d, wide.d)):
+            w = w.copy()
+            w[miss] = f
+            np.testing.assert_array_equal(got, w)
+        assert 0 < miss.mean() and (lane >= 0).mean() > 0.5
+
+
 # ---- configuration ---------------------------------------------------------------------------
 
 

@@ -382,6 +382,21 @@ def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: Tre
     return lane, s, d
 
 
+def _end_samples_feasible(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, p1: np.ndarray,
+                          v1: np.ndarray, dur: np.ndarray, valid: np.ndarray, cfg: TreeConfig) -> np.ndarray:
+    """``[n, C]`` whether the ``valid`` candidate edges pass the limits at their first sample
+    (t = 0) and, for edges that run the whole stage, their last one: the same values
+    :func:`hermite_edges` computes there, so a candidate failing this is infeasible."""
+    kmax = float(cfg.max_curvature)
+    ok, pending, cross_sq, v1_sq = _kernels.end_samples_feasible(
+        pos, speed, u_node, p1, v1, dur, valid, float(cfg.stage_duration),
+        float(cfg.max_longitudinal_acceleration), float(cfg.max_lateral_acceleration), kmax,
+        float(cfg.curvature_min_speed) ** 2)
+    if len(pending):  # the curvature at the last sample, with numpy's power
+        ok.ravel()[pending[~(cross_sq <= kmax * kmax * v1_sq ** 3)]] = False
+    return ok
+
+
 _HASH = np.array([1, 1000003, 998244353, 2654435761, 7919 * 104729], np.int64)
 
 
@@ -449,12 +464,7 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
                                                       d_lane, centre, tangent, off, cs, ca, co, tau)
     # Exact checks of the first and last samples (cheap, [n, C]) rule out most infeasible
     # candidates before any edge is sampled.
-    kmax = float(cfg.max_curvature)
-    ok, pending, cross_sq, v1_sq = _kernels.end_samples_feasible(
-        pos, speed, u_node, p1, v1, dur, valid, tau, float(cfg.max_longitudinal_acceleration),
-        float(cfg.max_lateral_acceleration), kmax, float(cfg.curvature_min_speed) ** 2)
-    if len(pending):
-        ok.ravel()[pending[~(cross_sq <= kmax * kmax * v1_sq ** 3)]] = False
+    ok = _end_samples_feasible(pos, speed, u_node, p1, v1, dur, valid, cfg)
     # Ranking, duplicates (same node, terminal and arrival: the best key is kept) dropped.
     u = rng.random((n, na + 3 + 3 * na))
     rank, kept = _kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, off, cs, ca, co, 1.0 / _QUANTUM, _HASH)
