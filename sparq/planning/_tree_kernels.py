@@ -11,7 +11,10 @@ definitions. Two things deliberately stay in numpy, outside the kernels:
 - ``arctan2`` (numpy's vectorised version may differ from the C library's in the last bit).
 
 The kernels therefore return the operands of those calls and :mod:`sparq.planning.tree`
-finishes the job.
+finishes the job. Sorting and searching are short hand-written loops (insertion sort,
+bisection) rather than numpy's ``sort``/``argsort``/``searchsorted``, which take seconds to
+compile; the arrays are a few dozen entries long. The test suite checks every kernel against
+the numpy definition it replaces.
 """
 
 from __future__ import annotations

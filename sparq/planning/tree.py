@@ -282,11 +282,12 @@ def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray
     ``curvature_min_speed``: at higher speed a turn of the velocity by more than pi/2 between
     samples needs ``|acceleration| > sqrt(max_lon^2 + max_lat^2)`` at a sample, which the
     acceleration limits reject anyway."""
-    p0, v0, p1, v1 = (np.ascontiguousarray(a, np.float64).reshape(-1, 2) for a in (p0, v0, p1, v1))
-    K = cfg.steps_per_stage
-    dur_raw = np.ascontiguousarray(duration, np.float64).reshape(-1)
+    p0, v0, p1, v1 = (np.ascontiguousarray(a) for a in np.broadcast_arrays(
+        *(np.asarray(a, np.float64).reshape(-1, 2) for a in (p0, v0, p1, v1))))
+    E, K = len(p0), cfg.steps_per_stage
+    dur_raw, h0 = (np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float64).reshape(-1), (E,)))
+                   for a in (duration, start_heading))
     dur = np.maximum(dur_raw, 1e-9)
-    h0 = np.asarray(start_heading, np.float64).reshape(-1)
     # Position, velocity and acceleration of both axes at the sample times as one product of
     # the coefficients [2E, 4] (rows: x of every edge, then y) with the powers of t.
     coef = _kernels.hermite_coefficients(p0, v0, p1, v1, dur)
