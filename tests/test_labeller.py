@@ -143,3 +143,20 @@ def test_fast_matches_reference_on_synthetic_scenes():
 def test_fast_matches_reference_on_500_synthetic_scenes(chunk):
     for sc, plans in _synthetic_cases(range(1000 + 50 * chunk, 1000 + 50 * (chunk + 1))):
         _check_against_reference(sc, plans)
+
+
+def test_planning_and_labelling_do_not_keep_maps_alive():
+    """Lane graphs, route frames and rasters are memoised per map; a generator that labels
+    thousands of scenes must not keep their maps (and all that) in memory."""
+    import gc
+    import weakref
+
+    from sparq.planning.tree import TreeConfig, build_tree
+    sc = make_scene(straight_road(2), (0.0, 0.0, 0.0, 10.0), agents=[((30.0, 0.0, 0.0, 5.0), VEHICLE)])
+    lab = Labeller(sc, build_tree(sc, TreeConfig.from_conf(load_conf("planner/tree"))), CFG)
+    lab.labels()
+    lab.with_agent(np.array([20.0, 3.5, 0.0, 5.0, 0.0, 4.5, 1.9]), VEHICLE)
+    ref = weakref.ref(sc.map)
+    del sc, lab
+    gc.collect()
+    assert ref() is None

@@ -27,7 +27,7 @@ from functools import cached_property
 import numpy as np
 from numba import njit
 
-from sparq.scene.geometry import LaneIndex
+from sparq.scene.geometry import LaneIndex, MapWeakRef
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
 
@@ -118,11 +118,12 @@ def _chain_polyline(lane_xy: np.ndarray, lane_offsets: np.ndarray, lanes: np.nda
     return xy, cum, seg_dir, tangent
 
 
-class LaneGraph:
-    """A map's lane index, straightest successors and memoised successor chains."""
+class LaneGraph(MapWeakRef):
+    """A map's lane index, straightest successors and memoised successor chains (the map is held
+    weakly: graphs are memoised per map)."""
 
     def __init__(self, m: MapData, lane_index: LaneIndex | None = None) -> None:
-        self.map = m
+        self._hold(m)
         self.index = lane_index if lane_index is not None else LaneIndex(m)
         L = m.num_lanes
         off = m.lane_offsets

@@ -15,6 +15,7 @@ polyline projection uses a compiled grid search (:mod:`sparq.scene.kernels`); th
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,11 +152,29 @@ class LaneMatch:
     heading_error: np.ndarray  # |wrap(point heading - lane heading)| (0 when no heading given)
 
 
-class LaneIndex:
+class MapWeakRef:
+    """Holds a map weakly (``self.map``): derived structures are memoised per map in weak-keyed
+    caches, and a strong reference from the cached value would keep every map alive."""
+
+    _map_ref: weakref.ref
+
+    def _hold(self, m: MapData) -> None:
+        self._map_ref = weakref.ref(m)
+
+    @property
+    def map(self) -> MapData:
+        m = self._map_ref()
+        if m is None:
+            raise ReferenceError(f"{type(self).__name__}: its map no longer exists (keep a reference to the map "
+                                 "while using what was derived from it)")
+        return m
+
+
+class LaneIndex(MapWeakRef):
     """Vectorised lane look-up for many points at once over all lanes of a map."""
 
     def __init__(self, m: MapData, k: int = 12) -> None:
-        self.map = m
+        self._hold(m)
         self.k = min(k, len(m.lane_xy))
         self.tree = cKDTree(m.lane_xy)
         self.vertex_lane = m.lane_index
