@@ -20,10 +20,11 @@ $(STAMP): pyproject.toml
 QUICKSTART := data/quickstart
 
 # The main job on the embedded default: a gallery of the synthetic world, the quickstart
-# dataset (generated once), then training and testing SPARQ on it.
+# dataset (generated once: a rerun only checks that it is complete and of the current config),
+# then training and testing SPARQ on it.
 demo: setup
 	MPLBACKEND=Agg $(PY) -m sparq.viz.gallery --out docs/images/synthetic_gallery.png
-	@test -f $(QUICKSTART)/manifest.json || $(PY) generate.py +dataset=quickstart out_dir=$(QUICKSTART)
+	$(PY) generate.py +dataset=quickstart out_dir=$(QUICKSTART)
 	MPLBACKEND=Agg $(PY) train.py +experiment=quickstart
 
 test: setup

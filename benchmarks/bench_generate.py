@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -61,6 +62,8 @@ def main() -> None:
               f"{r['bytes_per_sample']:13.0f}")
     print(f"paper scale (60 000 x 25 + 60 000 x 1 = 1.56 M samples) with {a.jobs} processes on this machine: "
           f"{total_s / 3600:.2f} h, {total_b / 1e9:.1f} GB")
+    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # KiB on Linux
+    print(f"largest resident memory of one generator process: {rss:.0f} MiB")
 
 
 if __name__ == "__main__":

@@ -126,6 +126,18 @@ def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_dataset(small_datas
     assert not [p for p in out.glob("*/.*") if p.name.endswith(".partial")]  # leftovers cleaned
 
 
+def test_resuming_with_another_config_is_refused_and_leaves_the_shards(small_dataset, tmp_path):
+    import shutil
+    out = tmp_path / "ds"
+    shutil.copytree(small_dataset, out)
+    before = digests(out)
+    with pytest.raises(ConfigError, match=r"planner\.rules\.progression\.clip: 40\.0 -> 20\.0"):
+        generate(make_cfg(out, *SMALL, "planner.rules.progression.clip=20.0"))
+    assert digests(out) == before
+    generate(make_cfg(out, *SMALL))  # the same config resumes (nothing left to do)
+    assert digests(out) == before
+
+
 @pytest.mark.parametrize("override,key", [("dataset.num_scenes=0", "num_scenes"),
                                           ("dataset.failures_per_scene=0", "failures_per_scene"),
                                           ("dataset.job=2", "dataset.job"),

@@ -251,6 +251,7 @@ def generate(cfg: DictConfig) -> dict[str, Any]:
     cfg, groups = fit_to_source(cfg, source)
     ds = cfg.dataset
     out_dir = Path(cfg.out_dir)
+    claim_out_dir(out_dir, cfg)
     shards = job_shards(ds, groups)
     todo = [sh for sh in shards if not shard_complete(sh.path(out_dir))]
     pipe = build_pipeline(cfg, source) if todo else None
@@ -275,12 +276,41 @@ def generate(cfg: DictConfig) -> dict[str, Any]:
                "seconds": round(elapsed, 3), "samples_per_s": round(total / elapsed, 2) if elapsed > 0 else None,
                "timings": pipe.timings if pipe else {}}
     jobs_dir = out_dir / "jobs"
-    jobs_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(jobs_dir / "config.yaml", OmegaConf.to_yaml(_without_job_keys(cfg)))
     atomic_write_text(jobs_dir / f"job-{int(ds.job)}-of-{int(ds.num_jobs)}.json", json.dumps(summary, indent=1))
     if all(shard_complete(sh.path(out_dir)) for sh in plan_shards(ds, groups)):
         write_manifest(out_dir, cfg)
     return summary
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
+    """Record the dataset's config in ``out_dir/jobs/config.yaml``, or check that the dataset
+    already there was generated with the same one (``out_dir`` and the job keys aside): resuming
+    with another config would mix incompatible shards, so it is refused, naming the keys."""
+    path = out_dir / "jobs" / "config.yaml"
+    current = _without_job_keys(cfg)
+    if path.exists():
+        old = _flat(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
+        new = _flat(OmegaConf.to_container(current, resolve=True))
+        old.pop("out_dir", None)
+        new.pop("out_dir", None)
+        diff = sorted(k for k in old.keys() | new.keys() if old.get(k, "<absent>") != new.get(k, "<absent>"))
+        if diff:
+            shown = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff[:6])
+            more = f" (and {len(diff) - 6} more)" if len(diff) > 6 else ""
+            raise ConfigError(f"{path}: the dataset in {out_dir} was generated with another config ({shown}{more}); "
+                              "use a new out_dir, or delete that one to regenerate it")
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, OmegaConf.to_yaml(current))
 
 
 def _without_job_keys(cfg: DictConfig) -> DictConfig:
