@@ -24,7 +24,7 @@ model:
     plan_layers: 1
     decoder_layers: 1
   head:
-    class_weights: [1.0, 1.5, 2.5]     # Safe, Risky, Critical: Critical recall matters most
+    class_weights: [1.0, 1.5, 3.5]     # Safe, Risky, Critical: Critical recall matters most (2.5: 0.84)
   optimizer:
     lr: 2.0e-3
 
