@@ -164,19 +164,19 @@ def test_projection_is_exact_near_folds_and_uneven_spacing():
     np.testing.assert_allclose(fast.d, ref.d, atol=1e-9)
 
 
-def test_compiled_distance_transform_equals_scipy():
+def test_compiled_signed_margin_equals_scipy_distance_transforms():
     from scipy import ndimage
 
-    from sparq.scene.kernels import squared_edt
+    from sparq.scene.kernels import signed_margin
     rng = np.random.default_rng(0)
-    for _ in range(100):
+    for _ in range(150):
         nx, ny = rng.integers(1, 50, 2)
         m = rng.random((nx, ny)) < rng.uniform(0.05, 0.95)
-        for value in (True, False):
-            sel = m if value else ~m
-            if sel.all() or not sel.any():
-                continue
-            np.testing.assert_array_equal(np.sqrt(squared_edt(m, value)), ndimage.distance_transform_edt(sel))
+        if m.all() or not m.any():
+            continue
+        d_in, d_out = ndimage.distance_transform_edt(m), ndimage.distance_transform_edt(~m)
+        expected = np.clip(np.where(m, d_in - 0.5, 0.5 - d_out) * 0.25, -2.0, 2.0)
+        np.testing.assert_allclose(signed_margin(m, 0.25, 2.0), expected, rtol=0, atol=1e-12)
 
 
 def test_margin_lookup_is_bilinear_in_the_cell_centres():

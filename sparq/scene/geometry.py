@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sparq.scene.kernels import bilinear, fill_rings, nearest_segments, segment_grid, squared_edt
+from sparq.scene.kernels import bilinear, fill_rings, nearest_segments, segment_grid, signed_margin
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
 
@@ -387,12 +387,9 @@ class DrivableArea:
         padded = np.full((nx + 2, ny + 2), -self.clip)
         has_in, has_out = inside.any(), not inside.all()
         if has_in and has_out:
-            # d_in is 0 on outside cells and d_out on inside ones: d_in - 0.5 inside, 0.5 - d_out outside.
-            sdf = np.sqrt(squared_edt(inside, True))  # == ndimage.distance_transform_edt(inside)
-            sdf -= np.sqrt(squared_edt(inside, False))  # == ndimage.distance_transform_edt(~inside)
-            sdf += 0.5 - inside
-            sdf *= self.resolution
-            np.clip(sdf, -self.clip, self.clip, out=padded[1:-1, 1:-1])
+            # (d_in - 0.5) * resolution inside, (0.5 - d_out) * resolution outside, d_in / d_out the
+            # exact Euclidean distances (in cells) to the nearest cell of the other kind
+            padded[1:-1, 1:-1] = signed_margin(inside, self.resolution, self.clip)
         elif has_in:
             padded[1:-1, 1:-1] = self.clip
         self._padded = padded

@@ -166,38 +166,6 @@ def _lower_envelope(f: np.ndarray, n: int, d: np.ndarray, v: np.ndarray, z: np.n
 
 
 @njit(cache=True)
-def squared_edt(mask: np.ndarray, value: bool) -> np.ndarray:
-    """``[nx, ny]`` squared Euclidean distance (in cells) of every cell whose ``mask`` equals
-    ``value`` to the nearest cell where it does not (0 on those cells; about ``1e12`` when there
-    is none), exactly as ``scipy.ndimage.distance_transform_edt`` squared."""
-    nx, ny = mask.shape
-    g = np.empty((nx, ny))
-    for i in range(nx):  # along y: distance to the nearest other cell in the same column
-        run = _FAR
-        for j in range(ny):
-            run = 0.0 if mask[i, j] != value else run + 1.0
-            g[i, j] = run
-        run = _FAR
-        for j in range(ny - 1, -1, -1):
-            run = 0.0 if mask[i, j] != value else run + 1.0
-            if run < g[i, j]:
-                g[i, j] = run
-        for j in range(ny):
-            g[i, j] = g[i, j] * g[i, j] if g[i, j] < _FAR else _FAR
-    out = np.empty((nx, ny))
-    n = nx
-    f, d = np.empty(n), np.empty(n)
-    v, z = np.empty(n, np.int64), np.empty(n + 1)
-    for j in range(ny):  # along x: the lower envelope of the column distances
-        for i in range(nx):
-            f[i] = g[i, j]
-        _lower_envelope(f, n, d, v, z)
-        for i in range(nx):
-            out[i, j] = d[i]
-    return out
-
-
-@njit(cache=True)
 def fill_rings(xy: np.ndarray, offsets: np.ndarray, rings: np.ndarray, ox: float, oy: float, h: float,
                nx: int, ny: int) -> np.ndarray:
     """``[nx, ny]`` cells whose centre lies inside at least one of ``rings`` (non-zero winding),
@@ -243,3 +211,60 @@ def fill_rings(xy: np.ndarray, offsets: np.ndarray, rings: np.ndarray, ox: float
                 for row in range(key0 - col * width, key1 - col * width):
                     inside[col, row] = True
     return inside
+
+
+_BLOCK = 8  # columns gathered together for the strided pass (one cache line of float64)
+
+
+@njit(cache=True)
+def signed_margin(inside: np.ndarray, resolution: float, clip: float) -> np.ndarray:
+    """``[nx, ny]`` signed distance (m) of every cell centre to the boundary between inside and
+    outside cells, clipped to ``+-clip``: ``(d_in - 0.5) * resolution`` inside and ``(0.5 - d_out)
+    * resolution`` outside, ``d_in`` / ``d_out`` the exact Euclidean distances (in cells) to the
+    nearest cell of the other kind, as ``scipy.ndimage.distance_transform_edt`` gives them: along
+    y by two scans, then along x by the lower envelope of parabolas (Felzenszwalb & Huttenlocher),
+    both transforms in one pass. The mask must hold both kinds."""
+    nx, ny = inside.shape
+    g_in = np.empty((nx, ny))  # squared distance along y to the nearest outside cell
+    g_out = np.empty((nx, ny))  # ... to the nearest inside cell
+    for i in range(nx):
+        r_in, r_out = _FAR, _FAR
+        for j in range(ny):
+            if inside[i, j]:
+                r_in, r_out = r_in + 1.0, 0.0
+            else:
+                r_in, r_out = 0.0, r_out + 1.0
+            g_in[i, j], g_out[i, j] = r_in, r_out
+        r_in, r_out = _FAR, _FAR
+        for j in range(ny - 1, -1, -1):
+            if inside[i, j]:
+                r_in, r_out = r_in + 1.0, 0.0
+            else:
+                r_in, r_out = 0.0, r_out + 1.0
+            a = min(g_in[i, j], r_in)
+            b = min(g_out[i, j], r_out)
+            g_in[i, j] = a * a if a < _FAR else _FAR
+            g_out[i, j] = b * b if b < _FAR else _FAR
+    out = np.empty((nx, ny))
+    f_in, f_out = np.empty((_BLOCK, nx)), np.empty((_BLOCK, nx))
+    d_in, d_out = np.empty(nx), np.empty(nx)
+    v, z = np.empty(nx, np.int64), np.empty(nx + 1)
+    for j0 in range(0, ny, _BLOCK):
+        nb = min(_BLOCK, ny - j0)
+        for i in range(nx):  # gather a block of columns (contiguous in j)
+            for b in range(nb):
+                f_in[b, i] = g_in[i, j0 + b]
+                f_out[b, i] = g_out[i, j0 + b]
+        for b in range(nb):
+            _lower_envelope(f_in[b], nx, d_in, v, z)
+            _lower_envelope(f_out[b], nx, d_out, v, z)
+            for i in range(nx):
+                if inside[i, j0 + b]:
+                    m = (math.sqrt(d_in[i]) - 0.5) * resolution
+                else:
+                    m = (0.5 - math.sqrt(d_out[i])) * resolution
+                f_in[b, i] = min(max(m, -clip), clip)
+        for i in range(nx):
+            for b in range(nb):
+                out[i, j0 + b] = f_in[b, i]
+    return out
