@@ -62,6 +62,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sparq.config import require
 from sparq.planning.collision_kernel import box_distances, collision_pairs
+from sparq.planning.map_rules_kernel import state_terms, worst_over_steps
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans
 from sparq.scene.geometry import DrivableArea, PolylineIndex
 from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene, wrap_angle
@@ -417,15 +418,6 @@ def footprint_corners(xy: np.ndarray, heading: np.ndarray, length: float, width:
     return np.stack([xy[..., 0:1] + c * lx - s * ly, xy[..., 1:2] + s * lx + c * ly], axis=-1)
 
 
-def _corner_planes(xy: np.ndarray, heading: np.ndarray, length: float,
-                   width: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`footprint_corners` of centres ``xy [M, 2]`` as coordinate planes ``x, y [4, M]``."""
-    c, s = np.cos(heading), np.sin(heading)
-    lx = (0.5 * length * np.array([1.0, 1.0, -1.0, -1.0]))[:, None]
-    ly = (0.5 * width * np.array([1.0, -1.0, -1.0, 1.0]))[:, None]
-    return xy[:, 0] + (c * lx - s * ly), xy[:, 1] + (s * lx + c * ly)
-
-
 def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
                       cfg: RuleConfig) -> DrivableArea:
     """A drivable-area raster of map ``m`` covering every footprint of ``traj [N, T+1, 6]`` with
@@ -532,15 +524,15 @@ class MapRules:
         new, index = distinct_states(traj)
         states = traj[new]
         xy, heading, speed = states[:, PX:PY + 1], states[:, PHEADING], states[:, PSPEED]
-        s, d, rh = rf.project(xy)  # route projection of the centres
-        limit = rf.speed_limit[rf.lane_position(s)]
-        terms = np.empty((4, len(states)))
-        terms[0] = area.margin_xy(*_corner_planes(xy, heading, length, width)).min(axis=0)  # offroad
-        terms[1] = limit + cfg.speed_tolerance - speed  # speed limit
-        terms[2] = cfg.centerline_tolerance - np.abs(d)  # route centerline distance
-        herr = np.abs(wrap_angle(heading - rh))
-        terms[3] = np.where(speed > cfg.alignment_min_speed, cfg.alignment_tolerance - herr, np.inf)
-        worst = np.take(terms, index[:, 1:], axis=1).min(axis=2)  # [4, N] over the steps 1..T
+        # route projection, speed limit and the per-step terms of each state, then the worst
+        # step of each plan (compiled: sparq.planning.map_rules_kernel)
+        ix = rf.index
+        s, rh, limit, terms = state_terms(
+            np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), np.ascontiguousarray(heading),
+            np.ascontiguousarray(speed), *ix.grid_args(), rf.cum, rf.seg_ds, rf.vertex_heading, rf.seg_dheading,
+            rf.lane_start_s, np.asarray(rf.speed_limit, np.float64), *area.raster_args(), length, width,
+            cfg.speed_tolerance, cfg.centerline_tolerance, cfg.alignment_tolerance, cfg.alignment_min_speed)
+        worst = worst_over_steps(terms, index)  # [4, N] over the steps 1..T
         rho[:, OFFROAD - 1] = worst[0]
         rho[:, SPEED_LIMIT - 1] = worst[1]
         rho[:, ROUTE_CENTERLINE_DISTANCE - 1] = worst[2]

@@ -126,9 +126,13 @@ class PolylineIndex:
         """Foot point of points ``[M, 2]``: segment index, position ``t`` on it in [0, 1] and the
         signed lateral offset (positive to the left), as :meth:`project` without the rest."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        return nearest_segments(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), *self._a,
-                                *self._b, float(self.origin[0]), float(self.origin[1]), self.cell, *self.shape,
-                                *self._grid)
+        return nearest_segments(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), *self.grid_args())
+
+    def grid_args(self) -> tuple:
+        """The segments and their grid, as :func:`sparq.scene.kernels.nearest_segments` takes them
+        after the points (for compiled callers)."""
+        return (*self._a, *self._b, float(self.origin[0]), float(self.origin[1]), self.cell, *self.shape,
+                *self._grid)
 
     def interpolate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``[M, 2]`` and tangent headings ``[M]`` at arc lengths ``s`` (clamped)."""
@@ -410,13 +414,19 @@ class DrivableArea:
         p = np.asarray(points, dtype=np.float64)
         return self.margin_xy(p[..., 0], p[..., 1])
 
+    def raster_args(self) -> tuple:
+        """The padded margin raster and its placement, as :func:`sparq.scene.kernels.bilinear`
+        takes them (points aside), and the margin outside the rectangle (``-clip``), for compiled
+        callers."""
+        return (self._padded, float(self.origin[0]), float(self.origin[1]), self.resolution, int(self.n[0]),
+                int(self.n[1]), -self.clip)
+
     def margin_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """:meth:`margin` of points given as coordinate arrays ``x, y [...]``: bilinear in the
         cell-centre values (:func:`sparq.scene.kernels.bilinear`), ``-clip`` outside the rectangle."""
         x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
-        val = bilinear(self._padded, float(self.origin[0]), float(self.origin[1]), self.resolution,
-                       int(self.n[0]), int(self.n[1]), np.ascontiguousarray(x).ravel(),
-                       np.ascontiguousarray(y).ravel(), -self.clip)
+        *raster, outside = self.raster_args()
+        val = bilinear(*raster, np.ascontiguousarray(x).ravel(), np.ascontiguousarray(y).ravel(), outside)
         return val.reshape(x.shape)
 
     def contains(self, points: np.ndarray) -> np.ndarray:

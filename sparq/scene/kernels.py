@@ -112,29 +112,34 @@ def nearest_segments(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndar
     return seg, tt, dd
 
 
+@njit(cache=True, inline="always")
+def bilinear_at(padded: np.ndarray, ox: float, oy: float, h: float, nx: int, ny: int, x: float, y: float,
+                outside_value: float) -> float:
+    """:func:`bilinear` at one point."""
+    ux = (x - ox) / h
+    uy = (y - oy) / h
+    if ux < 0.0 or ux > nx or uy < 0.0 or uy > ny:
+        return outside_value
+    gx = min(max(ux + 0.5, 0.0), nx + 0.999)
+    gy = min(max(uy + 0.5, 0.0), ny + 0.999)
+    ix, iy = int(gx), int(gy)
+    fx, fy = gx - ix, gy - iy
+    s00, s01 = padded[ix, iy], padded[ix, iy + 1]
+    s10, s11 = padded[ix + 1, iy], padded[ix + 1, iy + 1]
+    v0 = s00 + fx * (s10 - s00)
+    v1 = s01 + fx * (s11 - s01)
+    return v0 + fy * (v1 - v0)
+
+
 @njit(cache=True)
 def bilinear(padded: np.ndarray, ox: float, oy: float, h: float, nx: int, ny: int, x: np.ndarray, y: np.ndarray,
              outside_value: float) -> np.ndarray:
     """Bilinear look-up of raster cells ``padded [nx + 2, ny + 2]`` (a one-cell border around
     ``nx x ny`` cells of size ``h`` from ``(ox, oy)``) at points ``x, y [M]``; points outside the
     ``nx x ny`` rectangle get ``outside_value``."""
-    m = x.shape[0]
-    out = np.empty(m)
-    for k in range(m):
-        ux = (x[k] - ox) / h
-        uy = (y[k] - oy) / h
-        if ux < 0.0 or ux > nx or uy < 0.0 or uy > ny:
-            out[k] = outside_value
-            continue
-        gx = min(max(ux + 0.5, 0.0), nx + 0.999)
-        gy = min(max(uy + 0.5, 0.0), ny + 0.999)
-        ix, iy = int(gx), int(gy)
-        fx, fy = gx - ix, gy - iy
-        s00, s01 = padded[ix, iy], padded[ix, iy + 1]
-        s10, s11 = padded[ix + 1, iy], padded[ix + 1, iy + 1]
-        v0 = s00 + fx * (s10 - s00)
-        v1 = s01 + fx * (s11 - s01)
-        out[k] = v0 + fy * (v1 - v0)
+    out = np.empty(x.shape[0])
+    for k in range(x.shape[0]):
+        out[k] = bilinear_at(padded, ox, oy, h, nx, ny, x[k], y[k], outside_value)
     return out
 
 

@@ -1,0 +1,84 @@
+"""Compiled per-state terms of the map rules (the fast path of :class:`sparq.planning.rules.MapRules`).
+
+For every distinct plan state: its route projection (arc length, lateral offset, route heading),
+the speed limit of the route lane there, and the per-step terms of ``offroad`` (the smallest
+drivable margin of the four footprint corners), ``speed_limit``, ``route_centerline_distance``
+and ``route_alignment``; then, per plan, the minimum of each term over its steps. The formulas
+are those of the numpy code they replace, in the same order of operations.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from sparq.scene.kernels import bilinear_at, nearest_segments
+
+
+@njit(cache=True, inline="always")
+def _wrap(a: float) -> float:
+    """:func:`sparq.scene.model.wrap_angle` of one angle: (-pi, pi]."""
+    w = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if w == -math.pi else w
+
+
+@njit(cache=True)
+def state_terms(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray,
+                ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray, gx0: float, gy0: float, cell: float,
+                gnx: int, gny: int, gstart: np.ndarray, gitems: np.ndarray,
+                cum: np.ndarray, seg_ds: np.ndarray, vertex_heading: np.ndarray, seg_dheading: np.ndarray,
+                lane_start_s: np.ndarray, lane_limit: np.ndarray,
+                padded: np.ndarray, ox: float, oy: float, res: float, rnx: int, rny: int, outside_margin: float,
+                length: float, width: float, speed_tolerance: float, centerline_tolerance: float,
+                alignment_tolerance: float, alignment_min_speed: float):
+    """``(s, route heading, limit [M], terms [4, M])`` of states ``x, y, heading, speed [M]``:
+    terms offroad, speed_limit, route_centerline_distance, route_alignment (``inf`` where the
+    state is not faster than ``alignment_min_speed``)."""
+    M = x.shape[0]
+    seg, t, d = nearest_segments(x, y, ax, ay, bx, by, gx0, gy0, cell, gnx, gny, gstart, gitems)
+    s = np.empty(M)
+    rh = np.empty(M)
+    limit = np.empty(M)
+    terms = np.empty((4, M))
+    R = lane_start_s.shape[0]
+    lx = (0.5 * length, 0.5 * length, -0.5 * length, -0.5 * length)
+    ly = (0.5 * width, -0.5 * width, -0.5 * width, 0.5 * width)
+    for m in range(M):
+        k = seg[m]
+        s[m] = cum[k] + t[m] * seg_ds[k]
+        rh[m] = _wrap(vertex_heading[k] + seg_dheading[k] * t[m])
+        lane = 0  # the route lane at s: the last one starting at or before it (first/last beyond the ends)
+        while lane + 1 < R and lane_start_s[lane + 1] <= s[m]:
+            lane += 1
+        limit[m] = lane_limit[lane]
+        c, sn = math.cos(heading[m]), math.sin(heading[m])
+        margin = math.inf
+        for q in range(4):
+            px = x[m] + (c * lx[q] - sn * ly[q])
+            py = y[m] + (sn * lx[q] + c * ly[q])
+            margin = min(margin, bilinear_at(padded, ox, oy, res, rnx, rny, px, py, outside_margin))
+        terms[0, m] = margin
+        terms[1, m] = limit[m] + speed_tolerance - speed[m]
+        terms[2, m] = centerline_tolerance - abs(d[m])
+        if speed[m] > alignment_min_speed:
+            terms[3, m] = alignment_tolerance - abs(_wrap(heading[m] - rh[m]))
+        else:
+            terms[3, m] = math.inf
+    return s, rh, limit, terms
+
+
+@njit(cache=True)
+def worst_over_steps(terms: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``[K, N]`` minimum over steps ``1..T`` of each term row ``terms [K, M]``, state
+    ``index [N, T + 1]`` at each plan step."""
+    K, N, T1 = terms.shape[0], index.shape[0], index.shape[1]
+    out = np.full((K, N), math.inf)
+    for n in range(N):
+        for t in range(1, T1):
+            i = index[n, t]
+            for k in range(K):
+                if terms[k, i] < out[k, n]:
+                    out[k, n] = terms[k, i]
+    return out
