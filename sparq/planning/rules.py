@@ -38,7 +38,8 @@ heading whichever adjacent segment holds it. Points are projected exactly with a
 Rules 2-7 depend only on the map, the route, the lights and the plans, never on the agents:
 :class:`MapRules` computes them once per (scene map, plans) for reuse across failures. Their
 per-step terms are evaluated once per *distinct* plan state (:func:`distinct_states`: a tree's
-plans share their first stage, ~16 instead of 256 states per stage-1 step) and gathered back.
+plans share their first stage, ~16 instead of 256 states per stage-1 step) and gathered back, in
+one compiled pass (:mod:`sparq.planning.map_rules_kernel`).
 The drivable-area raster covers the plans' footprints (:func:`drivable_area_for`).
 
 The collision rule is kept per agent (:func:`collision_per_agent`, ``[N, A]``) so that removing or
