@@ -27,6 +27,7 @@ from functools import cached_property
 import numpy as np
 from numba import njit
 
+from sparq.planning._tree_kernels import lane_lookup
 from sparq.scene.geometry import LaneIndex, MapWeakRef
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
@@ -150,6 +151,30 @@ class LaneGraph(MapWeakRef):
         to the next (the last entry, after which no segment starts, is 0)."""
         d = np.diff(self.map.lane_xy, axis=0)
         return np.append(np.arctan2(d[:, 1], d[:, 0]), 0.0)
+
+    def nearest_vertices(self, points: np.ndarray) -> np.ndarray:
+        """``[M, k]`` the ``LaneIndex``'s k nearest centerline vertices of each point."""
+        index = self.index
+        return np.asarray(index.tree.query(points, k=index.k)[1], np.int64).reshape(len(points), -1)
+
+    def lookup_tables(self) -> tuple:
+        """The map's lane tables as the compiled lane look-up
+        (``sparq.planning._tree_kernels.lane_lookup``) takes them after the points, headings and
+        nearest vertices."""
+        index, m = self.index, self.map
+        return (index.vertex_lane, index.lane_first, index.lane_last, m.lane_xy, self.segment_heading,
+                index.vertex_s, m.lane_width)
+
+    def match(self, points: np.ndarray, headings: np.ndarray, max_offset: float, max_heading_error: float,
+              heading_weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Lane, arc length and signed offset ``[M]`` of points with headings (-1 / nan where
+        none): :meth:`LaneIndex.lookup` (foot point inside the lane), compiled."""
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+        hdg = np.ascontiguousarray(headings, dtype=np.float64).reshape(-1)
+        if len(pts) == 0:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+        return lane_lookup(pts, hdg, self.nearest_vertices(pts), *self.lookup_tables(), float(max_offset),
+                           float(max_heading_error), float(heading_weight))
 
     def next_lane(self, lane: int, route: tuple[int, ...] = ()) -> int:
         """The lane after ``lane``: the route's next lane when the route continues through

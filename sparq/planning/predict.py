@@ -119,18 +119,17 @@ def predict_states(states: np.ndarray, types: np.ndarray, graph: LaneGraph,
     vehicle = np.flatnonzero((types == VEHICLE) & (speed >= cfg.lane_keep_min_speed))
     if len(vehicle) == 0 or graph.map.num_lanes == 0:
         return out
-    match = graph.index.lookup(pos[vehicle], heading[vehicle], max_offset=cfg.lane_max_offset,
-                               max_heading_error=cfg.lane_max_heading_error,
-                               heading_weight=cfg.lane_heading_weight)
-    on_lane = match.lane != NO_LANE
+    lane, s0, d0 = graph.match(pos[vehicle], heading[vehicle], cfg.lane_max_offset, cfg.lane_max_heading_error,
+                               cfg.lane_heading_weight)  # LaneIndex.lookup, compiled
+    on_lane = lane != NO_LANE
     if not on_lane.any():
         return out
     idx = vehicle[on_lane]
-    lanes, chain_of = np.unique(match.lane[on_lane], return_inverse=True)
+    lanes, chain_of = np.unique(lane[on_lane], return_inverse=True)
     batch = ChainBatch([graph.chain(int(ln), cfg.successor_lookahead, int(cfg.successor_max_lanes))
                         for ln in lanes])
-    s = match.s[on_lane][:, None] + speed[idx][:, None] * t[None, :]  # [M, T]
-    d = match.d[on_lane][:, None] * np.exp(-t / cfg.offset_time_constant)[None, :]
+    s = s0[on_lane][:, None] + speed[idx][:, None] * t[None, :]  # [M, T]
+    d = d0[on_lane][:, None] * np.exp(-t / cfg.offset_time_constant)[None, :]
     centre, tangent = batch.interpolate(chain_of[:, None], s)
     normal = np.stack([-np.sin(tangent), np.cos(tangent)], axis=-1)
     out[idx, :, :2] = centre + d[..., None] * normal

@@ -368,11 +368,9 @@ def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: Tre
     ask = np.flatnonzero(lane == NO_LANE)
     if len(ask) == 0:
         return lane, s, d
-    index, mp = graph.index, graph.map
     pts, hdg = pos[ask], heading[ask]
-    vi = np.asarray(index.tree.query(pts, k=index.k)[1], np.int64).reshape(len(ask), -1)
-    tables = (index.vertex_lane, index.lane_first, index.lane_last, mp.lane_xy, graph.segment_heading,
-              index.vertex_s, mp.lane_width)
+    vi = graph.nearest_vertices(pts)
+    tables = graph.lookup_tables()
     err = float(cfg.lane_max_heading_error)
     lane[ask], s[ask], d[ask] = _kernels.lane_lookup(pts, hdg, vi, *tables, np.nan, err, _HEADING_WEIGHT)
     miss = np.flatnonzero(lane[ask] == NO_LANE)
