@@ -191,3 +191,12 @@ def test_margin_lookup_is_bilinear_in_the_cell_centres():
     pts = np.stack([rng.uniform(cx[0], cx[-1], 2000), rng.uniform(cy[0], cy[-1], 2000)], 1)
     np.testing.assert_allclose(area.margin(pts), interp(pts), atol=1e-9)
     assert np.all(area.margin(np.array([[area.hi[0] + 1.0, 0.0], [0.0, area.lo[1] - 0.1]])) == -5.0)
+
+
+def test_non_finite_points_are_refused_or_give_nan():
+    poly = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 5.0]])
+    with pytest.raises(ValueError, match="not finite"):
+        PolylineIndex(poly).project(np.array([[1.0, 1.0], [np.nan, 0.0]]))
+    area = DrivableArea(straight_road(1), radius=20.0)
+    got = area.margin(np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, np.inf]]))
+    assert got[0] > 0 and np.isnan(got[1]) and got[2] == -area.clip

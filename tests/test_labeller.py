@@ -160,3 +160,13 @@ def test_planning_and_labelling_do_not_keep_maps_alive():
     del sc, lab
     gc.collect()
     assert ref() is None
+
+
+def test_non_finite_plans_are_refused_naming_the_plan():
+    sc = make_scene(straight_road(2), (0.0, 0.0, 0.0, 10.0))
+    plans = stack(make_plan(), make_plan())
+    plans[1, 7, 0] = np.nan
+    with pytest.raises(ValueError, match=r"plan\(s\) \[1\]"):
+        label_plans(sc, plans, CFG)
+    with pytest.raises(ValueError, match=r"plan\(s\) \[1\]"):
+        rule_robustness(sc, plans, np.zeros((0, plans.shape[1] - 1, 3)), CFG.rules)

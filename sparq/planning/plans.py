@@ -12,6 +12,15 @@ PLAN_COLUMNS = ("x", "y", "heading", "speed", "acceleration", "curvature")
 PLAN_DIM = 6
 
 
+def check_finite(traj: np.ndarray) -> None:
+    """Raise ``ValueError`` naming the plans (rows) of ``traj [N, T+1, 6]`` that hold NaN or inf."""
+    bad = ~np.isfinite(traj).all(axis=(1, 2)) if traj.ndim == 3 else ~np.isfinite(traj)
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise ValueError(f"plans.traj: non-finite values (NaN or inf) in plan(s) {rows[:8].tolist()}"
+                         f"{' ...' if len(rows) > 8 else ''}")
+
+
 @dataclass(frozen=True, eq=False)
 class Plans:
     """``traj [N, T+1, 6]`` (t0 and the T steps after it) with a validity ``mask [N]``.
@@ -28,6 +37,7 @@ class Plans:
             raise ValueError(f"plans.traj: expected shape [N, T+1, {PLAN_DIM}], got {self.traj.shape}")
         if self.mask.shape != self.traj.shape[:1]:
             raise ValueError(f"plans.mask: expected shape {self.traj.shape[:1]}, got {self.mask.shape}")
+        check_finite(self.traj)
 
     @property
     def num_valid(self) -> int:

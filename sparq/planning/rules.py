@@ -64,7 +64,7 @@ from omegaconf import DictConfig, OmegaConf
 from sparq.config import require
 from sparq.planning.collision_kernel import box_distances, collision_pairs
 from sparq.planning.map_rules_kernel import state_terms, worst_over_steps
-from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans
+from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans, check_finite
 from sparq.scene.geometry import DrivableArea, PolylineIndex
 from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene, wrap_angle
 
@@ -510,6 +510,7 @@ class MapRules:
                 drivable: DrivableArea | None = None) -> MapRules:
         """``traj [N, T+1, 6]``: the (valid) plans in the scene's frame."""
         traj = np.asarray(traj, dtype=np.float64)
+        check_finite(traj)
         N, T1 = traj.shape[:2]
         T = T1 - 1
         clip = cfg.clip

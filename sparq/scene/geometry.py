@@ -126,6 +126,8 @@ class PolylineIndex:
         """Foot point of points ``[M, 2]``: segment index, position ``t`` on it in [0, 1] and the
         signed lateral offset (positive to the left), as :meth:`project` without the rest."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if not np.isfinite(pts).all():
+            raise ValueError(f"points: {int((~np.isfinite(pts).all(axis=1)).sum())} of {len(pts)} are not finite")
         return nearest_segments(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), *self.grid_args())
 
     def grid_args(self) -> tuple:

@@ -118,6 +118,8 @@ def bilinear_at(padded: np.ndarray, ox: float, oy: float, h: float, nx: int, ny:
     """:func:`bilinear` at one point."""
     ux = (x - ox) / h
     uy = (y - oy) / h
+    if not (ux == ux and uy == uy):
+        return math.nan  # NaN in, NaN out (never an index from NaN)
     if ux < 0.0 or ux > nx or uy < 0.0 or uy > ny:
         return outside_value
     gx = min(max(ux + 0.5, 0.0), nx + 0.999)
