@@ -145,7 +145,6 @@ def bilinear(padded: np.ndarray, ox: float, oy: float, h: float, nx: int, ny: in
     return out
 
 
-_FAR = 1e12  # a squared distance larger than any on a raster (exact in float64 with the squares added)
 
 
 @njit(cache=True)
@@ -230,30 +229,38 @@ def signed_margin(inside: np.ndarray, resolution: float, clip: float) -> np.ndar
     * resolution`` outside, ``d_in`` / ``d_out`` the exact Euclidean distances (in cells) to the
     nearest cell of the other kind, as ``scipy.ndimage.distance_transform_edt`` gives them: along
     y by two scans, then along x by the lower envelope of parabolas (Felzenszwalb & Huttenlocher),
-    both transforms in one pass. The mask must hold both kinds."""
+    both transforms in one pass. The mask must hold both kinds.
+
+    Distances are capped at ``cap`` cells, beyond which every margin is clipped (a capped value
+    can only stand for a true distance that is at least as large), so that a row with no boundary
+    within ``cap`` cells is saturated without its envelope, and each transform's envelope is
+    built only for rows that hold cells of its kind."""
     nx, ny = inside.shape
-    g_in = np.empty((nx, ny))  # squared distance along y to the nearest outside cell
+    cap = math.ceil(clip / resolution + 0.5) + 1.0
+    cap2 = cap * cap
+    g_in = np.empty((nx, ny))  # squared distance along y to the nearest outside cell (capped)
     g_out = np.empty((nx, ny))  # ... to the nearest inside cell
     for i in range(nx):
-        r_in, r_out = _FAR, _FAR
+        r_in, r_out = cap, cap
         for j in range(ny):
             if inside[i, j]:
-                r_in, r_out = r_in + 1.0, 0.0
+                r_in, r_out = min(r_in + 1.0, cap), 0.0
             else:
-                r_in, r_out = 0.0, r_out + 1.0
+                r_in, r_out = 0.0, min(r_out + 1.0, cap)
             g_in[i, j], g_out[i, j] = r_in, r_out
-        r_in, r_out = _FAR, _FAR
+        r_in, r_out = cap, cap
         for j in range(ny - 1, -1, -1):
             if inside[i, j]:
-                r_in, r_out = r_in + 1.0, 0.0
+                r_in, r_out = min(r_in + 1.0, cap), 0.0
             else:
-                r_in, r_out = 0.0, r_out + 1.0
+                r_in, r_out = 0.0, min(r_out + 1.0, cap)
             a = min(g_in[i, j], r_in)
             b = min(g_out[i, j], r_out)
-            g_in[i, j] = a * a if a < _FAR else _FAR
-            g_out[i, j] = b * b if b < _FAR else _FAR
+            g_in[i, j] = a * a
+            g_out[i, j] = b * b
     out = np.empty((nx, ny))
     f_in, f_out = np.empty((_BLOCK, nx)), np.empty((_BLOCK, nx))
+    m_in = np.empty((_BLOCK, nx), np.bool_)
     d_in, d_out = np.empty(nx), np.empty(nx)
     v, z = np.empty(nx, np.int64), np.empty(nx + 1)
     for j0 in range(0, ny, _BLOCK):
@@ -262,16 +269,32 @@ def signed_margin(inside: np.ndarray, resolution: float, clip: float) -> np.ndar
             for b in range(nb):
                 f_in[b, i] = g_in[i, j0 + b]
                 f_out[b, i] = g_out[i, j0 + b]
+                m_in[b, i] = inside[i, j0 + b]
         for b in range(nb):
-            _lower_envelope(f_in[b], nx, d_in, v, z)
-            _lower_envelope(f_out[b], nx, d_out, v, z)
+            # a transform's envelope matters where the row holds cells of its kind and some
+            # parabola of the row (any cell's) lies below the cap
+            has_in, has_out, low_in, low_out = False, False, False, False
             for i in range(nx):
-                if inside[i, j0 + b]:
-                    m = (math.sqrt(d_in[i]) - 0.5) * resolution
+                if m_in[b, i]:
+                    has_in = True
                 else:
-                    m = (0.5 - math.sqrt(d_out[i])) * resolution
+                    has_out = True
+                low_in = low_in or f_in[b, i] < cap2
+                low_out = low_out or f_out[b, i] < cap2
+            near_in, near_out = has_in and low_in, has_out and low_out
+            if near_in:
+                _lower_envelope(f_in[b], nx, d_in, v, z)
+            if near_out:
+                _lower_envelope(f_out[b], nx, d_out, v, z)
+            for i in range(nx):
+                if m_in[b, i]:
+                    m = (math.sqrt(d_in[i]) - 0.5) * resolution if near_in else clip
+                else:
+                    m = (0.5 - math.sqrt(d_out[i])) * resolution if near_out else -clip
                 f_in[b, i] = min(max(m, -clip), clip)
         for i in range(nx):
             for b in range(nb):
                 out[i, j0 + b] = f_in[b, i]
     return out
+
+
