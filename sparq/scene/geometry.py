@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sparq.scene.kernels import bilinear, fill_rings, nearest_segments, segment_grid, signed_margin
+from sparq.scene.kernels import bilinear, fill_rings, lane_rings, nearest_segments, segment_grid, signed_margin
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
 
@@ -278,21 +278,9 @@ def lane_polygon(centerline: np.ndarray, width: float) -> np.ndarray:
 def lane_polygons(m: MapData) -> tuple[np.ndarray, np.ndarray]:
     """:func:`lane_polygon` of every lane of ``m`` at once: ring vertices ``[2 P, 2]`` (lane
     ``i``'s ring is ``xy[2 off[i]:2 off[i+1]]``, ``off = m.lane_offsets``) and ``2 off``."""
-    c = np.asarray(m.lane_xy, dtype=np.float64)
     off = np.asarray(m.lane_offsets, dtype=np.int64)
-    first, last = off[:-1], off[1:] - 1
-    tang = np.empty_like(c)  # np.gradient within each lane: central inside, one-sided at the ends
-    tang[1:-1] = (c[2:] - c[:-2]) / 2.0
-    tang[first] = c[first + 1] - c[first]
-    tang[last] = c[last] - c[last - 1]
-    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
-    normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
-    lane = np.repeat(np.arange(len(first)), np.diff(off))
-    half = (normal * np.asarray(m.lane_width, np.float64)[lane, None]) / 2
-    ring = np.empty((2 * len(c), 2))
-    k = np.arange(len(c))
-    ring[k + off[lane]] = c + half  # left boundary, forwards
-    ring[2 * off[lane + 1] - 1 - k + off[lane]] = c - half  # right boundary, backwards
+    ring = lane_rings(np.ascontiguousarray(m.lane_xy, dtype=np.float64), off,
+                      np.ascontiguousarray(m.lane_width, dtype=np.float64))
     return ring, 2 * off
 
 

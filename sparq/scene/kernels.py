@@ -298,3 +298,27 @@ def signed_margin(inside: np.ndarray, resolution: float, clip: float) -> np.ndar
     return out
 
 
+
+
+@njit(cache=True)
+def lane_rings(c: np.ndarray, off: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """``[2 P, 2]`` ring vertices of every lane strip (centerline ``c [P, 2]`` +- half the lane's
+    width along the normal; lane ``i``'s ring is ``[2 off[i], 2 off[i+1])``: left boundary
+    forwards, right boundary backwards), with the tangents of ``np.gradient`` within each lane:
+    the formulas of :func:`sparq.scene.geometry.lane_polygon`."""
+    ring = np.empty((2 * c.shape[0], 2))
+    for lane in range(off.shape[0] - 1):
+        a, b = off[lane], off[lane + 1]
+        for k in range(a, b):
+            if k == a:
+                tx, ty = c[k + 1, 0] - c[k, 0], c[k + 1, 1] - c[k, 1]
+            elif k == b - 1:
+                tx, ty = c[k, 0] - c[k - 1, 0], c[k, 1] - c[k - 1, 1]
+            else:
+                tx, ty = (c[k + 1, 0] - c[k - 1, 0]) / 2.0, (c[k + 1, 1] - c[k - 1, 1]) / 2.0
+            norm = max(math.sqrt(tx * tx + ty * ty), 1e-12)
+            tx, ty = tx / norm, ty / norm
+            hx, hy = (-ty * width[lane]) / 2, (tx * width[lane]) / 2
+            ring[k + a, 0], ring[k + a, 1] = c[k, 0] + hx, c[k, 1] + hy
+            ring[2 * b - 1 - k + a, 0], ring[2 * b - 1 - k + a, 1] = c[k, 0] - hx, c[k, 1] - hy
+    return ring
