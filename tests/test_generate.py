@@ -136,6 +136,10 @@ def test_resuming_with_another_config_is_refused_and_leaves_the_shards(small_dat
     assert digests(out) == before
     generate(make_cfg(out, *SMALL))  # the same config resumes (nothing left to do)
     assert digests(out) == before
+    (out / "jobs" / "config.yaml").write_text("dataset: [unclosed\n")
+    with pytest.raises(ConfigError, match="cannot read the recorded dataset config"):
+        generate(make_cfg(out, *SMALL))
+    assert digests(out) == before
 
 
 @pytest.mark.parametrize("override,key", [("dataset.num_scenes=0", "num_scenes"),

@@ -298,7 +298,12 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
     path = out_dir / "jobs" / "config.yaml"
     current = _without_job_keys(cfg)
     if path.exists():
-        old = _flat(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
+        try:
+            recorded = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+        except Exception as e:  # unreadable: refuse rather than guess what the shards hold
+            raise ConfigError(f"{path}: cannot read the recorded dataset config ({e}); fix or delete it, "
+                              "or use a new out_dir") from e
+        old = _flat(recorded)
         new = _flat(OmegaConf.to_container(current, resolve=True))
         old.pop("out_dir", None)
         new.pop("out_dir", None)

@@ -24,6 +24,8 @@ import math
 import numpy as np
 from numba import njit
 
+from sparq.scene.kernels import wrap_angle_at
+
 # Columns of the plan samples (kept equal to sparq.planning.plans).
 _PX, _PY, _PHEADING, _PSPEED, _PACCEL, _PCURVATURE = 0, 1, 2, 3, 4, 5
 
@@ -654,14 +656,6 @@ def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: n
 # Lane look-up
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _wrap_angle(a: float) -> float:
-    """``a`` wrapped to (-pi, pi], as :func:`sparq.scene.model.wrap_angle` (numpy's floating
-    remainder: the sign of the divisor)."""
-    w = (a + math.pi) % (2.0 * math.pi) - math.pi
-    return math.pi if w == -math.pi else w
-
-
 @njit(cache=True, error_model="numpy")
 def lane_lookup(pts: np.ndarray, headings: np.ndarray, vi: np.ndarray, vertex_lane: np.ndarray,
                 lane_first: np.ndarray, lane_last: np.ndarray, xy: np.ndarray, seg_heading: np.ndarray,
@@ -700,7 +694,7 @@ def lane_lookup(pts: np.ndarray, headings: np.ndarray, vi: np.ndarray, vertex_la
                     continue
                 if not dist <= (lane_width[ln] / 2 if math.isnan(max_offset) else max_offset):
                     continue
-                herr = abs(_wrap_angle(h - seg_heading[a]))
+                herr = abs(wrap_angle_at(h - seg_heading[a]))
                 if not herr <= max_heading_error:
                     continue
                 cost = dist + heading_weight * herr

@@ -23,6 +23,8 @@ import math
 import numpy as np
 from numba import njit
 
+from sparq.scene.kernels import wrap_angle_at
+
 # pair states after a range of steps
 NO_CONTACT, CONTACT, REAR_END = 0, 1, 2
 
@@ -63,11 +65,6 @@ def _relative_distance(ex: float, ey: float, c: float, s: float, ax: float, ay: 
                          c * cq + s * sq, c * sq - s * cq, hl, hw, ql, qw)
 
 
-@njit(cache=True, inline="always")
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 @njit(cache=True)
 def _steps(p: int, t0: int, t1: int, a: int, best: float, state: int, logic: bool,
            exy, ecos, esin, ehead, hl: float, hw: float, axy, acos, asin, ahead, ql: float, qw: float,
@@ -95,7 +92,7 @@ def _steps(p: int, t0: int, t1: int, a: int, best: float, state: int, logic: boo
             if d <= 0.0:
                 c, s = ecos[p, t], esin[p, t]
                 u = c * (axy[a, t, 0] - exy[p, t, 0]) + s * (axy[a, t, 1] - exy[p, t, 1])
-                if u < -hl and abs(_wrap(ahead[a, t] - ehead[p, t])) < rear_diff:
+                if u < -hl and abs(wrap_angle_at(ahead[a, t] - ehead[p, t])) < rear_diff:
                     state, end = REAR_END, t  # from behind: only the steps before it count
                 else:
                     state = CONTACT

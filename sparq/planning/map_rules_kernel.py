@@ -14,14 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-from sparq.scene.kernels import bilinear_at, nearest_segments
-
-
-@njit(cache=True, inline="always")
-def _wrap(a: float) -> float:
-    """:func:`sparq.scene.model.wrap_angle` of one angle: (-pi, pi]."""
-    w = (a + math.pi) % (2.0 * math.pi) - math.pi
-    return math.pi if w == -math.pi else w
+from sparq.scene.kernels import bilinear_at, nearest_segments, wrap_angle_at
 
 
 @njit(cache=True)
@@ -48,7 +41,7 @@ def state_terms(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.nda
     for m in range(M):
         k = seg[m]
         s[m] = cum[k] + t[m] * seg_ds[k]
-        rh[m] = _wrap(vertex_heading[k] + seg_dheading[k] * t[m])
+        rh[m] = wrap_angle_at(vertex_heading[k] + seg_dheading[k] * t[m])
         lane = 0  # the route lane at s: the last one starting at or before it (first/last beyond the ends)
         while lane + 1 < R and lane_start_s[lane + 1] <= s[m]:
             lane += 1
@@ -63,7 +56,7 @@ def state_terms(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.nda
         terms[1, m] = limit[m] + speed_tolerance - speed[m]
         terms[2, m] = centerline_tolerance - abs(d[m])
         if speed[m] > alignment_min_speed:
-            terms[3, m] = alignment_tolerance - abs(_wrap(heading[m] - rh[m]))
+            terms[3, m] = alignment_tolerance - abs(wrap_angle_at(heading[m] - rh[m]))
         else:
             terms[3, m] = math.inf
     return s, rh, limit, terms

@@ -139,6 +139,7 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig,
     area = drivable if drivable is not None else drivable_area_for(scene.map, traj, length, width, cfg)
     horizon = T * float(scene.dt)
     enforced_states = {LIGHT_RED, LIGHT_YELLOW} if cfg.yellow_is_red else {LIGHT_RED}
+    bounds = cfg.rule_clips()[1:]
     out = np.zeros((N, NUM_RULES - 1))
     for n in range(N):
         offroad = math.inf
@@ -174,7 +175,6 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig,
         limit0 = rf.speed_limit[_route_lane(rf, s_centre[0])]
         progression = s_centre[T] - s_centre[0] - cfg.progression_factor * limit0 * horizon
         values = (offroad, light, speed_rule, progression, centre, align)
-        bounds = cfg.rule_clips()[1:]
         out[n] = [max(-b, min(b, val)) for val, b in zip(values, bounds)]
     return out
 

@@ -10,6 +10,14 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True, inline="always")
+def wrap_angle_at(a: float) -> float:
+    """:func:`sparq.scene.model.wrap_angle` of one angle: (-pi, pi] (numpy's floating remainder,
+    the sign of the divisor)."""
+    w = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if w == -math.pi else w
+
+
 @njit(cache=True)
 def segment_grid(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray, x0: float, y0: float,
                  cell: float, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
