@@ -239,3 +239,15 @@ def test_unknown_config_key_is_rejected():
     conf["lane_max_ofset"] = 1.0
     with pytest.raises(ConfigError, match="lane_max_ofset"):
         PredictorConfig.from_conf(conf)
+
+
+def test_lane_match_refuses_mismatched_or_non_finite_input():
+    from sparq.planning.lanegraph import lane_graph
+    m = straight_road(2)  # the graph holds its map weakly
+    g = lane_graph(m)
+    lane, s, d = g.match(np.array([[1.0, 0.0], [1.0, 3.5]]), np.zeros(2), 2.0, 0.78, 5.0)
+    assert list(lane) == [0, 1]
+    with pytest.raises(ValueError, match="headings: expected 2"):
+        g.match(np.array([[1.0, 0.0], [1.0, 3.5]]), np.zeros(1), 2.0, 0.78, 5.0)
+    with pytest.raises(ValueError, match="not finite"):
+        g.match(np.array([[np.nan, 0.0]]), np.zeros(1), 2.0, 0.78, 5.0)

@@ -171,6 +171,10 @@ class LaneGraph(MapWeakRef):
         none): :meth:`LaneIndex.lookup` (foot point inside the lane), compiled."""
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
         hdg = np.ascontiguousarray(headings, dtype=np.float64).reshape(-1)
+        if len(hdg) != len(pts):
+            raise ValueError(f"headings: expected {len(pts)} (one per point), got {len(hdg)}")
+        if not np.isfinite(pts).all():
+            raise ValueError(f"points: {int((~np.isfinite(pts).all(axis=1)).sum())} of {len(pts)} are not finite")
         if len(pts) == 0:
             return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
         return lane_lookup(pts, hdg, self.nearest_vertices(pts), *self.lookup_tables(), float(max_offset),
