@@ -58,7 +58,8 @@ def plan_classes(plans: Plans, failure: np.ndarray, critical_gap: float = 2.5,
     return cls, reward
 
 
-def make_group(rng: np.random.Generator, index: int, failures: int, num_plans: int = 48) -> dict:
+def make_group(rng: np.random.Generator, index: int, failures: int, num_plans: int = 48,
+               split: str = "train") -> dict:
     """One encoded scene group (the webdataset sample dict)."""
     m = straight_road(2, breaks=(60.0,))
     speed = float(rng.uniform(4, 12))
@@ -95,7 +96,7 @@ def make_group(rng: np.random.Generator, index: int, failures: int, num_plans: i
         lab["reward_perceived"].append(reward)
         lab["candidate"].append(int(rng.choice(valid)))
     labels = {k: np.asarray(v) for k, v in lab.items()}
-    meta = {"scene_index": index, "set": "toy", "source": "handmade"}
+    meta = {"scene_index": index, "set": "toy", "source": "handmade", "split": split}
     return encode_group(f"toy-{index:06d}", scene, plans, labels, meta)
 
 
@@ -109,12 +110,13 @@ def write_dataset(out_dir: Path, groups: dict[str, int] | None = None, groups_pe
     for split, n in groups.items():
         for s in range(int(np.ceil(n / groups_per_shard))):
             count = min(groups_per_shard, n - s * groups_per_shard)
-            samples = [make_group(rng, index + i, failures, num_plans) for i in range(count)]
+            samples = [make_group(rng, index + i, failures, num_plans, split) for i in range(count)]
             index += count
             path = out_dir / split / f"toy-{s:06d}.tar"
-            write_shard(path, samples, lambda c=count: {"num_groups": c, "num_samples": c * failures})
-            shards.append({"path": str(path.relative_to(out_dir)), "split": split, "set": "toy",
-                           "num_groups": count, "num_samples": count * failures})
+            rec = write_shard(path, samples, lambda c=count: {"num_groups": c, "num_samples": c * failures,
+                                                              "split": split})
+            shards.append({"path": str(path.relative_to(out_dir)), "set": "toy",
+                           **{k: rec[k] for k in ("split", "num_groups", "num_samples", "bytes", "sha256")}})
     splits = {sp: {"groups": sum(s["num_groups"] for s in shards if s["split"] == sp),
                    "samples": sum(s["num_samples"] for s in shards if s["split"] == sp)} for sp in groups}
     (out_dir / "manifest.json").write_text(json.dumps({"shards": shards, "splits": splits}, indent=1))

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from sparq.dataset.manifest import MANIFEST, shard_paths
-from sparq.dataset.shards import atomic_write_text, iter_shard
+from sparq.dataset.manifest import load_manifest, shard_entries
+from sparq.dataset.shards import atomic_write_text, iter_raw_groups, iter_shard
 from sparq.dataset.stats import HIST_EDGES, shares
 
 CLASS_NAMES = ("Safe", "Risky", "Critical")
@@ -96,9 +96,9 @@ def render_samples(out_dir: Path, out: Path, count: int = 4, split: str = "val")
     from sparq.failures import BRANCH_NAMES
     from sparq.viz import plot_scene
 
-    paths = shard_paths(out_dir, split) or shard_paths(out_dir, "train")
+    entries = shard_entries(out_dir, split) or shard_entries(out_dir, "train")
     picked = []
-    for group in iter_shard(paths[0]):
+    for group in iter_shard(entries[0]["path"], record=entries[0]):
         # Prefer failures whose candidate plan is not Safe: they are the interesting ones.
         ks = np.argsort(-(group.labels["cls"][np.arange(group.num_failures), group.labels["candidate"]]), kind="stable")
         picked.append((group, int(ks[0])))
@@ -121,7 +121,10 @@ def render_samples(out_dir: Path, out: Path, count: int = 4, split: str = "val")
 
 def write_report(out_dir: Path, samples: int = 4, images_dir: Path | None = None) -> dict[str, Path]:
     out_dir = Path(out_dir)
-    manifest = json.loads((out_dir / MANIFEST).read_text())
+    manifest = load_manifest(out_dir)
+    for entry in manifest["shards"]:  # the statistics stand for these shards only if they are intact
+        for _ in iter_raw_groups(out_dir / entry["path"], entry):  # size, sha256, group count, split
+            pass
     dest = Path(images_dir) if images_dir else out_dir / "report"
     dest.mkdir(parents=True, exist_ok=True)
     paths = {"json": dest / "report.json", "png": dest / "report.png", "samples": dest / "samples.png"}
