@@ -35,3 +35,16 @@ def require(cond: bool, key: str, problem: str) -> None:
     """Raise :class:`ConfigError` naming ``key`` unless ``cond`` holds."""
     if not cond:
         raise ConfigError(f"config key {key!r}: {problem}")
+
+
+def require_int(value: Any, key: str, minimum: int | None = None, allow_none: bool = False) -> int | None:
+    """``value`` as an int, refusing (naming ``key``) text, fractions and values below ``minimum``:
+    ``2.7`` scenes must not silently become 2. Integral floats (``3.0``) are accepted."""
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (isinstance(value, float) and not value.is_integer()):
+        raise ConfigError(f"config key {key!r}: must be a whole number{' or null' if allow_none else ''}, got {value!r}")
+    out = int(value)
+    if minimum is not None and out < minimum:
+        raise ConfigError(f"config key {key!r}: must be >= {minimum}, got {out}")
+    return out

@@ -8,7 +8,10 @@ parallel or on many machines, and a restarted run regenerates exactly the incomp
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
+import logging
+import os
 import subprocess
 import time
 import zlib
@@ -20,9 +23,9 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from sparq.config import ConfigError, require
+from sparq.config import ConfigError, require, require_int
 from sparq.dataset.schema import encode_group
-from sparq.dataset.shards import atomic_write_text, shard_complete, write_shard
+from sparq.dataset.shards import ShardError, atomic_write_text, shard_complete, verify_shard, write_shard
 from sparq.dataset.stats import GroupStats
 from sparq.failures import BRANCH_MISSED_AGENT, FailureConfig, sample_failures
 from sparq.planning.labeller import Labeller, LabellerConfig
@@ -31,6 +34,8 @@ from sparq.planning.reward import classify, reward as reward_fn
 from sparq.planning.tree import TreeConfig, build_tree
 
 SPLITS = ("train", "val", "test")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -61,18 +66,20 @@ def set_specs(ds: DictConfig) -> list[SetSpec]:
     """The sets of the dataset config: ``dataset.sets`` or one set from the top-level keys."""
     sets = ds.get("sets")
     if sets:
-        out = [SetSpec(str(s["name"]), int(s["num_scenes"]), int(s["failures_per_scene"])) for s in sets]
+        out = [SetSpec(str(s["name"]), require_int(s["num_scenes"], f"dataset.sets[{i}].num_scenes", 1),
+                       require_int(s["failures_per_scene"], f"dataset.sets[{i}].failures_per_scene", 1))
+               for i, s in enumerate(sets)]
+        name_keys = [f"dataset.sets[{i}].name" for i in range(len(sets))]
     else:
         require(ds.num_scenes is not None, "dataset.num_scenes",
                 "must be a number for an endless source such as generator=synthetic")
-        out = [SetSpec(str(ds.get("set_name", "main")), int(ds.num_scenes), int(ds.failures_per_scene))]
+        out = [SetSpec(str(ds.get("set_name", "main")), require_int(ds.num_scenes, "dataset.num_scenes", 1),
+                       require_int(ds.failures_per_scene, "dataset.failures_per_scene", 1))]
+        name_keys = ["dataset.set_name"]
     names = [s.name for s in out]
     require(len(set(names)) == len(names), "dataset.sets", f"set names must be unique, got {names}")
-    for i, s in enumerate(out):
-        key = f"dataset.sets[{i}]" if sets else "dataset"
-        require(s.num_scenes >= 1, f"{key}.num_scenes", f"must be >= 1, got {s.num_scenes}")
-        require(s.failures_per_scene >= 1, f"{key}.failures_per_scene", f"must be >= 1, got {s.failures_per_scene}")
-        require(s.name.replace("_", "").isalnum(), f"{key}.name", f"must be alphanumeric, got {s.name!r}")
+    for s, key in zip(out, name_keys):
+        require(s.name.replace("_", "").isalnum(), key, f"must be alphanumeric (it names files), got {s.name!r}")
     return out
 
 
@@ -84,7 +91,11 @@ def split_scenes(ds: DictConfig, s: SetSpec, groups: np.ndarray | None = None) -
     """Scene indices of each split, in exact proportions of ``dataset.splits``. Splits are by
     scene (no scene is in two splits); with ``groups`` (a group id per scene, e.g. the log a
     real scene was cut from) whole groups are assigned, so overlapping scenes never leak."""
-    fr = {k: float(ds.splits[k]) for k in SPLITS}
+    fr = {}
+    for k in SPLITS:
+        v = ds.splits.get(k)
+        require(isinstance(v, (int, float)) and not isinstance(v, bool), f"dataset.splits.{k}", f"must be a number, got {v!r}")
+        fr[k] = float(v)
     require(all(v >= 0 for v in fr.values()) and abs(sum(fr.values()) - 1.0) < 1e-6, "dataset.splits",
             f"fractions must be >= 0 and sum to 1, got {fr}")
     ids = np.arange(s.num_scenes) if groups is None else np.unique(groups[:s.num_scenes])
@@ -93,6 +104,12 @@ def split_scenes(ds: DictConfig, s: SetSpec, groups: np.ndarray | None = None) -
     n_test = int(round(fr["test"] * len(ids)))
     n_train = len(ids) - n_val - n_test
     parts = {"train": perm[:n_train], "val": perm[n_train:n_train + n_val], "test": perm[n_train + n_val:]}
+    empty = [k for k in SPLITS if fr[k] > 0 and len(parts[k]) == 0]
+    if empty:
+        unit = "scenes" if groups is None else "logs (split groups)"
+        raise ConfigError(f"config key 'dataset.num_scenes': {len(ids)} {unit} in set {s.name!r} are too few for "
+                          f"dataset.splits={fr}: split(s) {empty} would be empty; use more scenes or set those "
+                          "fractions to 0")
     if groups is None:
         return {k: np.sort(v) for k, v in parts.items()}
     g = groups[:s.num_scenes]
@@ -101,8 +118,7 @@ def split_scenes(ds: DictConfig, s: SetSpec, groups: np.ndarray | None = None) -
 
 def plan_shards(ds: DictConfig, groups: np.ndarray | None = None) -> list[ShardSpec]:
     """Every shard of the dataset in a fixed global order."""
-    per = int(ds.scenes_per_shard)
-    require(per >= 1, "dataset.scenes_per_shard", f"must be >= 1, got {per}")
+    per = require_int(ds.scenes_per_shard, "dataset.scenes_per_shard", 1)
     out = []
     for s in set_specs(ds):
         for split, idx in split_scenes(ds, s, groups).items():
@@ -113,8 +129,7 @@ def plan_shards(ds: DictConfig, groups: np.ndarray | None = None) -> list[ShardS
 
 def job_shards(ds: DictConfig, groups: np.ndarray | None = None) -> list[ShardSpec]:
     """The shards of job ``dataset.job`` out of ``dataset.num_jobs`` (round robin)."""
-    n, j = int(ds.num_jobs), int(ds.job)
-    require(n >= 1, "dataset.num_jobs", f"must be >= 1, got {n}")
+    n, j = require_int(ds.num_jobs, "dataset.num_jobs", 1), require_int(ds.job, "dataset.job")
     require(0 <= j < n, "dataset.job", f"must be in [0, {n}), got {j}")
     return [sh for i, sh in enumerate(plan_shards(ds, groups)) if i % n == j]
 
@@ -140,7 +155,7 @@ def fit_to_source(cfg: DictConfig, source: Any) -> tuple[DictConfig, np.ndarray 
     if ds.num_scenes is None:
         cfg = cfg.copy()
         OmegaConf.update(cfg, "dataset.num_scenes", n, merge=False)
-    elif int(ds.num_scenes) > n:
+    elif require_int(ds.num_scenes, "dataset.num_scenes", 1) > n:
         raise ConfigError(f"dataset.num_scenes: {int(ds.num_scenes)} requested but the source has only {n} "
                           "scenes (use dataset.num_scenes=null for all of them)")
     groups = source.split_groups() if hasattr(source, "split_groups") else None
@@ -239,47 +254,98 @@ def build_pipeline(cfg: DictConfig, source: Any = None) -> Pipeline:
 
 
 def generate(cfg: DictConfig) -> dict[str, Any]:
-    """Write this job's shards under ``cfg.out_dir`` (skipping complete ones), then merge the
-    manifest if every shard of the dataset is complete. Returns a summary."""
+    """Write this job's shards under ``cfg.out_dir`` (skipping intact ones, regenerating damaged
+    ones), then merge the manifest if every shard of the dataset is complete. Returns a summary.
+
+    The config is validated in full (shard plan, planner, failures) before ``out_dir`` is
+    claimed, so a refused config never claims it; the claim itself is atomic (a lock), and each
+    shard is written under its own lock, so the same job started twice waits instead of racing."""
+    from hydra.utils import instantiate
     from tqdm import tqdm
 
-    from sparq.dataset.manifest import write_manifest
-
-    from hydra.utils import instantiate
+    from sparq.dataset.manifest import PLAN, write_manifest
 
     source = instantiate(cfg.generator)
     cfg, groups = fit_to_source(cfg, source)
     ds = cfg.dataset
-    out_dir = Path(cfg.out_dir)
-    claim_out_dir(out_dir, cfg)
+    plan = plan_shards(ds, groups)
     shards = job_shards(ds, groups)
-    todo = [sh for sh in shards if not shard_complete(sh.path(out_dir))]
-    pipe = build_pipeline(cfg, source) if todo else None
+    pipe = build_pipeline(cfg, source)
+    out_dir = Path(cfg.out_dir)
+    with out_dir_lock(out_dir):
+        claim_out_dir(out_dir, cfg)
+        plan_json = json.dumps({"shards": [str(sh.path(out_dir).relative_to(out_dir)) for sh in plan]}, indent=1)
+        plan_path = out_dir / "jobs" / PLAN
+        if not plan_path.is_file() or plan_path.read_text() != plan_json:
+            atomic_write_text(plan_path, plan_json)
+    todo = [sh for sh in shards if not shard_intact(sh.path(out_dir))]
     total = sum(len(sh.scenes) * sh.set.failures_per_scene for sh in todo)
+    written = 0
     t0 = time.perf_counter()
     with tqdm(total=total, unit="sample", desc=f"job {int(ds.job)}/{int(ds.num_jobs)}",
               disable=not bool(ds.get("progress", True)), smoothing=0.1) as bar:
         for sh in todo:
-            stats = GroupStats()
-            ts = time.perf_counter()
-            samples = shard_samples(pipe, ds, sh, stats, bar)
+            with _locked(out_dir / "jobs" / "locks" / f"{sh.split}-{sh.name}.lock"):
+                if shard_intact(sh.path(out_dir), quiet=True):  # another process wrote it meanwhile
+                    bar.update(len(sh.scenes) * sh.set.failures_per_scene)
+                    continue
+                stats = GroupStats()
+                ts = time.perf_counter()
+                samples = shard_samples(pipe, ds, sh, stats, bar)
 
-            def info(sh=sh, stats=stats, ts=ts) -> dict[str, Any]:
-                return {"shard": sh.name, "split": sh.split, "set": sh.set.name, "scenes": list(sh.scenes),
-                        "num_groups": len(sh.scenes), "num_samples": len(sh.scenes) * sh.set.failures_per_scene,
-                        "seconds": round(time.perf_counter() - ts, 3), **stats.to_json()}
+                def info(sh=sh, stats=stats, ts=ts) -> dict[str, Any]:
+                    return {"shard": sh.name, "split": sh.split, "set": sh.set.name, "scenes": list(sh.scenes),
+                            "num_groups": len(sh.scenes), "num_samples": len(sh.scenes) * sh.set.failures_per_scene,
+                            "seconds": round(time.perf_counter() - ts, 3), **stats.to_json()}
 
-            write_shard(sh.path(out_dir), samples, info)
+                write_shard(sh.path(out_dir), samples, info)
+                written += 1
     elapsed = time.perf_counter() - t0
     summary = {"job": int(ds.job), "num_jobs": int(ds.num_jobs), "shards": len(shards),
-               "written": len(todo), "skipped": len(shards) - len(todo), "samples_written": total,
+               "written": written, "skipped": len(shards) - written, "samples_written": total,
                "seconds": round(elapsed, 3), "samples_per_s": round(total / elapsed, 2) if elapsed > 0 else None,
-               "timings": pipe.timings if pipe else {}}
+               "timings": pipe.timings if written else {}}
     jobs_dir = out_dir / "jobs"
     atomic_write_text(jobs_dir / f"job-{int(ds.job)}-of-{int(ds.num_jobs)}.json", json.dumps(summary, indent=1))
-    if all(shard_complete(sh.path(out_dir)) for sh in plan_shards(ds, groups)):
-        write_manifest(out_dir, cfg)
+    if all(shard_complete(sh.path(out_dir)) for sh in plan):
+        with out_dir_lock(out_dir):
+            write_manifest(out_dir, cfg)  # checks every shard against its record
     return summary
+
+
+def shard_intact(tar_path: Path, quiet: bool = False) -> bool:
+    """A complete shard whose tar matches its record (size, sha256); a damaged one is reported
+    and counted as not complete, so it is regenerated."""
+    if not shard_complete(tar_path):
+        return False
+    try:
+        verify_shard(tar_path)
+    except ShardError as e:
+        if not quiet:
+            log.warning("regenerating a damaged shard: %s", e)
+        return False
+    return True
+
+
+class _locked:
+    """An exclusive ``flock`` on ``path`` (created if needed), held while the block runs."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __enter__(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        fcntl.flock(self.fd, fcntl.LOCK_EX)
+
+    def __exit__(self, *exc: Any) -> None:
+        fcntl.flock(self.fd, fcntl.LOCK_UN)
+        os.close(self.fd)
+
+
+def out_dir_lock(out_dir: Path) -> _locked:
+    """The lock that serialises claiming ``out_dir`` and merging its manifest."""
+    return _locked(Path(out_dir) / "jobs" / ".lock")
 
 
 def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -294,7 +360,8 @@ def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
 def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
     """Record the dataset's config in ``out_dir/jobs/config.yaml``, or check that the dataset
     already there was generated with the same one (``out_dir`` and the job keys aside): resuming
-    with another config would mix incompatible shards, so it is refused, naming the keys."""
+    with another config would mix incompatible shards, so it is refused, naming the keys. Call it
+    holding :func:`out_dir_lock` (check and write are then one step for concurrent jobs)."""
     path = out_dir / "jobs" / "config.yaml"
     current = _without_job_keys(cfg)
     if path.exists():
