@@ -9,10 +9,9 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.loggers import WandbLogger
-from webdataset.tariterators import group_by_keys, tar_file_expander
 
-from datamodules.shards import open_local_shards
-from sparq.dataset.schema import SceneGroup, decode_group
+from sparq.dataset.schema import SceneGroup
+from sparq.dataset.shards import iter_shard
 from sparq.failures import BRANCH_MISSED_AGENT
 from sparq.models.features import build_features, collate
 
@@ -41,9 +40,7 @@ class PlotValidationScenes(L.Callback):
     def _load(self, trainer: L.Trainer) -> list[tuple[SceneGroup, int]]:
         dm = trainer.datamodule
         out: list[tuple[SceneGroup, int]] = []
-        src = group_by_keys(tar_file_expander(open_local_shards({"url": u} for u in dm.shards("val"))))
-        for raw in src:
-            g = decode_group(raw)
+        for g in (g for e in dm.entries("val") for g in iter_shard(e["path"], record=e)):
             missed = np.flatnonzero(g.labels["branch"] == BRANCH_MISSED_AGENT)
             out.append((g, int(missed[0]) if len(missed) else 0))
             if len(out) >= self.num_scenes:

@@ -1,5 +1,5 @@
 """Lightning DataModules of SPARQ (``conf/data/``)."""
 
-from datamodules.shards import ExpandGroups, SparqDataModule, open_local_shards
+from datamodules.shards import ExpandGroups, ReadShards, SparqDataModule, TrainLoader, TrainStream
 
-__all__ = ["SparqDataModule", "ExpandGroups", "open_local_shards"]
+__all__ = ["SparqDataModule", "ExpandGroups", "ReadShards", "TrainLoader", "TrainStream"]

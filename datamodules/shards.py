@@ -1,10 +1,17 @@
 """The SPARQ DataModule: streams scene-group shards into batches of model inputs (SPEC 10).
 
 Training reads shards *resampled* (an endless random stream of shards, seeded per rank and
-worker), split by node and by worker, shuffles samples in a buffer and cuts an explicit epoch
-of ``train_batches_per_epoch`` batches *per rank*, so every rank runs the same number of steps
-(DDP needs that; exact splitting of shards across ranks gives unequal counts). Validation and
-test read every sample exactly once: shards are split across ranks and workers, never resampled.
+worker), shuffles samples in a buffer and cuts an explicit epoch of ``train_batches_per_epoch``
+batches *per rank*, so every rank runs the same number of steps (DDP needs that; exact splitting
+of shards across ranks gives unequal counts). Validation and test read every sample exactly
+once: shards are split across ranks and workers, never resampled.
+
+The training stream is a pure function of (seed, epoch, rank, batch position): every epoch
+reshuffles with its own seed, and resuming from a checkpoint taken after batch ``b`` of epoch
+``e`` continues with batch ``b + 1`` of epoch ``e`` exactly as the uninterrupted run would have
+(the skipped batches are replayed, not collated). Every shard is checked against its manifest
+entry while it streams (size, sha256, group count, split), so a damaged shard stops training
+with an error naming it instead of silently losing samples.
 
 Each scene group expands into its K samples (one per failure k): the perceived scene of
 failure k, the monitor report and the plans go through :func:`sparq.models.features.build_features`
@@ -17,9 +24,9 @@ and json, so reading works with ``WDS_SECURE=1`` (whose ``gopen`` refuses local 
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from itertools import islice
 from pathlib import Path
 from typing import Any
 
@@ -27,38 +34,42 @@ import lightning as L
 import numpy as np
 import torch
 import webdataset as wds
-from webdataset.tariterators import group_by_keys, tar_file_expander
 
-from sparq.config import require
-from sparq.dataset.manifest import MANIFEST, shard_paths
+from sparq.config import require, require_int
+from sparq.dataset.manifest import MANIFEST, shard_entries
 from sparq.dataset.schema import decode_group
+from sparq.dataset.shards import iter_raw_groups, verify_shard
 from sparq.models.features import FeatureCache, FeatureConfig, build_features, collate
 
 
-def open_local_shards(src: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
-    """``{url}`` -> ``{url, stream}`` for local paths (the opener ``WDS_SECURE=1`` allows)."""
-    for sample in src:
-        url = sample["url"]
-        with open(url, "rb") as stream:
-            yield {**sample, "stream": stream}
+class ReadShards:
+    """Pipeline stage: ``{url}`` -> raw scene groups, each shard checked against its manifest
+    record while it streams (opened with plain ``open``: what ``WDS_SECURE=1`` allows)."""
+
+    def __init__(self, records: Mapping[str, Mapping[str, Any]]):
+        self.records = dict(records)
+
+    def __call__(self, src: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+        for sample in src:
+            yield from iter_raw_groups(sample["url"], self.records[sample["url"]])
 
 
 class ExpandGroups:
     """Pipeline stage: raw scene-group samples -> per-failure feature dicts with targets.
 
     ``plans_per_sample``: None keeps every plan; an int keeps the candidate plan plus that many
-    minus one other valid plans drawn at random (padded with masked plans when there are fewer).
-    The random stream is seeded by (seed, rank, worker, pass over the data).
+    minus one other valid plans drawn at random (padded with masked plans when there are fewer),
+    from the generator ``rng`` (seeded by the caller: a pure function of the stream's position).
     """
 
-    def __init__(self, features: FeatureConfig, plans_per_sample: int | None, seed: int):
+    def __init__(self, features: FeatureConfig, plans_per_sample: int | None, seed: int | list[int]):
         self.features, self.plans_per_sample, self.seed = features, plans_per_sample, seed
-        self.passes = 0
 
-    def __call__(self, src: Iterator[dict[str, Any]]) -> Iterator[dict[str, np.ndarray]]:
-        self.passes += 1
-        rank, _, worker, _ = wds.utils.pytorch_worker_info()
-        rng = np.random.default_rng([self.seed, rank, worker, self.passes])
+    def __call__(self, src: Iterator[dict[str, Any]], rng: np.random.Generator | None = None,
+                 ) -> Iterator[dict[str, np.ndarray]]:
+        if rng is None:
+            rank, _, worker, _ = wds.utils.pytorch_worker_info()
+            rng = np.random.default_rng([*np.atleast_1d(self.seed), rank, worker])
         for raw in src:
             group = decode_group(raw)
             cache = FeatureCache()
@@ -91,6 +102,77 @@ class ExpandGroups:
         return keep
 
 
+class TrainStream(torch.utils.data.IterableDataset):
+    """The training batches of one rank for one epoch, as a pure function of (seed, epoch, rank,
+    position): set :attr:`epoch` and :attr:`skip` (batches of the epoch already trained on)
+    before iterating. Loader worker ``w`` of ``W`` plays the *virtual* worker ``(w + skip) % W``,
+    so the loader's round robin (which starts at worker 0) continues the epoch's global batch
+    order ``i -> virtual worker i % W`` exactly where it stopped."""
+
+    def __init__(self, urls: list[str], records: Mapping[str, Mapping[str, Any]], expand: ExpandGroups,
+                 collate_fn: Callable, batch_size: int, shuffle_buffer: int, resampled: bool,
+                 shardshuffle: int | bool, seed: int):
+        super().__init__()
+        self.urls, self.read, self.expand, self.collate_fn = list(urls), ReadShards(records), expand, collate_fn
+        self.batch_size, self.shuffle_buffer = batch_size, shuffle_buffer
+        self.resampled, self.shardshuffle, self.seed = resampled, shardshuffle, seed
+        self.epoch, self.skip = 0, 0
+
+    def _shards(self, rank: int, world: int, worker: int, workers: int) -> Iterator[dict[str, str]]:
+        rng = np.random.default_rng([self.seed, self.epoch, rank, worker, 1])
+        if self.resampled:  # an endless random stream of shards
+            while True:
+                yield {"url": self.urls[int(rng.integers(len(self.urls)))]}
+        mine = self.urls[rank::world][worker::workers]
+        require(len(mine) > 0, "data.resampled", f"false needs >= one train shard per rank and worker "
+                f"({len(self.urls)} shards, {world} ranks x {workers} workers)")
+        for _ in iter(int, 1):  # endless passes over this worker's shards, each shuffled anew
+            order = list(mine)
+            if self.shardshuffle:
+                order = [order[i] for i in rng.permutation(len(order))]
+            yield from ({"url": u} for u in order)
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        import random
+
+        rank, world, worker, workers = wds.utils.pytorch_worker_info()
+        v = (worker + self.skip) % workers
+        skip_local = max(0, -(-(self.skip - v) // workers))
+        samples = self.expand(self.read(self._shards(rank, world, v, workers)),
+                              rng=np.random.default_rng([self.seed, self.epoch, rank, v, 2]))
+        samples = wds.filters._shuffle(samples, self.shuffle_buffer, min(self.shuffle_buffer, 100),
+                                       rng=random.Random(int(np.random.SeedSequence(
+                                           [self.seed, self.epoch, rank, v, 3]).generate_state(1)[0])))
+        batch: list[dict[str, np.ndarray]] = []
+        done = 0
+        for x in samples:
+            batch.append(x)
+            if len(batch) == self.batch_size:
+                if done >= skip_local:
+                    yield self.collate_fn(batch)
+                done += 1
+                batch = []
+
+
+class TrainLoader(torch.utils.data.DataLoader):
+    """A loader of ``num_batches`` batches per epoch over a :class:`TrainStream`. Before each
+    epoch, ``position()`` gives (epoch, batches of it already done): the trainer's counters,
+    which a restored checkpoint sets, so a resumed run continues the stream where it stopped."""
+
+    def __init__(self, stream: TrainStream, num_batches: int, position: Callable[[], tuple[int, int]], **kw: Any):
+        super().__init__(stream, batch_size=None, shuffle=False, **kw)
+        self.num_batches, self.position = num_batches, position
+
+    def __len__(self) -> int:
+        return self.num_batches
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        epoch, skip = self.position()
+        skip = min(max(int(skip), 0), self.num_batches)
+        self.dataset.epoch, self.dataset.skip = int(epoch), skip
+        return islice(super().__iter__(), self.num_batches - skip)
+
+
 class SparqDataModule(L.LightningDataModule):
     """Train / val / test loaders over ``dir`` (a dataset with ``manifest.json``)."""
 
@@ -102,35 +184,50 @@ class SparqDataModule(L.LightningDataModule):
                  trim: bool = True, pin_memory: bool = False, prefetch_factor: int | None = 2,
                  seed: int = 0):
         super().__init__()
-        require(batch_size >= 1, "data.batch_size", f"must be >= 1, got {batch_size}")
-        require(num_workers >= 0, "data.num_workers", f"must be >= 0, got {num_workers}")
-        require(train_batches_per_epoch is None or int(train_batches_per_epoch) >= 1,
-                "data.train_batches_per_epoch", f"must be >= 1 or null, got {train_batches_per_epoch}")
-        for key, v in (("plans_per_sample", plans_per_sample), ("eval_plans_per_sample", eval_plans_per_sample)):
-            require(v is None or int(v) >= 1, f"data.{key}", f"must be >= 1 or null, got {v}")
+        batch_size = require_int(batch_size, "data.batch_size", 1)
+        eval_batch_size = require_int(eval_batch_size, "data.eval_batch_size", 1, allow_none=True)
+        num_workers = require_int(num_workers, "data.num_workers", 0)
+        train_batches_per_epoch = require_int(train_batches_per_epoch, "data.train_batches_per_epoch", 1,
+                                              allow_none=True)
+        plans_per_sample = require_int(plans_per_sample, "data.plans_per_sample", 1, allow_none=True)
+        eval_plans_per_sample = require_int(eval_plans_per_sample, "data.eval_plans_per_sample", 1, allow_none=True)
+        shuffle_buffer = require_int(shuffle_buffer, "data.shuffle_buffer", 1)
+        seed = require_int(seed, "data.seed")
         require(not isinstance(shardshuffle, bool) or shardshuffle is False, "data.shardshuffle",
                 "must be an int (shard buffer size) or false")
+        if shardshuffle is not False:
+            require_int(shardshuffle, "data.shardshuffle", 1)
         self.dir = Path(dir)
         self.features = features if isinstance(features, FeatureConfig) else FeatureConfig.from_conf(features)
-        self.batch_size = int(batch_size)
-        self.eval_batch_size = int(eval_batch_size or batch_size)
-        self.num_workers = int(num_workers)
+        self.batch_size = batch_size
+        self.eval_batch_size = eval_batch_size or batch_size
+        self.num_workers = num_workers
         self.train_batches_per_epoch = train_batches_per_epoch
-        self.shuffle_buffer, self.resampled, self.shardshuffle = int(shuffle_buffer), bool(resampled), shardshuffle
+        self.shuffle_buffer, self.resampled, self.shardshuffle = shuffle_buffer, bool(resampled), shardshuffle
+        self._entries: dict[str, list[dict[str, Any]]] = {}
+        self._epochs_iterated = 0
         self.plans_per_sample, self.eval_plans_per_sample = plans_per_sample, eval_plans_per_sample
         self.trim, self.pin_memory, self.prefetch_factor, self.seed = trim, pin_memory, prefetch_factor, int(seed)
 
     # ---- the dataset on disk --------------------------------------------------------------
+    def entries(self, split: str) -> list[dict[str, Any]]:
+        """The validated manifest entries of ``split``, each shard's size checked (cheap); the
+        sha256 and group count are checked as each shard streams."""
+        if split not in self._entries:
+            entries = shard_entries(self.dir, split)
+            if not entries:
+                raise FileNotFoundError(f"{self.dir / MANIFEST}: no {split} shards listed")
+            for e in entries:
+                verify_shard(Path(e["path"]), e, full=False)
+            self._entries[split] = entries
+        return self._entries[split]
+
     def shards(self, split: str) -> list[str]:
-        paths = [str(p) for p in shard_paths(self.dir, split)]
-        if not paths:
-            raise FileNotFoundError(f"{self.dir / MANIFEST}: no {split} shards listed")
-        return paths
+        return [e["path"] for e in self.entries(split)]
 
     def num_samples(self, split: str) -> int:
         """Samples (scene group x failure) of ``split`` according to the manifest."""
-        m = json.loads((self.dir / MANIFEST).read_text())
-        return int(sum(s["num_samples"] for s in m["shards"] if s["split"] == split))
+        return int(sum(e["num_samples"] for e in self.entries(split)))
 
     def batches_per_epoch(self, world_size: int | None = None) -> int:
         """Training batches per rank and epoch: the configured number, else one pass over the
@@ -144,27 +241,27 @@ class SparqDataModule(L.LightningDataModule):
     def _collate(self, samples: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
         return collate(samples, trim=self.trim)
 
-    def train_dataset(self) -> wds.DataPipeline:
-        urls = self.shards("train")
-        if self.resampled:
-            source = [wds.ResampledShards(urls, seed=self.seed, deterministic=True), wds.split_by_node,
-                      wds.split_by_worker]
-        else:
-            source = [wds.SimpleShardList(urls), wds.split_by_node, wds.split_by_worker]
-            if self.shardshuffle:
-                source.append(wds.filters.detshuffle(int(self.shardshuffle), seed=self.seed))
-        return wds.DataPipeline(
-            *source, open_local_shards, tar_file_expander, group_by_keys,
-            ExpandGroups(self.features, self.plans_per_sample, self.seed),
-            wds.shuffle(self.shuffle_buffer, initial=min(self.shuffle_buffer, 100), seed=self.seed),
-            wds.batched(self.batch_size, collation_fn=self._collate, partial=False),
-        )
+    def train_dataset(self) -> TrainStream:
+        entries = self.entries("train")
+        return TrainStream([e["path"] for e in entries], {e["path"]: e for e in entries},
+                           ExpandGroups(self.features, self.plans_per_sample, self.seed), self._collate,
+                           self.batch_size, self.shuffle_buffer, self.resampled, self.shardshuffle, self.seed)
+
+    def _position(self) -> tuple[int, int]:
+        """(epoch, batches of it done) from the trainer; without one, each iteration is a new epoch."""
+        t = self.trainer
+        if t is None:
+            self._epochs_iterated += 1
+            return self._epochs_iterated - 1, 0
+        loop = t.fit_loop
+        return int(loop.epoch_progress.current.processed), int(loop.epoch_loop.batch_progress.current.ready)
 
     def eval_dataset(self, split: str) -> wds.DataPipeline:
         """Every sample of ``split`` exactly once, split across ranks and workers."""
+        entries = self.entries(split)
         return wds.DataPipeline(
-            wds.SimpleShardList(self.shards(split)), wds.split_by_node, wds.split_by_worker,
-            open_local_shards, tar_file_expander, group_by_keys,
+            wds.SimpleShardList([e["path"] for e in entries]), wds.split_by_node, wds.split_by_worker,
+            ReadShards({e["path"]: e for e in entries}),
             ExpandGroups(self.features, self.eval_plans_per_sample, self.seed),
             wds.batched(self.eval_batch_size, collation_fn=self._collate, partial=True),
         )
@@ -176,10 +273,11 @@ class SparqDataModule(L.LightningDataModule):
         return wds.WebLoader(dataset, batch_size=None, shuffle=False, num_workers=self.num_workers,
                              pin_memory=self.pin_memory, **kw)
 
-    def train_dataloader(self) -> wds.WebLoader:
-        n = self.batches_per_epoch()
-        # Persistent workers keep their resampling state, so each epoch draws new shards.
-        return self._loader(self.train_dataset(), persistent=True).with_epoch(n).with_length(n, silent=True)
+    def train_dataloader(self) -> TrainLoader:
+        # Workers are not persistent: each epoch starts them with the epoch's seed and position.
+        kw: dict[str, Any] = {"prefetch_factor": self.prefetch_factor} if self.num_workers > 0 else {}
+        return TrainLoader(self.train_dataset(), self.batches_per_epoch(), self._position,
+                           num_workers=self.num_workers, pin_memory=self.pin_memory, **kw)
 
     def val_dataloader(self) -> wds.WebLoader:
         return self._loader(self.eval_dataset("val"), persistent=False)
