@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sparq.dataset.schema import LABEL_ARRAYS, SampleError, decode_group, encode_group
-from sparq.dataset.shards import ShardError, iter_shard, shard_complete, write_shard
+from sparq.dataset.shards import (ShardError, file_sha256, iter_raw_groups, iter_shard, shard_complete,
+                                  verify_shard, write_shard)
 from sparq.planning.plans import Plans
 from sparq.scene import VEHICLE
 from sparq.scenes.handmade import make_scene, straight_road
@@ -38,7 +39,8 @@ def test_written_shard_reads_back_exactly(tmp_path):
     path = tmp_path / "train" / "main-000000.tar"
     groups = write(path)
     assert shard_complete(path)
-    assert json.loads(path.with_suffix(".json").read_text()) == {"num_groups": 4}
+    rec = json.loads(path.with_suffix(".json").read_text())
+    assert rec == {"num_groups": 4, "bytes": path.stat().st_size, "sha256": file_sha256(path)}
     back = list(iter_shard(path))
     assert [g.key for g in back] == [g[0] for g in groups]
     for g, (key, scene, plans, labels, meta) in zip(back, groups):
@@ -76,10 +78,11 @@ def test_truncated_shard_is_reported_with_its_path(tmp_path):
     path = tmp_path / "t.tar"
     write(path)
     data = path.read_bytes()
-    bad = tmp_path / "truncated.tar"
-    bad.write_bytes(data[: len(data) // 2 + 100])
-    with pytest.raises(ShardError, match="truncated.tar"):
-        list(iter_shard(bad))
+    path.write_bytes(data[: len(data) // 2 + 100])
+    with pytest.raises(ShardError, match="t.tar"):
+        list(iter_shard(path))
+    with pytest.raises(ShardError, match="t.tar"):  # also without any record (structure only)
+        list(iter_shard(path, check=False))
 
 
 def test_corrupt_member_is_reported_with_its_path(tmp_path):
@@ -96,7 +99,7 @@ def test_corrupt_member_is_reported_with_its_path(tmp_path):
                 data = b"not an npz" + data[10:]
             tf.addfile(m, io.BytesIO(data))
     with pytest.raises(ShardError, match="corrupt.tar"):
-        list(iter_shard(bad))
+        list(iter_shard(bad, check=False))
 
 
 def test_interrupted_write_leaves_no_final_shard(tmp_path):
@@ -132,3 +135,96 @@ def test_reader_works_inside_ddp_ranks_and_secure_mode(tmp_path):
     env = {**os.environ, "WDS_SECURE": "1", "RANK": "1", "WORLD_SIZE": "2", "LOCAL_RANK": "1"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "2"
+
+
+# ---- the five ways a damaged shard used to lose samples silently ---------------------------------
+
+def _offsets(path):
+    import tarfile
+    with tarfile.open(path) as tf:
+        return [(m.offset, m.offset_data, m.size) for m in tf.getmembers()]
+
+
+def _damage(path, how):
+    data = bytearray(path.read_bytes())
+    offs = _offsets(path)
+    if how == "flipped bit in member 20's header":
+        data[offs[20][0] + 3] ^= 0x10
+    elif how == "zeroed header after the first member":
+        h = offs[20][0]
+        data[h:h + 512] = bytes(512)
+    elif how == "cut at a sample boundary":
+        data = data[:offs[8][0]]  # groups of 4 members: member 8 starts group 2
+    elif how == "cut inside a member":
+        data = data[:offs[9][1] + 100]
+    elif how == "flipped payload byte":
+        data[offs[6][1] + 7] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+DAMAGE = ["flipped bit in member 20's header", "zeroed header after the first member", "cut at a sample boundary",
+          "cut inside a member", "flipped payload byte"]
+
+
+@pytest.mark.parametrize("how", DAMAGE)
+def test_damaged_shard_is_refused_naming_it(tmp_path, how):
+    path = tmp_path / "train" / "main-000000.tar"
+    write(path, n=16)
+    _damage(path, how)
+    with pytest.raises(ShardError, match="main-000000.tar"):
+        verify_shard(path)
+    with pytest.raises(ShardError, match="main-000000.tar"):
+        list(iter_shard(path))
+    # the streaming check (what the DataModule uses) catches it too, after the last group
+    rec = json.loads(path.with_suffix(".json").read_text())
+    with pytest.raises(ShardError, match="main-000000.tar"):
+        list(iter_raw_groups(path, rec))
+    if how in DAMAGE[:3]:  # tarfile's blind spot: read without the record, groups vanish silently
+        assert len(list(iter_shard(path, check=False))) < 16
+
+
+def test_stream_check_counts_groups(tmp_path):
+    path = tmp_path / "train" / "main-000000.tar"
+    rec = dict(write_shard(path, (encode_group(*fake_group(i)) for i in range(3)), lambda: {}))
+    assert len(list(iter_raw_groups(path, rec))) == 3
+    rec["num_groups"] = 4
+    with pytest.raises(ShardError, match="3 scene groups read, its record says 4"):
+        list(iter_raw_groups(path, rec))
+
+
+def _with_labels(sample: dict, **changes) -> dict:
+    """``sample`` with its labels.npz re-encoded after ``changes`` (bypassing the writer's check)."""
+    import io
+    z = dict(np.load(io.BytesIO(sample["labels.npz"])))
+    for k, v in changes.items():
+        z[k] = v(z[k])
+    buf = io.BytesIO()
+    np.savez(buf, **z)
+    return {**sample, "labels.npz": buf.getvalue()}
+
+
+def _set(v, dtype=None):
+    def f(a):
+        a = a.astype(dtype) if dtype else a.copy()
+        a.flat[0] = v
+        return a
+    return f
+
+
+@pytest.mark.parametrize("key,change,match", [
+    ("cls", _set(5), "cls must be in 0..2"),
+    ("cls", _set(1.0, np.float32), "cls must hold integers"),
+    ("branch", _set(7), "branch must be one of"),
+    ("candidate", _set(999), "candidate must index one of the 8 plans"),
+    ("candidate", _set(7), "candidate 7 is a padding"),
+    ("failure_agent", _set(500), "failure_agent must be -1 or index one of the scene's 1 agents"),
+    ("failure_agent", _set(-1), "failure_agent is -1 for a missed-agent failure"),
+    ("reward", _set(np.nan), "reward holds 1 non-finite"),
+    ("robustness", _set(np.inf), "robustness holds 1 non-finite"),
+    ("reward_perceived", _set(np.nan), "reward_perceived holds"),
+])
+def test_label_values_are_validated_on_decode_naming_shard_and_key(key, change, match):
+    sample = {**encode_group(*fake_group(0)), "__url__": "train/main-000042.tar"}
+    with pytest.raises(SampleError, match=match) as e:
+        decode_group(_with_labels(sample, **{key: change}))
+    assert "main-000042.tar" in str(e.value) and "labels.npz" in str(e.value)

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from sparq.failures import BRANCH_MISSED_AGENT
+from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NAMES
 from sparq.planning.plans import Plans
 from sparq.scene.model import Scene
 
@@ -100,7 +100,7 @@ class SceneGroup:
 def encode_group(key: str, scene: Scene, plans: Plans, labels: dict[str, np.ndarray],
                  meta: dict) -> dict[str, Any]:
     """The webdataset sample dict (bytes per member) for one scene group."""
-    check_labels(labels, plans.traj.shape[0], where=key)
+    check_labels(labels, plans.traj.shape[0], where=key, plan_mask=plans.mask, num_agents=scene.num_agents)
     return {
         "__key__": key,
         "scene.npz": _npz_bytes(scene.to_arrays()),
@@ -110,8 +110,16 @@ def encode_group(key: str, scene: Scene, plans: Plans, labels: dict[str, np.ndar
     }
 
 
-def check_labels(labels: dict[str, np.ndarray], num_plans: int, where: str = "") -> None:
-    """Raise :class:`SampleError` unless ``labels`` has every key with the right shape."""
+NUM_CLASSES = 3  # Safe, Risky, Critical
+FINITE_LABELS = ("failure", "monitor_xy", "robustness", "reward", "reward_perceived")
+
+
+def check_labels(labels: dict[str, np.ndarray], num_plans: int, where: str = "",
+                 plan_mask: np.ndarray | None = None, num_agents: int | None = None) -> None:
+    """Raise :class:`SampleError` (naming ``where`` and the key) unless ``labels`` has every key
+    with the right shape and values a training step can use: integer classes in 0..2, known
+    branches, finite robustness, rewards and reports, a candidate that is a valid plan and a
+    failure agent that exists (``-1`` only where no agent is missed)."""
     missing = [k for k in LABEL_ARRAYS if k not in labels]
     if missing:
         raise SampleError(f"{where} labels.npz: missing keys {missing}")
@@ -121,6 +129,34 @@ def check_labels(labels: dict[str, np.ndarray], num_plans: int, where: str = "")
         got = np.asarray(labels[k]).shape
         if got != want:
             raise SampleError(f"{where} labels.npz: {k} has shape {got}, expected {want}")
+    for k in ("branch", "cls", "candidate", "failure_agent"):
+        if np.asarray(labels[k]).dtype.kind not in "iu":
+            raise SampleError(f"{where} labels.npz: {k} must hold integers, got dtype {np.asarray(labels[k]).dtype}")
+    for k in FINITE_LABELS:
+        bad = ~np.isfinite(np.asarray(labels[k]))
+        if bad.any():
+            raise SampleError(f"{where} labels.npz: {k} holds {int(bad.sum())} non-finite values "
+                              f"(first at index {tuple(int(i) for i in np.argwhere(bad)[0])})")
+    cls = np.asarray(labels["cls"])
+    if cls.size and (cls.min() < 0 or cls.max() >= NUM_CLASSES):
+        raise SampleError(f"{where} labels.npz: cls must be in 0..{NUM_CLASSES - 1}, got values {sorted(set(np.unique(cls).tolist()) - set(range(NUM_CLASSES)))}")
+    branch = np.asarray(labels["branch"])
+    unknown = sorted(set(np.unique(branch).tolist()) - set(BRANCH_NAMES))
+    if unknown:
+        raise SampleError(f"{where} labels.npz: branch must be one of {sorted(BRANCH_NAMES)}, got {unknown}")
+    cand = np.asarray(labels["candidate"])
+    if cand.size and (cand.min() < 0 or cand.max() >= num_plans):
+        raise SampleError(f"{where} labels.npz: candidate must index one of the {num_plans} plans, got {int(cand.max() if cand.max() >= num_plans else cand.min())}")
+    if plan_mask is not None and cand.size and not np.asarray(plan_mask)[cand].all():
+        raise SampleError(f"{where} labels.npz: candidate {int(cand[~np.asarray(plan_mask)[cand]][0])} is a padding (invalid) plan")
+    agent = np.asarray(labels["failure_agent"])
+    if num_agents is not None and agent.size:
+        if agent.min() < -1 or agent.max() >= num_agents:
+            raise SampleError(f"{where} labels.npz: failure_agent must be -1 or index one of the scene's "
+                              f"{num_agents} agents, got {int(agent.max() if agent.max() >= num_agents else agent.min())}")
+        if (agent[branch == BRANCH_MISSED_AGENT] < 0).any():
+            raise SampleError(f"{where} labels.npz: failure_agent is -1 for a missed-agent failure (branch "
+                              f"{BRANCH_MISSED_AGENT})")
 
 
 def decode_group(sample: dict[str, Any]) -> SceneGroup:
@@ -140,7 +176,7 @@ def decode_group(sample: dict[str, Any]) -> SceneGroup:
         raise SampleError(f"{where} plans.npz: expected keys traj and mask, got {sorted(p)}")
     plans = Plans(traj=p["traj"], mask=p["mask"].astype(bool))
     labels = _npz_load(sample["labels.npz"], f"{where} labels.npz")
-    check_labels(labels, plans.traj.shape[0], where=where)
+    check_labels(labels, plans.traj.shape[0], where=where, plan_mask=plans.mask, num_agents=scene.num_agents)
     meta = sample["meta.json"]
     if isinstance(meta, (bytes, bytearray)):
         try:
