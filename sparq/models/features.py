@@ -339,11 +339,20 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
     if f.shape != (FAILURE_DIM,):
         raise ValueError(f"failure: expected {FAILURE_DIM} values (x, y, heading, speed, length, width, "
                          f"type, valid), got shape {np.shape(failure)}")
+    if not np.isfinite(f).all():
+        raise ValueError(f"failure: non-finite values {f.tolist()} (fields x, y, heading, speed, length, width, "
+                         "type, valid)")
+    if f[7] not in (0.0, 1.0):
+        raise ValueError(f"failure.valid (index 7): must be 0 or 1, got {f[7]}")
     if f[7] < 0.5:  # valid = 0: no monitor report
         return out
+    if not (float(f[6]).is_integer() and 0 <= f[6] < len(AGENT_TYPES)):
+        raise ValueError(f"failure.type (index 6): must be an integer in 0..{len(AGENT_TYPES) - 1}, got {f[6]}")
+    if not (f[4] > 0 and f[5] > 0):
+        raise ValueError(f"failure.length/width (indices 4, 5): must be > 0 m, got {f[4]}, {f[5]}")
     xy = _to_frame(f[None, :2], pose)[0] / cfg.position_scale
     h = f[2] - pose[2]
-    t = int(np.clip(round(f[6]), 0, len(AGENT_TYPES) - 1))
+    t = int(f[6])
     out[:7] = [xy[0], xy[1], np.cos(h), np.sin(h), f[3] / cfg.speed_scale, f[4] / cfg.size_scale,
                f[5] / cfg.size_scale]
     out[7 + t] = 1.0

@@ -32,7 +32,7 @@ from sparq.planning.reward import CRITICAL, RewardConfig, classify, reward
 from sparq.planning.rules import (
     COLLISION, NUM_RULES, EgoFootprints, MapRules, RuleConfig, agent_sizes, collision_per_agent,
 )
-from sparq.scene.model import LENGTH, STATE_DIM, WIDTH, Scene
+from sparq.scene.model import LENGTH, STATE_DIM, WIDTH, Scene, validate_agent
 
 
 @dataclass(frozen=True)
@@ -108,13 +108,18 @@ class Labeller:
         self.scene = scene
         self.plans = _as_plans(plans)
         self.valid = np.flatnonzero(self.plans.mask)
+        T = self.plans.traj.shape[1] - 1
+        if abs(float(scene.dt) - float(self.cfg.predictor.dt)) > 1e-9:
+            raise ValueError(f"scene.dt = {scene.dt} s but predictor.dt = {self.cfg.predictor.dt} s")
+        if scene.light_state.shape[1] < T + 1:
+            raise ValueError(f"scene.light_state: {scene.light_state.shape[1]} steps, the plans need {T + 1} "
+                             "(t0 and every plan step)")
         if _shared is not None:
             self.ego, self.map_rules = _shared
         else:
             traj = _rows(self.plans.traj, self.valid)
             self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
             self.map_rules = MapRules.compute(scene, traj, self.cfg.rules)
-        T = self.plans.traj.shape[1] - 1
         if int(self.cfg.predictor.horizon_steps) != T:
             raise ValueError(f"predictor.horizon_steps = {self.cfg.predictor.horizon_steps} but the "
                              f"plans have {T} steps after t0")
@@ -149,6 +154,7 @@ class Labeller:
 
     def agent_column(self, state: np.ndarray, agent_type: int) -> np.ndarray:
         """Collision robustness ``[N_valid]`` of the valid plans against one extra agent."""
+        validate_agent(state, agent_type, "with_agent")
         state = np.asarray(state, dtype=np.float64).reshape(STATE_DIM)
         future = predict_agent_state(self.scene, state, int(agent_type), self.cfg.predictor)
         return collision_per_agent(self.ego, future[None], state[None, [LENGTH, WIDTH]], self.cfg.rules)[:, 0]

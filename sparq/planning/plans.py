@@ -21,6 +21,19 @@ def check_finite(traj: np.ndarray) -> None:
                          f"{' ...' if len(rows) > 8 else ''}")
 
 
+def check_kinematics(traj: np.ndarray) -> None:
+    """Raise ``ValueError`` naming the plans whose positions or speeds are not physical (beyond
+    the scene's plausibility bounds: a unit error or garbage, e.g. 1e6 m/s or 1e7 m)."""
+    from sparq.scene.model import _MAX_ABS_COORD, _MAX_SPEED
+
+    for col, bound, what in (((PX, PY), _MAX_ABS_COORD, "position beyond"), ((PSPEED,), _MAX_SPEED, "speed beyond")):
+        bad = np.abs(traj[..., list(col)]).max(axis=(1, 2)) > bound if traj.size else np.zeros(0, bool)
+        if bad.any():
+            rows = np.flatnonzero(bad)
+            raise ValueError(f"plans.traj: {what} {bound:g} (m, m/s) in plan(s) {rows[:8].tolist()}"
+                             f"{' ...' if len(rows) > 8 else ''}")
+
+
 @dataclass(frozen=True, eq=False)
 class Plans:
     """``traj [N, T+1, 6]`` (t0 and the T steps after it) with a validity ``mask [N]``.
@@ -38,6 +51,7 @@ class Plans:
         if self.mask.shape != self.traj.shape[:1]:
             raise ValueError(f"plans.mask: expected shape {self.traj.shape[:1]}, got {self.mask.shape}")
         check_finite(self.traj)
+        check_kinematics(self.traj)
 
     @property
     def num_valid(self) -> int:

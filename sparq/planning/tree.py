@@ -510,6 +510,8 @@ def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph 
     """The ego's candidate plans: a tree of ``num_stages`` stages with at most ``max_children``
     children per node, padded to ``max_plans`` (see the module docstring for every rule).
     ``lane_index`` (a ``LaneIndex`` or ``LaneGraph`` of ``scene.map``) is reused when given."""
+    if abs(float(scene.dt) - float(cfg.dt)) > 1e-9:
+        raise ValueError(f"scene.dt = {scene.dt} s but planner.tree.dt = {cfg.dt} s")
     graph = _graph_for(scene, lane_index)
     ego = scene.ego[-1]
     x0, y0, h0 = float(ego[X]), float(ego[Y]), float(ego[HEADING])

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ NO_LANE = -1
 _MAX_ABS_COORD = 1.0e6
 _MAX_SPEED = 80.0
 _MAX_SIZE = 30.0
+_MAX_ROUTE_GAP = 15.0  # the ego at t0 lies within this distance (m) of its route's centerlines
 
 
 class SceneValidationError(ValueError):
@@ -296,6 +298,8 @@ class Scene:
         _check(np.isfinite(self.dt) and self.dt > 0, "dt", f"must be > 0 s, got {self.dt}")
         _validate_states(self.ego, np.ones(H, bool), "ego")
         _validate_states(self.agents, self.agents_valid, "agents")
+        _check(self.map.num_lanes >= 1, "map", "has no lanes (a scene needs the lanes its ego drives on)")
+        _check_route(self)
         for k in ("ego", "route", "agents", "agents_valid", "agents_type", "agents_id",
                   "light_lane", "light_state", "frame_origin"):
             getattr(self, k).flags.writeable = False
@@ -353,6 +357,7 @@ class Scene:
             hist = state
         else:
             raise SceneValidationError(f"add_agent.state: expected shape (7,) or ({H}, 7), got {state.shape}")
+        validate_agent(hist[-1], agent_type, "add_agent")
         if agent_id is None:
             agent_id = int(self.agents_id.max()) + 1 if self.num_agents else 0
         v = np.ones(H, bool) if valid is None else np.asarray(valid, bool)
@@ -473,3 +478,38 @@ def _validate_states(states: np.ndarray, valid: np.ndarray, name: str) -> None:
            "length and width must be > 0 m on valid steps")
     _check(bool(np.all(s[:, LENGTH] < _MAX_SIZE)) and bool(np.all(s[:, WIDTH] < _MAX_SIZE)), name,
            f"length/width must be < {_MAX_SIZE} m (cm given?)")
+
+
+def _check_route(scene: Scene) -> None:
+    """The route is a connected lane chain (each lane a successor or a same-direction neighbour
+    of the one before) and passes within ``_MAX_ROUTE_GAP`` of the ego at t0."""
+    m, route = scene.map, scene.route
+    for i in range(len(route) - 1):
+        a, b = int(route[i]), int(route[i + 1])
+        if b not in m.successors(a) and b not in (m.lane_left[a], m.lane_right[a]):
+            raise SceneValidationError(f"route: lane {b} (route[{i + 1}]) is neither a successor nor a neighbour "
+                                       f"of lane {a} (route[{i}]): not a connected lane chain")
+    if len(route):
+        pts = np.concatenate([m.lane(int(r)) for r in route])
+        gap = float(np.sqrt(np.min(np.sum((pts - scene.ego[-1, :2]) ** 2, axis=1))))
+        _check(gap <= _MAX_ROUTE_GAP, "route", f"passes {gap:.1f} m from the ego at t0 (more than {_MAX_ROUTE_GAP:g} m: "
+               "the route does not hold the ego's lane, or the ego is off the map)")
+
+
+def validate_agent(state: np.ndarray, agent_type: Any, name: str) -> None:
+    """Refuse (naming ``name`` and the field) an agent state ``[7]`` at t0 or a type that is not
+    physical: NaN, unknown type, size <= 0 or beyond ``_MAX_SIZE``, speed beyond ``_MAX_SPEED``.
+    Plain-float checks: it runs once per injected failure, on the labelling hot path."""
+    state = np.asarray(state, dtype=np.float64)
+    _check(state.shape == (STATE_DIM,), f"{name}.state", f"expected shape ({STATE_DIM},), got {state.shape}")
+    x, y, h, vx, vy, length, width = state.tolist()
+    _check(all(math.isfinite(v) for v in (x, y, h, vx, vy, length, width)), f"{name}.state",
+           f"non-finite values {state.tolist()}")
+    t = float(agent_type)
+    _check(t.is_integer() and 0 <= t < len(AGENT_TYPES), f"{name}.agent_type",
+           f"must be an integer in 0..{len(AGENT_TYPES) - 1}, got {agent_type!r}")
+    _check(abs(x) < _MAX_ABS_COORD and abs(y) < _MAX_ABS_COORD, f"{name}.state", f"position beyond {_MAX_ABS_COORD:g} m")
+    speed = math.hypot(vx, vy)
+    _check(speed <= _MAX_SPEED, f"{name}.state", f"speed {speed:.1f} m/s exceeds {_MAX_SPEED} m/s (km/h given?)")
+    _check(0 < length < _MAX_SIZE and 0 < width < _MAX_SIZE, f"{name}.state",
+           f"length and width must be in (0, {_MAX_SIZE}) m, got {length}, {width}")
