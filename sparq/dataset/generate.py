@@ -149,6 +149,12 @@ def fit_to_source(cfg: DictConfig, source: Any) -> tuple[DictConfig, np.ndarray 
         return cfg, None
     n = len(source)
     ds = cfg.dataset
+    if n == 0:
+        skipped = dict(getattr(source, "skipped", {}))
+        files = len(getattr(source, "files", []))
+        raise ConfigError(f"config key 'generator.paths': no usable scene in {files} file(s) of the source "
+                          f"(candidates skipped, by reason: {skipped}); e.g. 'ego_invalid' means the ego's track "
+                          "is missing or NaN at every usable t0")
     if ds.get("sets"):
         raise ConfigError("dataset.sets: several sets need an endless source (e.g. generator=synthetic); "
                           f"this source has {n} scenes")
