@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import hydra
+import lightning as L
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -173,3 +174,64 @@ def test_multirun_jobs_get_their_own_folder_and_wandb_run(dataset, tmp_path):
     backbones = sorted((p / ".hydra" / "overrides.yaml").read_text().split("model/backbone=")[1].split()[0]
                        for p in (tmp_path / "0", tmp_path / "1"))
     assert backbones == ["axial", "full"]
+
+
+class _Losses(L.Callback):
+    """Records the loss of every training step; raises after step ``crash_at`` (a killed run:
+    Lightning runs checkpoint callbacks last, so last.ckpt holds the step before)."""
+
+    def __init__(self, crash_at: int | None = None):
+        self.losses: dict[int, float] = {}
+        self.crash_at = crash_at
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.losses[trainer.global_step] = float(outputs["loss"])
+        if trainer.global_step == self.crash_at:
+            raise RuntimeError("killed")
+
+
+def _fit(dataset: Path, out: Path, max_steps: int, crash_at: int | None = None, ckpt: Path | None = None,
+         workers: int = 2) -> dict[int, float]:
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    cfg = make_cfg([f"data.dir={dataset}", "data.train_batches_per_epoch=3", *SMALL, f"data.num_workers={workers}"], out)
+    L.seed_everything(0)
+    rec = _Losses(crash_at)
+    last = ModelCheckpoint(dirpath=out / "checkpoints", filename="last", every_n_train_steps=1, monitor=None,
+                           enable_version_counter=False)
+    trainer = L.Trainer(max_steps=max_steps, callbacks=[last, rec], logger=False, enable_progress_bar=False,
+                        num_sanity_val_steps=0, limit_val_batches=0, accelerator="cpu", enable_model_summary=False)
+    try:
+        trainer.fit(hydra.utils.instantiate(cfg.model), datamodule=hydra.utils.instantiate(cfg.data),
+                    ckpt_path=str(ckpt) if ckpt else None)
+    except RuntimeError as e:
+        assert "killed" in str(e)
+    return rec.losses
+
+
+def test_resume_mid_epoch_continues_the_data_stream_exactly(dataset, tmp_path):
+    """Killed in step 5, so last.ckpt holds step 4 (batch 1 of epoch 2, 3 batches per epoch, 2 loader
+    workers): the
+    resumed run's losses of steps 5..7 (the rest of epoch 2, then epoch 3) equal the
+    uninterrupted run's."""
+    full = _fit(dataset, tmp_path / "full", 7)
+    _fit(dataset, tmp_path / "killed", 7, crash_at=5)
+    resumed = _fit(dataset, tmp_path / "resumed", 7, ckpt=tmp_path / "killed" / "checkpoints" / "last.ckpt")
+    assert sorted(resumed) == [5, 6, 7]
+    assert resumed == pytest.approx({k: full[k] for k in resumed}, abs=1e-6)
+    assert len(set(round(v, 6) for v in full.values())) == len(full)  # not a constant stream
+
+
+def test_a_checkpoint_that_does_not_fit_or_is_truncated_is_refused_naming_it(dataset, tmp_path):
+    cfg = make_cfg([f"data.dir={dataset}", *SMALL], tmp_path)
+    model = hydra.utils.instantiate(cfg.model)
+    ckpt = tmp_path / "small.ckpt"
+    torch.save({"state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams)}, ckpt)
+    bigger = make_cfg([f"data.dir={dataset}", *SMALL, "model.net.d_model=64", f"ckpt_path={ckpt}"], tmp_path)
+    with pytest.raises(ConfigError, match=r"small.ckpt does not fit the model config \(model.net.d_model: 32 in the "
+                                          r"checkpoint, 64 in the config"):
+        train(bigger)
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(ckpt.read_bytes()[:2000])
+    with pytest.raises(ConfigError, match="cut.ckpt: unreadable checkpoint"):
+        train(make_cfg([f"data.dir={dataset}", *SMALL, f"ckpt_path={cut}"], tmp_path))

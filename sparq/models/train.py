@@ -46,6 +46,44 @@ def _check(cfg: DictConfig) -> None:
         raise ConfigError(f"config key 'optimized_metric': expected a val/ or test/ metric, got {cfg.optimized_metric!r}")
 
 
+def _flat(d: Any, prefix: str) -> dict[str, Any]:
+    if isinstance(d, Mapping):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}.{k}"))
+        return out
+    return {prefix: d}
+
+
+def check_checkpoint(path: str | Path, model: L.LightningModule) -> None:
+    """Refuse, before training starts, a checkpoint that cannot be read (naming the file) or
+    that does not fit ``model`` (naming the model config key, else the tensor, that differs)."""
+    import torch
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any failure is an unusable checkpoint
+        raise ConfigError(f"config key 'ckpt_path': {path}: unreadable checkpoint, truncated or not a checkpoint "
+                          f"({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, Mapping) or "state_dict" not in ckpt:
+        raise ConfigError(f"config key 'ckpt_path': {path}: not a Lightning checkpoint (no 'state_dict')")
+    saved = ckpt.get("hyper_parameters") or {}
+    for part in ("net", "backbone", "head", "features"):
+        if part not in saved or part not in model.hparams:
+            continue
+        old, new = _flat(saved[part], f"model.{part}"), _flat(model.hparams[part], f"model.{part}")
+        diff = sorted(k for k in old.keys() | new.keys() if old.get(k, "<absent>") != new.get(k, "<absent>"))
+        if diff:
+            shown = ", ".join(f"{k}: {old.get(k, '<absent>')!r} in the checkpoint, {new.get(k, '<absent>')!r} in "
+                              "the config" for k in diff[:4])
+            raise ConfigError(f"config key 'ckpt_path': {path} does not fit the model config ({shown})")
+    mine = model.state_dict()
+    for name, t in ckpt["state_dict"].items():
+        if name in mine and tuple(mine[name].shape) != tuple(t.shape):
+            raise ConfigError(f"config key 'ckpt_path': {path}: tensor {name} has shape {tuple(t.shape)} in the "
+                              f"checkpoint, {tuple(mine[name].shape)} in the model")
+
+
 def metrics_table(metrics: Mapping[str, Any], stage: str = "test") -> str:
     """The stage's headline metrics as a text table (all valid plans and candidate plans)."""
     def val(key: str) -> str:
@@ -72,6 +110,8 @@ def train(cfg: DictConfig) -> float | None:
         L.seed_everything(int(cfg.seed), workers=True)
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
     model: L.LightningModule = hydra.utils.instantiate(cfg.model)
+    if cfg.get("ckpt_path"):
+        check_checkpoint(cfg.ckpt_path, model)
     callbacks = _instantiate_all(cfg.get("callbacks"))
     loggers: list[Logger] = _instantiate_all(cfg.get("logger"))
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
