@@ -210,10 +210,9 @@ def _fit(dataset: Path, out: Path, max_steps: int, crash_at: int | None = None, 
 
 
 def test_resume_mid_epoch_continues_the_data_stream_exactly(dataset, tmp_path):
-    """Killed in step 5, so last.ckpt holds step 4 (batch 1 of epoch 2, 3 batches per epoch, 2 loader
-    workers): the
-    resumed run's losses of steps 5..7 (the rest of epoch 2, then epoch 3) equal the
-    uninterrupted run's."""
+    """Killed in step 5, so last.ckpt holds step 4 (batch 1 of epoch 2, 3 batches per epoch, 2
+    loader workers): the resumed run's losses of steps 5..7 (the rest of epoch 2, then epoch 3)
+    equal the uninterrupted run's."""
     full = _fit(dataset, tmp_path / "full", 7)
     _fit(dataset, tmp_path / "killed", 7, crash_at=5)
     resumed = _fit(dataset, tmp_path / "resumed", 7, ckpt=tmp_path / "killed" / "checkpoints" / "last.ckpt")

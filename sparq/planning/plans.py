@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 # Plan columns.
@@ -21,13 +22,28 @@ def check_finite(traj: np.ndarray) -> None:
                          f"{' ...' if len(rows) > 8 else ''}")
 
 
+@numba.njit(cache=True, nogil=True)
+def _first_unphysical_plan(traj: np.ndarray, max_coord: float, max_speed: float) -> int:
+    """Index of the first plan with |x| or |y| > ``max_coord`` or |speed| > ``max_speed`` (-1: none)."""
+    for i in range(traj.shape[0]):
+        for t in range(traj.shape[1]):
+            if (abs(traj[i, t, PX]) > max_coord or abs(traj[i, t, PY]) > max_coord
+                    or abs(traj[i, t, PSPEED]) > max_speed):
+                return i
+    return -1
+
+
 def check_kinematics(traj: np.ndarray) -> None:
     """Raise ``ValueError`` naming the plans whose positions or speeds are not physical (beyond
-    the scene's plausibility bounds: a unit error or garbage, e.g. 1e6 m/s or 1e7 m)."""
+    the scene's plausibility bounds: a unit error or garbage, e.g. 1e6 m/s or 1e7 m). One
+    compiled pass (numpy's strided column reductions cost ~10x more); rows located on failure."""
     from sparq.scene.model import _MAX_ABS_COORD, _MAX_SPEED
 
-    for col, bound, what in (((PX, PY), _MAX_ABS_COORD, "position beyond"), ((PSPEED,), _MAX_SPEED, "speed beyond")):
-        bad = np.abs(traj[..., list(col)]).max(axis=(1, 2)) > bound if traj.size else np.zeros(0, bool)
+    if traj.size == 0 or _first_unphysical_plan(np.ascontiguousarray(traj), _MAX_ABS_COORD, _MAX_SPEED) < 0:
+        return
+    pos = np.abs(traj[..., [PX, PY]]).max(axis=(1, 2)) > _MAX_ABS_COORD
+    speed = np.abs(traj[..., PSPEED]).max(axis=1) > _MAX_SPEED
+    for bad, what, bound in ((pos, "position beyond", _MAX_ABS_COORD), (speed, "speed beyond", _MAX_SPEED)):
         if bad.any():
             rows = np.flatnonzero(bad)
             raise ValueError(f"plans.traj: {what} {bound:g} (m, m/s) in plan(s) {rows[:8].tolist()}"

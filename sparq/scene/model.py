@@ -499,17 +499,23 @@ def _check_route(scene: Scene) -> None:
 def validate_agent(state: np.ndarray, agent_type: Any, name: str) -> None:
     """Refuse (naming ``name`` and the field) an agent state ``[7]`` at t0 or a type that is not
     physical: NaN, unknown type, size <= 0 or beyond ``_MAX_SIZE``, speed beyond ``_MAX_SPEED``.
-    Plain-float checks: it runs once per injected failure, on the labelling hot path."""
+    Plain-float checks, messages built only on failure: it runs once per injected failure, on
+    the labelling hot path."""
     state = np.asarray(state, dtype=np.float64)
-    _check(state.shape == (STATE_DIM,), f"{name}.state", f"expected shape ({STATE_DIM},), got {state.shape}")
+    if state.shape != (STATE_DIM,):
+        raise SceneValidationError(f"{name}.state: expected shape ({STATE_DIM},), got {state.shape}")
     x, y, h, vx, vy, length, width = state.tolist()
-    _check(all(math.isfinite(v) for v in (x, y, h, vx, vy, length, width)), f"{name}.state",
-           f"non-finite values {state.tolist()}")
+    if not math.isfinite(x + y + h + vx + vy + length + width):
+        raise SceneValidationError(f"{name}.state: non-finite values {state.tolist()}")
     t = float(agent_type)
-    _check(t.is_integer() and 0 <= t < len(AGENT_TYPES), f"{name}.agent_type",
-           f"must be an integer in 0..{len(AGENT_TYPES) - 1}, got {agent_type!r}")
-    _check(abs(x) < _MAX_ABS_COORD and abs(y) < _MAX_ABS_COORD, f"{name}.state", f"position beyond {_MAX_ABS_COORD:g} m")
-    speed = math.hypot(vx, vy)
-    _check(speed <= _MAX_SPEED, f"{name}.state", f"speed {speed:.1f} m/s exceeds {_MAX_SPEED} m/s (km/h given?)")
-    _check(0 < length < _MAX_SIZE and 0 < width < _MAX_SIZE, f"{name}.state",
-           f"length and width must be in (0, {_MAX_SIZE}) m, got {length}, {width}")
+    if not (t.is_integer() and 0 <= t < len(AGENT_TYPES)):
+        raise SceneValidationError(f"{name}.agent_type: must be an integer in 0..{len(AGENT_TYPES) - 1}, "
+                                   f"got {agent_type!r}")
+    if not (abs(x) < _MAX_ABS_COORD and abs(y) < _MAX_ABS_COORD):
+        raise SceneValidationError(f"{name}.state: position beyond {_MAX_ABS_COORD:g} m")
+    if vx * vx + vy * vy > _MAX_SPEED * _MAX_SPEED:
+        raise SceneValidationError(f"{name}.state: speed {math.hypot(vx, vy):.1f} m/s exceeds {_MAX_SPEED} m/s "
+                                   "(km/h given?)")
+    if not (0 < length < _MAX_SIZE and 0 < width < _MAX_SIZE):
+        raise SceneValidationError(f"{name}.state: length and width must be in (0, {_MAX_SIZE}) m, "
+                                   f"got {length}, {width}")
