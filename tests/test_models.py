@@ -150,13 +150,14 @@ def test_features_are_in_the_ego_frame_whatever_the_scene_frame(fcfg):
     world = ego_frame.to_ego_frame()  # identity here; now move everything into a world frame
     m = world.map
     rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-    world = world.replace(map=m.transformed(rot, np.array([x0, y0])))
+    moved = {"map": m.transformed(rot, np.array([x0, y0]))}  # one replace: a scene is validated whole
     for name in ("ego", "agents"):
         st = np.array(getattr(world, name))
         st[..., :2] = _rigid(st[..., :2], x0, y0, th)
         st[..., 3:5] = st[..., 3:5] @ rot.T
         st[..., 2] = wrap_angle(st[..., 2] + th)
-        world = world.replace(**{name: st})
+        moved[name] = st
+    world = world.replace(**moved)
     traj = plans.traj.astype(np.float64).copy()
     traj[..., :2] = _rigid(traj[..., :2], x0, y0, th)
     traj[..., 2] = wrap_angle(traj[..., 2] + th)
