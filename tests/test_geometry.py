@@ -200,3 +200,29 @@ def test_non_finite_points_are_refused_or_give_nan():
     area = DrivableArea(straight_road(1), radius=20.0)
     got = area.margin(np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, np.inf]]))
     assert got[0] > 0 and np.isnan(got[1]) and got[2] == -area.clip
+
+
+def test_rasterize_rings_pad_grows_the_union_exactly():
+    # random triangles and thin slivers between two squares: with a pad, a cell is marked exactly
+    # when its centre lies within the pad of the union (shapely), ties on the pad's edge aside
+    rng = np.random.default_rng(4)
+    rings = [np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 3.0], [0.0, 3.0]]),
+             np.array([[3.004, 0.0], [6.0, 0.0], [6.0, 3.0], [3.004, 3.0]])]  # a 4 mm gap at x = 3
+    rings += [rng.uniform(-1.0, 7.0, (3, 2)) for _ in range(6)]
+    xy = np.concatenate(rings)
+    off = np.concatenate([[0], np.cumsum([len(r) for r in rings])])
+    union = shapely.union_all([shapely.Polygon(r).buffer(0) for r in rings])
+    h, origin, shape = 0.25, np.array([3.002 - 20.5 * 0.25, -2.0625]), (40, 30)  # column 20 at x = 3.002
+    gx, gy = np.meshgrid(origin[0] + (np.arange(40) + 0.5) * h, origin[1] + (np.arange(30) + 0.5) * h,
+                         indexing="ij")
+    pts = shapely.points(gx, gy)
+    bare = rasterize_rings(xy, off, origin, shape, h)
+    assert not bare[20, 8:20].all()  # the gap's column (its centres 2 mm from both squares) has holes
+    for pad in (0.003, 0.02, 0.1):
+        grown = rasterize_rings(xy, off, origin, shape, h, pad)
+        want = shapely.dwithin(union, pts, pad)
+        differ = grown != want
+        assert np.all(np.abs(shapely.distance(union, pts[differ]) - pad) < 1e-9)
+        assert grown[20, 8:20].all() and np.all(grown >= bare)
+    with pytest.raises(ValueError, match="pad"):
+        rasterize_rings(xy, off, origin, shape, h, -0.01)

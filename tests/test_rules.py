@@ -124,6 +124,41 @@ def test_rear_end_contact_is_ignored_by_default():
     assert rho(side, stack(make_plan(speed=10.0)))[0, COLLISION] < 0
 
 
+
+def test_cut_in_in_front_of_a_faster_car_is_a_collision():
+    # The ego slows a little and moves one lane left in 1.5 s in front of a faster car coming from
+    # behind in that lane: at first contact (step 8) the car's centre is 2.8 m behind and 2.1 m
+    # beside the ego's, headings 0.28 rad apart -- from behind, but not in the ego's path. The
+    # ego caused the contact: it counts (SPEC 6.1).
+    sc = make_scene(straight_road(2), (0.0, 0.0, 0.0, 13.0), agents=[((-10.0, 3.5, 0.0, 20.0), VEHICLE)])
+    cut_in = stack(make_plan(speed=13.0, accel=-1.0, lateral=3.5, lateral_time=1.5))
+    fut = predict_agents(sc, PRED)
+    fast = rule_robustness(sc, cut_in, fut, CFG)[0, COLLISION]
+    assert fast < -0.5
+    assert reference.rule_robustness(sc, cut_in, fut, CFG)[0, COLLISION] == pytest.approx(fast, abs=1e-9)
+    # the first contact is behind the rear edge, within the heading bound, beyond the lateral bound
+    t = next(t for t in range(50) if reference.box_signed_distance(
+        (*cut_in[0, t + 1, :3], 4.6, 1.9), (*fut[0, t], 4.6, 1.9)) <= 0)
+    e, c, s = cut_in[0, t + 1], np.cos(cut_in[0, t + 1, 2]), np.sin(cut_in[0, t + 1, 2])
+    dx, dy = fut[0, t, 0] - e[0], fut[0, t, 1] - e[1]
+    assert c * dx + s * dy < -2.3 and abs(fut[0, t, 2] - e[2]) < np.pi / 4
+    assert abs(c * dy - s * dx) > CFG.rear_end_max_lateral_offset == 1.0
+    # with a lateral bound wider than the offset it would be waived (the old behaviour)
+    wide = RuleConfig.from_conf(load_conf("planner/rules", **{"collision.rear_end_max_lateral_offset": 3.0}))
+    assert rule_robustness(sc, cut_in, fut, wide)[0, COLLISION] > 0
+    assert reference.rule_robustness(sc, cut_in, fut, wide)[0, COLLISION] > 0
+    # a genuine follower in the ego's lane (starting 0.6 m off its axis) running into the braking
+    # ego:
+    # still waived, by both implementations
+    follow = make_scene(straight_road(2), (0.0, 0.0, 0.0, 10.0), agents=[((-8.0, 0.6, 0.0, 15.0), VEHICLE)])
+    brake = stack(make_plan(speed=10.0, accel=-5.0))
+    fut = predict_agents(follow, PRED)
+    strict = RuleConfig.from_conf(load_conf("planner/rules", **{"collision.ignore_rear_end": False}))
+    assert rule_robustness(follow, brake, fut, strict)[0, COLLISION] < 0
+    assert rule_robustness(follow, brake, fut, CFG)[0, COLLISION] > 0
+    assert reference.rule_robustness(follow, brake, fut, CFG)[0, COLLISION] > 0
+
+
 def _random_box(rng):
     # a third of the boxes axis-aligned (exact ties in the corner choice), the rest at any heading
     heading = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2]) if rng.random() < 0.33 else rng.uniform(-np.pi, np.pi)
@@ -218,6 +253,10 @@ def test_config_errors_name_the_key():
         RuleConfig.from_conf(load_conf("planner/rules", **{"route.alignment_tolerance": -1.0}))
     with pytest.raises(ConfigError, match="collision.ignore_rear"):
         RuleConfig.from_conf(load_conf("planner/rules", **{"collision.ignore_rear": True}))
+    with pytest.raises(ConfigError, match="collision.rear_end_max_lateral_offset"):
+        RuleConfig.from_conf(load_conf("planner/rules", **{"collision.rear_end_max_lateral_offset": -0.1}))
+    with pytest.raises(ConfigError, match="offroad.raster_pad"):
+        RuleConfig.from_conf(load_conf("planner/rules", **{"offroad.raster_pad": 0.2}))
     with pytest.raises(ValueError, match="futures"):
         sc = make_scene(straight_road(2), (0.0, 0.0, 0.0, 10.0), agents=[((20.0, 0.0, 0.0, 0.0), VEHICLE)])
         rule_robustness(sc, stack(make_plan()), np.zeros((1, 40, 3)), CFG)

@@ -8,9 +8,14 @@ clip: 10.0
 collision:
   # A contact in which a following agent runs into the ego from behind does not count (nuPlan
   # at-fault style): at the first contact the agent's centre is behind the ego's rear edge in the
-  # ego frame and the headings differ by less than rear_end_max_heading_diff.
+  # ego frame, the headings differ by less than rear_end_max_heading_diff and the agent is in the
+  # ego's path (|lateral offset of its centre in the ego frame| <= rear_end_max_lateral_offset).
+  # A cut-in (the ego moves sideways in front of a faster agent from behind) counts.
   ignore_rear_end: true
   rear_end_max_heading_diff: 0.7853981633974483  # rad (pi / 4)
+  # m; about half a lane's slack around a car (3.5-3.7 m lane, ~1.9 m car): a follower in the
+  # ego's lane is within it, an agent in the neighbouring lane (~3.5 m beside) is far outside.
+  rear_end_max_lateral_offset: 1.0
   # Rounding guard of the fast path: a step is skipped only when its lower bound on the box
   # distance exceeds the best upper bound by more than this (it never changes the result).
   prune_slack: 1.0e-9        # m
@@ -20,6 +25,13 @@ offroad:
   # m of raster around the plans' footprints (>= clip: every margin read is that of the whole
   # map; two cells for the bilinear look-up are added on top)
   raster_margin: 10.0
+  # m; a cell is on the road when its centre lies in the union of lane strips and areas or
+  # within raster_pad of it. Strips built from ~1 m chords of neighbouring (e.g. concentric) lane
+  # boundaries, and real-log lanes digitised separately, leave slivers (sub-mm on synthetic
+  # curves, up to ~2 cm in real logs) that would otherwise become whole off-road cells and fake
+  # boundaries; 2 cm closes slivers up to 4 cm and moves the boundary by 2 cm (the raster's own
+  # error is up to half a cell, 12.5 cm).
+  raster_pad: 0.02
 
 traffic_light:
   # Yellow is treated like green (not enforced) unless yellow_is_red; unknown is never enforced.

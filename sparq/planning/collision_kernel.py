@@ -68,9 +68,11 @@ def _relative_distance(ex: float, ey: float, c: float, s: float, ax: float, ay: 
 @njit(cache=True)
 def _steps(p: int, t0: int, t1: int, a: int, best: float, state: int, logic: bool,
            exy, ecos, esin, ehead, hl: float, hw: float, axy, acos, asin, ahead, ql: float, qw: float,
-           reach: float, clip: float, slack: float, rear_diff: float, lb):
+           reach: float, clip: float, slack: float, rear_diff: float, rear_lateral: float, lb):
     """Continue pair (plan ``p``, agent ``a``) over steps ``[t0, t1)`` from (``best``, ``state``);
-    ``logic``: the first-contact (rear-end) rule applies. Returns the new (best, state)."""
+    ``logic``: the first-contact (rear-end) rule applies: a first contact with the agent's centre
+    behind the ego's rear edge, within ``rear_lateral`` of the ego's axis and heading within
+    ``rear_diff`` of the ego's ends the pair. Returns the new (best, state)."""
     if state == REAR_END or t1 <= t0:
         return best, state
     # lower bounds of every step, and the first possible contact
@@ -91,8 +93,10 @@ def _steps(p: int, t0: int, t1: int, a: int, best: float, state: int, logic: boo
                                    acos[a, t], asin[a, t], hl, hw, ql, qw)
             if d <= 0.0:
                 c, s = ecos[p, t], esin[p, t]
-                u = c * (axy[a, t, 0] - exy[p, t, 0]) + s * (axy[a, t, 1] - exy[p, t, 1])
-                if u < -hl and abs(wrap_angle_at(ahead[a, t] - ehead[p, t])) < rear_diff:
+                dx, dy = axy[a, t, 0] - exy[p, t, 0], axy[a, t, 1] - exy[p, t, 1]
+                u, v = c * dx + s * dy, c * dy - s * dx
+                if (u < -hl and abs(v) <= rear_lateral
+                        and abs(wrap_angle_at(ahead[a, t] - ehead[p, t])) < rear_diff):
                     state, end = REAR_END, t  # from behind: only the steps before it count
                 else:
                     state = CONTACT
@@ -126,7 +130,8 @@ def collision_pairs(exy: np.ndarray, ecos: np.ndarray, esin: np.ndarray, ehead: 
                     split: int, group: np.ndarray, reps: np.ndarray,
                     axy: np.ndarray, acos: np.ndarray, asin: np.ndarray, ahead: np.ndarray,
                     ql: np.ndarray, qw: np.ndarray, reach: np.ndarray,
-                    clip: float, slack: float, ignore_rear_end: bool, rear_diff: float) -> np.ndarray:
+                    clip: float, slack: float, ignore_rear_end: bool, rear_diff: float,
+                    rear_lateral: float) -> np.ndarray:
     """``[N, S]`` unclipped collision robustness (``inf``: at least ``clip``) of plans ``exy
     [N, T, 2]`` (cos, sin, heading ``[N, T]``; plans of group ``g`` share steps ``[0, split)``
     with plan ``reps[g]``) against agents ``axy [S, T, 2]`` (likewise; half dims ``ql, qw``,
@@ -140,12 +145,12 @@ def collision_pairs(exy: np.ndarray, ecos: np.ndarray, esin: np.ndarray, ehead: 
     for a in range(S):
         for g in range(G):
             b, st = _steps(reps[g], 0, split, a, math.inf, NO_CONTACT, ignore_rear_end, exy, ecos, esin, ehead,
-                           hl, hw, axy, acos, asin, ahead, ql[a], qw[a], reach[a], clip, slack, rear_diff, lb)
+                           hl, hw, axy, acos, asin, ahead, ql[a], qw[a], reach[a], clip, slack, rear_diff, rear_lateral, lb)
             g_best[g], g_state[g] = b, st
         for n in range(N):
             g = group[n]
             b, st = _steps(n, split, T, a, g_best[g], g_state[g], ignore_rear_end, exy, ecos, esin, ehead,
-                           hl, hw, axy, acos, asin, ahead, ql[a], qw[a], reach[a], clip, slack, rear_diff, lb)
+                           hl, hw, axy, acos, asin, ahead, ql[a], qw[a], reach[a], clip, slack, rear_diff, rear_lateral, lb)
             out[n, a] = b
     return out
 

@@ -102,7 +102,9 @@ def collision_per_agent(traj: np.ndarray, ego_size: tuple[float, float], futures
                 ex, ey, eh = traj[n, t + 1, PX], traj[n, t + 1, PY], traj[n, t + 1, PHEADING]
                 ax, ay, ah = futures[a, t, 0], futures[a, t, 1], futures[a, t, 2]
                 along = math.cos(eh) * (ax - ex) + math.sin(eh) * (ay - ey)
-                if along < -0.5 * el and abs(_wrap(ah - eh)) < cfg.rear_end_max_heading_diff:
+                beside = math.cos(eh) * (ay - ey) - math.sin(eh) * (ax - ex)
+                if (along < -0.5 * el and abs(beside) <= cfg.rear_end_max_lateral_offset
+                        and abs(_wrap(ah - eh)) < cfg.rear_end_max_heading_diff):
                     dists = dists[:first_contact]
             value = min(dists) if dists else cfg.clip
             out[n, a] = max(-cfg.clip, min(cfg.clip, value))

@@ -10,9 +10,12 @@ clipped to ``[-clip, clip]`` (the clip is part of the definition). Rules, most i
    overlap, corner-to-box distances for the gap) is cheaper than a cover that errs by <= 0.2 m
    (10 circles for a car, 42 for a truck) and has no error. With ``ignore_rear_end`` a contact
    in which the agent runs into the ego from behind -- at the first contact step the agent's
-   centre is behind the ego's rear edge (ego frame at that step) and the headings differ by less
-   than ``rear_end_max_heading_diff`` -- does not count: that agent is then judged on the steps
-   before its first contact only.
+   centre is behind the ego's rear edge (ego frame at that step), the headings differ by less
+   than ``rear_end_max_heading_diff`` and the agent is in the ego's path (its centre's lateral
+   offset in the ego frame is at most ``rear_end_max_lateral_offset``) -- does not count: that
+   agent is then judged on the steps before its first contact only. A contact that the ego causes
+   by moving sideways in front of a faster agent coming from behind (a cut-in: the agent is then
+   beside the ego's axis) counts.
 2. ``offroad`` (m): min over steps and the ego's 4 footprint corners of the drivable-area margin
    (:class:`~sparq.scene.geometry.DrivableArea` raster, positive inside).
 3. ``traffic_light`` (m): for every route lane whose light is red at some plan step and whose
@@ -84,9 +87,11 @@ _RULE_KEYS = (
     ("clip", None, "clip"),
     ("ignore_rear_end", "collision", "ignore_rear_end"),
     ("rear_end_max_heading_diff", "collision", "rear_end_max_heading_diff"),
+    ("rear_end_max_lateral_offset", "collision", "rear_end_max_lateral_offset"),
     ("prune_slack", "collision", "prune_slack"),
     ("raster_resolution", "offroad", "raster_resolution"),
     ("raster_margin", "offroad", "raster_margin"),
+    ("raster_pad", "offroad", "raster_pad"),
     ("yellow_is_red", "traffic_light", "yellow_is_red"),
     ("speed_tolerance", "speed_limit", "tolerance"),
     ("progression_factor", "progression", "factor"),
@@ -108,9 +113,11 @@ class RuleConfig:
     clip: float
     ignore_rear_end: bool
     rear_end_max_heading_diff: float
+    rear_end_max_lateral_offset: float
     prune_slack: float
     raster_resolution: float
     raster_margin: float
+    raster_pad: float
     yellow_is_red: bool
     speed_tolerance: float
     progression_factor: float
@@ -128,10 +135,14 @@ class RuleConfig:
         require(isinstance(self.ignore_rear_end, bool), key["ignore_rear_end"], "must be true or false")
         require(0 < self.rear_end_max_heading_diff <= np.pi, key["rear_end_max_heading_diff"],
                 f"must be in (0, pi] rad, got {self.rear_end_max_heading_diff}")
+        require(np.isfinite(self.rear_end_max_lateral_offset) and self.rear_end_max_lateral_offset >= 0,
+                key["rear_end_max_lateral_offset"], f"must be a finite value >= 0 m, got {self.rear_end_max_lateral_offset}")
         require(0 <= self.prune_slack < 1e-3, key["prune_slack"],
                 f"must be in [0, 1e-3) m, got {self.prune_slack}")
         require(0 < self.raster_resolution <= 1.0, key["raster_resolution"],
                 f"must be in (0, 1] m, got {self.raster_resolution}")
+        require(np.isfinite(self.raster_pad) and 0 <= self.raster_pad < 0.5 * self.raster_resolution,
+                key["raster_pad"], f"must be in [0, raster_resolution / 2) m, got {self.raster_pad}")
         require(self.raster_margin >= self.clip, key["raster_margin"],
                 f"must be >= clip ({self.clip}) so that margins inside the raster saturate, "
                 f"got {self.raster_margin}")
@@ -309,7 +320,7 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
                             np.ascontiguousarray(fut[..., :2]), np.cos(fut[..., 2]), np.sin(fut[..., 2]),
                             np.ascontiguousarray(fut[..., 2]), 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1],
                             reach[agents], float(clip), float(cfg.prune_slack), bool(cfg.ignore_rear_end),
-                            float(cfg.rear_end_max_heading_diff))
+                            float(cfg.rear_end_max_heading_diff), float(cfg.rear_end_max_lateral_offset))
     out[:, agents] = np.clip(value, -clip, clip)  # inf (nothing within reach) -> clip
     return out
 
@@ -435,10 +446,10 @@ def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
     lo = np.array([x.min(), y.min()]) - reach
     hi = np.array([x.max(), y.max()]) + reach
     for area in _AREAS.get(m, []):
-        if (area.resolution == cfg.raster_resolution and area.clip == cfg.clip
+        if (area.resolution == cfg.raster_resolution and area.clip == cfg.clip and area.pad == cfg.raster_pad
                 and np.all(area.lo <= lo) and np.all(area.hi >= hi)):
             return area
-    area = DrivableArea.covering(m, lo, hi, resolution=cfg.raster_resolution, clip=cfg.clip)
+    area = DrivableArea.covering(m, lo, hi, resolution=cfg.raster_resolution, clip=cfg.clip, pad=cfg.raster_pad)
     cached = _AREAS.setdefault(m, [])
     cached.append(area)
     del cached[:-4]  # keep the few most recent rasters per map
@@ -518,7 +529,7 @@ class MapRules:
         rf = route_frame(scene, cfg)
         rho = np.full((N, len(MAP_RULE_NAMES)), clip)
         if N == 0:
-            area = drivable if drivable is not None else DrivableArea(scene.map, radius=1.0, clip=clip)
+            area = drivable if drivable is not None else DrivableArea(scene.map, radius=1.0, clip=clip, pad=cfg.raster_pad)
             return cls(rho, area, rf)
         area = drivable if drivable is not None else drivable_area_for(scene.map, traj, length, width, cfg)
         # Every per-step term is computed once per distinct state (plans share their prefixes,

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sparq.scene.kernels import bilinear, fill_rings, lane_rings, nearest_segments, segment_grid, signed_margin
+from sparq.scene.kernels import (bilinear, fill_rings, lane_rings, mark_near_edges, nearest_segments, segment_grid,
+                                 signed_margin)
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
 
@@ -285,11 +286,13 @@ def lane_polygons(m: MapData) -> tuple[np.ndarray, np.ndarray]:
 
 
 def rasterize_rings(xy: np.ndarray, offsets: np.ndarray, origin: np.ndarray, shape: tuple[int, int],
-                    resolution: float) -> np.ndarray:
+                    resolution: float, pad: float = 0.0) -> np.ndarray:
     """``[nx, ny]`` cells of a grid (cell ``(i, j)`` centred at ``origin + ((i, j) + 0.5) *
     resolution``) whose centre lies inside at least one ring (non-zero winding rule, so a
-    self-overlapping ring counts its overlaps as inside). Rings ``r`` are ``xy[offsets[r]:
-    offsets[r+1]]``, implicitly closed.
+    self-overlapping ring counts its overlaps as inside) or within ``pad`` (m, >= 0) of one
+    (:func:`sparq.scene.kernels.mark_near_edges`: the union grown by ``pad``, which closes the
+    slivers narrower than ``2 pad`` between polygons meant to touch). Rings ``r`` are
+    ``xy[offsets[r]:offsets[r+1]]``, implicitly closed.
 
     Scanline fill, one ring at a time (:func:`sparq.scene.kernels.fill_rings`): each edge is
     intersected with the grid's column lines ``x = x_i`` it spans (half-open, so shared vertices
@@ -313,11 +316,18 @@ def rasterize_rings(xy: np.ndarray, offsets: np.ndarray, origin: np.ndarray, sha
     lo_y = np.minimum.reduceat(xy[:, 1], starts) if len(starts) else np.zeros(0)
     hi_y = np.maximum.reduceat(xy[:, 1], starts) if len(starts) else np.zeros(0)
     # (A box may also take in the vertices of dropped rings after it: harmless, it only grows.)
-    hit = (hi_x >= ox) & (lo_x <= ox + nx * h) & (hi_y >= oy) & (lo_y <= oy + ny * h)
-    rings = nonempty[hit]
+    pad = float(pad)
+    if not (np.isfinite(pad) and pad >= 0):
+        raise ValueError(f"rasterize_rings: pad must be a finite value >= 0 m, got {pad}")
+    hit = (hi_x >= ox - pad) & (lo_x <= ox + nx * h + pad) & (hi_y >= oy - pad) & (lo_y <= oy + ny * h + pad)
+    rings = nonempty[hit].astype(np.int64)
     if len(rings) == 0:
         return inside
-    return fill_rings(np.ascontiguousarray(xy), offsets, rings.astype(np.int64), ox, oy, h, nx, ny)
+    xy = np.ascontiguousarray(xy)
+    inside = fill_rings(xy, offsets, rings, ox, oy, h, nx, ny)
+    if pad > 0:
+        mark_near_edges(inside, xy, offsets, rings, ox, oy, h, pad)
+    return inside
 
 
 def drivable_rings(m: MapData) -> tuple[np.ndarray, np.ndarray]:
@@ -335,7 +345,8 @@ class DrivableArea:
     The drivable area is the union of lane strips (:func:`lane_polygon`: centerline +- width/2)
     and the map's extra areas (intersection boxes). It is rasterised over a rectangle: a cell is
     inside when its centre lies inside one of those polygons (:func:`rasterize_rings`, non-zero
-    winding); the signed distance of each cell centre to the nearest cell of the other kind, less
+    winding) or within ``pad`` of one (the union grown by ``pad``, so that the hairline slivers
+    that chords of neighbouring strips leave between them are not off-road pinholes); the signed distance of each cell centre to the nearest cell of the other kind, less
     half a cell (the boundary lies between the two centres), is the cell's margin (two Euclidean
     distance transforms), clipped to ``+-clip``; :meth:`margin` interpolates it bilinearly and
     gives ``-clip`` outside the rectangle. The raster is the map's definition of the area for
@@ -349,33 +360,34 @@ class DrivableArea:
     """
 
     def __init__(self, m: MapData, center: np.ndarray = (0.0, 0.0), radius: float | tuple = 120.0,
-                 resolution: float = 0.25, clip: float = 10.0) -> None:
+                 resolution: float = 0.25, clip: float = 10.0, pad: float = 0.0) -> None:
         half = np.broadcast_to(np.asarray(radius, dtype=np.float64), (2,))
         origin = np.asarray(center, dtype=np.float64) - half
         shape = np.ceil(2 * half / float(resolution)).astype(np.int64)
-        self._build(m, origin, shape, resolution, clip)
+        self._build(m, origin, shape, resolution, clip, pad)
 
     @classmethod
     def covering(cls, m: MapData, lo: np.ndarray, hi: np.ndarray, resolution: float,
-                 clip: float) -> DrivableArea:
+                 clip: float, pad: float = 0.0) -> DrivableArea:
         """A raster whose rectangle covers ``[lo, hi]``, its cells on the global grid of pitch
         ``resolution`` (so that every such raster of the map has the same cells)."""
         h = float(resolution)
         origin = np.floor(np.asarray(lo, dtype=np.float64) / h) * h
         shape = np.maximum(np.ceil((np.asarray(hi, dtype=np.float64) - origin) / h), 1).astype(np.int64)
         area = cls.__new__(cls)
-        area._build(m, origin, shape, resolution, clip)
+        area._build(m, origin, shape, resolution, clip, pad)
         return area
 
     def _build(self, m: MapData, origin: np.ndarray, shape: np.ndarray, resolution: float,
-               clip: float) -> None:
+               clip: float, pad: float) -> None:
         self.resolution = float(resolution)
+        self.pad = float(pad)
         self.clip = float(clip)
         self.origin = np.asarray(origin, dtype=np.float64)  # world coords of cell (0, 0)'s corner
         self.n = np.asarray(shape, dtype=np.int64)  # cells along x and y
         nx, ny = int(self.n[0]), int(self.n[1])
         xy, off = drivable_rings(m)
-        inside = rasterize_rings(xy, off, self.origin, (nx, ny), self.resolution)
+        inside = rasterize_rings(xy, off, self.origin, (nx, ny), self.resolution, self.pad)
         self.inside = inside  # [ix, iy]
         # The margin raster with a border of -clip cells (bilinear look-ups never index out).
         padded = np.full((nx + 2, ny + 2), -self.clip)

@@ -227,6 +227,52 @@ def fill_rings(xy: np.ndarray, offsets: np.ndarray, rings: np.ndarray, ox: float
     return inside
 
 
+
+@njit(cache=True)
+def mark_near_edges(inside: np.ndarray, xy: np.ndarray, offsets: np.ndarray, rings: np.ndarray, ox: float,
+                    oy: float, h: float, pad: float) -> None:
+    """Mark (in place) the cells of ``inside [nx, ny]`` whose centre lies within ``pad`` (m) of an
+    edge of one of ``rings`` (as in :func:`fill_rings`). After :func:`fill_rings` the marked cells
+    are exactly those whose centre lies within ``pad`` of the rings' union (a point outside the
+    union that is near it is near one of its rings' edges): slivers narrower than ``2 pad``
+    between polygons that should touch are closed. Only the cells next to each edge are visited."""
+    nx, ny = inside.shape
+    pad2 = pad * pad
+    for r in rings:
+        a0, n = offsets[r], offsets[r + 1] - offsets[r]
+        for e in range(n):
+            ax, ay = xy[a0 + e, 0], xy[a0 + e, 1]
+            bx, by = xy[a0 + (e + 1) % n, 0], xy[a0 + (e + 1) % n, 1]
+            dx, dy = bx - ax, by - ay
+            L2 = dx * dx + dy * dy
+            # columns whose centre lies within pad of the edge's x range
+            c_lo = max(int(math.ceil((min(ax, bx) - pad - ox) / h - 0.5)), 0)
+            c_hi = min(int(math.floor((max(ax, bx) + pad - ox) / h - 0.5)), nx - 1)
+            for col in range(c_lo, c_hi + 1):
+                x_c = ox + (col + 0.5) * h
+                # the edge's y range over the slab |x - x_c| <= pad
+                if abs(dx) > 1e-12:
+                    t0 = (x_c - pad - ax) / dx
+                    t1 = (x_c + pad - ax) / dx
+                    t_lo, t_hi = max(min(t0, t1), 0.0), min(max(t0, t1), 1.0)
+                else:
+                    t_lo, t_hi = 0.0, 1.0
+                if t_lo > t_hi:
+                    continue
+                y0, y1 = ay + t_lo * dy, ay + t_hi * dy
+                r_lo = max(int(math.ceil((min(y0, y1) - pad - oy) / h - 0.5)), 0)
+                r_hi = min(int(math.floor((max(y0, y1) + pad - oy) / h - 0.5)), ny - 1)
+                for row in range(r_lo, r_hi + 1):
+                    if inside[col, row]:
+                        continue
+                    y_c = oy + (row + 0.5) * h
+                    px, py = x_c - ax, y_c - ay
+                    t = 0.0 if L2 == 0.0 else min(max((px * dx + py * dy) / L2, 0.0), 1.0)
+                    gx, gy = px - t * dx, py - t * dy
+                    if gx * gx + gy * gy <= pad2:
+                        inside[col, row] = True
+
+
 _BLOCK = 8  # columns gathered together for the strided pass (one cache line of float64)
 
 
