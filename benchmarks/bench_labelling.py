@@ -4,7 +4,9 @@ Prints, for the tree's plans (up to 256 x 50 steps) per scene, medians over the 
 
 - the *cold* per-scene labelling, as the dataset generator does it: a fresh copy of the scene
   (new map object, nothing memoised but its lane graph, which the tree already built) labelled
-  once -- route frame, drivable-area raster, predict, 7 rules, reward; and the raster alone;
+  once -- route frame, drivable-area raster, predict, 7 rules, reward; and the raster alone, with
+  and without its pad (``offroad.raster_pad``, interleaved in the same run: their ratio is the pad's
+  cost);
 - the full labelling with the map's route frame and raster memoised (predict + 7 rules + reward),
   split into its parts;
 - the incremental relabelling (remove one agent, add one agent);
@@ -21,6 +23,7 @@ source in the ego frame (as the dataset generator uses it) with the trajectory t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -73,11 +76,12 @@ def median_ms(fn, reps: int = 5) -> float:
     return 1e3 * float(np.median(ts))
 
 
-def cold_ms(blob: bytes, plans, cfg, reps: int) -> tuple[float, float]:
+def cold_ms(blob: bytes, plans, cfg, reps: int) -> tuple[float, float, float]:
     """Median ms of labelling a fresh copy of a scene (new map: no route frame or raster cached),
-    and of building its drivable-area raster alone."""
-    full, raster = [], []
+    of building its drivable-area raster alone, and of the same raster without the pad."""
+    full, raster, bare = [], [], []
     traj = plans.traj[plans.mask]
+    no_pad = dataclasses.replace(cfg.rules, raster_pad=0.0)
     for _ in range(reps):
         sc = Scene.from_bytes(blob)
         lane_graph(sc.map)  # built by the tree in the generator
@@ -88,7 +92,11 @@ def cold_ms(blob: bytes, plans, cfg, reps: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         drivable_area_for(sc.map, traj, sc.ego[-1, LENGTH], sc.ego[-1, WIDTH], cfg.rules)
         raster.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(full)), 1e3 * float(np.median(raster))
+        sc = Scene.from_bytes(blob)
+        t0 = time.perf_counter()
+        drivable_area_for(sc.map, traj, sc.ego[-1, LENGTH], sc.ego[-1, WIDTH], no_pad)
+        bare.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(full)), 1e3 * float(np.median(raster)), 1e3 * float(np.median(bare))
 
 
 def main() -> None:
@@ -104,7 +112,7 @@ def main() -> None:
     kind = "synthetic (ego frame)"
     if scenes is None:
         scenes, kind = handmade_scenes(args.scenes), "handmade (3 lanes, 64 vehicles)"
-    rows = {k: [] for k in ("cold", "raster", "full", "predict", "map_rules", "ego", "collision", "reward",
+    rows = {k: [] for k in ("cold", "raster", "raster_bare", "full", "predict", "map_rules", "ego", "collision", "reward",
                             "remove", "add", "agents", "near")}
     plans_all = []
     reps = args.reps
@@ -113,9 +121,10 @@ def main() -> None:
         plans_all.append(plans)
         traj = plans.traj[plans.mask]
         L, W = sc.ego[-1, LENGTH], sc.ego[-1, WIDTH]
-        cold, raster = cold_ms(sc.to_bytes(), plans, cfg, reps)
+        cold, raster, bare = cold_ms(sc.to_bytes(), plans, cfg, reps)
         rows["cold"].append(cold)
         rows["raster"].append(raster)
+        rows["raster_bare"].append(bare)
         # From here on the scene's route frame and raster are memoised.
         route_frame(sc, cfg.rules)
         drivable_area_for(sc.map, traj, L, W, cfg.rules)
@@ -143,6 +152,9 @@ def main() -> None:
     print(f"cold per-scene labelling (fresh map: route frame + raster + predict + rules + reward) "
           f"median {med['cold']:7.2f} ms (p90 {p90['cold']:.2f})")
     print(f"  drivable-area raster alone                        median {med['raster']:7.2f} ms (p90 {p90['raster']:.2f})")
+    pad_ratio = float(np.median(np.array(rows["raster"]) / np.array(rows["raster_bare"])))
+    print(f"  the same raster without its {cfg.rules.raster_pad} m pad          median {med['raster_bare']:7.2f} ms "
+          f"(padded / bare, median over scenes: {pad_ratio:.3f})")
     print(f"full labelling, map memoised (predict + 7 rules + reward) median {med['full']:7.2f} ms (p90 {p90['full']:.2f})")
     print(f"  predict agents                                   median {med['predict']:7.2f} ms")
     print(f"  map rules (route projection, raster look-ups)     median {med['map_rules']:7.2f} ms")

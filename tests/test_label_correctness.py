@@ -43,35 +43,36 @@ def real_scenes(scenarionet_dir):
     return [src.scene(i).to_ego_frame() for i in range(len(src))]
 
 
-_UNIONS: dict = {}
+def exact_union(m, lo: np.ndarray, hi: np.ndarray) -> shapely.Geometry:
+    """The exact union of the map's lane strips and areas, within the rectangle ``[lo, hi]``."""
+    def near(p: np.ndarray, reach: float) -> bool:
+        return bool(np.all(p.min(axis=0) - reach <= hi) and np.all(p.max(axis=0) + reach >= lo))
 
-
-def exact_union(m) -> shapely.Geometry:
-    """The exact union of the map's lane strips and areas (memoised per map object)."""
-    key = id(m)
-    if key in _UNIONS and _UNIONS[key][0] is m:
-        return _UNIONS[key][1]
-    polys = [shapely.Polygon(lane_polygon(m.lane(i), m.lane_width[i])) for i in range(m.num_lanes)]
-    polys += [shapely.Polygon(p) for p in m.polylines("area") if len(p) >= 3]
+    polys = [shapely.Polygon(lane_polygon(m.lane(i), m.lane_width[i])) for i in range(m.num_lanes)
+             if near(m.lane(i), m.lane_width[i])]
+    polys += [shapely.Polygon(p) for p in m.polylines("area") if len(p) >= 3 and near(p, 0.0)]
     union = shapely.union_all([shapely.make_valid(p) for p in polys])
-    _UNIONS[key] = (m, union)
-    return union
+    return shapely.clip_by_rect(union, *lo, *hi)
 
 
 def raster_errors(scene: Scene, plans, cfg=CFG) -> tuple[int, int, int]:
-    """(off-road cells within NEAR of the exact union, on-road cells farther than the pad (+1e-9)
-    from it, cells) of the raster the labels of ``plans`` read."""
+    """(off-road cells within NEAR of the exact union, on-road cells farther than the pad from
+    it, cells) of the raster the labels of ``plans`` read. Distances by exact buffers of the
+    union (a round buffer's chords err inwards by < 1e-5 of its radius: the test for "within
+    NEAR" takes NEAR, the test for "beyond the pad" takes the pad + 0.1 mm)."""
     traj = plans.traj[plans.mask]
     area = drivable_area_for(scene.map, traj, float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH]), cfg.rules)
     nx, ny = area.n
     h = area.resolution
     gx, gy = np.meshgrid(area.origin[0] + (np.arange(nx) + 0.5) * h, area.origin[1] + (np.arange(ny) + 0.5) * h,
                          indexing="ij")
-    union = shapely.clip_by_rect(exact_union(scene.map), *(area.lo - 1.0), *(area.hi + 1.0))
-    shapely.prepare(union)
+    union = exact_union(scene.map, area.lo - 1.0, area.hi + 1.0)
+    near, far = union.buffer(NEAR, quad_segs=64), union.buffer(cfg.rules.raster_pad + 1e-4, quad_segs=64)
+    shapely.prepare(near)
+    shapely.prepare(far)
     off = ~area.inside
-    pinholes = shapely.dwithin(union, shapely.points(gx[off], gy[off]), NEAR)
-    grown = ~shapely.dwithin(union, shapely.points(gx[~off], gy[~off]), cfg.rules.raster_pad + 1e-9)
+    pinholes = shapely.intersects_xy(near, gx[off], gy[off])
+    grown = ~shapely.intersects_xy(far, gx[~off], gy[~off])
     return int(pinholes.sum()), int(grown.sum()), int(nx * ny)
 
 
@@ -94,14 +95,23 @@ def test_no_pinholes_on_synthetic_maps(synthetic, families):
         assert grown == 0, f"{sc.log_id} seed {sc.seed}: {grown} on-road cells beyond the pad"
 
 
-def test_no_pinholes_on_real_logs(real_scenes):
+def check_real_rasters(scenes: list[Scene]) -> None:
     bad = {}
-    for sc in real_scenes:
+    for sc in scenes:
         pinholes, grown, _ = raster_errors(sc, build_tree(sc, TREE))
         assert grown == 0, (sc.log_id, sc.time_index, grown)
         if pinholes:
             bad[(sc.log_id, sc.time_index)] = pinholes
     assert not bad, f"off-road cells within {NEAR} m of the road: {bad}"
+
+
+def test_no_pinholes_on_real_logs(real_scenes):
+    check_real_rasters(real_scenes[::3])
+
+
+@pytest.mark.slow
+def test_no_pinholes_on_all_real_log_scenes(real_scenes):
+    check_real_rasters(real_scenes)
 
 
 def test_curved_road_sliver_plan_is_safe(synthetic):
