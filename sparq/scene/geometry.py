@@ -342,18 +342,19 @@ def drivable_rings(m: MapData) -> tuple[np.ndarray, np.ndarray]:
 class DrivableArea:
     """Signed margin (m, positive inside) to the boundary of the drivable area.
 
-    The drivable area is the union of lane strips (:func:`lane_polygon`: centerline +- width/2)
-    and the map's extra areas (intersection boxes). It is rasterised over a rectangle: a cell is
-    inside when its centre lies inside one of those polygons (:func:`rasterize_rings`, non-zero
-    winding) or within ``pad`` of one (the union grown by ``pad``, so that the hairline slivers
-    that chords of neighbouring strips leave between them are not off-road pinholes); the
-    signed distance of each cell centre to the nearest cell of the other kind, less half a cell
-    (the boundary lies between the two centres), is the cell's margin (two Euclidean distance
-    transforms), clipped to ``+-clip``; :meth:`margin` interpolates it bilinearly and gives ``-clip`` outside the rectangle. The raster is the map's definition of the area for
-    every consumer (fast and reference rules alike), so they agree exactly; its error against the
-    exact polygons is below one cell. A cell's margin depends only on the map within ``clip`` of
-    it, so rasters on the same grid (:meth:`covering` snaps to multiples of ``resolution``) agree
-    wherever each lies at least ``clip`` + 2 cells inside its rectangle.
+    The drivable area is the union of lane strips (:func:`lane_polygon`: centerline +- width/2) and
+    the map's extra areas (intersection boxes). It is rasterised over a rectangle: a cell is inside
+    when its centre lies inside one of those polygons (:func:`rasterize_rings`, non-zero winding) or
+    within ``pad`` of one (the union grown by ``pad``, so that the hairline slivers that chords of
+    neighbouring strips leave between them are not off-road pinholes); the signed distance of each
+    cell centre to the nearest cell of the other kind, less half a cell (the boundary lies between
+    the two centres), is the cell's margin (two Euclidean distance transforms), clipped to
+    ``+-clip``; :meth:`margin` interpolates it bilinearly and gives ``-clip`` outside the rectangle.
+    The raster is the map's definition of the area for every consumer (fast and reference rules
+    alike), so they agree exactly; its error against the exact polygons is below one cell. A cell's
+    margin depends only on the map within ``clip`` of it, so rasters on the same grid
+    (:meth:`covering` snaps to multiples of ``resolution``) agree wherever each lies at least
+    ``clip`` + 2 cells inside its rectangle.
 
     ``radius`` is the half size of the rectangle around ``center``: one number (a square) or
     ``(rx, ry)``.
