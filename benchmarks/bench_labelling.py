@@ -76,10 +76,11 @@ def median_ms(fn, reps: int = 5) -> float:
     return 1e3 * float(np.median(ts))
 
 
-def cold_ms(blob: bytes, plans, cfg, reps: int) -> tuple[float, float, float]:
+def cold_ms(blob: bytes, plans, cfg, reps: int) -> tuple[float, float, float, float]:
     """Median ms of labelling a fresh copy of a scene (new map: no route frame or raster cached),
-    of building its drivable-area raster alone, and of the same raster without the pad."""
-    full, raster, bare = [], [], []
+    of building its drivable-area raster alone (wall clock), and the process CPU ms of that raster
+    with and without the pad (interleaved; CPU time is less disturbed by other jobs)."""
+    full, raster, cpu, bare = [], [], [], []
     traj = plans.traj[plans.mask]
     no_pad = dataclasses.replace(cfg.rules, raster_pad=0.0)
     for _ in range(reps):
@@ -89,14 +90,15 @@ def cold_ms(blob: bytes, plans, cfg, reps: int) -> tuple[float, float, float]:
         Labeller(sc, plans, cfg).labels()
         full.append(time.perf_counter() - t0)
         sc = Scene.from_bytes(blob)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         drivable_area_for(sc.map, traj, sc.ego[-1, LENGTH], sc.ego[-1, WIDTH], cfg.rules)
         raster.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         sc = Scene.from_bytes(blob)
-        t0 = time.perf_counter()
+        c0 = time.process_time()
         drivable_area_for(sc.map, traj, sc.ego[-1, LENGTH], sc.ego[-1, WIDTH], no_pad)
-        bare.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(full)), 1e3 * float(np.median(raster)), 1e3 * float(np.median(bare))
+        bare.append(time.process_time() - c0)
+    return tuple(1e3 * float(np.median(v)) for v in (full, raster, cpu, bare))
 
 
 def main() -> None:
@@ -112,7 +114,7 @@ def main() -> None:
     kind = "synthetic (ego frame)"
     if scenes is None:
         scenes, kind = handmade_scenes(args.scenes), "handmade (3 lanes, 64 vehicles)"
-    rows = {k: [] for k in ("cold", "raster", "raster_bare", "full", "predict", "map_rules", "ego", "collision", "reward",
+    rows = {k: [] for k in ("cold", "raster", "raster_cpu", "raster_bare", "full", "predict", "map_rules", "ego", "collision", "reward",
                             "remove", "add", "agents", "near")}
     plans_all = []
     reps = args.reps
@@ -121,9 +123,10 @@ def main() -> None:
         plans_all.append(plans)
         traj = plans.traj[plans.mask]
         L, W = sc.ego[-1, LENGTH], sc.ego[-1, WIDTH]
-        cold, raster, bare = cold_ms(sc.to_bytes(), plans, cfg, reps)
+        cold, raster, cpu, bare = cold_ms(sc.to_bytes(), plans, cfg, reps)
         rows["cold"].append(cold)
         rows["raster"].append(raster)
+        rows["raster_cpu"].append(cpu)
         rows["raster_bare"].append(bare)
         # From here on the scene's route frame and raster are memoised.
         route_frame(sc, cfg.rules)
@@ -152,9 +155,9 @@ def main() -> None:
     print(f"cold per-scene labelling (fresh map: route frame + raster + predict + rules + reward) "
           f"median {med['cold']:7.2f} ms (p90 {p90['cold']:.2f})")
     print(f"  drivable-area raster alone                        median {med['raster']:7.2f} ms (p90 {p90['raster']:.2f})")
-    pad_ratio = float(np.median(np.array(rows["raster"]) / np.array(rows["raster_bare"])))
-    print(f"  the same raster without its {cfg.rules.raster_pad} m pad          median {med['raster_bare']:7.2f} ms "
-          f"(padded / bare, median over scenes: {pad_ratio:.3f})")
+    pad_ratio = float(np.median(np.array(rows["raster_cpu"]) / np.array(rows["raster_bare"])))
+    print(f"  raster CPU time with its {cfg.rules.raster_pad} m pad / without  median {med['raster_cpu']:7.2f} / "
+          f"{med['raster_bare']:.2f} ms (padded / bare, median over scenes of the per-scene ratio: {pad_ratio:.3f})")
     print(f"full labelling, map memoised (predict + 7 rules + reward) median {med['full']:7.2f} ms (p90 {p90['full']:.2f})")
     print(f"  predict agents                                   median {med['predict']:7.2f} ms")
     print(f"  map rules (route projection, raster look-ups)     median {med['map_rules']:7.2f} ms")
