@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 import time
 import zlib
 from collections.abc import Iterator
@@ -21,6 +20,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from sparq.config import ConfigError, require
+from sparq.dataset.manifest import write_manifest
+from sparq.dataset.provenance import without_job_keys
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import atomic_write_text, shard_complete, write_shard
 from sparq.dataset.stats import GroupStats
@@ -205,16 +206,6 @@ class Pipeline:
         return scene, plans, out
 
 
-def code_version() -> str:
-    """The git commit of the code (``unknown`` outside a checkout)."""
-    try:
-        root = Path(__file__).resolve().parents[2]
-        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=5).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupStats,
                   progress: Any = None) -> Iterator[dict[str, Any]]:
     finite = hasattr(pipe.source, "__len__")
@@ -241,11 +232,8 @@ def build_pipeline(cfg: DictConfig, source: Any = None) -> Pipeline:
 def generate(cfg: DictConfig) -> dict[str, Any]:
     """Write this job's shards under ``cfg.out_dir`` (skipping complete ones), then merge the
     manifest if every shard of the dataset is complete. Returns a summary."""
-    from tqdm import tqdm
-
-    from sparq.dataset.manifest import write_manifest
-
     from hydra.utils import instantiate
+    from tqdm import tqdm
 
     source = instantiate(cfg.generator)
     cfg, groups = fit_to_source(cfg, source)
@@ -296,7 +284,7 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
     already there was generated with the same one (``out_dir`` and the job keys aside): resuming
     with another config would mix incompatible shards, so it is refused, naming the keys."""
     path = out_dir / "jobs" / "config.yaml"
-    current = _without_job_keys(cfg)
+    current = without_job_keys(cfg)
     if path.exists():
         try:
             recorded = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
@@ -316,19 +304,6 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, OmegaConf.to_yaml(current))
-
-
-def _without_job_keys(cfg: DictConfig) -> DictConfig:
-    """The config minus what differs between jobs of one dataset (job number, progress bar)."""
-    c = OmegaConf.to_container(cfg, resolve=True)
-    for k in ("job", "num_jobs", "progress"):
-        c.get("dataset", {}).pop(k, None)
-    c.pop("hydra", None)
-    return OmegaConf.create(c)
-
-
-def config_for_manifest(cfg: DictConfig) -> dict[str, Any]:
-    return OmegaConf.to_container(_without_job_keys(cfg), resolve=True)
 
 
 __all__ = ["generate", "plan_shards", "job_shards", "split_scenes", "set_specs", "Pipeline", "ConfigError"]

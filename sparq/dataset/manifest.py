@@ -8,6 +8,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from sparq.dataset.provenance import code_version, config_for_manifest
 from sparq.dataset.shards import atomic_write_text
 from sparq.dataset.stats import merge_stats, shares
 
@@ -29,8 +30,6 @@ def read_shard_infos(out_dir: Path) -> list[dict[str, Any]]:
 
 
 def build_manifest(out_dir: Path, cfg: DictConfig | None) -> dict[str, Any]:
-    from sparq.dataset.generate import code_version, config_for_manifest
-
     infos = read_shard_infos(out_dir)
     splits: dict[str, Any] = {}
     for split in ("train", "val", "test"):

@@ -1,4 +1,4 @@
-"""Plots of scenes, plans and failures (imports only ``sparq.scene``; nothing imports it)."""
+"""Plots of scenes, plans and failures (a stage after ``failures``: the dataset report and the training plots draw with it)."""
 
 from sparq.viz.plot import CLASS_COLORS, CLASS_NAMES, box_corners, plot_scene
 

@@ -1,0 +1,40 @@
+"""Provenance of a dataset: the code version and the config it was generated with.
+
+Both the generator (which records the config in ``jobs/config.yaml`` and checks a resumed run
+against it) and the manifest (which stores both) read them from here.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+# Dataset keys that differ between the jobs of one dataset (job number, progress bar).
+JOB_KEYS = ("job", "num_jobs", "progress")
+
+
+def code_version() -> str:
+    """The git commit of the code (``unknown`` outside a checkout)."""
+    try:
+        root = Path(__file__).resolve().parents[2]
+        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def without_job_keys(cfg: DictConfig) -> DictConfig:
+    """The config minus what differs between jobs of one dataset (and minus ``hydra``)."""
+    c = OmegaConf.to_container(cfg, resolve=True)
+    for k in JOB_KEYS:
+        c.get("dataset", {}).pop(k, None)
+    c.pop("hydra", None)
+    return OmegaConf.create(c)
+
+
+def config_for_manifest(cfg: DictConfig) -> dict[str, Any]:
+    """The dataset's config as the manifest records it (resolved, job keys left out)."""
+    return OmegaConf.to_container(without_job_keys(cfg), resolve=True)
