@@ -218,3 +218,39 @@ def test_dataset_2000_scenes_reads_back_consistently(dataset_2000):
 @pytest.mark.slow
 def test_dataset_2000_missed_agents_compromise_the_candidate_often(dataset_2000):
     check_label_signal(dataset_2000, 0.10)
+
+
+def test_real_logs_are_a_finite_scene_source(scenarionet_dir):
+    from sparq.scenes import FiniteSceneSource
+    from sparq.scenes.scenarionet import ScenarioNetSource
+
+    real = ScenarioNetSource.from_conf(load_conf("generator/scenarionet", paths=[str(scenarionet_dir)]))
+    assert isinstance(real, FiniteSceneSource) and len(real.split_groups()) == len(real)
+
+
+def test_scene_sources_follow_the_protocols_and_finite_ones_give_split_groups():
+    from sparq.dataset.generate import fit_to_source
+    from sparq.scenes import FiniteSceneSource, SceneSource
+    from sparq.scenes.synthetic import SyntheticSource
+
+    synthetic = SyntheticSource.from_conf(load_conf("generator/synthetic"))
+    assert isinstance(synthetic, SceneSource) and not isinstance(synthetic, FiniteSceneSource)
+
+    class Logs:  # a finite source of five scenes cut from two logs
+        def scene(self, seed):
+            raise NotImplementedError
+
+        def scenes(self, seed):
+            raise NotImplementedError
+
+        def __len__(self):
+            return 5
+
+        def split_groups(self):
+            return np.array([0, 0, 0, 1, 1])
+
+    cfg = load_conf("generate")
+    cfg.dataset.num_scenes = None
+    fitted, groups = fit_to_source(cfg, Logs())
+    assert fitted.dataset.num_scenes == 5 and groups.tolist() == [0, 0, 0, 1, 1]
+    assert fit_to_source(cfg, synthetic) == (cfg, None)

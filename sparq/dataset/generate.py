@@ -30,6 +30,8 @@ from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
 from sparq.planning.reward import classify, reward as reward_fn
 from sparq.planning.tree import TreeConfig, build_tree
+from sparq.scene.model import Scene
+from sparq.scenes import FiniteSceneSource, SceneSource
 
 SPLITS = ("train", "val", "test")
 
@@ -122,16 +124,16 @@ def job_shards(ds: DictConfig, groups: np.ndarray | None = None) -> list[ShardSp
 
 def scene_seed(ds: DictConfig, s: SetSpec, scene_index: int, finite: bool = False) -> int:
     """The seed the source builds scene ``scene_index`` of set ``s`` from. A finite source (real
-    logs, with ``__len__``) is indexed directly, so every scene is used once."""
+    logs, a :class:`FiniteSceneSource`) is indexed directly, so every scene is used once."""
     if finite:
         return scene_index
     return int(np.random.SeedSequence([int(ds.seed), _set_id(s.name), scene_index]).generate_state(1)[0])
 
 
-def fit_to_source(cfg: DictConfig, source: Any) -> tuple[DictConfig, np.ndarray | None]:
+def fit_to_source(cfg: DictConfig, source: SceneSource) -> tuple[DictConfig, np.ndarray | None]:
     """For a finite source: check the dataset fits it (``dataset.num_scenes: null`` means all of
     it) and return its split groups; an infinite source is returned unchanged."""
-    if not hasattr(source, "__len__"):
+    if not isinstance(source, FiniteSceneSource):
         return cfg, None
     n = len(source)
     ds = cfg.dataset
@@ -144,21 +146,20 @@ def fit_to_source(cfg: DictConfig, source: Any) -> tuple[DictConfig, np.ndarray 
     elif int(ds.num_scenes) > n:
         raise ConfigError(f"dataset.num_scenes: {int(ds.num_scenes)} requested but the source has only {n} "
                           "scenes (use dataset.num_scenes=null for all of them)")
-    groups = source.split_groups() if hasattr(source, "split_groups") else None
-    return cfg, groups
+    return cfg, source.split_groups()
 
 
 @dataclass
 class Pipeline:
     """The offline labelling pipeline for one scene (shared by every job of a run)."""
 
-    source: Any
+    source: SceneSource
     tree_cfg: TreeConfig
     labeller_cfg: LabellerConfig
     failure_cfg: FailureConfig
     timings: dict[str, float] = field(default_factory=lambda: {"scene": 0.0, "tree": 0.0, "label": 0.0})
 
-    def group(self, seed: int, num_failures: int) -> tuple[Any, Plans, dict[str, np.ndarray]]:
+    def group(self, seed: int, num_failures: int) -> tuple[Scene, Plans, dict[str, np.ndarray]]:
         """The ego-frame scene, its tree and the labels of all plans under ``num_failures``
         failures drawn for it (Algorithm 1)."""
         t0 = time.perf_counter()
@@ -208,7 +209,7 @@ class Pipeline:
 
 def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupStats,
                   progress: Any = None) -> Iterator[dict[str, Any]]:
-    finite = hasattr(pipe.source, "__len__")
+    finite = isinstance(pipe.source, FiniteSceneSource)
     for i in sh.scenes:
         seed = scene_seed(ds, sh.set, i, finite)
         scene, plans, labels = pipe.group(seed, sh.set.failures_per_scene)
@@ -221,7 +222,7 @@ def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupSta
             progress.update(sh.set.failures_per_scene)
 
 
-def build_pipeline(cfg: DictConfig, source: Any = None) -> Pipeline:
+def build_pipeline(cfg: DictConfig, source: SceneSource | None = None) -> Pipeline:
     from hydra.utils import instantiate
 
     return Pipeline(source=instantiate(cfg.generator) if source is None else source, tree_cfg=TreeConfig.from_conf(cfg.planner.tree),
