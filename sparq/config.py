@@ -16,7 +16,7 @@ CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 
 def load_conf(name: str, **overrides: Any) -> DictConfig:
-    """Load ``conf/<name>.yaml`` (e.g. ``"planner/default"``) and apply dotted ``overrides``."""
+    """Load ``conf/<name>.yaml`` (e.g. ``"planner/rules"``) and apply dotted ``overrides``."""
     path = CONF_DIR / f"{name}.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"no config {name!r}: {path} does not exist")

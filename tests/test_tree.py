@@ -614,9 +614,6 @@ def test_compiled_chain_look_ups_equal_the_chain_batch():
         want_xy, want_tan = b.interpolate_tangent(k, s)
         np.testing.assert_array_equal(xy, want_xy)
         np.testing.assert_array_equal(tan, want_tan)
-        for got, want in zip(K.chain_locate(b.lane_start, b.lane_ids, b.lane_first, b.lane_last, b.length,
-                                            b.shift, k, s), b.locate(k, s)):
-            np.testing.assert_array_equal(got, want)
         pts = xy + rng.normal(0.0, 3.0, xy.shape)
         for got, want in zip(K.chain_project(b.xy, b.seg_dir, b.cum, b.first, b.last, b.shift, k, pts),
                              b.project(k, pts)):

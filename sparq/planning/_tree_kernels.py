@@ -319,22 +319,6 @@ def _locate(lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.ndarray
     return lane_ids[j], s + shift[c] - lane_start[j], (s >= 0.0) and (s <= length[c])
 
 
-@njit(cache=True, error_model="numpy")
-def chain_locate(lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.ndarray,
-                 lane_last: np.ndarray, length: np.ndarray, shift: np.ndarray, k: np.ndarray,
-                 s: np.ndarray):
-    """Lane under arc length ``s [M]`` of chains ``k [M]``, the arc length within that lane and
-    whether ``s`` lies on the chain: the same values as :meth:`ChainBatch.locate`."""
-    M = k.shape[0]
-    lane = np.empty(M, np.int64)
-    s_lane = np.empty(M)
-    inside = np.empty(M, np.bool_)
-    for i in range(M):
-        lane[i], s_lane[i], inside[i] = _locate(lane_start, lane_ids, lane_first, lane_last, length,
-                                                shift, k[i], s[i])
-    return lane, s_lane, inside
-
-
 # ----------------------------------------------------------------------------------------------
 # Candidate terminals, their ranking, and the choice of children
 

@@ -401,11 +401,6 @@ class RouteFrame:
         heading = wrap_angle(self.vertex_heading[segment] + self.seg_dheading[segment] * t)
         return s.reshape(shape), np.asarray(d).reshape(shape), heading.reshape(shape)
 
-    def lane_position(self, s: np.ndarray) -> np.ndarray:
-        """Index into the route of the lane at arc length ``s`` (first/last lane beyond the ends)."""
-        k = np.searchsorted(self.lane_start_s, s, side="right") - 1
-        return np.clip(k, 0, len(self.lanes) - 1)
-
 
 _ROUTES: weakref.WeakKeyDictionary[MapData, dict] = weakref.WeakKeyDictionary()
 _AREAS: weakref.WeakKeyDictionary[MapData, list] = weakref.WeakKeyDictionary()
@@ -420,14 +415,6 @@ def route_frame(scene: Scene, cfg: RuleConfig) -> RouteFrame:
     if rf is None:
         rf = per_map[key] = RouteFrame.build(scene.map, scene.route, cfg)
     return rf
-
-
-def footprint_corners(xy: np.ndarray, heading: np.ndarray, length: float, width: float) -> np.ndarray:
-    """``[..., 4, 2]`` corners of boxes with centres ``xy [..., 2]`` and headings ``[...]``."""
-    c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
-    lx = 0.5 * length * np.array([1.0, 1.0, -1.0, -1.0])
-    ly = 0.5 * width * np.array([1.0, -1.0, -1.0, 1.0])
-    return np.stack([xy[..., 0:1] + c * lx - s * ly, xy[..., 1:2] + s * lx + c * ly], axis=-1)
 
 
 def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
@@ -602,7 +589,7 @@ __all__ = [
     "RULE_NAMES", "NUM_RULES", "MAP_RULE_NAMES", "COLLISION", "OFFROAD", "TRAFFIC_LIGHT",
     "SPEED_LIMIT", "PROGRESSION", "ROUTE_CENTERLINE_DISTANCE", "ROUTE_ALIGNMENT", "RuleConfig",
     "EgoFootprints", "MapRules", "RouteFrame", "box_signed_distance", "collision_per_agent",
-    "route_frame", "drivable_area_for", "distinct_states", "footprint_corners", "front_arc_length", "red_route_lights",
+    "route_frame", "drivable_area_for", "distinct_states", "front_arc_length", "red_route_lights",
     "agent_sizes",
     "rule_robustness",
 ]
