@@ -25,10 +25,11 @@ from sparq.dataset.provenance import without_job_keys
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import atomic_write_text, shard_complete, write_shard
 from sparq.dataset.stats import GroupStats
-from sparq.failures import BRANCH_MISSED_AGENT, FailureConfig, sample_failures
+from sparq.failures import BRANCH_MISSED_AGENT, FAILURE_DIM, FailureConfig, sample_failures
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
 from sparq.planning.reward import classify, reward as reward_fn
+from sparq.planning.rules import NUM_RULES
 from sparq.planning.tree import TreeConfig, build_tree
 from sparq.scene.model import Scene
 from sparq.scenes import FiniteSceneSource, SceneSource
@@ -174,9 +175,9 @@ class Pipeline:
         rcfg = self.labeller_cfg.reward
         K, N = num_failures, plans.traj.shape[0]
         out = {
-            "branch": np.zeros(K, np.int8), "failure": np.zeros((K, 8), np.float32),
+            "branch": np.zeros(K, np.int8), "failure": np.zeros((K, FAILURE_DIM), np.float32),
             "failure_agent": np.full(K, -1, np.int16), "monitor_xy": np.zeros((K, 2), np.float32),
-            "robustness": np.zeros((K, N, 7), np.float32), "reward": np.zeros((K, N), np.float32),
+            "robustness": np.zeros((K, N, NUM_RULES), np.float32), "reward": np.zeros((K, N), np.float32),
             "cls": np.zeros((K, N), np.int8), "reward_perceived": np.zeros((K, N), np.float32),
             "candidate": np.zeros(K, np.int16),
         }

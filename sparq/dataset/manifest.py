@@ -11,6 +11,7 @@ from omegaconf import DictConfig
 from sparq.dataset.provenance import code_version, config_for_manifest
 from sparq.dataset.shards import atomic_write_text
 from sparq.dataset.stats import merge_stats, shares
+from sparq.planning.reward import CLASS_TITLES
 
 MANIFEST = "manifest.json"
 
@@ -47,7 +48,7 @@ def build_manifest(out_dir: Path, cfg: DictConfig | None) -> dict[str, Any]:
         "splits": splits,
         "shards": [{k: i[k] for k in ("path", "set", "split", "num_groups", "num_samples", "bytes", "scenes")}
                    for i in infos],
-        "class_names": ["Safe", "Risky", "Critical"],
+        "class_names": list(CLASS_TITLES),
         "class_shares": shares(st["class_counts"]),
         "candidate_class_shares": shares(st["candidate_class_counts"]),
         "stats": st,

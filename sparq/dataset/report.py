@@ -16,8 +16,8 @@ import numpy as np
 from sparq.dataset.manifest import MANIFEST, shard_paths
 from sparq.dataset.shards import atomic_write_text, iter_shard
 from sparq.dataset.stats import HIST_EDGES, shares
+from sparq.planning.reward import CLASS_TITLES
 
-CLASS_NAMES = ("Safe", "Risky", "Critical")
 RULE_NAMES = ("collision", "offroad", "traffic_light", "speed_limit", "progression",
               "route_centerline_distance", "route_alignment")
 
@@ -27,11 +27,11 @@ def report_data(manifest: dict[str, Any]) -> dict[str, Any]:
     plans, samples = st["plans"], st["samples"]
     return {
         "samples": samples, "plans": plans,
-        "class_shares": dict(zip(CLASS_NAMES, shares(st["class_counts"]))),
-        "candidate_class_shares": dict(zip(CLASS_NAMES, shares(st["candidate_class_counts"]))),
+        "class_shares": dict(zip(CLASS_TITLES, shares(st["class_counts"]))),
+        "candidate_class_shares": dict(zip(CLASS_TITLES, shares(st["candidate_class_counts"]))),
         "branch_samples": st["branch_samples"],
-        "branch_class_shares": {b: dict(zip(CLASS_NAMES, shares(v))) for b, v in st["branch_class_counts"].items()},
-        "branch_candidate_class_shares": {b: dict(zip(CLASS_NAMES, shares(v)))
+        "branch_class_shares": {b: dict(zip(CLASS_TITLES, shares(v))) for b, v in st["branch_class_counts"].items()},
+        "branch_candidate_class_shares": {b: dict(zip(CLASS_TITLES, shares(v)))
                                           for b, v in st["branch_candidate_class_counts"].items()},
         "rule_violation_rates": {r: (v / plans if plans else 0.0) for r, v in zip(RULE_NAMES, st["rule_violations"])},
         "candidate_rule_violation_rates": {r: (v / samples if samples else 0.0)
@@ -65,7 +65,7 @@ def plot_report(manifest: dict[str, Any], out: Path) -> None:
     bottom = np.zeros(len(groups))
     for c, color in zip(range(3), ("#2ca02c", "#ff7f0e", "#d62728")):
         h = np.array([v[c] for v in vals])
-        ax.bar(groups, h, bottom=bottom, color=color, label=CLASS_NAMES[c])
+        ax.bar(groups, h, bottom=bottom, color=color, label=CLASS_TITLES[c])
         bottom += h
     ax.set_ylabel("share")
     ax.set_title("Class shares")

@@ -28,8 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from sparq.failures import BRANCH_MISSED_AGENT
+from sparq.failures import BRANCH_MISSED_AGENT, FAILURE_DIM
 from sparq.planning.plans import Plans
+from sparq.planning.rules import NUM_RULES
 from sparq.scene.model import Scene
 
 SCHEMA_VERSION = 1
@@ -38,10 +39,10 @@ MEMBERS = ("scene.npz", "plans.npz", "labels.npz", "meta.json")
 # Label arrays: name -> (dtype, shape suffix after [K]); "N" is the plan count.
 LABEL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "branch": ("int8", ()),
-    "failure": ("float32", (8,)),
+    "failure": ("float32", (FAILURE_DIM,)),
     "failure_agent": ("int16", ()),
     "monitor_xy": ("float32", (2,)),
-    "robustness": ("float32", ("N", 7)),
+    "robustness": ("float32", ("N", NUM_RULES)),
     "reward": ("float32", ("N",)),
     "cls": ("int8", ("N",)),
     "reward_perceived": ("float32", ("N",)),

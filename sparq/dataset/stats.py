@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 
 from sparq.failures import BRANCH_NAMES
+from sparq.planning.reward import NUM_CLASSES
 
-NUM_CLASSES = 3
 RULES = 7
 HIST_EDGES = np.arange(-1.0, 256.0, 1.0)  # reward histogram: unit bins over (-1, 255)
 

@@ -30,7 +30,10 @@ from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Sce
 
 BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT = 1, 2, 3
 BRANCH_NAMES = {1: "no_agents", 2: "not_nearby", 3: "missed_agent"}
+# The monitor report (SPEC 7), the failure vector the network reads, and the index of each entry.
 FAILURE_FEATURES = ("x", "y", "heading", "speed", "length", "width", "type", "valid")
+FAILURE_DIM = len(FAILURE_FEATURES)
+F_X, F_Y, F_HEADING, F_SPEED, F_LENGTH, F_WIDTH, F_TYPE, F_VALID = range(FAILURE_DIM)
 MODES = ("paper", "phantom")
 
 
@@ -108,13 +111,15 @@ class Failure:
         return scene.add_agent(hist, self.agent_type)
 
     def network_vector(self) -> np.ndarray:
-        """``[8]`` x, y, heading, speed, length, width, type, valid (valid = 1)."""
+        """``[FAILURE_DIM]`` in ``FAILURE_FEATURES`` order (valid = 1)."""
         s = self.state
-        return np.array([s[X], s[Y], s[HEADING], np.hypot(s[VX], s[VY]), s[LENGTH], s[WIDTH],
-                         float(self.agent_type), 1.0])
+        v = np.empty(FAILURE_DIM)
+        v[[F_X, F_Y, F_HEADING, F_LENGTH, F_WIDTH]] = s[[X, Y, HEADING, LENGTH, WIDTH]]
+        v[F_SPEED], v[F_TYPE], v[F_VALID] = np.hypot(s[VX], s[VY]), float(self.agent_type), 1.0
+        return v
 
 
-NO_FAILURE_VECTOR = np.zeros(len(FAILURE_FEATURES))  # valid = 0: "no monitor report"
+NO_FAILURE_VECTOR = np.zeros(FAILURE_DIM)  # valid = 0: "no monitor report"
 
 
 def _plausible_state(scene: Scene, rng: np.random.Generator, cfg: FailureConfig) -> np.ndarray:

@@ -46,11 +46,14 @@ import numpy as np
 import torch
 
 from sparq.config import ConfigError, require
-from sparq.scene.geometry import DrivableArea, PolylineIndex
+from sparq.failures import (
+    F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y, FAILURE_DIM, FAILURE_FEATURES,
+)
+from sparq.scene.geometry import DrivableArea, PolylineIndex, route_polyline
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PSPEED, PX, PY, Plans
 from sparq.scene.model import (
     AGENT_TYPES, HEADING, LANE_BOUNDARY, LENGTH, LIGHT_STATES, ROAD_EDGE, VX, VY, WIDTH, X, Y,
-    Scene,
+    Scene, last_valid_step,
 )
 
 EGO_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy", "speed", "length", "width")
@@ -63,8 +66,6 @@ MONITOR_FEATURES = (("x", "y", "cos_heading", "sin_heading", "speed", "length", 
 PLAN_FEATURES = ("x", "y", "cos_heading", "sin_heading", "speed", "acceleration", "curvature",
                  "route_progress", "route_offset", "route_cos_error", "route_sin_error", "route_speed_limit",
                  "route_over_limit", "drivable_margin", "gap_agents", "gap_monitor")
-# The raw monitor report (SPEC 7): x, y, heading, speed, length, width, type, valid.
-FAILURE_DIM = 8
 
 _LANE, _EDGE, _BOUNDARY, _CROSSWALK, _STOP_LINE, _AREA = range(len(ROAD_KINDS))
 
@@ -194,7 +195,7 @@ def _agent_features(scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray,
     states, pad = _fit_history(scene.agents, H, axis=1)
     valid, _ = _fit_history(scene.agents_valid, H, axis=1)
     seen = valid.any(axis=1)
-    last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)  # last observed step
+    last = last_valid_step(valid)  # last observed step
     last_xy = _to_frame(states[np.arange(len(states)), last, :2], pose)
     dist = np.where(seen, np.hypot(last_xy[:, 0], last_xy[:, 1]), np.inf)
     order = np.argsort(dist, kind="stable")
@@ -337,15 +338,15 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
         return out
     f = np.asarray(failure, dtype=np.float64).reshape(-1)
     if f.shape != (FAILURE_DIM,):
-        raise ValueError(f"failure: expected {FAILURE_DIM} values (x, y, heading, speed, length, width, "
-                         f"type, valid), got shape {np.shape(failure)}")
-    if f[7] < 0.5:  # valid = 0: no monitor report
+        raise ValueError(f"failure: expected {FAILURE_DIM} values ({', '.join(FAILURE_FEATURES)}), "
+                         f"got shape {np.shape(failure)}")
+    if f[F_VALID] < 0.5:  # valid = 0: no monitor report
         return out
-    xy = _to_frame(f[None, :2], pose)[0] / cfg.position_scale
-    h = f[2] - pose[2]
-    t = int(np.clip(round(f[6]), 0, len(AGENT_TYPES) - 1))
-    out[:7] = [xy[0], xy[1], np.cos(h), np.sin(h), f[3] / cfg.speed_scale, f[4] / cfg.size_scale,
-               f[5] / cfg.size_scale]
+    xy = _to_frame(f[None, [F_X, F_Y]], pose)[0] / cfg.position_scale
+    h = f[F_HEADING] - pose[2]
+    t = int(np.clip(round(f[F_TYPE]), 0, len(AGENT_TYPES) - 1))
+    out[:7] = [xy[0], xy[1], np.cos(h), np.sin(h), f[F_SPEED] / cfg.speed_scale, f[F_LENGTH] / cfg.size_scale,
+               f[F_WIDTH] / cfg.size_scale]
     out[7 + t] = 1.0
     out[-1] = 1.0
     return out
@@ -353,17 +354,11 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
 
 def _route_polyline(scene: Scene, pose) -> tuple[np.ndarray, np.ndarray]:
     """The route's centerline in the ego frame ``[Q, 2]`` and the lane of each vertex ``[Q]``."""
-    m = scene.map
-    pts, lanes = [], []
-    for lane in np.asarray(scene.route, dtype=np.int64):
-        p = m.lane(int(lane))
-        if pts and np.linalg.norm(pts[-1][-1] - p[0]) < 1e-6:
-            p = p[1:]
-        pts.append(p)
-        lanes.append(np.full(len(p), lane))
-    if not pts:
+    route = np.asarray(scene.route, dtype=np.int64)
+    joined = route_polyline(scene.map, route)
+    if len(route) == 0:
         return np.zeros((0, 2)), np.zeros(0, np.int64)
-    return _to_frame(np.concatenate(pts), pose), np.concatenate(lanes)
+    return _to_frame(joined.points, pose), route[joined.vertex_lanes]
 
 
 def _route_features(scene: Scene, xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, pose,

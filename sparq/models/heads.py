@@ -19,10 +19,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sparq.config import ConfigError, require
+from sparq.planning.reward import CRITICAL, NUM_CLASSES, RISKY, SAFE
 
-NUM_CLASSES = 3
-CLASS_NAMES = ("safe", "risky", "critical")
-SAFE, RISKY, CRITICAL = range(NUM_CLASSES)
 
 
 class ClassificationHead(nn.Module):

@@ -17,7 +17,7 @@ from torchmetrics.classification import (
     MulticlassPrecision, MulticlassRecall,
 )
 
-from sparq.models.heads import CLASS_NAMES, NUM_CLASSES
+from sparq.planning.reward import CLASS_NAMES, NUM_CLASSES
 
 
 def _hard_metrics() -> MetricCollection:

@@ -18,7 +18,7 @@ from lightning.pytorch.loggers import Logger, WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
 from sparq.config import ConfigError
-from sparq.models.heads import CLASS_NAMES
+from sparq.planning.reward import CLASS_NAMES
 
 log = logging.getLogger(__name__)
 

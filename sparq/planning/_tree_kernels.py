@@ -24,10 +24,14 @@ import math
 import numpy as np
 from numba import njit
 
+from sparq.planning.plans import PACCEL as _PACCEL, PCURVATURE as _PCURVATURE, PHEADING as _PHEADING
+from sparq.planning.plans import PSPEED as _PSPEED, PX as _PX, PY as _PY
 from sparq.scene.kernels import wrap_angle_at
 
-# Columns of the plan samples (kept equal to sparq.planning.plans).
-_PX, _PY, _PHEADING, _PSPEED, _PACCEL, _PCURVATURE = 0, 1, 2, 3, 4, 5
+# What a tree edge does (module-level integers are compile-time constants in the kernels), and
+# which lane of a node (current / left / right) a lane target follows.
+KIND_PADDING, KIND_LANE, KIND_CONSTANT_SPEED, KIND_COMFORT_STOP = -1, 0, 1, 2
+SLOT_NONE, SLOT_CURRENT, SLOT_LEFT, SLOT_RIGHT = -1, 0, 1, 2
 
 
 @njit(cache=True, error_model="numpy")
@@ -596,8 +600,8 @@ def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: n
                       chain: np.ndarray, st: np.ndarray, lane_width: np.ndarray,
                       lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.ndarray,
                       lane_last: np.ndarray, length: np.ndarray, shift: np.ndarray):
-    """Per kept child ``[M]`` (node ``pn``, candidate ``pc``): kind (0 lane, 1 constant speed,
-    2 comfortable stop), lane slot (-1 none), lateral offset (nan: none), target acceleration,
+    """Per kept child ``[M]`` (node ``pn``, candidate ``pc``): kind (``KIND_*``), lane slot
+    (``SLOT_*``), lateral offset (nan: none), target acceleration,
     the lane under the terminal (-1 none) and the lane, arc length and offset the child node
     is known to lie on (lane -1: to be looked up). ``st [n, 3, Na + 1]`` are the chain arc
     lengths of the terminals (chains ``chain [n, 3]``)."""
@@ -616,13 +620,14 @@ def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: n
         col = na
         if c >= 2:
             j = c - 2
-            kind[m], slot[m] = 0, slot_of[j]
+            kind[m], slot[m] = KIND_LANE, slot_of[j]
             offset[m], accel[m] = offsets[offset_of[j]], accels[accel_of[j]]
             col = accel_of[j]
         elif c == 0:
-            kind[m], slot[m], offset[m], accel[m] = 1, -1, math.nan, 0.0
+            kind[m], slot[m], offset[m], accel[m] = KIND_CONSTANT_SPEED, SLOT_NONE, math.nan, 0.0
         else:
-            kind[m], slot[m], offset[m], accel[m] = 2, 0 if has[i] else -1, d_lane[i], -comfortable_deceleration
+            kind[m], offset[m], accel[m] = KIND_COMFORT_STOP, d_lane[i], -comfortable_deceleration
+            slot[m] = SLOT_CURRENT if has[i] else SLOT_NONE
         node_d[m] = 0.0 if math.isnan(offset[m]) else offset[m]
         if slot[m] < 0:
             continue

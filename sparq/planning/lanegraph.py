@@ -321,8 +321,11 @@ class ChainBatch:
 _GRAPHS: weakref.WeakKeyDictionary[MapData, LaneGraph] = weakref.WeakKeyDictionary()
 
 
-def lane_graph(m: MapData, lane_index: LaneIndex | None = None) -> LaneGraph:
-    """The memoised :class:`LaneGraph` of map ``m`` (a given ``lane_index`` of ``m`` is reused)."""
+def lane_graph(m: MapData, lane_index: LaneIndex | LaneGraph | None = None) -> LaneGraph:
+    """The memoised :class:`LaneGraph` of map ``m`` (a given ``lane_index`` of ``m`` is reused;
+    a given graph is returned as it is)."""
+    if isinstance(lane_index, LaneGraph):
+        return lane_index
     g = _GRAPHS.get(m)
     if g is None or (lane_index is not None and g.index is not lane_index):
         g = LaneGraph(m, lane_index)

@@ -34,7 +34,7 @@ from sparq.config import require
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import (
-    HEADING, NO_LANE, STATE_DIM, STATIC, VEHICLE, VX, VY, X, Y, Scene,
+    HEADING, NO_LANE, STATE_DIM, STATIC, VEHICLE, VX, VY, X, Y, Scene, last_valid_step,
 )
 
 # Prediction columns.
@@ -90,12 +90,6 @@ class PredictorConfig:
         return np.arange(1, int(self.horizon_steps) + 1) * self.dt
 
 
-def _graph(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGraph:
-    if isinstance(lane_index, LaneGraph):
-        return lane_index
-    return lane_graph(scene.map, lane_index)
-
-
 def predict_states(states: np.ndarray, types: np.ndarray, graph: LaneGraph,
                    cfg: PredictorConfig) -> np.ndarray:
     """Futures ``[A, T, 3]`` (x, y, heading) of agents with t0 ``states [A, 7]`` and ``types [A]``."""
@@ -144,9 +138,7 @@ def scene_states_at_t0(scene: Scene) -> np.ndarray:
     A, H = ag.shape[:2]
     if A == 0:
         return np.zeros((0, STATE_DIM))
-    valid = scene.agents_valid
-    last = H - 1 - np.argmax(valid[:, ::-1], axis=1)
-    last = np.where(valid.any(axis=1), last, H - 1)
+    last = last_valid_step(scene.agents_valid)  # H - 1 for agents never valid
     st = ag[np.arange(A), last].copy()
     gap = (H - 1 - last) * scene.dt
     st[:, X] += gap * st[:, VX]
@@ -159,7 +151,7 @@ def predict_agents(scene: Scene, cfg: PredictorConfig,
     """Predicted futures ``[A, T, 3]`` (x, y, heading) of every agent of ``scene`` at the
     ``T`` plan steps after t0. ``lane_index`` (a ``LaneIndex`` or ``LaneGraph`` of
     ``scene.map``) is reused when given; otherwise the map's memoised graph is used."""
-    return predict_states(scene_states_at_t0(scene), scene.agents_type, _graph(scene, lane_index), cfg)
+    return predict_states(scene_states_at_t0(scene), scene.agents_type, lane_graph(scene.map, lane_index), cfg)
 
 
 def predict_agent_state(scene: Scene, state: np.ndarray, agent_type: int, cfg: PredictorConfig,
@@ -167,7 +159,7 @@ def predict_agent_state(scene: Scene, state: np.ndarray, agent_type: int, cfg: P
     """Future ``[T, 3]`` of ONE agent with t0 ``state [7]`` that is not part of ``scene``
     (e.g. an injected perception failure), on ``scene``'s map."""
     st = np.asarray(state, dtype=np.float64).reshape(1, STATE_DIM)
-    return predict_states(st, np.array([agent_type]), _graph(scene, lane_index), cfg)[0]
+    return predict_states(st, np.array([agent_type]), lane_graph(scene.map, lane_index), cfg)[0]
 
 
 __all__ = [

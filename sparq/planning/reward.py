@@ -22,7 +22,9 @@ from sparq.config import require
 from sparq.planning.rules import NUM_RULES, RULE_NAMES
 
 SAFE, RISKY, CRITICAL = 0, 1, 2
-CLASS_NAMES = ("safe", "risky", "critical")
+CLASS_NAMES = ("safe", "risky", "critical")  # metric and key names, in class id order
+CLASS_TITLES = tuple(n.capitalize() for n in CLASS_NAMES)  # for people: plots, reports, manifests
+NUM_CLASSES = len(CLASS_NAMES)
 
 
 @dataclass(frozen=True)
@@ -105,4 +107,4 @@ def classify(r: np.ndarray, cfg: RewardConfig) -> np.ndarray:
     return out
 
 
-__all__ = ["RewardConfig", "reward", "classify", "SAFE", "RISKY", "CRITICAL", "CLASS_NAMES"]
+__all__ = ["RewardConfig", "reward", "classify", "SAFE", "RISKY", "CRITICAL", "CLASS_NAMES", "CLASS_TITLES", "NUM_CLASSES"]

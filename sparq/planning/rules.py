@@ -68,8 +68,8 @@ from sparq.config import require
 from sparq.planning.collision_kernel import box_distances, collision_pairs
 from sparq.planning.map_rules_kernel import state_terms, worst_over_steps
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans, check_finite
-from sparq.scene.geometry import DrivableArea, PolylineIndex
-from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene, wrap_angle
+from sparq.scene.geometry import DrivableArea, PolylineIndex, route_polyline
+from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene, last_valid_step, wrap_angle
 
 RULE_NAMES = ("collision", "offroad", "traffic_light", "speed_limit", "progression",
               "route_centerline_distance", "route_alignment")
@@ -348,18 +348,8 @@ class RouteFrame:
         route = np.asarray(route, np.int64)
         if len(route) == 0:
             raise ValueError("the scene's route is empty: the route rules need at least one lane")
-        parts, first_idx, last_idx, n = [], [], [], 0
-        for lane in route:
-            p = np.asarray(m.lane(int(lane)))
-            if parts and np.linalg.norm(parts[-1][-1] - p[0]) < 1e-6:
-                p = p[1:]
-                first_idx.append(n - 1)
-            else:
-                first_idx.append(n)
-            parts.append(p)
-            n += len(p)
-            last_idx.append(n - 1)
-        core = np.concatenate(parts, axis=0)
+        joined = route_polyline(m, route)
+        core, first_idx, last_idx = joined.points, joined.first_vertex, joined.last_vertex
         seg = np.linalg.norm(np.diff(core, axis=0), axis=1)
         keep = np.concatenate([[True], seg > 1e-9])
         remap = np.cumsum(keep) - 1
@@ -566,8 +556,7 @@ def agent_sizes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     if A == 0:
         return np.zeros((0, 2)), np.zeros(0, bool)
     valid = scene.agents_valid
-    last = H - 1 - np.argmax(valid[:, ::-1], axis=1)
-    st = ag[np.arange(A), last]
+    st = ag[np.arange(A), last_valid_step(valid)]
     return st[:, [LENGTH, WIDTH]], valid.any(axis=1)
 
 

@@ -93,14 +93,16 @@ from omegaconf import DictConfig, OmegaConf
 
 from sparq.config import require
 from sparq.planning import _tree_kernels as _kernels
+from sparq.planning._tree_kernels import (
+    KIND_COMFORT_STOP, KIND_CONSTANT_SPEED, KIND_LANE, KIND_PADDING, SLOT_CURRENT, SLOT_LEFT, SLOT_NONE,
+    SLOT_RIGHT,
+)
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PLAN_DIM, PSPEED, PX, PY, Plans
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene
 
-KIND_PADDING, KIND_LANE, KIND_CONSTANT_SPEED, KIND_COMFORT_STOP = -1, 0, 1, 2
 KIND_NAMES = {KIND_LANE: "lane", KIND_CONSTANT_SPEED: "constant_speed", KIND_COMFORT_STOP: "comfort_stop"}
-SLOT_NONE, SLOT_CURRENT, SLOT_LEFT, SLOT_RIGHT = -1, 0, 1, 2
 
 _QUANTUM = 1e-3  # m, m/s, s: terminals closer than this are duplicates
 _WINDOW_SLACK = 6  # candidates per node sampled beyond max_children in the first window
@@ -348,12 +350,6 @@ class _Children:
     node_d: np.ndarray  # [M] its lateral offset from that lane's centerline
 
 
-def _graph_for(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGraph:
-    if isinstance(lane_index, LaneGraph):
-        return lane_index
-    return lane_graph(scene.map, lane_index)
-
-
 def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: TreeConfig,
                 known: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
     """Lane, arc length and lateral offset under each node (-1 / nan where none): ``known``
@@ -510,7 +506,7 @@ def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph 
     """The ego's candidate plans: a tree of ``num_stages`` stages with at most ``max_children``
     children per node, padded to ``max_plans`` (see the module docstring for every rule).
     ``lane_index`` (a ``LaneIndex`` or ``LaneGraph`` of ``scene.map``) is reused when given."""
-    graph = _graph_for(scene, lane_index)
+    graph = lane_graph(scene.map, lane_index)
     ego = scene.ego[-1]
     x0, y0, h0 = float(ego[X]), float(ego[Y]), float(ego[HEADING])
     v0 = float(np.hypot(ego[VX], ego[VY]))

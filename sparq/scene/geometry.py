@@ -3,7 +3,7 @@
 - :func:`project_to_polyline` / :class:`PolylineIndex`: arc length ``s``, signed lateral offset
   ``d`` (positive to the left of the driving direction) and tangent heading of many points.
 - :class:`LaneIndex`: which lane each of many points (with optional headings) lies on.
-- :func:`route_centerline`: the ego route's lanes joined into one polyline.
+- :func:`route_polyline` / :func:`route_centerline`: the ego route's lanes joined into one polyline.
 - :class:`DrivableArea`: membership and signed margin (m, positive inside) of the union of lane
   strips (:func:`lane_polygons`) and intersection areas, as a signed-distance raster over a
   rectangle; :func:`rasterize_rings` is its vectorised scanline fill.
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -252,17 +253,46 @@ class LaneIndex(MapWeakRef):
             heading_error=np.where(found, herr[idx, j], np.nan))
 
 
+class RoutePolyline(NamedTuple):
+    """The route's lane centerlines joined into one polyline (see :func:`route_polyline`)."""
+
+    points: np.ndarray  # [P, 2]
+    counts: np.ndarray  # [R] vertices each route lane contributes
+    joined: np.ndarray  # [R] bool: the lane's first vertex was dropped (it repeats the previous lane's last)
+
+    @property
+    def vertex_lanes(self) -> np.ndarray:
+        """``[P]`` position in the route of the lane each vertex comes from."""
+        return np.repeat(np.arange(len(self.counts)), self.counts)
+
+    @property
+    def first_vertex(self) -> np.ndarray:
+        """``[R]`` index of each lane's first vertex (the shared joint where one was dropped)."""
+        return np.cumsum(self.counts) - self.counts - self.joined
+
+    @property
+    def last_vertex(self) -> np.ndarray:
+        """``[R]`` index of each lane's last vertex."""
+        return np.cumsum(self.counts) - 1
+
+
+def route_polyline(m: MapData, route: np.ndarray) -> RoutePolyline:
+    """The route's lane centerlines joined into one polyline, a lane's first vertex dropped where
+    it repeats the previous lane's last one (within 1e-6 m). An empty route gives no points."""
+    parts, joined = [], []
+    for lane in np.asarray(route, np.int64):
+        p = np.asarray(m.lane(int(lane)))
+        joined.append(bool(parts) and np.linalg.norm(parts[-1][-1] - p[0]) < 1e-6)
+        parts.append(p[1:] if joined[-1] else p)
+    points = np.concatenate(parts, axis=0) if parts else np.zeros((0, 2))
+    return RoutePolyline(points, np.array([len(p) for p in parts], np.int64), np.array(joined, bool))
+
+
 def route_centerline(m: MapData, route: np.ndarray) -> np.ndarray:
     """The route's lane centerlines joined into one polyline ``[P, 2]`` (duplicate joints dropped)."""
-    parts = []
-    for i, lane in enumerate(np.asarray(route)):
-        p = m.lane(int(lane))
-        if parts and np.linalg.norm(parts[-1][-1] - p[0]) < 1e-6:
-            p = p[1:]
-        parts.append(p)
-    if not parts:
+    if len(route) == 0:
         raise ValueError("route_centerline: empty route")
-    return np.concatenate(parts, axis=0)
+    return route_polyline(m, route).points
 
 
 def lane_polygon(centerline: np.ndarray, width: float) -> np.ndarray:

@@ -461,6 +461,13 @@ def transform_states(states: np.ndarray, rot: np.ndarray, trans: np.ndarray, dhe
     return out
 
 
+def last_valid_step(valid: np.ndarray) -> np.ndarray:
+    """``[A]`` index of the last valid step of each row of ``valid [A, H]`` (``H - 1`` for a row
+    that is never valid)."""
+    valid = np.asarray(valid, bool)
+    return valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
+
+
 def _validate_states(states: np.ndarray, valid: np.ndarray, name: str) -> None:
     s = states[valid]
     if s.size == 0:

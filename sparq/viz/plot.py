@@ -9,6 +9,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection, PolyCollection
 
+from sparq.planning.reward import CLASS_TITLES
 from sparq.scene.geometry import lane_polygon
 from sparq.scene.model import (
     HEADING, LANE_BOUNDARY, LENGTH, LIGHT_GREEN, LIGHT_RED, LIGHT_YELLOW, ROAD_EDGE, WIDTH, X, Y,
@@ -18,7 +19,6 @@ from sparq.scene.model import (
 AGENT_COLORS = {0: "#3b6fb6", 1: "#d1495b", 2: "#8e5ea2", 3: "#7f7f7f"}  # vehicle, ped, cyclist, static
 EGO_COLOR = "#2ca02c"
 CLASS_COLORS = ("#2ca02c", "#ff7f0e", "#d62728")  # Safe, Risky, Critical
-CLASS_NAMES = ("Safe", "Risky", "Critical")
 LIGHT_COLORS = {LIGHT_GREEN: "#2ca02c", LIGHT_YELLOW: "#f2c500", LIGHT_RED: "#d62728"}
 
 
@@ -111,7 +111,7 @@ def plot_scene(scene: Scene, plans: np.ndarray | None = None, plan_classes: np.n
             c = traj[candidate, :, :2]
             ax.plot(c[:, 0], c[:, 1], color="#00bcd4", linewidth=2.2, zorder=9, label="candidate")
         if plan_classes is not None:
-            for k, name in enumerate(CLASS_NAMES):
+            for k, name in enumerate(CLASS_TITLES):
                 ax.plot([], [], color=CLASS_COLORS[k], label=name)
             ax.legend(loc="upper right", fontsize=7)
     _draw_agents(ax, scene)

@@ -27,7 +27,7 @@ import numpy as np
 
 from sparq.config import ConfigError, require
 from sparq.scene.geometry import LaneIndex
-from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene, wrap_angle
+from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene, last_valid_step, wrap_angle
 from sparq.scenes.scenarionet.config import ScenarioNetConfig
 from sparq.scenes.scenarionet.mapconv import LogMap, convert_map
 from sparq.scenes.scenarionet.reader import read_scenario
@@ -281,7 +281,7 @@ class ScenarioNetSource:
         valid = tr.valid[:, window]
         states = tr.states[:, window] * valid[..., None]
         ego = tr.states[tr.ego, window]
-        last = H - 1 - np.argmax(valid[:, ::-1], axis=1)
+        last = last_valid_step(valid)
         last_xy = states[np.arange(len(states)), last, X:Y + 1]
         near = np.hypot(*(last_xy - ego[-1, X:Y + 1]).T) <= c.agents.radius
         keep = valid.any(axis=1) & near
