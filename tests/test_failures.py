@@ -102,3 +102,31 @@ def test_anchor_weighting_prefers_agents_close_to_and_ahead_of_the_ego(cfg):
     fs = [f for f in sample_failures(sc, np.random.default_rng(5), uniform, num=3000) if f.branch == BRANCH_MISSED_AGENT]
     counts = np.bincount([f.agent_index for f in fs], minlength=3)
     assert counts.min() > 0.25 * counts.sum()
+
+
+def test_failure_labels_follow_the_perceived_and_monitored_scenes(cfg):
+    """``Failure.labels`` (the labeller's cheap edits) equals labelling the perceived scene and,
+    for a missed agent, the monitored scene from scratch; stored labels reproduce themselves."""
+    from sparq.config import load_conf as conf
+    from sparq.planning.labeller import Labeller, label_plans
+    from sparq.planning.reward import RewardConfig, classify, reward
+    from sparq.planning.tree import TreeConfig, build_tree
+
+    sc = road_scene([((20, 0, 0, 5), VEHICLE), ((45, 3.5, 0, 8), VEHICLE)]).to_ego_frame()
+    plans = build_tree(sc, TreeConfig.from_conf(conf("planner/tree"))).as_plans()
+    lab = Labeller(sc, plans)
+    fs = sample_failures(sc, np.random.default_rng(1), cfg, num=60)
+    assert {f.branch for f in fs} >= {BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY}
+    rcfg = RewardConfig.from_conf(conf("planner/rules"))
+    for f in fs[:12]:
+        perceived, monitored = f.labels(lab)
+        want = label_plans(f.perceived(sc), plans)
+        np.testing.assert_array_equal(perceived.robustness, want.robustness)
+        if f.branch == BRANCH_MISSED_AGENT:
+            np.testing.assert_array_equal(monitored.robustness, label_plans(f.monitored(sc), plans).robustness)
+        stored = lab.stored(monitored)
+        assert stored.robustness.dtype == np.float32 and stored.reward.dtype == np.float32
+        again = reward(stored.robustness.astype(np.float64), rcfg).astype(np.float32)
+        np.testing.assert_array_equal(again, stored.reward)
+        np.testing.assert_array_equal(classify(again.astype(np.float64), rcfg)[plans.mask], stored.cls[plans.mask])
+        assert lab.stored(perceived).candidate == int(np.argmax(np.where(plans.mask, lab.stored(perceived).reward, -np.inf)))

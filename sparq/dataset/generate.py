@@ -7,7 +7,6 @@ parallel or on many machines, and a restarted run regenerates exactly the incomp
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 import zlib
@@ -25,10 +24,9 @@ from sparq.dataset.provenance import without_job_keys
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import atomic_write_text, shard_complete, write_shard
 from sparq.dataset.stats import GroupStats
-from sparq.failures import BRANCH_MISSED_AGENT, FAILURE_DIM, FailureConfig, sample_failures
+from sparq.failures import FAILURE_DIM, FailureConfig, sample_failures
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
-from sparq.planning.reward import classify, reward as reward_fn
 from sparq.planning.rules import NUM_RULES
 from sparq.planning.tree import TreeConfig, build_tree
 from sparq.scene.model import Scene
@@ -169,10 +167,8 @@ class Pipeline:
         plans = build_tree(scene, self.tree_cfg).as_plans()
         t2 = time.perf_counter()
         lab = Labeller(scene, plans, self.labeller_cfg)
-        full = lab.labels()
         rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
         failures = sample_failures(scene, rng, self.failure_cfg, num=num_failures)
-        rcfg = self.labeller_cfg.reward
         K, N = num_failures, plans.traj.shape[0]
         out = {
             "branch": np.zeros(K, np.int8), "failure": np.zeros((K, FAILURE_DIM), np.float32),
@@ -182,25 +178,17 @@ class Pipeline:
             "candidate": np.zeros(K, np.int16),
         }
         for k, f in enumerate(failures):
-            if f.branch == BRANCH_MISSED_AGENT:
-                perceived, monitored = lab.without_agent(f.agent_index), full
-            else:
-                perceived, monitored = full, lab.with_agent(f.state, f.agent_type)
-            # Labels are defined from float32 robustness so that stored robustness reproduces
-            # the stored reward and class exactly.
-            rob32 = monitored.robustness.astype(np.float32)
-            rew = reward_fn(rob32.astype(np.float64), rcfg).astype(np.float32)
-            per_rew = reward_fn(perceived.robustness.astype(np.float32).astype(np.float64), rcfg).astype(np.float32)
+            perceived, monitored = (lab.stored(x) for x in f.labels(lab))
             out["branch"][k] = f.branch
             out["failure"][k] = f.network_vector()
             out["failure_agent"][k] = f.agent_index
             out["monitor_xy"][k] = f.monitor_xy
-            out["robustness"][k] = rob32
-            out["reward"][k] = rew
-            out["cls"][k] = classify(rew.astype(np.float64), rcfg)
-            out["reward_perceived"][k] = per_rew
+            out["robustness"][k] = monitored.robustness
+            out["reward"][k] = monitored.reward
+            out["cls"][k] = monitored.cls
+            out["reward_perceived"][k] = perceived.reward
             # The candidate: what the ego would execute, chosen on the perceived scene.
-            out["candidate"][k] = dataclasses.replace(perceived, reward=per_rew.astype(np.float64)).candidate
+            out["candidate"][k] = perceived.candidate
         t3 = time.perf_counter()
         self.timings["scene"] += t1 - t0
         self.timings["tree"] += t2 - t1

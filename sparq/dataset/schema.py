@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from sparq.failures import BRANCH_MISSED_AGENT, FAILURE_DIM
+from sparq.failures import FAILURE_DIM, perceived_scene
 from sparq.planning.plans import Plans
 from sparq.planning.rules import NUM_RULES
 from sparq.scene.model import Scene
@@ -93,9 +93,7 @@ class SceneGroup:
 
     def perceived_scene(self, k: int) -> Scene:
         """The scene the planner saw under failure ``k`` (missed agent removed in branch 3)."""
-        if int(self.labels["branch"][k]) == BRANCH_MISSED_AGENT:
-            return self.scene.remove_agent(int(self.labels["failure_agent"][k]))
-        return self.scene
+        return perceived_scene(self.scene, int(self.labels["branch"][k]), int(self.labels["failure_agent"][k]))
 
 
 def encode_group(key: str, scene: Scene, plans: Plans, labels: dict[str, np.ndarray],

@@ -20,13 +20,16 @@ the space the ego drives into. Then exactly one of three branches applies:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sparq.config import ConfigError, require
 from sparq.scene.geometry import LaneIndex, project_to_polyline, route_centerline
 from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
+
+if TYPE_CHECKING:  # the labeller is only handed in
+    from sparq.planning.labeller import Labeller, PlanLabels
 
 BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT = 1, 2, 3
 BRANCH_NAMES = {1: "no_agents", 2: "not_nearby", 3: "missed_agent"}
@@ -97,18 +100,30 @@ class Failure:
     agent_index: int  # agent of the scene whose state was used, -1 for none
     history: np.ndarray | None = None  # [H, 7] history of the reported agent when known
 
+    @property
+    def missed(self) -> bool:
+        """Perception missed the reported agent (branch 3): the perceived scene lacks it and the
+        monitored scene is the scene; otherwise the perceived scene is the scene and the
+        monitored one adds the reported agent."""
+        return self.branch == BRANCH_MISSED_AGENT
+
     def perceived(self, scene: Scene) -> Scene:
         """What the ego's perception saw (the planner's input)."""
-        if self.branch == BRANCH_MISSED_AGENT:
-            return scene.remove_agent(self.agent_index)
-        return scene
+        return perceived_scene(scene, self.branch, self.agent_index)
 
     def monitored(self, scene: Scene) -> Scene:
         """The scene as the monitor says it is (the labels' ground truth)."""
-        if self.branch == BRANCH_MISSED_AGENT:
+        if self.missed:
             return scene
         hist = self.history if self.history is not None else self.state
         return scene.add_agent(hist, self.agent_type)
+
+    def labels(self, labeller: Labeller) -> tuple[PlanLabels, PlanLabels]:
+        """Labels of the labeller's plans on (perceived, monitored) scene, from the labeller's
+        cached parts (the reported agent enters with its state at t0)."""
+        if self.missed:
+            return labeller.without_agent(self.agent_index), labeller.labels()
+        return labeller.labels(), labeller.with_agent(self.state, self.agent_type)
 
     def network_vector(self) -> np.ndarray:
         """``[FAILURE_DIM]`` in ``FAILURE_FEATURES`` order (valid = 1)."""
@@ -120,6 +135,11 @@ class Failure:
 
 
 NO_FAILURE_VECTOR = np.zeros(FAILURE_DIM)  # valid = 0: "no monitor report"
+
+
+def perceived_scene(scene: Scene, branch: int, agent_index: int) -> Scene:
+    """The scene perception saw under a failure of ``branch`` (a missed agent is removed)."""
+    return scene.remove_agent(agent_index) if branch == BRANCH_MISSED_AGENT else scene
 
 
 def _plausible_state(scene: Scene, rng: np.random.Generator, cfg: FailureConfig) -> np.ndarray:

@@ -12,6 +12,10 @@ The dataset generator and the runtime both call it:
   per agent, so that the failure injector's edits are cheap: :meth:`Labeller.without_agent`
   drops one column, :meth:`Labeller.with_agent` predicts and evaluates only the new agent, and
   :meth:`Labeller.for_scene` relabels another agent set on the same map, route and plans.
+  :meth:`Labeller.stored` gives labels as a dataset stores them: robustness rounded to float32
+  and reward, class (and so the candidate) computed from the rounded values, so that stored
+  robustness reproduces the stored reward and class exactly. Which scene a failure makes the
+  perceived and which the monitored one is :meth:`sparq.failures.Failure.labels`.
 
 Padded plans (``mask == False``) are not evaluated; they get robustness ``-clip`` on every rule
 (and ``-clip`` in every collision column), the reward of that vector (just above -1) and class
@@ -121,6 +125,7 @@ class Labeller:
         self.futures = predict_agents(scene, self.cfg.predictor) if futures is None else np.asarray(futures)
         sizes, active = agent_sizes(scene)
         self.columns = collision_per_agent(self.ego, self.futures, sizes, self.cfg.rules, active)  # [Nv, A]
+        self._scene_labels: PlanLabels | None = None
 
     # ---- building labels ------------------------------------------------------------------
     def _labels(self, columns: np.ndarray) -> PlanLabels:
@@ -137,8 +142,23 @@ class Labeller:
         return PlanLabels(robustness=rob, reward=r, cls=cls, collision_per_agent=col, mask=self.plans.mask)
 
     def labels(self) -> PlanLabels:
-        """Labels of the plans on this labeller's scene."""
-        return self._labels(self.columns)
+        """Labels of the plans on this labeller's scene (computed once)."""
+        if self._scene_labels is None:
+            self._scene_labels = self._labels(self.columns)
+            for a in (self._scene_labels.robustness, self._scene_labels.reward, self._scene_labels.cls,
+                      self._scene_labels.collision_per_agent):
+                a.flags.writeable = False  # shared by every caller
+        return self._scene_labels
+
+    def stored(self, labels: PlanLabels) -> PlanLabels:
+        """``labels`` as a dataset stores them: float32 robustness, and the float32 reward and
+        int8 class computed from it (the candidate follows that reward)."""
+        rob = labels.robustness.astype(np.float32)
+        r = reward(rob.astype(np.float64), self.cfg.reward).astype(np.float32)
+        cls = classify(r.astype(np.float64), self.cfg.reward)
+        cls[~labels.mask] = CRITICAL
+        return PlanLabels(robustness=rob, reward=r, cls=cls, collision_per_agent=labels.collision_per_agent,
+                          mask=labels.mask)
 
     def without_agent(self, i: int) -> PlanLabels:
         """Labels on the scene without agent ``i`` (``scene.remove_agent(i)``)."""
