@@ -1,6 +1,7 @@
 # python generate.py generator=synthetic dataset.num_scenes=N dataset.failures_per_scene=K out_dir=DIR
 defaults:
   - _self_
+  - time: default
   - generator: synthetic
   - planner@planner.predictor: predictor
   - planner@planner.tree: tree

@@ -3,6 +3,8 @@
 # them with a leading "+" (later entries override earlier ones).
 defaults:
   - _self_
+  - time: default
+  - planner@planner.rules: rules   # the class thresholds the regression head uses
   - data: default
   - model: default
   - trainer: cpu

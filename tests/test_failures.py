@@ -79,15 +79,14 @@ def test_phantom_mode_moves_the_borrowed_state_to_the_monitor(cfg):
 
 def test_same_seed_same_failures(cfg):
     sc = road_scene([((20, 0, 0, 5), VEHICLE), ((60, 3.5, 0, 8), VEHICLE)])
-    a = sample_failures(sc, np.random.default_rng(7), cfg)
-    b = sample_failures(sc, np.random.default_rng(7), cfg)
-    assert len(a) == cfg.failures_per_scene
+    a = sample_failures(sc, np.random.default_rng(7), cfg, num=25)
+    b = sample_failures(sc, np.random.default_rng(7), cfg, num=25)
+    assert len(a) == 25
     for x, y in zip(a, b):
         assert x.branch == y.branch and np.array_equal(x.state, y.state)
 
 
-@pytest.mark.parametrize("key,value", [("p_near", 1.5), ("r_near", 0.0), ("mode", "bogus"), ("anchor_behind_weight", 2.0),
-                                       ("failures_per_scene", 0)])
+@pytest.mark.parametrize("key,value", [("p_near", 1.5), ("r_near", 0.0), ("mode", "bogus"), ("anchor_behind_weight", 2.0)])
 def test_bad_config_names_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
         FailureConfig.from_conf(load_conf("failure/paper", **{key: value}))

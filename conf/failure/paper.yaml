@@ -1,6 +1,5 @@
 # Perception-failure injection, paper Algorithm 1 (SPEC section 7).
 mode: paper            # paper | phantom (phantom: a borrowed state placed at the monitor position)
-failures_per_scene: 25 # K (the single-failure set uses 1)
 p_near: 0.7            # probability of sampling the monitor position near an existing agent
 sigma_near: 1.0        # m, std of the offset from that agent
 sigma_far: 20.0        # m, std of the position around the ego otherwise

@@ -7,9 +7,9 @@ paths: []                  # files, directories (searched with file_pattern) or 
 file_pattern: "**/sd_*.pkl"  # scenario files inside a directory (ScenarioNet names them sd_*.pkl)
 maps: []                   # keep only logs whose metadata.map is listed (e.g. nuPlan's
                            # us-nv-las-vegas-strip); empty: every log
-dt: 0.1                    # s, scene step; logs at another rate are resampled to it
-history: 11                # steps of history in a scene (t0 is the last)
-horizon: 50                # plan steps after t0; light states and the logged future cover t0 + these
+dt: ${time.dt}                    # s, scene step; logs at another rate are resampled to it
+history: ${time.history}                # steps of history in a scene (t0 is the last)
+horizon: ${time.horizon}                # plan steps after t0; light states and the logged future cover t0 + these
 stride: 5                  # steps between the t0 of consecutive scenes cut from one log (0.5 s)
 min_future: 20             # logged ego steps after t0 a scene needs (route derivation); scenes
                            # with fewer than `horizon` steps have a partial logged future (NaN tail)

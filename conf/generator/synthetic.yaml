@@ -3,9 +3,9 @@
 # the key says otherwise); size distributions are {mean, std, min, max} (clipped normal).
 _target_: sparq.scenes.synthetic.SyntheticSource
 
-dt: 0.1                  # s, simulation and scene step
-history: 11              # steps of history in a scene (t0 is the last)
-horizon: 50              # plan steps after t0; light states are given for t0 and these steps
+dt: ${time.dt}                  # s, simulation and scene step
+history: ${time.history}              # steps of history in a scene (t0 is the last)
+horizon: ${time.horizon}              # plan steps after t0; light states are given for t0 and these steps
 warmup_s: 2.5            # s simulated before the history window starts ...
 warmup_dt: 0.5           # ... in steps of this length (s)
 history_substeps: 2      # the history window is simulated in IDM steps of this many dt, the

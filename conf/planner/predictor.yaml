@@ -1,6 +1,6 @@
 # Predictors of the other agents' futures (SPEC section 4).
-horizon_steps: 50            # plan steps predicted after t0
-dt: 0.1                      # s per step
+horizon_steps: ${time.horizon}            # plan steps predicted after t0
+dt: ${time.dt}                      # s per step
 # Lane matching of vehicles: |lateral offset| and |heading difference| limits, and the weight of
 # the heading difference in the matching cost |offset| + weight * |heading difference|.
 lane_max_offset: 2.0         # m

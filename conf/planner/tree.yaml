@@ -1,5 +1,5 @@
 # Ego trajectory tree (SPEC section 5). Lengths in m, times in s, speeds in m/s.
-dt: 0.1                       # s between plan samples
+dt: ${time.dt}                       # s between plan samples
 stage_duration: 2.5           # s per tree stage (a whole number of dt)
 num_stages: 2                 # 2 x 2.5 s = the 5 s plan horizon
 # Longitudinal targets: constant accelerations (m/s^2) over a stage, speed clipped to [0, v_max].

@@ -27,11 +27,13 @@ def code_version() -> str:
 
 
 def without_job_keys(cfg: DictConfig) -> DictConfig:
-    """The config minus what differs between jobs of one dataset (and minus ``hydra``)."""
+    """The config minus what differs between jobs of one dataset, minus ``hydra``, and minus the
+    time base (``time``), whose values are recorded, resolved, where they are used."""
     c = OmegaConf.to_container(cfg, resolve=True)
     for k in JOB_KEYS:
         c.get("dataset", {}).pop(k, None)
     c.pop("hydra", None)
+    c.pop("time", None)
     return OmegaConf.create(c)
 
 

@@ -45,7 +45,6 @@ class FailureConfig:
     """Settings of :func:`sample_failures` (defaults: ``conf/failure/paper.yaml``)."""
 
     mode: str
-    failures_per_scene: int
     p_near: float
     sigma_near: float
     sigma_far: float
@@ -69,8 +68,6 @@ class FailureConfig:
 
     def validate(self) -> None:
         require(self.mode in MODES, "failure.mode", f"must be one of {MODES}, got {self.mode!r}")
-        require(int(self.failures_per_scene) >= 1, "failure.failures_per_scene",
-                f"must be >= 1, got {self.failures_per_scene}")
         require(0.0 <= self.p_near <= 1.0, "failure.p_near", f"must be in [0, 1], got {self.p_near}")
         for k in ("sigma_near", "sigma_far", "r_near"):
             require(getattr(self, k) > 0, f"failure.{k}", f"must be > 0, got {getattr(self, k)}")
@@ -198,9 +195,8 @@ def anchor_weights(scene: Scene, agents: np.ndarray, cfg: FailureConfig) -> np.n
 
 
 def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
-                    num: int | None = None, lane_index: LaneIndex | None = None) -> list[Failure]:
-    """Draw ``num`` (default ``cfg.failures_per_scene``) failures for ``scene`` (Algorithm 1)."""
-    num = cfg.failures_per_scene if num is None else num
+                    num: int, lane_index: LaneIndex | None = None) -> list[Failure]:
+    """Draw ``num`` failures for ``scene`` (Algorithm 1; the dataset sets ``num``: K per scene)."""
     present = np.flatnonzero(scene.agents_valid[:, -1])
     pos = scene.agents[present, -1, :2]
     ego_xy = scene.ego[-1, :2]

@@ -1,13 +1,13 @@
 # Network inputs (SPEC 9), built by sparq.models.features.build_features for training and for
 # the runtime monitor alike. Units: m, m/s, m/s^2, 1/m; "scale" keys divide the raw quantity.
-history: 11              # H: ego/agent history steps (1.0 s at dt = 0.1 s, t0 last)
+history: ${time.history}              # H: ego/agent history steps (1.0 s at dt = 0.1 s, t0 last)
 max_agents: 32           # A: nearest agents kept (by last observed position)
 agent_radius: 100.0      # m: agents farther than this from the ego are dropped
 max_polylines: 256       # R: road-graph polylines kept (nearest first)
 points_per_polyline: 20  # P: points per polyline chunk (lane centerlines are cut into chunks)
 point_spacing: 1.0       # m: longer segments (road edges, stop lines, crosswalks) are densified
 map_radius: 80.0         # m: polylines with no point this close to the ego are dropped
-plan_horizon: 50         # plan steps after t0 in the data (5 s)
+plan_horizon: ${time.horizon}         # plan steps after t0 in the data (5 s)
 plan_stride: 5           # keep every 5th step -> T_p = 10 tokens per plan
 position_scale: 50.0     # m
 speed_scale: 10.0        # m/s (also divides lane speed limits)

@@ -1,8 +1,8 @@
-# Predicts the reward R (SPEC 6.2); classes by SPEC 6.3 (keep equal to conf/planner/rules.yaml
-# classes, which labelled the data): Safe R > safe_above, Critical R < critical_below, else Risky.
+# Predicts the reward R (SPEC 6.2); classes by SPEC 6.3 with the thresholds that labelled the data
+# (conf/planner/rules.yaml): Safe R > safe_above, Critical R < critical_below, else Risky.
 name: regression
-safe_above: 225.0
-critical_below: 150.0
+safe_above: ${planner.rules.classes.safe_above}
+critical_below: ${planner.rules.classes.critical_below}
 reward_offset: 128.0     # the network predicts (R - reward_offset) / reward_scale
 reward_scale: 128.0
 huber_delta: 0.1         # in normalised units (0.1 = 12.8 reward points)
