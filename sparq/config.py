@@ -1,15 +1,23 @@
-"""Access to the project's YAML defaults (``conf/``) from library code and tests.
+"""The project's YAML defaults (``conf/``) and the one way settings become typed objects.
 
 Every default number lives in ``conf/``; library functions take their settings as arguments
 (dataclasses or ``DictConfig``), and :func:`load_conf` gives the shipped defaults to code that
-is not started through Hydra (tests, notebooks, benchmarks).
+is not started through Hydra (tests, notebooks, benchmarks). :func:`read_config` turns a config
+mapping into a frozen dataclass declared with :func:`setting` fields (types and bounds on the
+field), refusing unknown, missing and ill-typed keys with their full key path.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import re
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -55,10 +63,137 @@ def _with_shared_values(node: Any) -> Any:
 
 
 class ConfigError(ValueError):
-    """A configuration value is invalid; the message names the key."""
+    """A configuration value is invalid; the message names the key (``key: problem``)."""
+
+    def __init__(self, problem: str, key: str | None = None) -> None:
+        self.key, self.problem = key, problem
+        super().__init__(f"{key}: {problem}" if key else problem)
 
 
 def require(cond: bool, key: str, problem: str) -> None:
     """Raise :class:`ConfigError` naming ``key`` unless ``cond`` holds."""
     if not cond:
-        raise ConfigError(f"config key {key!r}: {problem}")
+        raise ConfigError(problem, key=key)
+
+
+# ---- the declarative reader -----------------------------------------------------------------
+@dataclass(frozen=True)
+class Bounds:
+    """Limits of a number (or of every number of a list / range) read by :func:`read_config`."""
+
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+
+    def check(self, v: float, key: str) -> None:
+        require(self.ge is None or v >= self.ge, key, f"must be >= {self.ge}, got {v}")
+        require(self.gt is None or v > self.gt, key, f"must be > {self.gt}, got {v}")
+        require(self.le is None or v <= self.le, key, f"must be <= {self.le}, got {v}")
+        require(self.lt is None or v < self.lt, key, f"must be < {self.lt}, got {v}")
+
+
+def setting(default: Any = MISSING, *, ge: float | None = None, gt: float | None = None,
+            le: float | None = None, lt: float | None = None, key: str | None = None) -> Any:
+    """A dataclass field for :func:`read_config`: its bounds, its YAML ``key`` when that differs
+    from the field's name, and an optional default (a key with a default may be left out)."""
+    meta = {"bounds": Bounds(ge, gt, le, lt), "key": key}
+    if default is MISSING:
+        return field(metadata=meta)
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("mutable default: use a tuple")
+    return field(default=default, metadata=meta)
+
+
+def probability(default: Any = MISSING) -> Any:
+    """A number in [0, 1]."""
+    return setting(default, ge=0.0, le=1.0)
+
+
+T = TypeVar("T")
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def read_config(cls: type[T], data: Any, path: str = "", *, ignore: tuple[str, ...] = ("_target_",)) -> T:
+    """Build the frozen dataclass ``cls`` from a mapping (plain or OmegaConf, resolved here).
+
+    Each field is read by its annotated type: ``bool``, ``int`` (an integer, never a fraction),
+    ``float`` (a finite number), ``str``, ``Literal[...]``, ``X | None``, tuples (``tuple[X, ...]``
+    or fixed length), ``dict[str, X]``, nested dataclasses (a mapping), and classes with a
+    ``from_config(value, path, bounds)`` hook (e.g. a ``[min, max]`` range). Bounds come from the
+    field (:func:`setting`). Unknown and missing keys are refused. Every error is a
+    :class:`ConfigError` that names the full key path (``path.key.sub``). Cross-field checks
+    belong in the dataclass's ``__post_init__`` (a ``ConfigError`` it raises is re-raised with
+    the path prepended when it names a relative key).
+    """
+    if OmegaConf.is_config(data):
+        data = OmegaConf.to_container(data, resolve=True)
+    require(isinstance(data, Mapping), path or "config", f"expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fs = [f for f in fields(cls) if f.init]
+    keys = {(f.metadata.get("key") or f.name): f for f in fs}
+    unknown = sorted(str(k) for k in data if k not in keys and k not in ignore)
+    require(not unknown, _join(path, unknown[0]) if unknown else path,
+            f"unknown key (known: {', '.join(sorted(keys))})")
+    values: dict[str, Any] = {}
+    for key, f in keys.items():
+        if key not in data:
+            require(f.default is not MISSING or f.default_factory is not MISSING, _join(path, key), "missing")
+            continue
+        values[f.name] = read_value(hints[f.name], data[key], _join(path, key), f.metadata.get("bounds") or Bounds())
+    try:
+        return cls(**values)
+    except ConfigError as e:
+        if path and e.key is not None and not e.key.startswith(path + "."):
+            raise ConfigError(e.problem, key=_join(path, e.key)) from None
+        raise
+
+
+def read_value(tp: Any, v: Any, key: str, bounds: Bounds = Bounds()) -> Any:
+    """One value of type ``tp`` at ``key`` (see :func:`read_config`)."""
+    if OmegaConf.is_config(v):  # e.g. a list in the keyword arguments Hydra passes
+        v = OmegaConf.to_container(v, resolve=True)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if v is None and type(None) in args:
+            return None
+        rest = [a for a in args if a is not type(None)]
+        require(v is not None, key, "must not be null")
+        return read_value(rest[0] if len(rest) == 1 else typing.Union[tuple(rest)], v, key, bounds)
+    if origin is typing.Literal:
+        require(v in args, key, f"must be one of {', '.join(repr(a) for a in args)}, got {v!r}")
+        return v
+    if tp is Any:
+        return v
+    if tp is bool:
+        require(isinstance(v, bool), key, f"expected true or false, got {v!r}")
+        return v
+    if tp is int:
+        require(isinstance(v, int) and not isinstance(v, bool), key, f"expected an integer, got {v!r}")
+        bounds.check(v, key)
+        return int(v)
+    if tp is float:
+        require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), key,
+                f"expected a finite number, got {v!r}")
+        bounds.check(v, key)
+        return float(v)
+    if tp is str:
+        require(isinstance(v, str), key, f"expected a string, got {v!r}")
+        return v
+    if origin is tuple:
+        require(isinstance(v, (list, tuple)), key, f"expected a list, got {v!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(read_value(args[0], x, f"{key}[{i}]", bounds) for i, x in enumerate(v))
+        require(len(v) == len(args), key, f"expected {len(args)} values, got {v!r}")
+        return tuple(read_value(a, x, f"{key}[{i}]", bounds) for i, (a, x) in enumerate(zip(args, v)))
+    if origin in (dict, Mapping):
+        require(isinstance(v, Mapping), key, f"expected a mapping, got {v!r}")
+        return {str(k): read_value(args[1], x, _join(key, str(k)), bounds) for k, x in v.items()}
+    if hasattr(tp, "from_config"):
+        return tp.from_config(v, key, bounds)
+    if dataclasses.is_dataclass(tp):
+        return read_config(tp, v, key)
+    raise TypeError(f"{key}: read_config cannot read type {tp!r}")

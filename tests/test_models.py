@@ -256,7 +256,7 @@ def test_feature_config_errors_name_the_key(fcfg):
         FeatureConfig.from_conf({**d, "plan_stride": 7})
     with pytest.raises(ConfigError, match="points_per_polyline"):
         FeatureConfig.from_conf({**d, "points_per_polyline": 1})
-    with pytest.raises(ConfigError, match="missing keys"):
+    with pytest.raises(ConfigError, match=r"^model\.features\.map_radius: missing"):
         FeatureConfig.from_conf({k: v for k, v in d.items() if k != "map_radius"})
 
 

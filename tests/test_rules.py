@@ -245,7 +245,7 @@ def test_per_agent_columns():
 
 
 def test_config_errors_name_the_key():
-    with pytest.raises(ConfigError, match="'clip'"):
+    with pytest.raises(ConfigError, match="^(planner.rules.)?clip: "):
         RuleConfig.from_conf(load_conf("planner/rules", clip=0.0))
     with pytest.raises(ConfigError, match="offroad.raster_margin"):
         RuleConfig.from_conf(load_conf("planner/rules", **{"offroad.raster_margin": 5.0}))

@@ -191,17 +191,17 @@ def test_unknown_light_state_is_an_error(tmp_path):
 
 def test_config_errors_name_the_key(tmp_path):
     p = write(tmp_path, make_log())
-    with pytest.raises(ConfigError, match="'stride'"):
+    with pytest.raises(ConfigError, match="^generator.stride: "):
         source([p], stride=0)
-    with pytest.raises(ConfigError, match="'map.connectivity'"):
+    with pytest.raises(ConfigError, match="^generator.map.connectivity: "):
         source([p], **{"map.connectivity": "guess"})
-    with pytest.raises(ConfigError, match="'paths'.*matches no file"):
+    with pytest.raises(ConfigError, match="^generator.paths: .*matches no file"):
         source([tmp_path / "nothing_here_*.pkl"])
-    with pytest.raises(ConfigError, match="'paths'"):
+    with pytest.raises(ConfigError, match="^generator.paths: "):
         ScenarioNetSource.from_conf(load_conf("generator/scenarionet"))  # shipped default: no paths
     cfg = load_conf("generator/scenarionet", paths=[str(p)])
     cfg.extra_key = 1
-    with pytest.raises(ConfigError, match="'extra_key'.*unknown key"):
+    with pytest.raises(ConfigError, match="^generator.extra_key: unknown key"):
         ScenarioNetSource.from_conf(cfg)
 
 

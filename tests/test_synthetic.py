@@ -10,7 +10,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from sparq.config import ConfigError, load_conf
+from sparq.config import ConfigError, load_conf, read_config
 from sparq.scene.geometry import DrivableArea, LaneIndex, cumulative_length
 from sparq.scene.model import (
     CYCLIST, HEADING, LIGHT_GREEN, LIGHT_RED, LIGHT_YELLOW, PEDESTRIAN, VX, VY, Scene, wrap_angle,
@@ -249,7 +249,7 @@ def test_histories_show_motion_and_queues(source: SyntheticSource) -> None:
 
 
 def _idm_cfg() -> IDMConfig:
-    return IDMConfig.read(load_conf("generator/synthetic")["idm"])
+    return read_config(IDMConfig, load_conf("generator/synthetic")["idm"], "generator.idm")
 
 
 def _bodies(s, v, v_des, parked, events=None) -> IDMBodies:

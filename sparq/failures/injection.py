@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sparq.config import ConfigError, require
+from sparq.config import read_config, require, setting
 from sparq.scene.geometry import LaneIndex, project_to_polyline, route_centerline
 from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
 
@@ -41,6 +41,21 @@ MODES = ("paper", "phantom")
 
 
 @dataclass(frozen=True)
+class PlausibleAgentConfig:
+    """Branch 1: the random plausible agent placed on a lane of a scene without agents."""
+
+    max_distance: float = setting(gt=0.0)  # m from the ego along the map
+    speed_factor: tuple[float, float] = setting(ge=0.0)  # x lane speed limit, [lo, hi]
+    vehicle_length: tuple[float, float] = setting(ge=0.0)  # m
+    vehicle_width: tuple[float, float] = setting(ge=0.0)  # m
+
+    def __post_init__(self) -> None:
+        for k in ("speed_factor", "vehicle_length", "vehicle_width"):
+            lo, hi = getattr(self, k)
+            require(lo <= hi, k, f"must be [lo, hi] with lo <= hi, got {[lo, hi]}")
+
+
+@dataclass(frozen=True)
 class FailureConfig:
     """Settings of :func:`sample_failures` (defaults: ``conf/failure/paper.yaml``)."""
 
@@ -53,20 +68,15 @@ class FailureConfig:
     anchor_lateral_scale: float
     anchor_min_speed: float
     anchor_behind_weight: float
-    plausible: dict
+    plausible: PlausibleAgentConfig
     phantom_snap_distance: float
 
     @classmethod
     def from_conf(cls, cfg: Any) -> FailureConfig:
-        d = dict(cfg)
-        missing = [k for k in cls.__dataclass_fields__ if k not in d]
-        if missing:
-            raise ConfigError(f"failure config: missing keys {missing}")
-        c = cls(**{k: d[k] for k in cls.__dataclass_fields__})
-        c.validate()
-        return c
+        """Build from the YAML (``load_conf("failure/paper")``); see :func:`read_config`."""
+        return read_config(cls, cfg, "failure")
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:
         require(self.mode in MODES, "failure.mode", f"must be one of {MODES}, got {self.mode!r}")
         require(0.0 <= self.p_near <= 1.0, "failure.p_near", f"must be in [0, 1], got {self.p_near}")
         for k in ("sigma_near", "sigma_far", "r_near"):
@@ -79,11 +89,6 @@ class FailureConfig:
                 f"must be > 0 m, got {self.anchor_lateral_scale}")
         require(self.anchor_min_speed > 0, "failure.anchor_min_speed",
                 f"must be > 0 m/s, got {self.anchor_min_speed}")
-        p = self.plausible
-        require(p["max_distance"] > 0, "failure.plausible.max_distance", "must be > 0")
-        for k in ("speed_factor", "vehicle_length", "vehicle_width"):
-            lo, hi = p[k]
-            require(0 <= lo <= hi, f"failure.plausible.{k}", f"must be [lo, hi] with 0 <= lo <= hi, got {[lo, hi]}")
 
 
 @dataclass(frozen=True)
@@ -147,16 +152,16 @@ def _plausible_state(scene: Scene, rng: np.random.Generator, cfg: FailureConfig)
     # Candidate centerline points within reach, excluding each lane's last point (no tangent).
     last = np.zeros(len(d), bool)
     last[m.lane_offsets[1:] - 1] = True
-    cand = np.flatnonzero((d <= p["max_distance"]) & ~last & (d > 1e-9))
+    cand = np.flatnonzero((d <= p.max_distance) & ~last & (d > 1e-9))
     if len(cand) == 0:
         cand = np.flatnonzero(~last)
     k = int(rng.choice(cand))
     tangent = m.lane_xy[k + 1] - m.lane_xy[k]
     heading = float(np.arctan2(tangent[1], tangent[0]))
-    speed = float(rng.uniform(*p["speed_factor"]) * m.lane_speed_limit[lane_of[k]])
+    speed = float(rng.uniform(*p.speed_factor) * m.lane_speed_limit[lane_of[k]])
     return np.array([m.lane_xy[k, 0], m.lane_xy[k, 1], heading, speed * np.cos(heading),
-                     speed * np.sin(heading), rng.uniform(*p["vehicle_length"]),
-                     rng.uniform(*p["vehicle_width"])])
+                     speed * np.sin(heading), rng.uniform(*p.vehicle_length),
+                     rng.uniform(*p.vehicle_width)])
 
 
 def _phantom_state(scene: Scene, borrowed: np.ndarray, p_mon: np.ndarray, cfg: FailureConfig,

@@ -39,13 +39,13 @@ Positions are divided by ``position_scale`` and so on (the ``*_scale`` keys).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from sparq.config import ConfigError, require
+from sparq.config import read_config, require
 from sparq.failures import (
     F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y, FAILURE_DIM, FAILURE_FEATURES,
 )
@@ -97,16 +97,10 @@ class FeatureConfig:
 
     @classmethod
     def from_conf(cls, cfg: Mapping[str, Any]) -> FeatureConfig:
-        d = dict(cfg)
-        missing = [f.name for f in fields(cls) if f.name not in d]
-        if missing:
-            raise ConfigError(f"model.features: missing keys {missing}")
-        conv = {"int": int, "float": float, "bool": bool}
-        c = cls(**{f.name: conv[f.type](d[f.name]) for f in fields(cls)})
-        c.validate()
-        return c
+        """Build from the YAML (``model.features``); see :func:`read_config`."""
+        return read_config(cls, cfg, "model.features")
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:
         for k in ("history", "max_agents", "max_polylines", "plan_horizon", "plan_stride"):
             require(int(getattr(self, k)) >= 1, f"model.features.{k}", f"must be >= 1, got {getattr(self, k)}")
         require(int(self.points_per_polyline) >= 2, "model.features.points_per_polyline",

@@ -11,6 +11,7 @@ always come from the thresholds themselves.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from typing import Any
 
@@ -99,8 +100,10 @@ def build_head(cfg: Mapping[str, Any]) -> nn.Module:
     d = dict(cfg)
     name = d.pop("name", None)
     if name not in HEADS:
-        raise ConfigError(f"config key 'model.head.name': must be one of {sorted(HEADS)}, got {name!r}")
-    try:
-        return HEADS[name](**d)
-    except TypeError as e:
-        raise ConfigError(f"config key 'model.head': {e}") from e
+        raise ConfigError(f"must be one of {sorted(HEADS)}, got {name!r}", key="model.head.name")
+    params = inspect.signature(HEADS[name]).parameters
+    for key in d:
+        require(key in params, f"model.head.{key}", f"unknown key of the {name} head (known: {', '.join(params)})")
+    for key, p in params.items():
+        require(key in d or p.default is not inspect.Parameter.empty, f"model.head.{key}", "missing")
+    return HEADS[name](**d)

@@ -21,16 +21,38 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sparq.config import ConfigError, require
+from sparq.config import read_config, require
 
 BACKBONES = ("axial", "full")
+
+
+@dataclass(frozen=True)
+class NetSettings:
+    """The ``model.net`` keys (conf/model/default.yaml)."""
+
+    d_model: int
+    num_heads: int
+    mlp_ratio: int
+    dropout: float
+    fourier_bands: int
+
+
+@dataclass(frozen=True)
+class BackboneSettings:
+    """The ``model.backbone`` keys (conf/model/backbone/*.yaml)."""
+
+    name: str
+    scene_layers: int
+    plan_layers: int
+    decoder_layers: int
 
 
 @dataclass(frozen=True)
@@ -57,15 +79,15 @@ class NetConfig:
 
     @classmethod
     def from_conf(cls, net: Mapping[str, Any], backbone: Mapping[str, Any], features: Any) -> NetConfig:
+        """From ``model.net`` and ``model.backbone`` (see :func:`read_config`) and the input sizes
+        of the feature config."""
+        n = read_config(NetSettings, net, "model.net")
+        b = read_config(BackboneSettings, backbone, "model.backbone")
         dims = features.dims
-        d = {**dict(net), **{k: v for k, v in dict(backbone).items() if k != "name"}, "backbone": backbone["name"],
-             "ego_dim": dims["ego"], "agent_dim": dims["agents"], "road_dim": dims["road"],
-             "monitor_dim": dims["monitor"], "plan_dim": dims["plans"], "history": features.history,
-             "plan_steps": features.plan_steps}
-        missing = [f.name for f in fields(cls) if f.name not in d]
-        if missing:
-            raise ConfigError(f"model.net / model.backbone: missing keys {missing}")
-        c = cls(**{f.name: d[f.name] for f in fields(cls)})
+        c = cls(**dataclasses.asdict(n), backbone=b.name, scene_layers=b.scene_layers, plan_layers=b.plan_layers,
+                decoder_layers=b.decoder_layers, ego_dim=dims["ego"], agent_dim=dims["agents"],
+                road_dim=dims["road"], monitor_dim=dims["monitor"], plan_dim=dims["plans"],
+                history=features.history, plan_steps=features.plan_steps)
         c.validate()
         return c
 

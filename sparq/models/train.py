@@ -40,10 +40,10 @@ def _check(cfg: DictConfig) -> None:
     strategy = cfg.trainer.get("strategy", "auto")
     strategy = str(strategy.get("_target_", "")).lower() if OmegaConf.is_dict(strategy) else str(strategy)
     if mode == "MULTIRUN" and "ddp" in strategy:
-        raise ConfigError("config key 'trainer.strategy': DDP inside a multirun relaunches the whole sweep; "
-                          "run DDP jobs one at a time")
+        raise ConfigError("DDP inside a multirun relaunches the whole sweep; run DDP jobs one at a time",
+                          key="trainer.strategy")
     if cfg.get("optimized_metric") is not None and not str(cfg.optimized_metric).startswith(("val/", "test/")):
-        raise ConfigError(f"config key 'optimized_metric': expected a val/ or test/ metric, got {cfg.optimized_metric!r}")
+        raise ConfigError(f"expected a val/ or test/ metric, got {cfg.optimized_metric!r}", key="optimized_metric")
 
 
 def metrics_table(metrics: Mapping[str, Any], stage: str = "test") -> str:
@@ -97,8 +97,9 @@ def train(cfg: DictConfig) -> float | None:
         if name is None:
             return None
         if name not in metric_dict:
-            raise ConfigError(f"config key 'optimized_metric': {name!r} was not logged "
-                              f"(logged: {sorted(k for k in metric_dict if k.startswith('val/'))[:8]} ...)")
+            raise ConfigError(f"{name!r} was not logged "
+                              f"(logged: {sorted(k for k in metric_dict if k.startswith('val/'))[:8]} ...)",
+                              key="optimized_metric")
         return metric_dict[name]
     finally:
         if any(isinstance(lg, WandbLogger) for lg in trainer.loggers):

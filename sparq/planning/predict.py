@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from omegaconf import DictConfig
 
-from sparq.config import require
+from sparq.config import read_config, require
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import (
@@ -75,14 +75,8 @@ class PredictorConfig:
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> PredictorConfig:
-        """Build from the YAML (``load_conf("planner/predictor")``); unknown/missing keys raise."""
-        d = dict(conf)
-        names = {f for f in cls.__dataclass_fields__}
-        unknown = sorted(set(d) - names)
-        require(not unknown, unknown[0] if unknown else "", "unknown predictor config key")
-        missing = sorted(names - set(d))
-        require(not missing, missing[0] if missing else "", "missing predictor config key")
-        return cls(**{k: d[k] for k in names})
+        """Build from the YAML (``load_conf("planner/predictor")``); see :func:`read_config`."""
+        return read_config(cls, conf, "planner.predictor")
 
     @property
     def times(self) -> np.ndarray:

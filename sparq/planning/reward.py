@@ -16,10 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from sparq.config import require
-from sparq.planning.rules import NUM_RULES, RULE_NAMES
+from sparq.planning.rules import CONFIG_PATH, NUM_RULES, RULE_NAMES, RulesFile, with_rules_path
 
 SAFE, RISKY, CRITICAL = 0, 1, 2
 CLASS_NAMES = ("safe", "risky", "critical")  # metric and key names, in class id order
@@ -53,22 +53,15 @@ class RewardConfig:
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> RewardConfig:
         """Build from ``load_conf("planner/rules")`` (its ``reward`` and ``classes`` sections)."""
-        d = OmegaConf.to_container(conf, resolve=True) if isinstance(conf, DictConfig) else dict(conf)
-        for sec, keys in (("reward", {"base", "scales"}), ("classes", {"safe_above", "critical_below"})):
-            require(isinstance(d.get(sec), dict), sec, "missing section")
-            for k in d[sec]:
-                require(k in keys, f"{sec}.{k}", "unknown reward config key")
-            for k in keys:
-                require(k in d[sec], f"{sec}.{k}", "missing reward config key")
-        scales = d["reward"]["scales"]
-        require(isinstance(scales, dict), "reward.scales", "must map each rule name to a scale")
+        f = RulesFile.read(conf)
+        scales = f.reward.scales
         for k in scales:
-            require(k in RULE_NAMES, f"reward.scales.{k}", f"unknown rule (rules: {RULE_NAMES})")
+            require(k in RULE_NAMES, f"{CONFIG_PATH}.reward.scales.{k}", f"unknown rule (rules: {RULE_NAMES})")
         for k in RULE_NAMES:
-            require(k in scales, f"reward.scales.{k}", "missing scale")
-        return cls(base=float(d["reward"]["base"]), scales=tuple(float(scales[k]) for k in RULE_NAMES),
-                   safe_above=float(d["classes"]["safe_above"]),
-                   critical_below=float(d["classes"]["critical_below"]))
+            require(k in scales, f"{CONFIG_PATH}.reward.scales.{k}", "missing scale")
+        return with_rules_path(lambda: cls(
+            base=f.reward.base, scales=tuple(scales[k] for k in RULE_NAMES),
+            safe_above=f.classes.safe_above, critical_below=f.classes.critical_below))
 
     @property
     def weights(self) -> np.ndarray:

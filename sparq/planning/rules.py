@@ -59,12 +59,12 @@ plans below one stage-1 node, :class:`EgoFootprints`) once per group of plans.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from sparq.config import require
+from sparq.config import ConfigError, read_config, require
 from sparq.planning.collision_kernel import box_distances, collision_pairs
 from sparq.planning.map_rules_kernel import state_terms, worst_over_steps
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans, check_finite
@@ -103,7 +103,91 @@ _RULE_KEYS = (
     ("route_extension_spacing", "route", "extension_spacing"),
     ("projection_cell", "route", "projection_cell"),
 )
-_OTHER_SECTIONS = ("reward", "classes")  # read by sparq.planning.reward
+CONFIG_PATH = "planner.rules"  # where the entry points compose conf/planner/rules.yaml
+
+
+# The YAML's layout (read by :func:`sparq.config.read_config`; :class:`RuleConfig` and
+# :class:`sparq.planning.reward.RewardConfig` take their values from it).
+@dataclass(frozen=True)
+class _Collision:
+    ignore_rear_end: bool
+    rear_end_max_heading_diff: float
+    rear_end_max_lateral_offset: float
+    prune_slack: float
+
+
+@dataclass(frozen=True)
+class _Offroad:
+    raster_resolution: float
+    raster_margin: float
+    raster_pad: float
+
+
+@dataclass(frozen=True)
+class _TrafficLight:
+    yellow_is_red: bool
+
+
+@dataclass(frozen=True)
+class _SpeedLimit:
+    tolerance: float
+
+
+@dataclass(frozen=True)
+class _Progression:
+    factor: float
+    clip: float | None
+
+
+@dataclass(frozen=True)
+class _Route:
+    centerline_tolerance: float
+    alignment_tolerance: float
+    alignment_min_speed: float
+    extension: float
+    extension_spacing: float
+    projection_cell: float
+
+
+@dataclass(frozen=True)
+class _Reward:
+    base: float
+    scales: dict[str, float]
+
+
+@dataclass(frozen=True)
+class _Classes:
+    safe_above: float
+    critical_below: float
+
+
+@dataclass(frozen=True)
+class RulesFile:
+    """``conf/planner/rules.yaml`` as it is written."""
+
+    clip: float
+    collision: _Collision
+    offroad: _Offroad
+    traffic_light: _TrafficLight
+    speed_limit: _SpeedLimit
+    progression: _Progression
+    route: _Route
+    reward: _Reward
+    classes: _Classes
+
+    @staticmethod
+    def read(conf: DictConfig | dict) -> RulesFile:
+        return read_config(RulesFile, conf, CONFIG_PATH)
+
+
+def with_rules_path(build):
+    """``build()``, with the key of a :class:`ConfigError` it raises prefixed by ``planner.rules``."""
+    try:
+        return build()
+    except ConfigError as e:
+        if e.key is None or e.key.startswith(CONFIG_PATH + "."):
+            raise
+        raise ConfigError(e.problem, key=f"{CONFIG_PATH}.{e.key}") from None
 
 
 @dataclass(frozen=True)
@@ -165,25 +249,10 @@ class RuleConfig:
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> RuleConfig:
-        """Build from ``load_conf("planner/rules")``; unknown or missing keys raise ``ConfigError``."""
-        d = OmegaConf.to_container(conf, resolve=True) if isinstance(conf, DictConfig) else dict(conf)
-        sections = {s for _, s, _ in _RULE_KEYS if s}
-        for k in d:
-            require(k == "clip" or k in sections or k in _OTHER_SECTIONS, k, "unknown rules config key")
-        for s in sections:
-            require(isinstance(d.get(s), dict), s, "missing section")
-            known = {k for _, sec, k in _RULE_KEYS if sec == s}
-            for k in d[s]:
-                require(k in known, f"{s}.{k}", "unknown rules config key")
-        kw = {}
-        for f, s, k in _RULE_KEYS:
-            src = d if s is None else d[s]
-            require(k in src, f"{s}.{k}" if s else k, "missing rules config key")
-            kw[f] = src[k]
-        for f in fields(cls):
-            if f.type in ("float", float) or (f.type == "float | None" and kw[f.name] is not None):
-                kw[f.name] = float(kw[f.name])
-        return cls(**kw)
+        """Build from ``load_conf("planner/rules")`` (see :func:`read_config`)."""
+        f = RulesFile.read(conf)
+        return with_rules_path(lambda: cls(**{
+            name: getattr(getattr(f, s), k) if s else getattr(f, k) for name, s, k in _RULE_KEYS}))
 
     def rule_clips(self) -> np.ndarray:
         """``[7]`` the clip bound of each rule (``RULE_NAMES`` order): ``clip``, except

@@ -89,9 +89,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from sparq.config import require
+from sparq.config import read_config, require
 from sparq.planning import _tree_kernels as _kernels
 from sparq.planning._tree_kernels import (
     KIND_COMFORT_STOP, KIND_CONSTANT_SPEED, KIND_LANE, KIND_PADDING, SLOT_CURRENT, SLOT_LEFT, SLOT_NONE,
@@ -177,14 +177,8 @@ class TreeConfig:
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> TreeConfig:
-        """Build from the YAML (``load_conf("planner/tree")``); unknown/missing keys raise."""
-        d = OmegaConf.to_container(conf, resolve=True) if isinstance(conf, DictConfig) else dict(conf)
-        names = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - names)
-        require(not unknown, unknown[0] if unknown else "", "unknown tree config key")
-        missing = sorted(names - set(d))
-        require(not missing, missing[0] if missing else "", "missing tree config key")
-        return cls(**d)
+        """Build from the YAML (``load_conf("planner/tree")``); see :func:`read_config`."""
+        return read_config(cls, conf, "planner.tree")
 
     @property
     def steps_per_stage(self) -> int:

@@ -98,10 +98,10 @@ def resolve_paths(paths: tuple[str, ...], pattern: str) -> list[Path]:
             found = [p]
         else:
             found = []
-        require(len(found) > 0, "paths", f"{entry!r} matches no file")
+        require(len(found) > 0, "generator.paths", f"{entry!r} matches no file")
         out.extend(found)
     unique = list(dict.fromkeys(x.resolve() for x in out))
-    require(len(unique) > 0, "paths", "no ScenarioNet files given (set generator.paths=[...])")
+    require(len(unique) > 0, "generator.paths", "no ScenarioNet files given (set generator.paths=[...])")
     return unique
 
 

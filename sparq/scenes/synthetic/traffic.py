@@ -104,12 +104,12 @@ class Placer:
         self.sim_s = float(cfg.step_lengths().sum())
         self.t0 = cfg.t0
         turn_w = cfg.intersection.turn_weights
-        self.turn_weight = {TURN_STRAIGHT: turn_w[0], TURN_LEFT: turn_w[1], TURN_RIGHT: turn_w[2]}
+        self.turn_weight = {TURN_STRAIGHT: turn_w.straight, TURN_LEFT: turn_w.left, TURN_RIGHT: turn_w.right}
         self._route_paths: dict[int, tuple[list[tuple[int, ...]], np.ndarray, np.ndarray]] = {}
         self._disc: tuple[np.ndarray, np.ndarray] | None = None
         self.center = np.zeros(2)
         self.radius = np.inf
-        classes = cfg.vehicles.classes
+        classes = list(cfg.vehicles.classes.values())
         self._class_cum = np.cumsum([c.weight for c in classes])
         self._class_arrays = {
             k: np.array([getattr(getattr(c, part), attr) for c in classes])
@@ -223,7 +223,7 @@ def _place_ego(pl: Placer) -> tuple[tuple[int, ...], float]:
         plan.choose_offset(g, bool(rng.random() < cfg.signals.red_start_prob), rng)
     e = cfg.ego
     ego = pl.bodies.add(VEHICLE, path, s, v_des, e.length, e.width, v_des=v_des, idm=True,
-                        max_accel=float(cfg.vehicles.classes[0].max_accel.sample(rng)),
+                        max_accel=float(next(iter(cfg.vehicles.classes.values())).max_accel.sample(rng)),
                         headway=float(cfg.idm.time_headway.sample(rng)), priority=PRIO_EGO)
     pl.occupy(lane, s, e.length / 2, ego)
     return lanes, s
