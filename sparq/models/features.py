@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sparq.config import read_config, require
+from sparq.config import read_config, require, setting
 from sparq.failures import (
     F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y, FAILURE_DIM, FAILURE_FEATURES,
 )
@@ -74,26 +74,26 @@ _LANE, _EDGE, _BOUNDARY, _CROSSWALK, _STOP_LINE, _AREA = range(len(ROAD_KINDS))
 class FeatureConfig:
     """Sizes and scales of the model inputs (defaults: ``conf/model/features/default.yaml``)."""
 
-    history: int
-    max_agents: int
-    agent_radius: float
-    max_polylines: int
-    points_per_polyline: int
-    point_spacing: float
-    map_radius: float
-    plan_horizon: int
-    plan_stride: int
-    position_scale: float
-    speed_scale: float
-    size_scale: float
-    accel_scale: float
-    curvature_scale: float
-    lateral_scale: float
-    drivable_margin: bool
-    margin_resolution: float
-    margin_clip: float
-    agent_gaps: bool
-    gap_clip: float
+    history: int = setting(ge=1)
+    max_agents: int = setting(ge=1)
+    agent_radius: float = setting(gt=0.0)
+    max_polylines: int = setting(ge=1)
+    points_per_polyline: int = setting(ge=2)
+    point_spacing: float = setting(gt=0.0)
+    map_radius: float = setting(gt=0.0)
+    plan_horizon: int = setting(ge=1)
+    plan_stride: int = setting(ge=1)
+    position_scale: float = setting(gt=0.0)
+    speed_scale: float = setting(gt=0.0)
+    size_scale: float = setting(gt=0.0)
+    accel_scale: float = setting(gt=0.0)
+    curvature_scale: float = setting(gt=0.0)
+    lateral_scale: float = setting(gt=0.0)
+    drivable_margin: bool = setting()
+    margin_resolution: float = setting(gt=0.0)
+    margin_clip: float = setting(gt=0.0)
+    agent_gaps: bool = setting()
+    gap_clip: float = setting(gt=0.0)
 
     @classmethod
     def from_conf(cls, cfg: Mapping[str, Any]) -> FeatureConfig:
@@ -101,16 +101,8 @@ class FeatureConfig:
         return read_config(cls, cfg, "model.features")
 
     def __post_init__(self) -> None:
-        for k in ("history", "max_agents", "max_polylines", "plan_horizon", "plan_stride"):
-            require(int(getattr(self, k)) >= 1, f"model.features.{k}", f"must be >= 1, got {getattr(self, k)}")
-        require(int(self.points_per_polyline) >= 2, "model.features.points_per_polyline",
-                f"must be >= 2, got {self.points_per_polyline}")
         require(self.plan_horizon % self.plan_stride == 0, "model.features.plan_stride",
                 f"must divide plan_horizon={self.plan_horizon}, got {self.plan_stride}")
-        for k in ("agent_radius", "point_spacing", "map_radius", "position_scale", "speed_scale",
-                  "size_scale", "accel_scale", "curvature_scale", "lateral_scale", "margin_resolution",
-                  "margin_clip", "gap_clip"):
-            require(float(getattr(self, k)) > 0, f"model.features.{k}", f"must be > 0, got {getattr(self, k)}")
 
     @property
     def plan_steps(self) -> int:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from omegaconf import DictConfig
 
-from sparq.config import read_config, require
+from sparq.config import read_config, setting
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import (
@@ -45,33 +45,15 @@ PRED_X, PRED_Y, PRED_HEADING = range(3)
 class PredictorConfig:
     """Settings of the predictors; defaults in ``conf/planner/predictor.yaml``."""
 
-    horizon_steps: int
-    dt: float
-    lane_max_offset: float
-    lane_max_heading_error: float
-    lane_heading_weight: float
-    offset_time_constant: float
-    lane_keep_min_speed: float
-    successor_lookahead: float
-    successor_max_lanes: int
-
-    def __post_init__(self) -> None:
-        require(int(self.horizon_steps) == self.horizon_steps and self.horizon_steps >= 1,
-                "horizon_steps", f"must be a positive integer, got {self.horizon_steps}")
-        require(self.dt > 0, "dt", f"must be > 0 s, got {self.dt}")
-        require(self.lane_max_offset > 0, "lane_max_offset", f"must be > 0 m, got {self.lane_max_offset}")
-        require(0 < self.lane_max_heading_error <= np.pi, "lane_max_heading_error",
-                f"must be in (0, pi] rad, got {self.lane_max_heading_error}")
-        require(self.lane_heading_weight >= 0, "lane_heading_weight",
-                f"must be >= 0 m/rad, got {self.lane_heading_weight}")
-        require(self.offset_time_constant > 0, "offset_time_constant",
-                f"must be > 0 s, got {self.offset_time_constant}")
-        require(self.lane_keep_min_speed >= 0, "lane_keep_min_speed",
-                f"must be >= 0 m/s, got {self.lane_keep_min_speed}")
-        require(self.successor_lookahead >= 0, "successor_lookahead",
-                f"must be >= 0 m, got {self.successor_lookahead}")
-        require(int(self.successor_max_lanes) == self.successor_max_lanes and self.successor_max_lanes >= 1,
-                "successor_max_lanes", f"must be a positive integer, got {self.successor_max_lanes}")
+    horizon_steps: int = setting(ge=1)
+    dt: float = setting(gt=0.0)  # s
+    lane_max_offset: float = setting(gt=0.0)  # m
+    lane_max_heading_error: float = setting(gt=0.0, le=np.pi)  # rad
+    lane_heading_weight: float = setting(ge=0.0)  # m/rad
+    offset_time_constant: float = setting(gt=0.0)  # s
+    lane_keep_min_speed: float = setting(ge=0.0)  # m/s
+    successor_lookahead: float = setting(ge=0.0)  # m
+    successor_max_lanes: int = setting(ge=1)
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> PredictorConfig:
