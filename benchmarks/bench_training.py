@@ -115,7 +115,7 @@ def main() -> None:
 
     # Inference: default model, one scene, every plan (256 in generated data).
     from sparq.dataset.manifest import shard_paths
-    from sparq.dataset.shards import iter_shard
+    from sparq.dataset.manifest import iter_shard
     from sparq.models.features import build_features, collate
 
     cfg0 = config(data, None, [])

@@ -209,7 +209,7 @@ def _read(reader: str, d: Path, pristine: Path) -> str | None:
     """Run ``reader`` on the dataset ``d``; returns a note when it accepted it (else raises)."""
     if reader == "iter_shard":
         from sparq.dataset.manifest import shard_paths
-        from sparq.dataset.shards import iter_shard
+        from sparq.dataset.manifest import iter_shard
 
         for split in ("train", "val", "test"):
             for p in shard_paths(d, split):

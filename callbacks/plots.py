@@ -11,7 +11,7 @@ import torch
 from lightning.pytorch.loggers import WandbLogger
 
 from sparq.dataset.schema import SceneGroup
-from sparq.dataset.shards import iter_shard
+from sparq.dataset.manifest import iter_shard
 from sparq.failures import BRANCH_MISSED_AGENT
 from sparq.models.features import build_features, collate
 

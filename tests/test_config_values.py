@@ -20,12 +20,12 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("override,match", [
-    ("dataset.num_scenes=2.7", r"'dataset.num_scenes': must be a whole number, got 2.7"),
-    ("dataset.num_scenes=abc", r"'dataset.num_scenes': must be a whole number, got 'abc'"),
-    ("dataset.failures_per_scene=1.5", r"'dataset.failures_per_scene'"),
-    ("dataset.scenes_per_shard=x", r"'dataset.scenes_per_shard'"),
-    ("dataset.set_name=../x", r"'dataset.set_name': must be alphanumeric"),
-    ("dataset.splits.val=abc", r"'dataset.splits.val'"),
+    ("dataset.num_scenes=2.7", r"dataset.num_scenes: must be a whole number, got 2.7"),
+    ("dataset.num_scenes=abc", r"dataset.num_scenes: must be a whole number, got 'abc'"),
+    ("dataset.failures_per_scene=1.5", r"dataset.failures_per_scene"),
+    ("dataset.scenes_per_shard=x", r"dataset.scenes_per_shard"),
+    ("dataset.set_name=../x", r"dataset.set_name: must be alphanumeric"),
+    ("dataset.splits.val=abc", r"dataset.splits.val"),
 ])
 def test_bad_dataset_values_are_refused_naming_the_key(tmp_path, override, match):
     with pytest.raises(ConfigError, match=match):
@@ -43,7 +43,7 @@ def test_a_dataset_too_small_for_its_splits_is_refused(tmp_path):
 def test_bad_data_values_are_refused_naming_the_key(tmp_path, key, value):
     from datamodules import SparqDataModule
 
-    with pytest.raises(ConfigError, match=f"'data.{key}'"):
+    with pytest.raises(ConfigError, match=f"data.{key}:"):
         SparqDataModule(str(tmp_path), load_conf("model/features/default"), **{key: value})
 
 

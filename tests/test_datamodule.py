@@ -12,7 +12,7 @@ from model_data import write_dataset
 
 from datamodules import SparqDataModule
 from sparq.config import ConfigError, load_conf
-from sparq.dataset.shards import iter_dataset
+from sparq.dataset.manifest import iter_dataset
 from sparq.dataset.manifest import shard_paths
 
 REPO_ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]

@@ -79,15 +79,14 @@ def test_phantom_mode_moves_the_borrowed_state_to_the_monitor(cfg):
 
 def test_same_seed_same_failures(cfg):
     sc = road_scene([((20, 0, 0, 5), VEHICLE), ((60, 3.5, 0, 8), VEHICLE)])
-    a = sample_failures(sc, np.random.default_rng(7), cfg)
-    b = sample_failures(sc, np.random.default_rng(7), cfg)
-    assert len(a) == cfg.failures_per_scene
+    a = sample_failures(sc, np.random.default_rng(7), cfg, num=25)
+    b = sample_failures(sc, np.random.default_rng(7), cfg, num=25)
+    assert len(a) == 25
     for x, y in zip(a, b):
         assert x.branch == y.branch and np.array_equal(x.state, y.state)
 
 
-@pytest.mark.parametrize("key,value", [("p_near", 1.5), ("r_near", 0.0), ("mode", "bogus"), ("anchor_behind_weight", 2.0),
-                                       ("failures_per_scene", 0)])
+@pytest.mark.parametrize("key,value", [("p_near", 1.5), ("r_near", 0.0), ("mode", "bogus"), ("anchor_behind_weight", 2.0)])
 def test_bad_config_names_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
         FailureConfig.from_conf(load_conf("failure/paper", **{key: value}))
@@ -102,3 +101,31 @@ def test_anchor_weighting_prefers_agents_close_to_and_ahead_of_the_ego(cfg):
     fs = [f for f in sample_failures(sc, np.random.default_rng(5), uniform, num=3000) if f.branch == BRANCH_MISSED_AGENT]
     counts = np.bincount([f.agent_index for f in fs], minlength=3)
     assert counts.min() > 0.25 * counts.sum()
+
+
+def test_failure_labels_follow_the_perceived_and_monitored_scenes(cfg):
+    """``Failure.labels`` (the labeller's cheap edits) equals labelling the perceived scene and,
+    for a missed agent, the monitored scene from scratch; stored labels reproduce themselves."""
+    from sparq.config import load_conf as conf
+    from sparq.planning.labeller import Labeller, label_plans
+    from sparq.planning.reward import RewardConfig, classify, reward
+    from sparq.planning.tree import TreeConfig, build_tree
+
+    sc = road_scene([((20, 0, 0, 5), VEHICLE), ((45, 3.5, 0, 8), VEHICLE)]).to_ego_frame()
+    plans = build_tree(sc, TreeConfig.from_conf(conf("planner/tree"))).as_plans()
+    lab = Labeller(sc, plans)
+    fs = sample_failures(sc, np.random.default_rng(1), cfg, num=60)
+    assert {f.branch for f in fs} >= {BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY}
+    rcfg = RewardConfig.from_conf(conf("planner/rules"))
+    for f in fs[:12]:
+        perceived, monitored = f.labels(lab)
+        want = label_plans(f.perceived(sc), plans)
+        np.testing.assert_array_equal(perceived.robustness, want.robustness)
+        if f.branch == BRANCH_MISSED_AGENT:
+            np.testing.assert_array_equal(monitored.robustness, label_plans(f.monitored(sc), plans).robustness)
+        stored = lab.stored(monitored)
+        assert stored.robustness.dtype == np.float32 and stored.reward.dtype == np.float32
+        again = reward(stored.robustness.astype(np.float64), rcfg).astype(np.float32)
+        np.testing.assert_array_equal(again, stored.reward)
+        np.testing.assert_array_equal(classify(again.astype(np.float64), rcfg)[plans.mask], stored.cls[plans.mask])
+        assert lab.stored(perceived).candidate == int(np.argmax(np.where(plans.mask, lab.stored(perceived).reward, -np.inf)))

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from sparq.dataset.manifest import load_manifest
-from sparq.dataset.shards import iter_shard
+from sparq.dataset.manifest import iter_shard
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sparq.dataset.schema import LABEL_ARRAYS, SampleError, decode_group, encode_group
-from sparq.dataset.shards import (ShardError, file_sha256, iter_raw_groups, iter_shard, shard_complete,
+from sparq.dataset.manifest import iter_shard
+from sparq.dataset.shards import (ShardError, file_sha256, iter_raw_groups, shard_complete,
                                   verify_shard, write_shard)
 from sparq.planning.plans import Plans
 from sparq.scene import VEHICLE
@@ -130,7 +131,7 @@ def test_reader_works_inside_ddp_ranks_and_secure_mode(tmp_path):
     path = tmp_path / "r.tar"
     write(path, n=2)
     code = (
-        "from sparq.dataset.shards import iter_shard\n"
+        "from sparq.dataset.manifest import iter_shard\n"
         f"print(len(list(iter_shard({str(path)!r}))))\n")
     env = {**os.environ, "WDS_SECURE": "1", "RANK": "1", "WORLD_SIZE": "2", "LOCAL_RANK": "1"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)

@@ -7,12 +7,10 @@ parallel or on many machines, and a restarted run regenerates exactly the incomp
 
 from __future__ import annotations
 
-import dataclasses
 import fcntl
 import json
 import logging
 import os
-import subprocess
 import time
 import zlib
 from collections.abc import Iterator
@@ -24,14 +22,17 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from sparq.config import ConfigError, require, require_int
+from sparq.dataset.provenance import without_job_keys
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import ShardError, atomic_write_text, shard_complete, verify_shard, write_shard
 from sparq.dataset.stats import GroupStats
-from sparq.failures import BRANCH_MISSED_AGENT, FailureConfig, sample_failures
+from sparq.failures import FAILURE_DIM, FailureConfig, sample_failures
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
-from sparq.planning.reward import classify, reward as reward_fn
+from sparq.planning.rules import NUM_RULES
 from sparq.planning.tree import TreeConfig, build_tree
+from sparq.scene.model import Scene
+from sparq.scenes import FiniteSceneSource, SceneSource
 
 SPLITS = ("train", "val", "test")
 
@@ -107,7 +108,7 @@ def split_scenes(ds: DictConfig, s: SetSpec, groups: np.ndarray | None = None) -
     empty = [k for k in SPLITS if fr[k] > 0 and len(parts[k]) == 0]
     if empty:
         unit = "scenes" if groups is None else "logs (split groups)"
-        raise ConfigError(f"config key 'dataset.num_scenes': {len(ids)} {unit} in set {s.name!r} are too few for "
+        raise ConfigError(f"dataset.num_scenes: {len(ids)} {unit} in set {s.name!r} are too few for "
                           f"dataset.splits={fr}: split(s) {empty} would be empty; use more scenes or set those "
                           "fractions to 0")
     if groups is None:
@@ -136,23 +137,23 @@ def job_shards(ds: DictConfig, groups: np.ndarray | None = None) -> list[ShardSp
 
 def scene_seed(ds: DictConfig, s: SetSpec, scene_index: int, finite: bool = False) -> int:
     """The seed the source builds scene ``scene_index`` of set ``s`` from. A finite source (real
-    logs, with ``__len__``) is indexed directly, so every scene is used once."""
+    logs, a :class:`FiniteSceneSource`) is indexed directly, so every scene is used once."""
     if finite:
         return scene_index
     return int(np.random.SeedSequence([int(ds.seed), _set_id(s.name), scene_index]).generate_state(1)[0])
 
 
-def fit_to_source(cfg: DictConfig, source: Any) -> tuple[DictConfig, np.ndarray | None]:
+def fit_to_source(cfg: DictConfig, source: SceneSource) -> tuple[DictConfig, np.ndarray | None]:
     """For a finite source: check the dataset fits it (``dataset.num_scenes: null`` means all of
     it) and return its split groups; an infinite source is returned unchanged."""
-    if not hasattr(source, "__len__"):
+    if not isinstance(source, FiniteSceneSource):
         return cfg, None
     n = len(source)
     ds = cfg.dataset
     if n == 0:
         skipped = dict(getattr(source, "skipped", {}))
         files = len(getattr(source, "files", []))
-        raise ConfigError(f"config key 'generator.paths': no usable scene in {files} file(s) of the source "
+        raise ConfigError(f"generator.paths: no usable scene in {files} file(s) of the source "
                           f"(candidates skipped, by reason: {skipped}); e.g. 'ego_invalid' means the ego's track "
                           "is missing or NaN at every usable t0")
     if ds.get("sets"):
@@ -164,21 +165,20 @@ def fit_to_source(cfg: DictConfig, source: Any) -> tuple[DictConfig, np.ndarray 
     elif require_int(ds.num_scenes, "dataset.num_scenes", 1) > n:
         raise ConfigError(f"dataset.num_scenes: {int(ds.num_scenes)} requested but the source has only {n} "
                           "scenes (use dataset.num_scenes=null for all of them)")
-    groups = source.split_groups() if hasattr(source, "split_groups") else None
-    return cfg, groups
+    return cfg, source.split_groups()
 
 
 @dataclass
 class Pipeline:
     """The offline labelling pipeline for one scene (shared by every job of a run)."""
 
-    source: Any
+    source: SceneSource
     tree_cfg: TreeConfig
     labeller_cfg: LabellerConfig
     failure_cfg: FailureConfig
     timings: dict[str, float] = field(default_factory=lambda: {"scene": 0.0, "tree": 0.0, "label": 0.0})
 
-    def group(self, seed: int, num_failures: int) -> tuple[Any, Plans, dict[str, np.ndarray]]:
+    def group(self, seed: int, num_failures: int) -> tuple[Scene, Plans, dict[str, np.ndarray]]:
         """The ego-frame scene, its tree and the labels of all plans under ``num_failures``
         failures drawn for it (Algorithm 1)."""
         t0 = time.perf_counter()
@@ -187,38 +187,28 @@ class Pipeline:
         plans = build_tree(scene, self.tree_cfg).as_plans()
         t2 = time.perf_counter()
         lab = Labeller(scene, plans, self.labeller_cfg)
-        full = lab.labels()
         rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
         failures = sample_failures(scene, rng, self.failure_cfg, num=num_failures)
-        rcfg = self.labeller_cfg.reward
         K, N = num_failures, plans.traj.shape[0]
         out = {
-            "branch": np.zeros(K, np.int8), "failure": np.zeros((K, 8), np.float32),
+            "branch": np.zeros(K, np.int8), "failure": np.zeros((K, FAILURE_DIM), np.float32),
             "failure_agent": np.full(K, -1, np.int16), "monitor_xy": np.zeros((K, 2), np.float32),
-            "robustness": np.zeros((K, N, 7), np.float32), "reward": np.zeros((K, N), np.float32),
+            "robustness": np.zeros((K, N, NUM_RULES), np.float32), "reward": np.zeros((K, N), np.float32),
             "cls": np.zeros((K, N), np.int8), "reward_perceived": np.zeros((K, N), np.float32),
             "candidate": np.zeros(K, np.int16),
         }
         for k, f in enumerate(failures):
-            if f.branch == BRANCH_MISSED_AGENT:
-                perceived, monitored = lab.without_agent(f.agent_index), full
-            else:
-                perceived, monitored = full, lab.with_agent(f.state, f.agent_type)
-            # Labels are defined from float32 robustness so that stored robustness reproduces
-            # the stored reward and class exactly.
-            rob32 = monitored.robustness.astype(np.float32)
-            rew = reward_fn(rob32.astype(np.float64), rcfg).astype(np.float32)
-            per_rew = reward_fn(perceived.robustness.astype(np.float32).astype(np.float64), rcfg).astype(np.float32)
+            perceived, monitored = (lab.stored(x) for x in f.labels(lab))
             out["branch"][k] = f.branch
             out["failure"][k] = f.network_vector()
             out["failure_agent"][k] = f.agent_index
             out["monitor_xy"][k] = f.monitor_xy
-            out["robustness"][k] = rob32
-            out["reward"][k] = rew
-            out["cls"][k] = classify(rew.astype(np.float64), rcfg)
-            out["reward_perceived"][k] = per_rew
+            out["robustness"][k] = monitored.robustness
+            out["reward"][k] = monitored.reward
+            out["cls"][k] = monitored.cls
+            out["reward_perceived"][k] = perceived.reward
             # The candidate: what the ego would execute, chosen on the perceived scene.
-            out["candidate"][k] = dataclasses.replace(perceived, reward=per_rew.astype(np.float64)).candidate
+            out["candidate"][k] = perceived.candidate
         t3 = time.perf_counter()
         self.timings["scene"] += t1 - t0
         self.timings["tree"] += t2 - t1
@@ -226,19 +216,9 @@ class Pipeline:
         return scene, plans, out
 
 
-def code_version() -> str:
-    """The git commit of the code (``unknown`` outside a checkout)."""
-    try:
-        root = Path(__file__).resolve().parents[2]
-        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=5).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupStats,
                   progress: Any = None) -> Iterator[dict[str, Any]]:
-    finite = hasattr(pipe.source, "__len__")
+    finite = isinstance(pipe.source, FiniteSceneSource)
     for i in sh.scenes:
         seed = scene_seed(ds, sh.set, i, finite)
         scene, plans, labels = pipe.group(seed, sh.set.failures_per_scene)
@@ -251,7 +231,7 @@ def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupSta
             progress.update(sh.set.failures_per_scene)
 
 
-def build_pipeline(cfg: DictConfig, source: Any = None) -> Pipeline:
+def build_pipeline(cfg: DictConfig, source: SceneSource | None = None) -> Pipeline:
     from hydra.utils import instantiate
 
     return Pipeline(source=instantiate(cfg.generator) if source is None else source, tree_cfg=TreeConfig.from_conf(cfg.planner.tree),
@@ -369,7 +349,7 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
     with another config would mix incompatible shards, so it is refused, naming the keys. Call it
     holding :func:`out_dir_lock` (check and write are then one step for concurrent jobs)."""
     path = out_dir / "jobs" / "config.yaml"
-    current = _without_job_keys(cfg)
+    current = without_job_keys(cfg)
     if path.exists():
         try:
             recorded = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
@@ -389,19 +369,6 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, OmegaConf.to_yaml(current))
-
-
-def _without_job_keys(cfg: DictConfig) -> DictConfig:
-    """The config minus what differs between jobs of one dataset (job number, progress bar)."""
-    c = OmegaConf.to_container(cfg, resolve=True)
-    for k in ("job", "num_jobs", "progress"):
-        c.get("dataset", {}).pop(k, None)
-    c.pop("hydra", None)
-    return OmegaConf.create(c)
-
-
-def config_for_manifest(cfg: DictConfig) -> dict[str, Any]:
-    return OmegaConf.to_container(_without_job_keys(cfg), resolve=True)
 
 
 __all__ = ["generate", "plan_shards", "job_shards", "split_scenes", "set_specs", "Pipeline", "ConfigError"]

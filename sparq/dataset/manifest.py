@@ -12,12 +12,16 @@ import json
 import os
 import re
 from pathlib import Path
+from collections.abc import Iterable, Iterator, Mapping
 from typing import Any
 
 from omegaconf import DictConfig
 
-from sparq.dataset.shards import ShardError, atomic_write_text, read_record, verify_shard
+from sparq.dataset.provenance import code_version, config_for_manifest
+from sparq.dataset.schema import SampleError, SceneGroup, decode_group
+from sparq.dataset.shards import ShardError, atomic_write_text, iter_raw_groups, read_record, verify_shard
 from sparq.dataset.stats import merge_stats, shares
+from sparq.planning.reward import CLASS_TITLES
 
 MANIFEST = "manifest.json"
 PLAN = "plan.json"  # under jobs/: every shard the dataset's config plans (written by generate)
@@ -67,8 +71,6 @@ def missing_shards(out_dir: Path) -> list[str]:
 
 
 def build_manifest(out_dir: Path, cfg: DictConfig | None, allow_incomplete: bool = False) -> dict[str, Any]:
-    from sparq.dataset.generate import code_version, config_for_manifest
-
     out_dir = Path(out_dir)
     missing = missing_shards(out_dir)
     if missing and not allow_incomplete:
@@ -95,7 +97,7 @@ def build_manifest(out_dir: Path, cfg: DictConfig | None, allow_incomplete: bool
         "splits": splits,
         "shards": [{k: i[k] for k in ("path", "set", "split", "num_groups", "num_samples", "bytes", "sha256", "scenes")}
                    for i in infos],
-        "class_names": ["Safe", "Risky", "Critical"],
+        "class_names": list(CLASS_TITLES),
         "class_shares": shares(st["class_counts"]),
         "candidate_class_shares": shares(st["candidate_class_counts"]),
         "stats": st,
@@ -249,3 +251,45 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def _manifest_record(path: Path) -> dict[str, Any] | None:
+    """The manifest entry of ``path`` when it lies in a dataset with a manifest that lists it."""
+    root = path.parent.parent
+    if not (root / MANIFEST).is_file():
+        return None
+    rel = os.path.relpath(path.resolve(), root.resolve())
+    for s in load_manifest(root)["shards"]:
+        if os.path.normpath(s["path"]) == rel:
+            return s
+    return None
+
+
+def iter_shard(path: str | Path, check: bool = True, record: Mapping[str, Any] | None = None) -> Iterator[SceneGroup]:
+    """Decode every scene group of one shard, raising :class:`ShardError` with the path on any
+    corruption: a tar that differs from its record (size, sha256, group count), a missing
+    member, a member that does not decode, a label out of range.
+
+    The record is ``record``, else the shard's manifest entry, else its sidecar ``.json``; with
+    ``check`` the whole file is hashed before the first group is yielded (a consumer that stops
+    early still never sees a group of a damaged shard). ``check=False`` reads an unrecorded tar.
+
+    The file is opened here and fed to webdataset's tar iterator and key grouper, so reading
+    needs no node splitter (it works inside DDP ranks) and works with ``WDS_SECURE=1``."""
+    path = Path(path)
+    if check:
+        if record is None:
+            record = _manifest_record(path)
+        record = verify_shard(path, record)
+    else:
+        record = None
+    for raw in iter_raw_groups(path, record):
+        try:
+            yield decode_group(raw)
+        except SampleError as e:
+            raise ShardError(f"{path}: {e}") from e
+
+
+def iter_dataset(paths: Iterable[str | Path]) -> Iterator[SceneGroup]:
+    for p in paths:
+        yield from iter_shard(p)

@@ -17,14 +17,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tarfile
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import webdataset as wds
 
-from sparq.dataset.schema import MEMBERS, SampleError, SceneGroup, decode_group
+from sparq.dataset.schema import MEMBERS
 
 FIXED_MTIME = 0.0
 HASH_CHUNK = 1 << 20
@@ -199,47 +198,3 @@ def _check_split(path: Path, raw: dict[str, Any], split: str) -> None:
     if recorded is not None and recorded != split:
         raise ShardError(f"{path}: sample {raw.get('__key__')} was generated for split {recorded!r} but is "
                          f"listed under {split!r} (a relabelled shard would leak between splits)")
-
-
-def _manifest_record(path: Path) -> dict[str, Any] | None:
-    """The manifest entry of ``path`` when it lies in a dataset with a manifest that lists it."""
-    from sparq.dataset.manifest import MANIFEST, load_manifest
-
-    root = path.parent.parent
-    if not (root / MANIFEST).is_file():
-        return None
-    rel = os.path.relpath(path.resolve(), root.resolve())
-    for s in load_manifest(root)["shards"]:
-        if os.path.normpath(s["path"]) == rel:
-            return s
-    return None
-
-
-def iter_shard(path: str | Path, check: bool = True, record: Mapping[str, Any] | None = None) -> Iterator[SceneGroup]:
-    """Decode every scene group of one shard, raising :class:`ShardError` with the path on any
-    corruption: a tar that differs from its record (size, sha256, group count), a missing
-    member, a member that does not decode, a label out of range.
-
-    The record is ``record``, else the shard's manifest entry, else its sidecar ``.json``; with
-    ``check`` the whole file is hashed before the first group is yielded (a consumer that stops
-    early still never sees a group of a damaged shard). ``check=False`` reads an unrecorded tar.
-
-    The file is opened here and fed to webdataset's tar iterator and key grouper, so reading
-    needs no node splitter (it works inside DDP ranks) and works with ``WDS_SECURE=1``."""
-    path = Path(path)
-    if check:
-        if record is None:
-            record = _manifest_record(path)
-        record = verify_shard(path, record)
-    else:
-        record = None
-    for raw in iter_raw_groups(path, record):
-        try:
-            yield decode_group(raw)
-        except SampleError as e:
-            raise ShardError(f"{path}: {e}") from e
-
-
-def iter_dataset(paths: Iterable[str | Path]) -> Iterator[SceneGroup]:
-    for p in paths:
-        yield from iter_shard(p)

@@ -20,18 +20,39 @@ the space the ego drives into. Then exactly one of three branches applies:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sparq.config import ConfigError, require
+from sparq.config import read_config, require, setting
 from sparq.scene.geometry import LaneIndex, project_to_polyline, route_centerline
 from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
 
+if TYPE_CHECKING:  # the labeller is only handed in
+    from sparq.planning.labeller import Labeller, PlanLabels
+
 BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT = 1, 2, 3
 BRANCH_NAMES = {1: "no_agents", 2: "not_nearby", 3: "missed_agent"}
+# The monitor report (SPEC 7), the failure vector the network reads, and the index of each entry.
 FAILURE_FEATURES = ("x", "y", "heading", "speed", "length", "width", "type", "valid")
+FAILURE_DIM = len(FAILURE_FEATURES)
+F_X, F_Y, F_HEADING, F_SPEED, F_LENGTH, F_WIDTH, F_TYPE, F_VALID = range(FAILURE_DIM)
 MODES = ("paper", "phantom")
+
+
+@dataclass(frozen=True)
+class PlausibleAgentConfig:
+    """Branch 1: the random plausible agent placed on a lane of a scene without agents."""
+
+    max_distance: float = setting(gt=0.0)  # m from the ego along the map
+    speed_factor: tuple[float, float] = setting(ge=0.0)  # x lane speed limit, [lo, hi]
+    vehicle_length: tuple[float, float] = setting(ge=0.0)  # m
+    vehicle_width: tuple[float, float] = setting(ge=0.0)  # m
+
+    def __post_init__(self) -> None:
+        for k in ("speed_factor", "vehicle_length", "vehicle_width"):
+            lo, hi = getattr(self, k)
+            require(lo <= hi, k, f"must be [lo, hi] with lo <= hi, got {[lo, hi]}")
 
 
 @dataclass(frozen=True)
@@ -39,7 +60,6 @@ class FailureConfig:
     """Settings of :func:`sample_failures` (defaults: ``conf/failure/paper.yaml``)."""
 
     mode: str
-    failures_per_scene: int
     p_near: float
     sigma_near: float
     sigma_far: float
@@ -48,23 +68,16 @@ class FailureConfig:
     anchor_lateral_scale: float
     anchor_min_speed: float
     anchor_behind_weight: float
-    plausible: dict
+    plausible: PlausibleAgentConfig
     phantom_snap_distance: float
 
     @classmethod
     def from_conf(cls, cfg: Any) -> FailureConfig:
-        d = dict(cfg)
-        missing = [k for k in cls.__dataclass_fields__ if k not in d]
-        if missing:
-            raise ConfigError(f"failure config: missing keys {missing}")
-        c = cls(**{k: d[k] for k in cls.__dataclass_fields__})
-        c.validate()
-        return c
+        """Build from the YAML (``load_conf("failure/paper")``); see :func:`read_config`."""
+        return read_config(cls, cfg, "failure")
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:
         require(self.mode in MODES, "failure.mode", f"must be one of {MODES}, got {self.mode!r}")
-        require(int(self.failures_per_scene) >= 1, "failure.failures_per_scene",
-                f"must be >= 1, got {self.failures_per_scene}")
         require(0.0 <= self.p_near <= 1.0, "failure.p_near", f"must be in [0, 1], got {self.p_near}")
         for k in ("sigma_near", "sigma_far", "r_near"):
             require(getattr(self, k) > 0, f"failure.{k}", f"must be > 0, got {getattr(self, k)}")
@@ -76,11 +89,6 @@ class FailureConfig:
                 f"must be > 0 m, got {self.anchor_lateral_scale}")
         require(self.anchor_min_speed > 0, "failure.anchor_min_speed",
                 f"must be > 0 m/s, got {self.anchor_min_speed}")
-        p = self.plausible
-        require(p["max_distance"] > 0, "failure.plausible.max_distance", "must be > 0")
-        for k in ("speed_factor", "vehicle_length", "vehicle_width"):
-            lo, hi = p[k]
-            require(0 <= lo <= hi, f"failure.plausible.{k}", f"must be [lo, hi] with 0 <= lo <= hi, got {[lo, hi]}")
 
 
 @dataclass(frozen=True)
@@ -94,27 +102,46 @@ class Failure:
     agent_index: int  # agent of the scene whose state was used, -1 for none
     history: np.ndarray | None = None  # [H, 7] history of the reported agent when known
 
+    @property
+    def missed(self) -> bool:
+        """Perception missed the reported agent (branch 3): the perceived scene lacks it and the
+        monitored scene is the scene; otherwise the perceived scene is the scene and the
+        monitored one adds the reported agent."""
+        return self.branch == BRANCH_MISSED_AGENT
+
     def perceived(self, scene: Scene) -> Scene:
         """What the ego's perception saw (the planner's input)."""
-        if self.branch == BRANCH_MISSED_AGENT:
-            return scene.remove_agent(self.agent_index)
-        return scene
+        return perceived_scene(scene, self.branch, self.agent_index)
 
     def monitored(self, scene: Scene) -> Scene:
         """The scene as the monitor says it is (the labels' ground truth)."""
-        if self.branch == BRANCH_MISSED_AGENT:
+        if self.missed:
             return scene
         hist = self.history if self.history is not None else self.state
         return scene.add_agent(hist, self.agent_type)
 
+    def labels(self, labeller: Labeller) -> tuple[PlanLabels, PlanLabels]:
+        """Labels of the labeller's plans on (perceived, monitored) scene, from the labeller's
+        cached parts (the reported agent enters with its state at t0)."""
+        if self.missed:
+            return labeller.without_agent(self.agent_index), labeller.labels()
+        return labeller.labels(), labeller.with_agent(self.state, self.agent_type)
+
     def network_vector(self) -> np.ndarray:
-        """``[8]`` x, y, heading, speed, length, width, type, valid (valid = 1)."""
+        """``[FAILURE_DIM]`` in ``FAILURE_FEATURES`` order (valid = 1)."""
         s = self.state
-        return np.array([s[X], s[Y], s[HEADING], np.hypot(s[VX], s[VY]), s[LENGTH], s[WIDTH],
-                         float(self.agent_type), 1.0])
+        v = np.empty(FAILURE_DIM)
+        v[[F_X, F_Y, F_HEADING, F_LENGTH, F_WIDTH]] = s[[X, Y, HEADING, LENGTH, WIDTH]]
+        v[F_SPEED], v[F_TYPE], v[F_VALID] = np.hypot(s[VX], s[VY]), float(self.agent_type), 1.0
+        return v
 
 
-NO_FAILURE_VECTOR = np.zeros(len(FAILURE_FEATURES))  # valid = 0: "no monitor report"
+NO_FAILURE_VECTOR = np.zeros(FAILURE_DIM)  # valid = 0: "no monitor report"
+
+
+def perceived_scene(scene: Scene, branch: int, agent_index: int) -> Scene:
+    """The scene perception saw under a failure of ``branch`` (a missed agent is removed)."""
+    return scene.remove_agent(agent_index) if branch == BRANCH_MISSED_AGENT else scene
 
 
 def _plausible_state(scene: Scene, rng: np.random.Generator, cfg: FailureConfig) -> np.ndarray:
@@ -125,16 +152,16 @@ def _plausible_state(scene: Scene, rng: np.random.Generator, cfg: FailureConfig)
     # Candidate centerline points within reach, excluding each lane's last point (no tangent).
     last = np.zeros(len(d), bool)
     last[m.lane_offsets[1:] - 1] = True
-    cand = np.flatnonzero((d <= p["max_distance"]) & ~last & (d > 1e-9))
+    cand = np.flatnonzero((d <= p.max_distance) & ~last & (d > 1e-9))
     if len(cand) == 0:
         cand = np.flatnonzero(~last)
     k = int(rng.choice(cand))
     tangent = m.lane_xy[k + 1] - m.lane_xy[k]
     heading = float(np.arctan2(tangent[1], tangent[0]))
-    speed = float(rng.uniform(*p["speed_factor"]) * m.lane_speed_limit[lane_of[k]])
+    speed = float(rng.uniform(*p.speed_factor) * m.lane_speed_limit[lane_of[k]])
     return np.array([m.lane_xy[k, 0], m.lane_xy[k, 1], heading, speed * np.cos(heading),
-                     speed * np.sin(heading), rng.uniform(*p["vehicle_length"]),
-                     rng.uniform(*p["vehicle_width"])])
+                     speed * np.sin(heading), rng.uniform(*p.vehicle_length),
+                     rng.uniform(*p.vehicle_width)])
 
 
 def _phantom_state(scene: Scene, borrowed: np.ndarray, p_mon: np.ndarray, cfg: FailureConfig,
@@ -173,9 +200,8 @@ def anchor_weights(scene: Scene, agents: np.ndarray, cfg: FailureConfig) -> np.n
 
 
 def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
-                    num: int | None = None, lane_index: LaneIndex | None = None) -> list[Failure]:
-    """Draw ``num`` (default ``cfg.failures_per_scene``) failures for ``scene`` (Algorithm 1)."""
-    num = cfg.failures_per_scene if num is None else num
+                    num: int, lane_index: LaneIndex | None = None) -> list[Failure]:
+    """Draw ``num`` failures for ``scene`` (Algorithm 1; the dataset sets ``num``: K per scene)."""
     present = np.flatnonzero(scene.agents_valid[:, -1])
     pos = scene.agents[present, -1, :2]
     ego_xy = scene.ego[-1, :2]

@@ -39,18 +39,21 @@ Positions are divided by ``position_scale`` and so on (the ``*_scale`` keys).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from sparq.config import ConfigError, require
-from sparq.scene.geometry import DrivableArea, PolylineIndex
+from sparq.config import read_config, require, setting
+from sparq.failures import (
+    F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y, FAILURE_DIM, FAILURE_FEATURES,
+)
+from sparq.scene.geometry import DrivableArea, PolylineIndex, route_polyline
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PSPEED, PX, PY, Plans
 from sparq.scene.model import (
     AGENT_TYPES, HEADING, LANE_BOUNDARY, LENGTH, LIGHT_STATES, ROAD_EDGE, VX, VY, WIDTH, X, Y,
-    Scene,
+    Scene, last_valid_step,
 )
 
 EGO_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy", "speed", "length", "width")
@@ -63,8 +66,6 @@ MONITOR_FEATURES = (("x", "y", "cos_heading", "sin_heading", "speed", "length", 
 PLAN_FEATURES = ("x", "y", "cos_heading", "sin_heading", "speed", "acceleration", "curvature",
                  "route_progress", "route_offset", "route_cos_error", "route_sin_error", "route_speed_limit",
                  "route_over_limit", "drivable_margin", "gap_agents", "gap_monitor")
-# The raw monitor report (SPEC 7): x, y, heading, speed, length, width, type, valid.
-FAILURE_DIM = 8
 
 _LANE, _EDGE, _BOUNDARY, _CROSSWALK, _STOP_LINE, _AREA = range(len(ROAD_KINDS))
 
@@ -73,49 +74,35 @@ _LANE, _EDGE, _BOUNDARY, _CROSSWALK, _STOP_LINE, _AREA = range(len(ROAD_KINDS))
 class FeatureConfig:
     """Sizes and scales of the model inputs (defaults: ``conf/model/features/default.yaml``)."""
 
-    history: int
-    max_agents: int
-    agent_radius: float
-    max_polylines: int
-    points_per_polyline: int
-    point_spacing: float
-    map_radius: float
-    plan_horizon: int
-    plan_stride: int
-    position_scale: float
-    speed_scale: float
-    size_scale: float
-    accel_scale: float
-    curvature_scale: float
-    lateral_scale: float
-    drivable_margin: bool
-    margin_resolution: float
-    margin_clip: float
-    agent_gaps: bool
-    gap_clip: float
+    history: int = setting(ge=1)
+    max_agents: int = setting(ge=1)
+    agent_radius: float = setting(gt=0.0)
+    max_polylines: int = setting(ge=1)
+    points_per_polyline: int = setting(ge=2)
+    point_spacing: float = setting(gt=0.0)
+    map_radius: float = setting(gt=0.0)
+    plan_horizon: int = setting(ge=1)
+    plan_stride: int = setting(ge=1)
+    position_scale: float = setting(gt=0.0)
+    speed_scale: float = setting(gt=0.0)
+    size_scale: float = setting(gt=0.0)
+    accel_scale: float = setting(gt=0.0)
+    curvature_scale: float = setting(gt=0.0)
+    lateral_scale: float = setting(gt=0.0)
+    drivable_margin: bool = setting()
+    margin_resolution: float = setting(gt=0.0)
+    margin_clip: float = setting(gt=0.0)
+    agent_gaps: bool = setting()
+    gap_clip: float = setting(gt=0.0)
 
     @classmethod
     def from_conf(cls, cfg: Mapping[str, Any]) -> FeatureConfig:
-        d = dict(cfg)
-        missing = [f.name for f in fields(cls) if f.name not in d]
-        if missing:
-            raise ConfigError(f"model.features: missing keys {missing}")
-        conv = {"int": int, "float": float, "bool": bool}
-        c = cls(**{f.name: conv[f.type](d[f.name]) for f in fields(cls)})
-        c.validate()
-        return c
+        """Build from the YAML (``model.features``); see :func:`read_config`."""
+        return read_config(cls, cfg, "model.features")
 
-    def validate(self) -> None:
-        for k in ("history", "max_agents", "max_polylines", "plan_horizon", "plan_stride"):
-            require(int(getattr(self, k)) >= 1, f"model.features.{k}", f"must be >= 1, got {getattr(self, k)}")
-        require(int(self.points_per_polyline) >= 2, "model.features.points_per_polyline",
-                f"must be >= 2, got {self.points_per_polyline}")
+    def __post_init__(self) -> None:
         require(self.plan_horizon % self.plan_stride == 0, "model.features.plan_stride",
                 f"must divide plan_horizon={self.plan_horizon}, got {self.plan_stride}")
-        for k in ("agent_radius", "point_spacing", "map_radius", "position_scale", "speed_scale",
-                  "size_scale", "accel_scale", "curvature_scale", "lateral_scale", "margin_resolution",
-                  "margin_clip", "gap_clip"):
-            require(float(getattr(self, k)) > 0, f"model.features.{k}", f"must be > 0, got {getattr(self, k)}")
 
     @property
     def plan_steps(self) -> int:
@@ -194,7 +181,7 @@ def _agent_features(scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray,
     states, pad = _fit_history(scene.agents, H, axis=1)
     valid, _ = _fit_history(scene.agents_valid, H, axis=1)
     seen = valid.any(axis=1)
-    last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)  # last observed step
+    last = last_valid_step(valid)  # last observed step
     last_xy = _to_frame(states[np.arange(len(states)), last, :2], pose)
     dist = np.where(seen, np.hypot(last_xy[:, 0], last_xy[:, 1]), np.inf)
     order = np.argsort(dist, kind="stable")
@@ -337,24 +324,23 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
         return out
     f = np.asarray(failure, dtype=np.float64).reshape(-1)
     if f.shape != (FAILURE_DIM,):
-        raise ValueError(f"failure: expected {FAILURE_DIM} values (x, y, heading, speed, length, width, "
-                         f"type, valid), got shape {np.shape(failure)}")
+        raise ValueError(f"failure: expected {FAILURE_DIM} values ({', '.join(FAILURE_FEATURES)}), "
+                         f"got shape {np.shape(failure)}")
     if not np.isfinite(f).all():
-        raise ValueError(f"failure: non-finite values {f.tolist()} (fields x, y, heading, speed, length, width, "
-                         "type, valid)")
-    if f[7] not in (0.0, 1.0):
-        raise ValueError(f"failure.valid (index 7): must be 0 or 1, got {f[7]}")
-    if f[7] < 0.5:  # valid = 0: no monitor report
+        raise ValueError(f"failure: non-finite values {f.tolist()} (fields {', '.join(FAILURE_FEATURES)})")
+    if f[F_VALID] not in (0.0, 1.0):
+        raise ValueError(f"failure.valid (index {F_VALID}): must be 0 or 1, got {f[F_VALID]}")
+    if f[F_VALID] < 0.5:  # valid = 0: no monitor report
         return out
-    if not (float(f[6]).is_integer() and 0 <= f[6] < len(AGENT_TYPES)):
-        raise ValueError(f"failure.type (index 6): must be an integer in 0..{len(AGENT_TYPES) - 1}, got {f[6]}")
-    if not (f[4] > 0 and f[5] > 0):
-        raise ValueError(f"failure.length/width (indices 4, 5): must be > 0 m, got {f[4]}, {f[5]}")
-    xy = _to_frame(f[None, :2], pose)[0] / cfg.position_scale
-    h = f[2] - pose[2]
-    t = int(f[6])
-    out[:7] = [xy[0], xy[1], np.cos(h), np.sin(h), f[3] / cfg.speed_scale, f[4] / cfg.size_scale,
-               f[5] / cfg.size_scale]
+    if not (float(f[F_TYPE]).is_integer() and 0 <= f[F_TYPE] < len(AGENT_TYPES)):
+        raise ValueError(f"failure.type (index {F_TYPE}): must be an integer in 0..{len(AGENT_TYPES) - 1}, got {f[F_TYPE]}")
+    if not (f[F_LENGTH] > 0 and f[F_WIDTH] > 0):
+        raise ValueError(f"failure.length/width (indices {F_LENGTH}, {F_WIDTH}): must be > 0 m, got {f[F_LENGTH]}, {f[F_WIDTH]}")
+    xy = _to_frame(f[None, [F_X, F_Y]], pose)[0] / cfg.position_scale
+    h = f[F_HEADING] - pose[2]
+    t = int(f[F_TYPE])
+    out[:7] = [xy[0], xy[1], np.cos(h), np.sin(h), f[F_SPEED] / cfg.speed_scale, f[F_LENGTH] / cfg.size_scale,
+               f[F_WIDTH] / cfg.size_scale]
     out[7 + t] = 1.0
     out[-1] = 1.0
     return out
@@ -362,17 +348,11 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
 
 def _route_polyline(scene: Scene, pose) -> tuple[np.ndarray, np.ndarray]:
     """The route's centerline in the ego frame ``[Q, 2]`` and the lane of each vertex ``[Q]``."""
-    m = scene.map
-    pts, lanes = [], []
-    for lane in np.asarray(scene.route, dtype=np.int64):
-        p = m.lane(int(lane))
-        if pts and np.linalg.norm(pts[-1][-1] - p[0]) < 1e-6:
-            p = p[1:]
-        pts.append(p)
-        lanes.append(np.full(len(p), lane))
-    if not pts:
+    route = np.asarray(scene.route, dtype=np.int64)
+    joined = route_polyline(scene.map, route)
+    if len(route) == 0:
         return np.zeros((0, 2)), np.zeros(0, np.int64)
-    return _to_frame(np.concatenate(pts), pose), np.concatenate(lanes)
+    return _to_frame(joined.points, pose), route[joined.vertex_lanes]
 
 
 def _route_features(scene: Scene, xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, pose,

@@ -18,7 +18,7 @@ from lightning.pytorch.loggers import Logger, WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
 from sparq.config import ConfigError
-from sparq.models.heads import CLASS_NAMES
+from sparq.planning.reward import CLASS_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -40,10 +40,10 @@ def _check(cfg: DictConfig) -> None:
     strategy = cfg.trainer.get("strategy", "auto")
     strategy = str(strategy.get("_target_", "")).lower() if OmegaConf.is_dict(strategy) else str(strategy)
     if mode == "MULTIRUN" and "ddp" in strategy:
-        raise ConfigError("config key 'trainer.strategy': DDP inside a multirun relaunches the whole sweep; "
-                          "run DDP jobs one at a time")
+        raise ConfigError("DDP inside a multirun relaunches the whole sweep; run DDP jobs one at a time",
+                          key="trainer.strategy")
     if cfg.get("optimized_metric") is not None and not str(cfg.optimized_metric).startswith(("val/", "test/")):
-        raise ConfigError(f"config key 'optimized_metric': expected a val/ or test/ metric, got {cfg.optimized_metric!r}")
+        raise ConfigError(f"expected a val/ or test/ metric, got {cfg.optimized_metric!r}", key="optimized_metric")
 
 
 def _flat(d: Any, prefix: str) -> dict[str, Any]:
@@ -63,10 +63,10 @@ def check_checkpoint(path: str | Path, model: L.LightningModule) -> None:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # noqa: BLE001 - any failure is an unusable checkpoint
-        raise ConfigError(f"config key 'ckpt_path': {path}: unreadable checkpoint, truncated or not a checkpoint "
+        raise ConfigError(f"ckpt_path: {path}: unreadable checkpoint, truncated or not a checkpoint "
                           f"({type(e).__name__}: {e})") from e
     if not isinstance(ckpt, Mapping) or "state_dict" not in ckpt:
-        raise ConfigError(f"config key 'ckpt_path': {path}: not a Lightning checkpoint (no 'state_dict')")
+        raise ConfigError(f"ckpt_path: {path}: not a Lightning checkpoint (no 'state_dict')")
     saved = ckpt.get("hyper_parameters") or {}
     for part in ("net", "backbone", "head", "features"):
         if part not in saved or part not in model.hparams:
@@ -76,11 +76,11 @@ def check_checkpoint(path: str | Path, model: L.LightningModule) -> None:
         if diff:
             shown = ", ".join(f"{k}: {old.get(k, '<absent>')!r} in the checkpoint, {new.get(k, '<absent>')!r} in "
                               "the config" for k in diff[:4])
-            raise ConfigError(f"config key 'ckpt_path': {path} does not fit the model config ({shown})")
+            raise ConfigError(f"ckpt_path: {path} does not fit the model config ({shown})")
     mine = model.state_dict()
     for name, t in ckpt["state_dict"].items():
         if name in mine and tuple(mine[name].shape) != tuple(t.shape):
-            raise ConfigError(f"config key 'ckpt_path': {path}: tensor {name} has shape {tuple(t.shape)} in the "
+            raise ConfigError(f"ckpt_path: {path}: tensor {name} has shape {tuple(t.shape)} in the "
                               f"checkpoint, {tuple(mine[name].shape)} in the model")
 
 
@@ -137,8 +137,9 @@ def train(cfg: DictConfig) -> float | None:
         if name is None:
             return None
         if name not in metric_dict:
-            raise ConfigError(f"config key 'optimized_metric': {name!r} was not logged "
-                              f"(logged: {sorted(k for k in metric_dict if k.startswith('val/'))[:8]} ...)")
+            raise ConfigError(f"{name!r} was not logged "
+                              f"(logged: {sorted(k for k in metric_dict if k.startswith('val/'))[:8]} ...)",
+                              key="optimized_metric")
         return metric_dict[name]
     finally:
         if any(isinstance(lg, WandbLogger) for lg in trainer.loggers):

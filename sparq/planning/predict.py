@@ -30,11 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 from omegaconf import DictConfig
 
-from sparq.config import require
+from sparq.config import read_config, setting
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import (
-    HEADING, NO_LANE, STATE_DIM, STATIC, VEHICLE, VX, VY, X, Y, Scene,
+    HEADING, NO_LANE, STATE_DIM, STATIC, VEHICLE, VX, VY, X, Y, Scene, last_valid_step,
 )
 
 # Prediction columns.
@@ -45,55 +45,25 @@ PRED_X, PRED_Y, PRED_HEADING = range(3)
 class PredictorConfig:
     """Settings of the predictors; defaults in ``conf/planner/predictor.yaml``."""
 
-    horizon_steps: int
-    dt: float
-    lane_max_offset: float
-    lane_max_heading_error: float
-    lane_heading_weight: float
-    offset_time_constant: float
-    lane_keep_min_speed: float
-    successor_lookahead: float
-    successor_max_lanes: int
-
-    def __post_init__(self) -> None:
-        require(int(self.horizon_steps) == self.horizon_steps and self.horizon_steps >= 1,
-                "horizon_steps", f"must be a positive integer, got {self.horizon_steps}")
-        require(self.dt > 0, "dt", f"must be > 0 s, got {self.dt}")
-        require(self.lane_max_offset > 0, "lane_max_offset", f"must be > 0 m, got {self.lane_max_offset}")
-        require(0 < self.lane_max_heading_error <= np.pi, "lane_max_heading_error",
-                f"must be in (0, pi] rad, got {self.lane_max_heading_error}")
-        require(self.lane_heading_weight >= 0, "lane_heading_weight",
-                f"must be >= 0 m/rad, got {self.lane_heading_weight}")
-        require(self.offset_time_constant > 0, "offset_time_constant",
-                f"must be > 0 s, got {self.offset_time_constant}")
-        require(self.lane_keep_min_speed >= 0, "lane_keep_min_speed",
-                f"must be >= 0 m/s, got {self.lane_keep_min_speed}")
-        require(self.successor_lookahead >= 0, "successor_lookahead",
-                f"must be >= 0 m, got {self.successor_lookahead}")
-        require(int(self.successor_max_lanes) == self.successor_max_lanes and self.successor_max_lanes >= 1,
-                "successor_max_lanes", f"must be a positive integer, got {self.successor_max_lanes}")
+    horizon_steps: int = setting(ge=1)
+    dt: float = setting(gt=0.0)  # s
+    lane_max_offset: float = setting(gt=0.0)  # m
+    lane_max_heading_error: float = setting(gt=0.0, le=np.pi)  # rad
+    lane_heading_weight: float = setting(ge=0.0)  # m/rad
+    offset_time_constant: float = setting(gt=0.0)  # s
+    lane_keep_min_speed: float = setting(ge=0.0)  # m/s
+    successor_lookahead: float = setting(ge=0.0)  # m
+    successor_max_lanes: int = setting(ge=1)
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> PredictorConfig:
-        """Build from the YAML (``load_conf("planner/predictor")``); unknown/missing keys raise."""
-        d = dict(conf)
-        names = {f for f in cls.__dataclass_fields__}
-        unknown = sorted(set(d) - names)
-        require(not unknown, unknown[0] if unknown else "", "unknown predictor config key")
-        missing = sorted(names - set(d))
-        require(not missing, missing[0] if missing else "", "missing predictor config key")
-        return cls(**{k: d[k] for k in names})
+        """Build from the YAML (``load_conf("planner/predictor")``); see :func:`read_config`."""
+        return read_config(cls, conf, "planner.predictor")
 
     @property
     def times(self) -> np.ndarray:
         """``[T]`` prediction times after t0 (s): dt, 2 dt, ..., T dt."""
         return np.arange(1, int(self.horizon_steps) + 1) * self.dt
-
-
-def _graph(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGraph:
-    if isinstance(lane_index, LaneGraph):
-        return lane_index
-    return lane_graph(scene.map, lane_index)
 
 
 def predict_states(states: np.ndarray, types: np.ndarray, graph: LaneGraph,
@@ -144,9 +114,7 @@ def scene_states_at_t0(scene: Scene) -> np.ndarray:
     A, H = ag.shape[:2]
     if A == 0:
         return np.zeros((0, STATE_DIM))
-    valid = scene.agents_valid
-    last = H - 1 - np.argmax(valid[:, ::-1], axis=1)
-    last = np.where(valid.any(axis=1), last, H - 1)
+    last = last_valid_step(scene.agents_valid)  # H - 1 for agents never valid
     st = ag[np.arange(A), last].copy()
     gap = (H - 1 - last) * scene.dt
     st[:, X] += gap * st[:, VX]
@@ -159,7 +127,7 @@ def predict_agents(scene: Scene, cfg: PredictorConfig,
     """Predicted futures ``[A, T, 3]`` (x, y, heading) of every agent of ``scene`` at the
     ``T`` plan steps after t0. ``lane_index`` (a ``LaneIndex`` or ``LaneGraph`` of
     ``scene.map``) is reused when given; otherwise the map's memoised graph is used."""
-    return predict_states(scene_states_at_t0(scene), scene.agents_type, _graph(scene, lane_index), cfg)
+    return predict_states(scene_states_at_t0(scene), scene.agents_type, lane_graph(scene.map, lane_index), cfg)
 
 
 def predict_agent_state(scene: Scene, state: np.ndarray, agent_type: int, cfg: PredictorConfig,
@@ -167,7 +135,7 @@ def predict_agent_state(scene: Scene, state: np.ndarray, agent_type: int, cfg: P
     """Future ``[T, 3]`` of ONE agent with t0 ``state [7]`` that is not part of ``scene``
     (e.g. an injected perception failure), on ``scene``'s map."""
     st = np.asarray(state, dtype=np.float64).reshape(1, STATE_DIM)
-    return predict_states(st, np.array([agent_type]), _graph(scene, lane_index), cfg)[0]
+    return predict_states(st, np.array([agent_type]), lane_graph(scene.map, lane_index), cfg)[0]
 
 
 __all__ = [

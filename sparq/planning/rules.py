@@ -10,9 +10,12 @@ clipped to ``[-clip, clip]`` (the clip is part of the definition). Rules, most i
    overlap, corner-to-box distances for the gap) is cheaper than a cover that errs by <= 0.2 m
    (10 circles for a car, 42 for a truck) and has no error. With ``ignore_rear_end`` a contact
    in which the agent runs into the ego from behind -- at the first contact step the agent's
-   centre is behind the ego's rear edge (ego frame at that step) and the headings differ by less
-   than ``rear_end_max_heading_diff`` -- does not count: that agent is then judged on the steps
-   before its first contact only.
+   centre is behind the ego's rear edge (ego frame at that step), the headings differ by less
+   than ``rear_end_max_heading_diff`` and the agent is in the ego's path (its centre's lateral
+   offset in the ego frame is at most ``rear_end_max_lateral_offset``) -- does not count: that
+   agent is then judged on the steps before its first contact only. A contact that the ego causes
+   by moving sideways in front of a faster agent coming from behind (a cut-in: the agent is then
+   beside the ego's axis) counts.
 2. ``offroad`` (m): min over steps and the ego's 4 footprint corners of the drivable-area margin
    (:class:`~sparq.scene.geometry.DrivableArea` raster, positive inside).
 3. ``traffic_light`` (m): for every route lane whose light is red at some plan step and whose
@@ -56,17 +59,17 @@ plans below one stage-1 node, :class:`EgoFootprints`) once per group of plans.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from sparq.config import require
+from sparq.config import ConfigError, read_config, require
 from sparq.planning.collision_kernel import box_distances, collision_pairs
 from sparq.planning.map_rules_kernel import state_terms, worst_over_steps
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans, check_finite
-from sparq.scene.geometry import DrivableArea, PolylineIndex
-from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene, wrap_angle
+from sparq.scene.geometry import DrivableArea, PolylineIndex, route_polyline
+from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene, last_valid_step, wrap_angle
 
 RULE_NAMES = ("collision", "offroad", "traffic_light", "speed_limit", "progression",
               "route_centerline_distance", "route_alignment")
@@ -84,9 +87,11 @@ _RULE_KEYS = (
     ("clip", None, "clip"),
     ("ignore_rear_end", "collision", "ignore_rear_end"),
     ("rear_end_max_heading_diff", "collision", "rear_end_max_heading_diff"),
+    ("rear_end_max_lateral_offset", "collision", "rear_end_max_lateral_offset"),
     ("prune_slack", "collision", "prune_slack"),
     ("raster_resolution", "offroad", "raster_resolution"),
     ("raster_margin", "offroad", "raster_margin"),
+    ("raster_pad", "offroad", "raster_pad"),
     ("yellow_is_red", "traffic_light", "yellow_is_red"),
     ("speed_tolerance", "speed_limit", "tolerance"),
     ("progression_factor", "progression", "factor"),
@@ -98,7 +103,91 @@ _RULE_KEYS = (
     ("route_extension_spacing", "route", "extension_spacing"),
     ("projection_cell", "route", "projection_cell"),
 )
-_OTHER_SECTIONS = ("reward", "classes")  # read by sparq.planning.reward
+CONFIG_PATH = "planner.rules"  # where the entry points compose conf/planner/rules.yaml
+
+
+# The YAML's layout (read by :func:`sparq.config.read_config`; :class:`RuleConfig` and
+# :class:`sparq.planning.reward.RewardConfig` take their values from it).
+@dataclass(frozen=True)
+class _Collision:
+    ignore_rear_end: bool
+    rear_end_max_heading_diff: float
+    rear_end_max_lateral_offset: float
+    prune_slack: float
+
+
+@dataclass(frozen=True)
+class _Offroad:
+    raster_resolution: float
+    raster_margin: float
+    raster_pad: float
+
+
+@dataclass(frozen=True)
+class _TrafficLight:
+    yellow_is_red: bool
+
+
+@dataclass(frozen=True)
+class _SpeedLimit:
+    tolerance: float
+
+
+@dataclass(frozen=True)
+class _Progression:
+    factor: float
+    clip: float | None
+
+
+@dataclass(frozen=True)
+class _Route:
+    centerline_tolerance: float
+    alignment_tolerance: float
+    alignment_min_speed: float
+    extension: float
+    extension_spacing: float
+    projection_cell: float
+
+
+@dataclass(frozen=True)
+class _Reward:
+    base: float
+    scales: dict[str, float]
+
+
+@dataclass(frozen=True)
+class _Classes:
+    safe_above: float
+    critical_below: float
+
+
+@dataclass(frozen=True)
+class RulesFile:
+    """``conf/planner/rules.yaml`` as it is written."""
+
+    clip: float
+    collision: _Collision
+    offroad: _Offroad
+    traffic_light: _TrafficLight
+    speed_limit: _SpeedLimit
+    progression: _Progression
+    route: _Route
+    reward: _Reward
+    classes: _Classes
+
+    @staticmethod
+    def read(conf: DictConfig | dict) -> RulesFile:
+        return read_config(RulesFile, conf, CONFIG_PATH)
+
+
+def with_rules_path(build):
+    """``build()``, with the key of a :class:`ConfigError` it raises prefixed by ``planner.rules``."""
+    try:
+        return build()
+    except ConfigError as e:
+        if e.key is None or e.key.startswith(CONFIG_PATH + "."):
+            raise
+        raise ConfigError(e.problem, key=f"{CONFIG_PATH}.{e.key}") from None
 
 
 @dataclass(frozen=True)
@@ -108,9 +197,11 @@ class RuleConfig:
     clip: float
     ignore_rear_end: bool
     rear_end_max_heading_diff: float
+    rear_end_max_lateral_offset: float
     prune_slack: float
     raster_resolution: float
     raster_margin: float
+    raster_pad: float
     yellow_is_red: bool
     speed_tolerance: float
     progression_factor: float
@@ -128,10 +219,14 @@ class RuleConfig:
         require(isinstance(self.ignore_rear_end, bool), key["ignore_rear_end"], "must be true or false")
         require(0 < self.rear_end_max_heading_diff <= np.pi, key["rear_end_max_heading_diff"],
                 f"must be in (0, pi] rad, got {self.rear_end_max_heading_diff}")
+        require(np.isfinite(self.rear_end_max_lateral_offset) and self.rear_end_max_lateral_offset >= 0,
+                key["rear_end_max_lateral_offset"], f"must be a finite value >= 0 m, got {self.rear_end_max_lateral_offset}")
         require(0 <= self.prune_slack < 1e-3, key["prune_slack"],
                 f"must be in [0, 1e-3) m, got {self.prune_slack}")
         require(0 < self.raster_resolution <= 1.0, key["raster_resolution"],
                 f"must be in (0, 1] m, got {self.raster_resolution}")
+        require(np.isfinite(self.raster_pad) and 0 <= self.raster_pad < 0.5 * self.raster_resolution,
+                key["raster_pad"], f"must be in [0, raster_resolution / 2) m, got {self.raster_pad}")
         require(self.raster_margin >= self.clip, key["raster_margin"],
                 f"must be >= clip ({self.clip}) so that margins inside the raster saturate, "
                 f"got {self.raster_margin}")
@@ -154,25 +249,10 @@ class RuleConfig:
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> RuleConfig:
-        """Build from ``load_conf("planner/rules")``; unknown or missing keys raise ``ConfigError``."""
-        d = OmegaConf.to_container(conf, resolve=True) if isinstance(conf, DictConfig) else dict(conf)
-        sections = {s for _, s, _ in _RULE_KEYS if s}
-        for k in d:
-            require(k == "clip" or k in sections or k in _OTHER_SECTIONS, k, "unknown rules config key")
-        for s in sections:
-            require(isinstance(d.get(s), dict), s, "missing section")
-            known = {k for _, sec, k in _RULE_KEYS if sec == s}
-            for k in d[s]:
-                require(k in known, f"{s}.{k}", "unknown rules config key")
-        kw = {}
-        for f, s, k in _RULE_KEYS:
-            src = d if s is None else d[s]
-            require(k in src, f"{s}.{k}" if s else k, "missing rules config key")
-            kw[f] = src[k]
-        for f in fields(cls):
-            if f.type in ("float", float) or (f.type == "float | None" and kw[f.name] is not None):
-                kw[f.name] = float(kw[f.name])
-        return cls(**kw)
+        """Build from ``load_conf("planner/rules")`` (see :func:`read_config`)."""
+        f = RulesFile.read(conf)
+        return with_rules_path(lambda: cls(**{
+            name: getattr(getattr(f, s), k) if s else getattr(f, k) for name, s, k in _RULE_KEYS}))
 
     def rule_clips(self) -> np.ndarray:
         """``[7]`` the clip bound of each rule (``RULE_NAMES`` order): ``clip``, except
@@ -309,7 +389,7 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
                             np.ascontiguousarray(fut[..., :2]), np.cos(fut[..., 2]), np.sin(fut[..., 2]),
                             np.ascontiguousarray(fut[..., 2]), 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1],
                             reach[agents], float(clip), float(cfg.prune_slack), bool(cfg.ignore_rear_end),
-                            float(cfg.rear_end_max_heading_diff))
+                            float(cfg.rear_end_max_heading_diff), float(cfg.rear_end_max_lateral_offset))
     out[:, agents] = np.clip(value, -clip, clip)  # inf (nothing within reach) -> clip
     return out
 
@@ -337,18 +417,8 @@ class RouteFrame:
         route = np.asarray(route, np.int64)
         if len(route) == 0:
             raise ValueError("the scene's route is empty: the route rules need at least one lane")
-        parts, first_idx, last_idx, n = [], [], [], 0
-        for lane in route:
-            p = np.asarray(m.lane(int(lane)))
-            if parts and np.linalg.norm(parts[-1][-1] - p[0]) < 1e-6:
-                p = p[1:]
-                first_idx.append(n - 1)
-            else:
-                first_idx.append(n)
-            parts.append(p)
-            n += len(p)
-            last_idx.append(n - 1)
-        core = np.concatenate(parts, axis=0)
+        joined = route_polyline(m, route)
+        core, first_idx, last_idx = joined.points, joined.first_vertex, joined.last_vertex
         seg = np.linalg.norm(np.diff(core, axis=0), axis=1)
         keep = np.concatenate([[True], seg > 1e-9])
         remap = np.cumsum(keep) - 1
@@ -390,11 +460,6 @@ class RouteFrame:
         heading = wrap_angle(self.vertex_heading[segment] + self.seg_dheading[segment] * t)
         return s.reshape(shape), np.asarray(d).reshape(shape), heading.reshape(shape)
 
-    def lane_position(self, s: np.ndarray) -> np.ndarray:
-        """Index into the route of the lane at arc length ``s`` (first/last lane beyond the ends)."""
-        k = np.searchsorted(self.lane_start_s, s, side="right") - 1
-        return np.clip(k, 0, len(self.lanes) - 1)
-
 
 _ROUTES: weakref.WeakKeyDictionary[MapData, dict] = weakref.WeakKeyDictionary()
 _AREAS: weakref.WeakKeyDictionary[MapData, list] = weakref.WeakKeyDictionary()
@@ -409,14 +474,6 @@ def route_frame(scene: Scene, cfg: RuleConfig) -> RouteFrame:
     if rf is None:
         rf = per_map[key] = RouteFrame.build(scene.map, scene.route, cfg)
     return rf
-
-
-def footprint_corners(xy: np.ndarray, heading: np.ndarray, length: float, width: float) -> np.ndarray:
-    """``[..., 4, 2]`` corners of boxes with centres ``xy [..., 2]`` and headings ``[...]``."""
-    c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
-    lx = 0.5 * length * np.array([1.0, 1.0, -1.0, -1.0])
-    ly = 0.5 * width * np.array([1.0, -1.0, -1.0, 1.0])
-    return np.stack([xy[..., 0:1] + c * lx - s * ly, xy[..., 1:2] + s * lx + c * ly], axis=-1)
 
 
 def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
@@ -435,10 +492,10 @@ def drivable_area_for(m: MapData, traj: np.ndarray, length: float, width: float,
     lo = np.array([x.min(), y.min()]) - reach
     hi = np.array([x.max(), y.max()]) + reach
     for area in _AREAS.get(m, []):
-        if (area.resolution == cfg.raster_resolution and area.clip == cfg.clip
+        if (area.resolution == cfg.raster_resolution and area.clip == cfg.clip and area.pad == cfg.raster_pad
                 and np.all(area.lo <= lo) and np.all(area.hi >= hi)):
             return area
-    area = DrivableArea.covering(m, lo, hi, resolution=cfg.raster_resolution, clip=cfg.clip)
+    area = DrivableArea.covering(m, lo, hi, resolution=cfg.raster_resolution, clip=cfg.clip, pad=cfg.raster_pad)
     cached = _AREAS.setdefault(m, [])
     cached.append(area)
     del cached[:-4]  # keep the few most recent rasters per map
@@ -518,7 +575,7 @@ class MapRules:
         rf = route_frame(scene, cfg)
         rho = np.full((N, len(MAP_RULE_NAMES)), clip)
         if N == 0:
-            area = drivable if drivable is not None else DrivableArea(scene.map, radius=1.0, clip=clip)
+            area = drivable if drivable is not None else DrivableArea(scene.map, radius=1.0, clip=clip, pad=cfg.raster_pad)
             return cls(rho, area, rf)
         area = drivable if drivable is not None else drivable_area_for(scene.map, traj, length, width, cfg)
         # Every per-step term is computed once per distinct state (plans share their prefixes,
@@ -568,8 +625,7 @@ def agent_sizes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     if A == 0:
         return np.zeros((0, 2)), np.zeros(0, bool)
     valid = scene.agents_valid
-    last = H - 1 - np.argmax(valid[:, ::-1], axis=1)
-    st = ag[np.arange(A), last]
+    st = ag[np.arange(A), last_valid_step(valid)]
     return st[:, [LENGTH, WIDTH]], valid.any(axis=1)
 
 
@@ -591,7 +647,7 @@ __all__ = [
     "RULE_NAMES", "NUM_RULES", "MAP_RULE_NAMES", "COLLISION", "OFFROAD", "TRAFFIC_LIGHT",
     "SPEED_LIMIT", "PROGRESSION", "ROUTE_CENTERLINE_DISTANCE", "ROUTE_ALIGNMENT", "RuleConfig",
     "EgoFootprints", "MapRules", "RouteFrame", "box_signed_distance", "collision_per_agent",
-    "route_frame", "drivable_area_for", "distinct_states", "footprint_corners", "front_arc_length", "red_route_lights",
+    "route_frame", "drivable_area_for", "distinct_states", "front_arc_length", "red_route_lights",
     "agent_sizes",
     "rule_robustness",
 ]

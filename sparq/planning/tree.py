@@ -89,18 +89,20 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from sparq.config import require
+from sparq.config import read_config, require
 from sparq.planning import _tree_kernels as _kernels
+from sparq.planning._tree_kernels import (
+    KIND_COMFORT_STOP, KIND_CONSTANT_SPEED, KIND_LANE, KIND_PADDING, SLOT_CURRENT, SLOT_LEFT, SLOT_NONE,
+    SLOT_RIGHT,
+)
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PLAN_DIM, PSPEED, PX, PY, Plans
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene
 
-KIND_PADDING, KIND_LANE, KIND_CONSTANT_SPEED, KIND_COMFORT_STOP = -1, 0, 1, 2
 KIND_NAMES = {KIND_LANE: "lane", KIND_CONSTANT_SPEED: "constant_speed", KIND_COMFORT_STOP: "comfort_stop"}
-SLOT_NONE, SLOT_CURRENT, SLOT_LEFT, SLOT_RIGHT = -1, 0, 1, 2
 
 _QUANTUM = 1e-3  # m, m/s, s: terminals closer than this are duplicates
 _WINDOW_SLACK = 6  # candidates per node sampled beyond max_children in the first window
@@ -175,14 +177,8 @@ class TreeConfig:
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> TreeConfig:
-        """Build from the YAML (``load_conf("planner/tree")``); unknown/missing keys raise."""
-        d = OmegaConf.to_container(conf, resolve=True) if isinstance(conf, DictConfig) else dict(conf)
-        names = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - names)
-        require(not unknown, unknown[0] if unknown else "", "unknown tree config key")
-        missing = sorted(names - set(d))
-        require(not missing, missing[0] if missing else "", "missing tree config key")
-        return cls(**d)
+        """Build from the YAML (``load_conf("planner/tree")``); see :func:`read_config`."""
+        return read_config(cls, conf, "planner.tree")
 
     @property
     def steps_per_stage(self) -> int:
@@ -348,12 +344,6 @@ class _Children:
     node_d: np.ndarray  # [M] its lateral offset from that lane's centerline
 
 
-def _graph_for(scene: Scene, lane_index: LaneIndex | LaneGraph | None) -> LaneGraph:
-    if isinstance(lane_index, LaneGraph):
-        return lane_index
-    return lane_graph(scene.map, lane_index)
-
-
 def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: TreeConfig,
                 known: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
     """Lane, arc length and lateral offset under each node (-1 / nan where none): ``known``
@@ -512,7 +502,7 @@ def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph 
     ``lane_index`` (a ``LaneIndex`` or ``LaneGraph`` of ``scene.map``) is reused when given."""
     if abs(float(scene.dt) - float(cfg.dt)) > 1e-9:
         raise ValueError(f"scene.dt = {scene.dt} s but planner.tree.dt = {cfg.dt} s")
-    graph = _graph_for(scene, lane_index)
+    graph = lane_graph(scene.map, lane_index)
     ego = scene.ego[-1]
     x0, y0, h0 = float(ego[X]), float(ego[Y]), float(ego[HEADING])
     v0 = float(np.hypot(ego[VX], ego[VY]))
