@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import lightning as L
 import numpy as np
 
 from sparq.dataset.schema import encode_group
@@ -119,3 +120,38 @@ def write_dataset(out_dir: Path, groups: dict[str, int] | None = None, groups_pe
                    "samples": sum(s["num_samples"] for s in shards if s["split"] == sp)} for sp in groups}
     (out_dir / "manifest.json").write_text(json.dumps({"shards": shards, "splits": splits}, indent=1))
     return out_dir
+
+
+
+class RecordPredictions(L.Callback):
+    """Test callback (``+callbacks.record._target_=model_data.RecordPredictions``): the classes
+    that the module predicts for every valid plan of the last validation epoch and of the test
+    batches, with the true classes, so that a test can recompute the logged metrics itself."""
+
+    last: RecordPredictions | None = None
+
+    def __init__(self) -> None:
+        self.seen: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"val": [], "test": []}
+        RecordPredictions.last = self
+
+    def _record(self, stage: str, trainer: L.Trainer, pl_module: L.LightningModule, batch: dict) -> None:
+        if trainer.sanity_checking:
+            return
+        cls, _ = pl_module.predict_plans(batch)
+        mask = batch["plans_mask"]
+        self.seen[stage].append((cls[mask].cpu().numpy(), batch["cls"][mask].cpu().numpy()))
+
+    def on_validation_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.sanity_checking:
+            self.seen["val"] = []
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        self._record("val", trainer, pl_module, batch)
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        self._record("test", trainer, pl_module, batch)
+
+    def classes(self, stage: str) -> tuple[np.ndarray, np.ndarray]:
+        """(predicted, true) classes of the stage's valid plans."""
+        return (np.concatenate([p for p, _ in self.seen[stage]]),
+                np.concatenate([t for _, t in self.seen[stage]]))

@@ -183,7 +183,12 @@ def test_route_follows_successors_from_the_ego_lane(source: SyntheticSource) -> 
         for a, b in zip(r[:-1], r[1:]):
             assert b in m.successors(int(a))
         match = LaneIndex(m).lookup(scene.ego[-1:, :2], scene.ego[-1:, HEADING], max_offset=2.0)
-        assert match.lane[0] == r[0] or int(match.lane[0]) in set(m.lane_left[r[0]:r[0] + 1]) | set(m.lane_right[r[0]:r[0] + 1])
+        on = int(match.lane[0])
+        # The route starts at the ego's lane (or, mid lane change, at a neighbour of it); an ego
+        # on no lane (-1) or a missing neighbour (-1) never counts as a match.
+        neighbours = {int(m.lane_left[r[0]]), int(m.lane_right[r[0]])} - {-1}
+        assert on >= 0, f"seed {seed}: the ego at t0 is on no lane"
+        assert on == r[0] or on in neighbours, f"seed {seed}: ego on lane {on}, route starts at {r[0]}"
         st = scene_stats(scene)
         assert st.route_length_ahead >= 5.0 * st.ego_speed
         turned += any(m.lane_is_connector[int(x)] for x in r)

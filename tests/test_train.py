@@ -14,8 +14,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
-from model_data import write_dataset
+from model_data import RecordPredictions, write_dataset
 from omegaconf import DictConfig, open_dict
+from sklearn.metrics import f1_score
 
 from sparq.config import ConfigError
 from sparq.models.train import train
@@ -23,6 +24,7 @@ from sparq.models.train import train
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
 EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+RECORD = "+callbacks.record._target_=model_data.RecordPredictions"
 SMALL = ["data.batch_size=4", "data.eval_batch_size=8", "data.num_workers=0", "data.plans_per_sample=16",
          "model.net.d_model=32", "model.net.num_heads=4"]
 
@@ -46,9 +48,12 @@ def make_cfg(overrides: list[str], out: Path) -> DictConfig:
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 def test_every_experiment_runs_fast_dev_run(experiment, dataset, tmp_path):
-    cfg = make_cfg([f"+experiment={experiment}", "+debug=fdr", f"data.dir={dataset}", *SMALL], tmp_path)
+    cfg = make_cfg([f"+experiment={experiment}", "+debug=fdr", f"data.dir={dataset}", *SMALL, RECORD], tmp_path)
     value = train(cfg)
-    assert 0.0 <= value <= 1.0  # val/f1_macro
+    # the returned value is the macro F1 of the validation plans, recomputed from the predictions
+    pred, true = RecordPredictions.last.classes("val")
+    assert len(true) > 0
+    assert value == pytest.approx(f1_score(true, pred, average="macro"), abs=1e-6)
 
 
 def test_experiments_set_what_they_promise(tmp_path):
@@ -81,16 +86,50 @@ def test_model_options_instantiate_and_run(backbone, head, dataset, tmp_path):
     assert ((cls >= 0) & (cls <= 2)).all() and torch.allclose(probs.sum(-1), torch.ones(()))
 
 
-@pytest.mark.parametrize("trainer", sorted(p.stem for p in (CONF / "trainer").glob("*.yaml")))
+# What each trainer option promises: (accelerator, devices, precision, strategy, DDP settings).
+# GPU options are checked on a CPU by instantiating them with the accelerator (and the device
+# count, which a CPU cannot honour for "all GPUs") swapped to the CPU: everything else is theirs.
+TRAINER_OPTIONS = {
+    "cpu": ("cpu", 1, "32-true", "SingleDeviceStrategy", None),
+    "default": ("cpu", 1, "32-true", "SingleDeviceStrategy", None),
+    "gpu": ("gpu", 1, "bf16-mixed", "SingleDeviceStrategy", None),
+    "ddp": ("gpu", -1, "bf16-mixed", "DDPStrategy", None),
+    "ddp_cpu": ("cpu", 2, "32-true", "DDPStrategy", "gloo"),
+}
+
+
+def test_every_trainer_option_is_listed():
+    assert sorted(TRAINER_OPTIONS) == sorted(p.stem for p in (CONF / "trainer").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("trainer", sorted(TRAINER_OPTIONS))
 def test_trainer_options(trainer, tmp_path):
+    accelerator, devices, precision, strategy, backend = TRAINER_OPTIONS[trainer]
     cfg = make_cfg([f"trainer={trainer}", "logger=none"], tmp_path)
-    if cfg.trainer.accelerator == "gpu" and not torch.cuda.is_available():
-        assert cfg.trainer.devices != 0
-        pytest.skip("no GPU here: composed only")
-    t = hydra.utils.instantiate(cfg.trainer, logger=False, enable_checkpointing=False)
-    assert t.max_epochs == cfg.trainer.max_epochs
-    if trainer == "ddp_cpu":
-        assert t.num_devices == 2 and type(t.strategy).__name__ == "DDPStrategy"
+    assert cfg.trainer.accelerator == accelerator and cfg.trainer.devices == devices
+    assert cfg.trainer.precision == precision  # (Lightning turns 16-mixed into bf16-mixed on a CPU)
+    on_cpu = {"accelerator": "cpu", "devices": 2 if strategy == "DDPStrategy" else 1} if accelerator == "gpu" else {}
+    t = hydra.utils.instantiate(cfg.trainer, logger=False, enable_checkpointing=False, **on_cpu)
+    assert type(t.accelerator).__name__ == "CPUAccelerator"
+    assert t.num_devices == (devices if not on_cpu else on_cpu["devices"])
+    assert t.precision == precision and type(t.strategy).__name__ == strategy
+    assert t.max_epochs == 10 and t.gradient_clip_val == 1.0  # trainer/default.yaml, shared by all
+    if strategy == "DDPStrategy":
+        # evaluation shards are split unevenly across ranks: no per-step collective may run
+        assert t.strategy._ddp_kwargs == {"forward_sync_buffers": False, "find_unused_parameters": False}
+        if backend:
+            assert t.strategy._process_group_backend == backend
+
+
+# The objects each option of the logger and callbacks groups builds (class names, sorted).
+GROUP_OPTIONS = {
+    "logger": {"csv": ["CSVLogger"], "none": [], "wandb": ["CSVLogger", "WandbLogger"]},
+    "callbacks": {
+        "default": sorted(["ModelCheckpoint", "ModelCheckpoint", "EarlyStopping", "LearningRateMonitor",
+                           "TQDMProgressBar", "PlotValidationScenes", "WandbCheckpointArtifacts", "DataThroughput"]),
+        "minimal": ["ModelCheckpoint", "ModelCheckpoint", "TQDMProgressBar"],
+    },
+}
 
 
 @pytest.mark.parametrize("group,options", [
@@ -106,9 +145,14 @@ def test_group_options_instantiate(group, options, dataset, tmp_path):
             assert hydra.utils.instantiate(node).batches_per_epoch(1) >= 1
             continue
         objs = [hydra.utils.instantiate(v) for v in (node or {}).values() if v is not None]
-        assert all(o is not None for o in objs)
-        if group == "logger" and option == "wandb":
-            assert {type(o).__name__ for o in objs} == {"WandbLogger", "CSVLogger"}
+        assert sorted(type(o).__name__ for o in objs) == GROUP_OPTIONS[group][option], option
+        for o in objs:
+            if type(o).__name__ in ("ModelCheckpoint", "EarlyStopping") and o.monitor is not None:
+                assert o.monitor == "val/f1_macro" and o.mode == "max"  # the optimised metric
+            if type(o).__name__ == "ModelCheckpoint":
+                assert Path(o.dirpath) == tmp_path / "checkpoints"
+            if type(o).__name__ == "CSVLogger":
+                assert Path(o.save_dir) == tmp_path
 
 
 @pytest.mark.parametrize("debug", sorted(p.stem for p in (CONF / "debug").glob("*.yaml")))
@@ -118,9 +162,30 @@ def test_debug_options_compose(debug, tmp_path):
 
 
 def test_hparams_search_composes(tmp_path):
-    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
-    cfg = make_cfg(["+hparams_search=optuna"], tmp_path)
+    cfg = make_cfg(["+hparams_search=optuna"], tmp_path)  # the sweeper comes with the dev extras
+    assert cfg.hydra.sweeper._target_.endswith("OptunaSweeper")
     assert cfg.hydra.sweeper.direction == "maximize" and cfg.optimized_metric == "val/f1_macro"
+
+
+def test_optuna_sweep_runs_trials_and_reports_the_best(dataset, tmp_path):
+    import csv
+
+    import yaml
+
+    _run(["+experiment=quickstart", "+hparams_search=optuna", "hydra.sweeper.n_trials=2", "+debug=limit",
+          f"data.dir={dataset}", "data.train_batches_per_epoch=1", "trainer.max_epochs=1", "test=false",
+          "callbacks.plot_scenes=null", f"hydra.sweep.dir={tmp_path}", *SMALL[:-2]], tmp_path)
+    values, params = [], []
+    for job in (tmp_path / "0", tmp_path / "1"):
+        rows = list(csv.DictReader((job / "csv" / "version_0" / "metrics.csv").open()))
+        values.append([float(r["val/f1_macro"]) for r in rows if r.get("val/f1_macro")][-1])
+        params.append(yaml.safe_load((job / ".hydra" / "overrides.yaml").read_text()))
+    result = yaml.safe_load((tmp_path / "optimization_results.yaml").read_text())
+    assert result["best_value"] == pytest.approx(max(values), abs=1e-6)  # direction: maximize
+    best = params[int(max(range(2), key=lambda i: values[i]))]
+    assert {f"{k}={v}" for k, v in result["best_params"].items()} <= set(best)
+    assert 1e-4 <= result["best_params"]["model.optimizer.lr"] <= 3e-3
+    assert result["best_params"]["model.net.d_model"] in (32, 64, 128)
 
 
 def test_resuming_from_last_checkpoint_continues_the_step_count(dataset, tmp_path):

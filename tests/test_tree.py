@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 
 import numpy as np
 import pytest
@@ -675,13 +674,8 @@ def test_config_changes_the_tree():
 
 
 def _synthetic_source():
-    if importlib.util.find_spec("sparq.scenes.synthetic") is None:
-        pytest.skip("sparq.scenes.synthetic is not available yet")
     from hydra.utils import instantiate
-    try:
-        return instantiate(load_conf("generator/synthetic"))
-    except Exception as e:  # noqa: BLE001 - the source is another module's work in progress
-        pytest.skip(f"the synthetic source cannot be instantiated: {e}")
+    return instantiate(load_conf("generator/synthetic"))  # a failure to build it is a failure
 
 
 # From (near) standstill the cubic edges cannot move sideways within the curvature limit (the

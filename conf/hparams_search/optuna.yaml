@@ -1,7 +1,7 @@
 # @package _global_
 # Hyper-parameter search with Optuna (TPE), maximising val/f1_macro:
 #   python train.py +experiment=quickstart +hparams_search=optuna
-# Needs the sweeper plugin: pip install hydra-optuna-sweeper==1.3.0 "optuna<3"
+# The sweeper plugin (hydra-optuna-sweeper 1.3.0, optuna<3) comes with the dev extras (make setup)
 # (with persistent storage also "sqlalchemy<2" and an older alembic).
 defaults:
   - override /hydra/sweeper: optuna
