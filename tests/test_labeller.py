@@ -12,8 +12,10 @@ from sparq.planning.plans import Plans
 from sparq.planning.predict import predict_agents, scene_states_at_t0
 from sparq.planning.reward import CRITICAL, SAFE
 from sparq.planning.rules import COLLISION, rule_robustness
+from sparq.planning.tree import TreeConfig, build_tree
 from sparq.scene.model import VEHICLE
 from sparq.scenes.handmade import make_scene, straight_road
+from sparq.scenes.synthetic import SyntheticSource
 
 CFG = default_config()
 
@@ -63,7 +65,11 @@ def _traffic(seed=0, n=10):
 def test_incremental_relabelling_equals_full_relabelling():
     sc, plans = _traffic()
     lab = Labeller(sc, plans)
-    np.testing.assert_array_equal(lab.labels().robustness, label_plans(sc, plans).robustness)
+    # the cached labeller against the one-shot fast rules and the reference
+    np.testing.assert_allclose(lab.labels().robustness, rule_robustness(sc, plans, lab.futures, CFG.rules),
+                               atol=1e-12)
+    err = np.abs(lab.labels().robustness - reference.rule_robustness(sc, plans, lab.futures, CFG.rules))
+    assert (err <= reference.fast_path_tolerance(CFG.rules)).all(), err.max(axis=0)
     for i in (0, sc.num_agents - 1):
         inc = lab.without_agent(i)
         full = label_plans(sc.remove_agent(i), plans)
@@ -86,14 +92,13 @@ def test_incremental_relabelling_equals_full_relabelling():
 
 
 def test_tree_plans_stopped_car_and_free_left_lane():
-    tree = pytest.importorskip("sparq.planning.tree")
-    tcfg = tree.TreeConfig.from_conf(load_conf("planner/tree"))
+    tcfg = TreeConfig.from_conf(load_conf("planner/tree"))
     sc = stopped_car_scene()
-    plans = tree.build_tree(sc, tcfg)
+    plans = build_tree(sc, tcfg)
     lab = label_plans(sc, plans)
     cs = plans.constant_speed_plan
     assert cs >= 0 and lab.cls[cs] == CRITICAL
-    stopping = plans.stopping(0.1) if hasattr(plans, "stopping") else plans.mask
+    stopping = plans.stopping(0.1)
     assert stopping.any() and lab.reward[stopping].max() >= 150.0  # the best stopping plan is not Critical
     lane_change = plans.mask & (np.abs(plans.traj[:, -1, 1] - 3.5) < 1.0)
     assert lane_change.any() and (lab.cls[lane_change] != CRITICAL).any()
@@ -101,48 +106,63 @@ def test_tree_plans_stopped_car_and_free_left_lane():
 
 
 def _synthetic_cases(seeds):
-    synthetic = pytest.importorskip("sparq.scenes.synthetic")
-    tree = pytest.importorskip("sparq.planning.tree")
-    if not hasattr(synthetic, "SyntheticSource"):
-        pytest.skip("synthetic source not available")
-    src = synthetic.SyntheticSource.from_conf(load_conf("generator/synthetic"))
-    tcfg = tree.TreeConfig.from_conf(load_conf("planner/tree"))
+    src = SyntheticSource.from_conf(load_conf("generator/synthetic"))
+    tcfg = TreeConfig.from_conf(load_conf("planner/tree"))
     for seed in seeds:
         sc = src.scene(seed)
-        yield sc, tree.build_tree(sc, tcfg)
+        yield sc, build_tree(sc, tcfg)
 
 
-def _check_against_reference(sc, plans, max_agents=2):
-    """Fast vs reference on all plans; the collision rule on the (at most) ``max_agents`` agents
-    that come closest to any plan (both implementations get the same agents)."""
-    traj = plans.traj[plans.mask]
-    fut = predict_agents(sc, CFG.predictor)
-    lab = Labeller(sc, plans, CFG, futures=fut)
-    closest = np.argsort(lab.columns.min(axis=0, initial=np.inf))[:max_agents] if sc.num_agents else np.zeros(0, int)
-    keep = np.zeros(sc.num_agents, bool)
-    keep[closest] = True
-    sub = sc.replace(agents=sc.agents[keep], agents_valid=sc.agents_valid[keep],
-                     agents_type=sc.agents_type[keep], agents_id=sc.agents_id[keep])
-    fast = rule_robustness(sub, traj, fut[keep], CFG.rules)
-    ref = reference.rule_robustness(sub, traj, fut[keep], CFG.rules)
-    np.testing.assert_allclose(fast, ref, atol=1e-4)
-    np.testing.assert_array_equal(reference.classify(reference.reward(ref, CFG.reward), CFG.reward),
-                                  lab.for_scene(sub, futures=fut[keep]).labels().cls[plans.mask])
-    # the full labeller's collision column of a kept agent equals the subset's
-    if keep.any():
-        np.testing.assert_allclose(lab.columns[:, keep].min(axis=1), fast[:, COLLISION], atol=1e-12)
+# Gaps narrower than 2 x 5 mm between touching lane strips are no gaps: 1 m chords of
+# concentric arcs leave sub-millimetre slivers that no raster cell can resolve.
+REF_GAP = 0.005
+PLANS_PER_SCENE = 32  # the reference is slow: a random subset of each tree (and its candidate)
 
 
-def test_fast_matches_reference_on_synthetic_scenes():
-    for sc, plans in _synthetic_cases(range(12)):
-        _check_against_reference(sc, plans)
+def assert_labels_match_reference(sc, plans, lab, fut, rng, num_plans=PLANS_PER_SCENE):
+    """The labeller's labels ``lab`` of ``plans`` on ``sc`` against the reference's, on every agent
+    and a random subset of the plans (with the candidate): each rule within
+    :func:`reference.fast_path_tolerance`, every per-agent collision column, and the reward and
+    class wherever the tolerance cannot change them."""
+    valid = np.flatnonzero(plans.mask)
+    pick = np.union1d(rng.choice(valid, min(num_plans, len(valid)), replace=False), [lab.candidate])
+    ref = reference.label_plans(sc, plans.traj[pick], fut, CFG.rules, CFG.reward, gap=REF_GAP)
+    tol = reference.fast_path_tolerance(CFG.rules)
+    err = np.abs(lab.robustness[pick] - ref.robustness)
+    assert (err <= tol).all(), f"seed {sc.seed}: worst |fast - reference| per rule {err.max(axis=0)}"
+    np.testing.assert_allclose(lab.collision_per_agent[pick], ref.collision_per_agent, atol=tol[COLLISION], rtol=0)
+    # With every rule's sign settled (|rho| > tol), the reward can move by at most sum(scale * tol) / 7.
+    settled = (np.abs(ref.robustness) > tol).all(axis=1)
+    slack = float(np.dot(CFG.reward.scales, tol)) / len(tol)
+    assert np.all(np.abs(lab.reward[pick] - ref.reward)[settled] <= slack + 1e-9)
+    away = settled & (np.abs(ref.reward - CFG.reward.safe_above) > slack) & (
+        np.abs(ref.reward - CFG.reward.critical_below) > slack)
+    np.testing.assert_array_equal(lab.cls[pick][away], ref.cls[away])
+    # the labeller's candidate (the best of all plans) is the best of the subset, up to the slack
+    c = int(np.searchsorted(pick, lab.candidate))
+    assert ref.reward[c] >= ref.reward.max() - 2 * slack
+    return settled.mean(), away.mean()
+
+
+def _check_scenes(seeds, num_plans=PLANS_PER_SCENE):
+    shares = []
+    for sc, plans in _synthetic_cases(seeds):
+        fut = predict_agents(sc, CFG.predictor)
+        lab = Labeller(sc, plans, CFG, futures=fut).labels()  # the generator's path, all agents
+        shares.append(assert_labels_match_reference(sc, plans, lab, fut, np.random.default_rng(sc.seed), num_plans))
+    settled, away = np.mean(shares, axis=0)
+    assert settled > 0.8 and away > 0.8  # the classes were compared on most plans
+
+
+@pytest.mark.parametrize("seeds", [range(0, 20), range(20, 40)])
+def test_fast_matches_reference_on_40_synthetic_scenes_all_agents(seeds):
+    _check_scenes(seeds)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("chunk", range(10))
 def test_fast_matches_reference_on_500_synthetic_scenes(chunk):
-    for sc, plans in _synthetic_cases(range(1000 + 50 * chunk, 1000 + 50 * (chunk + 1))):
-        _check_against_reference(sc, plans)
+    _check_scenes(range(1000 + 50 * chunk, 1000 + 50 * (chunk + 1)), num_plans=64)
 
 
 def test_planning_and_labelling_do_not_keep_maps_alive():

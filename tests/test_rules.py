@@ -292,7 +292,6 @@ def test_distinct_states_and_shared_prefixes_change_nothing():
 
 
 def test_route_projection_is_exact_whatever_the_grid_cell():
-    from sparq.planning.reference import _project
     from sparq.planning.rules import route_frame
     from sparq.scene import MapData
     a = np.linspace(0.0, 3.0, 80)
@@ -302,7 +301,7 @@ def test_route_projection_is_exact_whatever_the_grid_cell():
     rng = np.random.default_rng(4)
     pts = np.concatenate([bend[rng.integers(0, 80, 3000)] + rng.uniform(-8.0, 8.0, (3000, 2)),
                           rng.uniform(-400.0, 400.0, (200, 2))])  # some far outside the route
-    ref = np.array(_project(route_frame(sc, CFG), pts))
+    ref = np.stack(reference.RouteLine.build(m, sc.route, CFG.route_extension).project(pts), 1)  # shapely
     for cell in (0.3, 2.0, 50.0):
         rf = route_frame(sc, RuleConfig.from_conf(load_conf("planner/rules", **{"route.projection_cell": cell})))
         np.testing.assert_allclose(np.stack(rf.project(pts), 1), ref, atol=1e-9)

@@ -1,27 +1,43 @@
-"""Plain, loop-based reference of the seven rules and the reward (slow; for tests and benchmarks).
+"""Plain reference of the seven rules and the reward (slow; for tests and benchmarks).
 
-It computes exactly the definitions of :mod:`sparq.planning.rules` and
-:mod:`sparq.planning.reward` -- the same clip, the same exact box-box signed distance, the same
-rear-end rule, the same route polyline and drivable-area raster (the map's geometric definitions)
--- but plainly: loops over plans, steps, agents and corners; box distances by the separating-axis
-test and vertex-to-edge distances over the box polygons; route projections by brute force over
-every segment of the route polyline as joined and extended, before the fast path splits its
-segments (:func:`sparq.scene.geometry.project_to_polyline`). Nothing is pruned except
-agent steps whose centres are so far apart that the boxes' circumscribed circles are more than
-``clip`` apart (their distance is then clipped to ``clip`` by definition).
+It computes the definitions of :mod:`sparq.planning.rules` and :mod:`sparq.planning.reward`
+from the scene alone, sharing none of the fast path's geometry:
+
+- its own route: the route's lane centerlines joined (duplicate joints and zero-length
+  segments dropped) and extended straight by ``route.extension`` m at both ends, as a shapely
+  ``LineString``; points are projected with shapely (``line_locate_point``: the exact nearest
+  point) and the route heading is interpolated between vertex tangents (the mean direction of
+  the two segments at a vertex), as the rules define it;
+- exact polygons instead of the raster for the drivable area: every lane strip is the set of
+  points within half the lane width of its centerline with flat ends (a shapely buffer), united
+  with the map's area polygons; the margin of a point is its exact distance to the boundary of
+  that union, positive inside. Gaps narrower than ``gap`` m between touching strips (the chords
+  of concentric arcs leave sub-millimetre slivers) are closed first when ``gap > 0``;
+- its own agent sizes (length and width at each agent's last valid history step);
+- box distances from shapely where the boxes are apart, the penetration depth (the smallest
+  overlap on the four edge normals) where they overlap; only (plan, agent, step) triples whose
+  centres are so far apart that the boxes' circumscribed circles are more than ``clip`` apart
+  are skipped (their distance is clipped to ``clip`` by definition); the first contact and the
+  rear-end waiver plainly per plan. :func:`box_signed_distance` is the scalar loop version.
+
+The fast path reads the drivable area from a raster of ``offroad.raster_resolution`` m cells
+(:class:`sparq.scene.geometry.DrivableArea`), so its offroad value may differ from the exact one
+here by up to :func:`raster_error_bound`; every other rule agrees to floating-point noise
+(:func:`fast_path_tolerance`). The agents' futures are an input (the predictor's).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY
 from sparq.planning.reward import CRITICAL, RISKY, SAFE, RewardConfig
-from sparq.planning.rules import NUM_RULES, RouteFrame, RuleConfig, agent_sizes, drivable_area_for, route_frame
-from sparq.scene.geometry import DrivableArea, project_to_polyline
-from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, Scene
+from sparq.planning.rules import NUM_RULES, OFFROAD, RuleConfig
+from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene
 
 
 def _wrap(a: float) -> float:
@@ -72,9 +88,54 @@ def box_signed_distance(a: tuple, b: tuple) -> float:
     return gap
 
 
+def agent_sizes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """``[A, 2]`` (length, width) of each agent at its last valid history step and ``[A]``
+    whether it counts (valid at some step), by a plain loop."""
+    A, H = scene.agents.shape[:2]
+    sizes, active = np.zeros((A, 2)), np.zeros(A, bool)
+    for a in range(A):
+        for h in range(H - 1, -1, -1):
+            if scene.agents_valid[a, h]:
+                sizes[a] = scene.agents[a, h, LENGTH], scene.agents[a, h, WIDTH]
+                active[a] = True
+                break
+    return sizes, active
+
+
+def _corners(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: float, width: float) -> np.ndarray:
+    """``[M, 4, 2]`` corners of boxes (the order of :func:`box_corners`)."""
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    lx = 0.5 * length * np.array([1.0, -1.0, -1.0, 1.0])
+    ly = 0.5 * width * np.array([1.0, 1.0, -1.0, -1.0])
+    return np.stack([x[:, None] + c * lx - s * ly, y[:, None] + s * lx + c * ly], axis=-1)
+
+
+def _box_distances(ego: np.ndarray, ego_heading: np.ndarray, agent: np.ndarray,
+                   agent_heading: np.ndarray) -> np.ndarray:
+    """Signed distance of box pairs given by corners ``[M, 4, 2]``: shapely's polygon distance
+    where they are apart, minus the penetration depth (the smallest overlap of their projections
+    on the four edge normals) where they touch or overlap."""
+    gap = shapely.distance(shapely.polygons(ego), shapely.polygons(agent))
+    out = gap.copy()
+    touch = np.flatnonzero(gap <= 0)
+    if len(touch):
+        depth = np.full(len(touch), np.inf)
+        for h in (ego_heading[touch], ego_heading[touch] + 0.5 * np.pi, agent_heading[touch],
+                  agent_heading[touch] + 0.5 * np.pi):
+            axis = np.stack([np.cos(h), np.sin(h)], axis=-1)[:, None, :]
+            pa, pb = (ego[touch] * axis).sum(-1), (agent[touch] * axis).sum(-1)  # [M, 4]
+            overlap = np.minimum(pa.max(1) - pb.min(1), pb.max(1) - pa.min(1))
+            depth = np.minimum(depth, overlap)
+        out[touch] = -depth
+    return out
+
+
 def collision_per_agent(traj: np.ndarray, ego_size: tuple[float, float], futures: np.ndarray,
                         sizes: np.ndarray, active: np.ndarray, cfg: RuleConfig) -> np.ndarray:
-    """``[N, A]`` collision robustness, plainly (see :func:`sparq.planning.rules.collision_per_agent`)."""
+    """``[N, A]`` collision robustness (see :func:`sparq.planning.rules.collision_per_agent`):
+    box distances of every (plan, step) whose boxes can come within ``clip`` (the centres within
+    ``clip`` plus both circumradii; the others count as ``clip``), then plainly per plan the
+    first contact, the rear-end waiver and the minimum."""
     N, T = traj.shape[0], traj.shape[1] - 1
     A = len(futures)
     el, ew = ego_size
@@ -84,88 +145,214 @@ def collision_per_agent(traj: np.ndarray, ego_size: tuple[float, float], futures
         if not active[a] or al <= 0 or aw <= 0:
             continue
         reach = 0.5 * math.hypot(el, ew) + 0.5 * math.hypot(al, aw)
+        ex, ey, eh = traj[:, 1:, PX], traj[:, 1:, PY], traj[:, 1:, PHEADING]  # [N, T]
+        ax, ay, ah = (np.broadcast_to(futures[a, :, k][None], (N, T)) for k in range(3))
+        dist = np.full((N, T), cfg.clip)
+        near = np.hypot(ax - ex, ay - ey) - reach < cfg.clip
+        if not near.any():
+            continue
+        dist[near] = _box_distances(_corners(ex[near], ey[near], eh[near], el, ew), eh[near],
+                                    _corners(ax[near], ay[near], ah[near], al, aw), ah[near])
         for n in range(N):
-            dists = []
-            first_contact = None
-            for t in range(T):
-                ex, ey, eh = traj[n, t + 1, PX], traj[n, t + 1, PY], traj[n, t + 1, PHEADING]
-                ax, ay, ah = futures[a, t, 0], futures[a, t, 1], futures[a, t, 2]
-                if math.hypot(ax - ex, ay - ey) - reach >= cfg.clip:
-                    d = cfg.clip  # the boxes are at least clip apart
-                else:
-                    d = box_signed_distance((ex, ey, eh, el, ew), (ax, ay, ah, al, aw))
-                dists.append(d)
-                if first_contact is None and d <= 0:
-                    first_contact = t
+            dists = list(dist[n])
+            first_contact = next((t for t in range(T) if dists[t] <= 0), None)
             if cfg.ignore_rear_end and first_contact is not None:
                 t = first_contact
-                ex, ey, eh = traj[n, t + 1, PX], traj[n, t + 1, PY], traj[n, t + 1, PHEADING]
-                ax, ay, ah = futures[a, t, 0], futures[a, t, 1], futures[a, t, 2]
-                along = math.cos(eh) * (ax - ex) + math.sin(eh) * (ay - ey)
-                beside = math.cos(eh) * (ay - ey) - math.sin(eh) * (ax - ex)
-                if (along < -0.5 * el and abs(beside) <= cfg.rear_end_max_lateral_offset
-                        and abs(_wrap(ah - eh)) < cfg.rear_end_max_heading_diff):
+                along = math.cos(eh[n, t]) * (ax[n, t] - ex[n, t]) + math.sin(eh[n, t]) * (ay[n, t] - ey[n, t])
+                if along < -0.5 * el and abs(_wrap(ah[n, t] - eh[n, t])) < cfg.rear_end_max_heading_diff:
                     dists = dists[:first_contact]
             value = min(dists) if dists else cfg.clip
             out[n, a] = max(-cfg.clip, min(cfg.clip, value))
     return out
 
 
-def _project(rf: RouteFrame, points: np.ndarray) -> list[tuple[float, float, float]]:
-    """(s, d, route heading) of each point ``[M, 2]``, brute force over every segment of the route
-    polyline as joined and extended."""
-    poly, cum, heading = rf.poly, rf.cum, rf.vertex_heading
-    pr = project_to_polyline(points, poly)
-    out = []
-    for seg, t, d in zip(pr.segment, pr.t, pr.d):
-        s = cum[seg] + t * (cum[seg + 1] - cum[seg])
-        h0, h1 = heading[seg], heading[seg + 1]
-        out.append((float(s), float(d), _wrap(h0 + _wrap(h1 - h0) * float(t))))
-    return out
+# ---------------------------------------------------------------------------------------------
+# route
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class RouteLine:
+    """The route as one extended polyline; arc length ``s`` is measured from the route start."""
+
+    xy: np.ndarray  # [P, 2] vertices, extensions included
+    cum: np.ndarray  # [P] arc length of each vertex from the route start (negative before it)
+    vertex_heading: np.ndarray  # [P]
+    line: shapely.LineString
+    extension: float
+    lanes: list[int]
+    lane_start_s: list[float]  # arc length of each route lane's first point
+    lane_end_s: list[float]  # arc length of each route lane's last point (its stop line)
+    speed_limit: list[float]
+
+    @classmethod
+    def build(cls, m: MapData, route: np.ndarray, extension: float) -> RouteLine:
+        points: list[tuple[float, float]] = []
+        first: list[int] = []
+        last: list[int] = []
+        for lane in route:
+            lane_points = [(float(x), float(y)) for x, y in m.lane(int(lane))]
+            if points and math.dist(points[-1], lane_points[0]) < 1e-6:
+                first.append(len(points) - 1)  # joined: the lane starts at the joint
+                lane_points = lane_points[1:]
+            else:
+                first.append(len(points))
+            points += lane_points
+            last.append(len(points) - 1)
+        # zero-length segments are dropped (a lane's points keep their positions)
+        keep, index = [], []
+        for i, p in enumerate(points):
+            if keep and math.dist(keep[-1], p) <= 1e-9:
+                index.append(len(keep) - 1)
+                continue
+            index.append(len(keep))
+            keep.append(p)
+        if len(keep) < 2:
+            raise ValueError("the scene's route has fewer than two distinct points")
+        cum = [0.0]
+        for a, b in zip(keep[:-1], keep[1:]):
+            cum.append(cum[-1] + math.dist(a, b))
+
+        def unit(a, b):
+            d = math.dist(a, b)
+            return ((b[0] - a[0]) / d, (b[1] - a[1]) / d)
+
+        u0, u1 = unit(keep[0], keep[1]), unit(keep[-2], keep[-1])
+        before = (keep[0][0] - extension * u0[0], keep[0][1] - extension * u0[1])
+        after = (keep[-1][0] + extension * u1[0], keep[-1][1] + extension * u1[1])
+        xy = np.array([before, *keep, after]) if extension > 0 else np.array(keep)
+        cum_all = np.array([-extension, *cum, cum[-1] + extension]) if extension > 0 else np.array(cum)
+        seg = [math.atan2(b[1] - a[1], b[0] - a[0]) for a, b in zip(xy[:-1], xy[1:])]
+        vh = []
+        for i in range(len(xy)):
+            h_in, h_out = seg[max(i - 1, 0)], seg[min(i, len(seg) - 1)]
+            vh.append(math.atan2(math.sin(h_in) + math.sin(h_out), math.cos(h_in) + math.cos(h_out)))
+        return cls(xy=xy, cum=cum_all, vertex_heading=np.array(vh), line=shapely.LineString(xy),
+                   extension=float(extension) if extension > 0 else 0.0, lanes=[int(r) for r in route],
+                   lane_start_s=[cum[index[i]] for i in first], lane_end_s=[cum[index[i]] for i in last],
+                   speed_limit=[float(m.lane_speed_limit[int(r)]) for r in route])
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arc length, signed lateral offset (left positive) and route heading of points ``[M, 2]``
+        at their nearest point on the route."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        geoms = shapely.points(pts)
+        along = shapely.line_locate_point(self.line, geoms)  # from the first (extension) vertex
+        dist = shapely.distance(self.line, geoms)
+        s = along + self.cum[0]
+        seg = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.xy) - 2)
+        a, b = self.xy[seg], self.xy[seg + 1]
+        t = np.clip((s - self.cum[seg]) / (self.cum[seg + 1] - self.cum[seg]), 0.0, 1.0)
+        cross = (b[:, 0] - a[:, 0]) * (pts[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (pts[:, 0] - a[:, 0])
+        d = np.where(cross >= 0, dist, -dist)
+        h0, h1 = self.vertex_heading[seg], self.vertex_heading[seg + 1]
+        heading = np.array([_wrap(x + _wrap(y - x) * w) for x, y, w in zip(h0, h1, t)])
+        return s, d, heading
+
+    def lane_at(self, s: float) -> int:
+        """Position in the route of the lane at arc length ``s`` (the last lane starting at or
+        before it; the first lane before the route start)."""
+        k = 0
+        for j, start in enumerate(self.lane_start_s):
+            if start <= s:
+                k = j
+        return k
 
 
-def _route_lane(rf: RouteFrame, s: float) -> int:
-    k = 0
-    for j in range(len(rf.lanes)):
-        if rf.lane_start_s[j] <= s:
-            k = j
-    return k
+# ---------------------------------------------------------------------------------------------
+# drivable area
+# ---------------------------------------------------------------------------------------------
+def drivable_polygon(m: MapData, gap: float = 0.0) -> shapely.Geometry:
+    """The drivable area as one exact (multi)polygon: the union of every lane strip (points
+    within half the lane width of the centerline, flat ends) and every area polygon of at least
+    3 vertices; with ``gap > 0`` gaps narrower than ``2 gap`` are closed (a morphological closing)."""
+    parts = []
+    for i in range(m.num_lanes):
+        c = m.lane(i)
+        if len(c) >= 2:
+            parts.append(shapely.LineString(c).buffer(0.5 * float(m.lane_width[i]), cap_style="flat"))
+    for k in range(len(m.area_offsets) - 1):
+        ring = m.area_xy[m.area_offsets[k]:m.area_offsets[k + 1]]
+        if len(ring) >= 3:
+            parts.append(shapely.make_valid(shapely.Polygon(ring)))
+    area = shapely.union_all(parts)
+    if gap > 0:
+        area = area.buffer(gap, join_style="mitre").buffer(-gap, join_style="mitre")
+    return area
 
 
-def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig,
-              drivable: DrivableArea | None = None) -> np.ndarray:
+class ExactMargin:
+    """Signed distance (m, positive inside) of points to the boundary of a drivable polygon,
+    clipped to ``+-clip``: the nearest boundary segment from an R-tree, the side from the
+    polygon itself."""
+
+    def __init__(self, area: shapely.Geometry, clip: float) -> None:
+        self.area = area
+        shapely.prepare(area)
+        xy, ring = shapely.get_coordinates(shapely.get_parts(area.boundary), return_index=True)
+        same = ring[1:] == ring[:-1]
+        self.segments = shapely.linestrings(np.stack([xy[:-1][same], xy[1:][same]], axis=1))
+        self.tree = shapely.STRtree(self.segments)
+        self.clip = float(clip)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        geoms = shapely.points(pts)
+        _, dist = self.tree.query_nearest(geoms, return_distance=True, all_matches=False)
+        inside = shapely.contains_xy(self.area, pts[:, 0], pts[:, 1])
+        return np.clip(np.where(inside, dist, -dist), -self.clip, self.clip)
+
+
+def raster_error_bound(resolution: float) -> float:
+    """How far the fast path's drivable-area margin can lie from the exact one, from the
+    raster's construction (:class:`sparq.scene.geometry.DrivableArea`): a cell is inside when
+    its centre is; a centre's value, the distance to the nearest centre of the other kind less
+    half a cell, lies within ``[-h/2, (sqrt 2 - 1/2) h]`` of its exact signed distance (that
+    centre is no nearer than the boundary, and one lies within ``sqrt 2 h`` beyond it); bilinear
+    interpolation of a 1-Lipschitz function adds at most ``h / sqrt 2``. In all
+    ``(3 / sqrt 2 - 1/2) h``, 0.41 m for 0.25 m cells."""
+    return (1.5 * math.sqrt(2.0) - 0.5) * float(resolution)
+
+
+def fast_path_tolerance(cfg: RuleConfig) -> np.ndarray:
+    """``[7]`` the largest difference allowed between the fast path's robustness and this
+    reference's, per rule: :func:`raster_error_bound` for offroad, 1e-6 (floating-point
+    noise of the same formulas) for the others."""
+    tol = np.full(NUM_RULES, 1e-6)
+    tol[OFFROAD] = raster_error_bound(cfg.raster_resolution)
+    return tol
+
+
+def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig, route: RouteLine | None = None,
+              margin: ExactMargin | None = None, gap: float = 0.0) -> np.ndarray:
     """``[N, 6]`` robustness of rules 2..7, plainly."""
     N, T = traj.shape[0], traj.shape[1] - 1
     length, width = float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH])
-    rf = route_frame(scene, cfg)
-    area = drivable if drivable is not None else drivable_area_for(scene.map, traj, length, width, cfg)
+    route = RouteLine.build(scene.map, scene.route, cfg.route_extension) if route is None else route
+    margin = ExactMargin(drivable_polygon(scene.map, gap), cfg.clip) if margin is None else margin
     horizon = T * float(scene.dt)
     enforced_states = {LIGHT_RED, LIGHT_YELLOW} if cfg.yellow_is_red else {LIGHT_RED}
     bounds = cfg.rule_clips()[1:]
+    # the geometric look-ups of every plan step at once
+    s_all, d_all, rh_all = (a.reshape(N, T + 1) for a in route.project(traj[:, :, PX:PY + 1].reshape(-1, 2)))
+    corners = np.array([[box_corners(*traj[n, t, [PX, PY, PHEADING]], length, width) for t in range(1, T + 1)]
+                        for n in range(N)]).reshape(N, T, 4, 2)
+    corner_margin = margin(corners.reshape(-1, 2)).reshape(N, T, 4)
     out = np.zeros((N, NUM_RULES - 1))
     for n in range(N):
-        offroad = math.inf
-        speed_rule = math.inf
-        centre = math.inf
-        align = math.inf
-        x, y, h, v = traj[n, :, PX], traj[n, :, PY], traj[n, :, PHEADING], traj[n, :, PSPEED]
-        centres = _project(rf, np.stack([x, y], axis=1))
-        s_centre = [c[0] for c in centres]
+        offroad = speed_rule = centre = align = math.inf
+        h, v = traj[n, :, PHEADING], traj[n, :, PSPEED]
         # front bumper: centre arc length + half length along the route tangent
-        s_front = [c[0] + 0.5 * length * math.cos(h[t] - c[2]) for t, c in enumerate(centres)]
+        s_front = [s_all[n, t] + 0.5 * length * math.cos(h[t] - rh_all[n, t]) for t in range(T + 1)]
         for t in range(1, T + 1):
-            s, d, rh = centres[t]
-            corners = np.array(box_corners(x[t], y[t], h[t], length, width))
-            for margin in area.margin(corners):
-                offroad = min(offroad, float(margin))
-            limit = rf.speed_limit[_route_lane(rf, s)]
+            s, d, rh = s_all[n, t], d_all[n, t], rh_all[n, t]
+            offroad = min(offroad, float(corner_margin[n, t - 1].min()))
+            limit = route.speed_limit[route.lane_at(s)]
             speed_rule = min(speed_rule, limit + cfg.speed_tolerance - v[t])
             centre = min(centre, cfg.centerline_tolerance - abs(d))
             if v[t] > cfg.alignment_min_speed:
                 align = min(align, cfg.alignment_tolerance - abs(_wrap(h[t] - rh)))
         light = math.inf
-        for k, lane in enumerate(rf.lanes):
-            s_stop = rf.lane_end_s[k]
+        for k, lane in enumerate(route.lanes):
+            s_stop = route.lane_end_s[k]
             if s_front[0] >= s_stop:
                 continue  # already crossed at t0
             for g in range(len(scene.light_lane)):
@@ -174,27 +361,59 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig,
                 for t in range(1, T + 1):
                     if int(scene.light_state[g, t]) in enforced_states:
                         light = min(light, s_stop - s_front[t])
-        limit0 = rf.speed_limit[_route_lane(rf, s_centre[0])]
-        progression = s_centre[T] - s_centre[0] - cfg.progression_factor * limit0 * horizon
+        limit0 = route.speed_limit[route.lane_at(s_all[n, 0])]
+        progression = s_all[n, T] - s_all[n, 0] - cfg.progression_factor * limit0 * horizon
         values = (offroad, light, speed_rule, progression, centre, align)
         out[n] = [max(-b, min(b, val)) for val, b in zip(values, bounds)]
     return out
 
 
 def rule_robustness(scene: Scene, traj: np.ndarray, futures: np.ndarray, cfg: RuleConfig,
-                    agents: np.ndarray | None = None) -> np.ndarray:
+                    agents: np.ndarray | None = None, gap: float = 0.0) -> np.ndarray:
     """``[N, 7]`` robustness of plans ``traj [N, T+1, 6]`` against ``futures [A, T, 3]`` of the
-    scene's agents; ``agents`` (indices) restricts the collision rule to those agents."""
+    scene's agents; ``agents`` (indices) restricts the collision rule to those agents; ``gap``:
+    see :func:`drivable_polygon`."""
     traj = np.asarray(traj, dtype=np.float64)
     sizes, active = agent_sizes(scene)
     idx = np.arange(len(futures)) if agents is None else np.asarray(agents, np.int64)
     ego_size = (float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH]))
-    col = collision_per_agent(traj, ego_size, futures[idx], sizes[idx], active[idx], cfg)
+    col = collision_per_agent(traj, ego_size, np.asarray(futures, np.float64)[idx], sizes[idx], active[idx], cfg)
     out = np.empty((traj.shape[0], NUM_RULES))
     for n in range(traj.shape[0]):
         out[n, 0] = min([cfg.clip] + list(col[n]))
-    out[:, 1:] = map_rules(scene, traj, cfg)
+    out[:, 1:] = map_rules(scene, traj, cfg, gap=gap)
     return out
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceLabels:
+    """Labels of ``N`` plans (all evaluated) by the reference."""
+
+    robustness: np.ndarray  # [N, 7]
+    collision_per_agent: np.ndarray  # [N, A]
+    reward: np.ndarray  # [N]
+    cls: np.ndarray  # [N] int8
+    candidate: int  # highest reward (ties: lowest index)
+
+
+def label_plans(scene: Scene, traj: np.ndarray, futures: np.ndarray, rules: RuleConfig,
+                rewards: RewardConfig, gap: float = 0.0) -> ReferenceLabels:
+    """Robustness (per rule and per agent), reward, class and candidate of plans ``traj [N, T+1, 6]``
+    against every agent's future ``futures [A, T, 3]``, plainly."""
+    traj = np.asarray(traj, dtype=np.float64)
+    sizes, active = agent_sizes(scene)
+    ego_size = (float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH]))
+    col = collision_per_agent(traj, ego_size, np.asarray(futures, np.float64), sizes, active, rules)
+    rob = np.empty((traj.shape[0], NUM_RULES))
+    rob[:, 0] = [min([rules.clip] + list(row)) for row in col]
+    rob[:, 1:] = map_rules(scene, traj, rules, gap=gap)
+    r = reward(rob, rewards)
+    best = 0
+    for n in range(len(r)):
+        if r[n] > r[best]:
+            best = n
+    return ReferenceLabels(robustness=rob, collision_per_agent=col, reward=r, cls=classify(r, rewards),
+                           candidate=best)
 
 
 def reward(robustness: np.ndarray, cfg: RewardConfig) -> np.ndarray:
@@ -226,5 +445,6 @@ def classify(r: np.ndarray, cfg: RewardConfig) -> np.ndarray:
     return out
 
 
-__all__ = ["box_signed_distance", "box_corners", "collision_per_agent", "map_rules", "rule_robustness",
-           "reward", "classify"]
+__all__ = ["box_signed_distance", "box_corners", "agent_sizes", "collision_per_agent", "RouteLine",
+           "drivable_polygon", "ExactMargin", "raster_error_bound", "fast_path_tolerance", "map_rules",
+           "rule_robustness", "ReferenceLabels", "label_plans", "reward", "classify"]
