@@ -19,6 +19,7 @@ from sparq.dataset.generate import generate, plan_shards
 from sparq.dataset.manifest import shard_paths
 from sparq.dataset.shards import iter_shard
 from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY
+from sparq.planning import reference
 from sparq.planning.labeller import LabellerConfig
 from sparq.planning.reward import classify, reward
 
@@ -63,10 +64,11 @@ def test_dataset_contents_are_consistent(small_dataset):
                 assert g.key not in seen, f"scene {g.key} in {seen.get(g.key)} and {split}"
                 seen[g.key] = split
                 lab = g.labels
-                # reward from stored robustness, class from stored reward: exactly what is stored
-                np.testing.assert_array_equal(reward(lab["robustness"].astype(np.float64), rcfg).astype(np.float32),
-                                              lab["reward"])
-                np.testing.assert_array_equal(classify(lab["reward"].astype(np.float64), rcfg), lab["cls"])
+                # reward from stored robustness, class from stored reward, by the plain reference
+                # (loops over the rules and thresholds), exactly what is stored
+                np.testing.assert_array_equal(
+                    reference.reward(lab["robustness"].astype(np.float64), rcfg).astype(np.float32), lab["reward"])
+                np.testing.assert_array_equal(reference.classify(lab["reward"].astype(np.float64), rcfg), lab["cls"])
                 for k in range(g.num_failures):
                     rp = np.where(g.plans.mask, lab["reward_perceived"][k], -np.inf)
                     assert lab["candidate"][k] == int(np.argmax(rp))
@@ -77,6 +79,71 @@ def test_dataset_contents_are_consistent(small_dataset):
                         assert g.perceived_scene(k).num_agents == g.scene.num_agents - 1
                 assert g.plans.traj.shape == (256, 51, 6) and g.plans.mask.sum() >= 1
     assert len(seen) == 12
+
+
+def test_stored_samples_relabel_from_their_seed(small_dataset):
+    """Every stored group rebuilt from its provenance: the scene from its seed, the tree, the
+    failure (the removed agent is ``failure_agent``, its state is the stored ``failure``), and the
+    labels on the monitored scene recomputed -- by the one-shot labeller (the generator relabels
+    incrementally) and by the reference on a subset of plans -- against the stored robustness,
+    reward, class and candidate."""
+    from hydra.utils import instantiate
+
+    from sparq.failures import BRANCH_NO_AGENTS
+    from sparq.planning.labeller import label_plans
+    from sparq.planning.predict import predict_agents
+    from sparq.planning.tree import TreeConfig, build_tree
+
+    cfg = make_cfg(small_dataset, *SMALL)
+    source = instantiate(cfg.generator)
+    lcfg = LabellerConfig.from_conf(cfg.planner.rules, cfg.planner.predictor)
+    tcfg = TreeConfig.from_conf(cfg.planner.tree)
+    tol = reference.fast_path_tolerance(lcfg.rules) + 1e-4  # + float32 storage
+    branches = set()
+    for split in ("train", "val", "test"):
+        for path in shard_paths(small_dataset, split):
+            for g in iter_shard(path):
+                scene = source.scene(int(g.meta["seed"])).to_ego_frame()
+                assert scene.equals(g.scene), g.key
+                plans = build_tree(scene, tcfg).as_plans()
+                np.testing.assert_array_equal(plans.traj.astype(np.float32), g.plans.traj)
+                np.testing.assert_array_equal(plans.mask, g.plans.mask)
+                lab = g.labels
+                for k in range(g.num_failures):
+                    branch, j, f = int(lab["branch"][k]), int(lab["failure_agent"][k]), lab["failure"][k]
+                    branches.add(branch)
+                    if branch == BRANCH_NO_AGENTS:
+                        assert scene.num_agents == 0 and j == -1 and f[7] == 1.0
+                    else:
+                        st = scene.agents[j, -1]
+                        want = [st[0], st[1], st[2], np.hypot(st[3], st[4]), st[5], st[6], scene.agents_type[j], 1.0]
+                        np.testing.assert_array_equal(f, np.float32(want))
+                    if branch == BRANCH_MISSED_AGENT:
+                        perceived, monitored = scene.remove_agent(j), scene
+                        assert scene.agents_valid[j, -1]
+                        np.testing.assert_array_equal(np.delete(scene.agents_id, j), perceived.agents_id)
+                    else:
+                        perceived = scene
+                        if branch == BRANCH_NO_AGENTS:  # a random plausible vehicle, moving along its heading
+                            x, y, h, v, length, width = (float(a) for a in f[:6])
+                            added = np.array([x, y, h, v * np.cos(h), v * np.sin(h), length, width])
+                            monitored = scene.add_agent(added, int(f[6]))
+                        else:
+                            monitored = scene.add_agent(scene.agents[j], int(scene.agents_type[j]))
+                    full = label_plans(monitored, plans, lcfg)
+                    np.testing.assert_allclose(full.robustness, lab["robustness"][k], atol=1e-5, rtol=0)
+                    np.testing.assert_array_equal(full.cls, lab["cls"][k])
+                    np.testing.assert_allclose(full.reward, lab["reward"][k], atol=1e-3, rtol=0)
+                    seen = label_plans(perceived, plans, lcfg)
+                    assert seen.candidate == int(lab["candidate"][k])
+                    np.testing.assert_allclose(seen.reward, lab["reward_perceived"][k], atol=1e-3, rtol=0)
+                    # the reference on the candidate and a few other valid plans
+                    rng = np.random.default_rng(k)
+                    pick = np.union1d(rng.choice(np.flatnonzero(plans.mask), 8), [int(lab["candidate"][k])])
+                    ref = reference.label_plans(monitored, plans.traj[pick], predict_agents(monitored, lcfg.predictor),
+                                                lcfg.rules, lcfg.reward, gap=0.005)
+                    assert (np.abs(ref.robustness - lab["robustness"][k][pick]) <= tol).all(), g.key
+    assert {BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY} <= branches
 
 
 def test_same_config_and_seed_give_identical_shards(small_dataset, tmp_path):
