@@ -1,5 +1,6 @@
 """Dataset generation end to end: contents, determinism, resume after SIGKILL, multi-job runs."""
 
+import collections
 import hashlib
 import json
 import os
@@ -321,3 +322,64 @@ def test_scene_sources_follow_the_protocols_and_finite_ones_give_split_groups():
     fitted, groups = fit_to_source(cfg, Logs())
     assert fitted.dataset.num_scenes == 5 and groups.tolist() == [0, 0, 0, 1, 1]
     assert fit_to_source(cfg, synthetic) == (cfg, None)
+
+def _groups(out: Path) -> dict[str, list]:
+    return {split: [g for p in shard_paths(out, split) for g in iter_shard(p)] for split in ("train", "val", "test")}
+
+
+def test_scenarionet_generation_uses_every_scene_once_split_by_log(scenarionet_dir, tmp_path):
+    """Real logs end to end: ``num_scenes: null`` takes every scene of the source, scene ``i`` is
+    built from seed ``i``, and all scenes cut from one log land in one split."""
+    from hydra.utils import instantiate
+
+    over = ("generator=scenarionet", f"generator.paths=[{scenarionet_dir}]", "generator.stride=40",
+            "dataset.num_scenes=null", "dataset.failures_per_scene=1", "dataset.scenes_per_shard=4",
+            "dataset.splits={train: 0.6, val: 0.2, test: 0.2}")
+    cfg = make_cfg(tmp_path, *over)
+    source = instantiate(cfg.generator)
+    n, logs = len(source), source.split_groups()
+    assert n == 25 and len(set(logs.tolist())) == 5
+    generate(cfg)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert sum(m["splits"][s]["groups"] for s in ("train", "val", "test")) == n
+    groups = _groups(tmp_path)
+    split_of_log: dict[int, str] = {}
+    indices = []
+    for split, gs in groups.items():
+        for g in gs:
+            i = int(g.meta["scene_index"])
+            indices.append(i)
+            assert int(g.meta["seed"]) == i  # a finite source is indexed directly
+            assert g.scene.equals(source.scene(i).to_ego_frame()), g.key
+            assert g.meta["log_id"] == g.scene.log_id
+            assert split_of_log.setdefault(int(logs[i]), split) == split, f"log {logs[i]} in two splits"
+    assert sorted(indices) == list(range(n))
+    assert sorted(collections.Counter(split_of_log.values()).values()) == [1, 1, 3]  # 3 / 1 / 1 logs
+    with pytest.raises(ConfigError, match="dataset.num_scenes: 26 requested but the source has only 25"):
+        generate(make_cfg(tmp_path / "more", *over[:-4], "dataset.num_scenes=26"))
+    with pytest.raises(ConfigError, match="dataset.sets"):
+        generate(make_cfg(tmp_path / "sets", *over, "dataset.sets=[{name: a, num_scenes: 2, failures_per_scene: 1}]"))
+
+
+def test_several_sets_are_generated_each_with_its_scenes_failures_and_seeds(tmp_path):
+    from sparq.dataset.generate import scene_seed, set_specs
+
+    sets = "dataset.sets=[{name: multi, num_scenes: 4, failures_per_scene: 3}, {name: single, num_scenes: 5, failures_per_scene: 1}]"
+    cfg = make_cfg(tmp_path, sets, "dataset.scenes_per_shard=2", "dataset.splits={train: 0.6, val: 0.2, test: 0.2}")
+    generate(cfg)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["stats"]["samples"] == 4 * 3 + 5 * 1
+    found: dict[str, list] = {"multi": [], "single": []}
+    for gs in _groups(tmp_path).values():
+        for g in gs:
+            found[g.meta["set"]].append(g)
+            assert g.key == f"{g.meta['set']}-{int(g.meta['scene_index']):07d}"
+    spec = {s.name: s for s in set_specs(cfg.dataset)}
+    for name, n, k in (("multi", 4, 3), ("single", 5, 1)):
+        assert sorted(int(g.meta["scene_index"]) for g in found[name]) == list(range(n))
+        assert all(g.num_failures == k for g in found[name])
+        for g in found[name]:  # each set draws its own scenes: seeds depend on the set's name
+            assert int(g.meta["seed"]) == scene_seed(cfg.dataset, spec[name], int(g.meta["scene_index"]))
+    seeds = {name: {int(g.meta["seed"]) for g in gs} for name, gs in found.items()}
+    assert not seeds["multi"] & seeds["single"]
+    assert {tar.name.split("-")[0] for tar in tmp_path.glob("*/*.tar")} == {"multi", "single"}
