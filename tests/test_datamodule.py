@@ -12,6 +12,7 @@ from model_data import write_dataset
 
 from datamodules import SparqDataModule
 from sparq.config import ConfigError, load_conf
+from sparq.models.features import FeatureConfig
 from sparq.dataset.shards import iter_dataset
 from sparq.dataset.manifest import shard_paths
 
@@ -63,6 +64,58 @@ def test_subsampled_plans_keep_the_candidate_with_its_label(dataset):
             cand = int(g.labels["candidate"][int(k)])
             assert b["cls"][i, 0] == int(g.labels["cls"][int(k), cand])
             assert b["plans_mask"][i].sum() == min(16, g.plans.mask.sum())
+
+
+def test_subsampled_plans_carry_their_own_labels(dataset):
+    """Every kept plan (not only the candidate) is a distinct valid plan of the group, found by its
+    features among all of the group's plans, with that plan's stored class and reward."""
+    from sparq.models.features import build_features
+
+    groups = {g.key: g for g in iter_dataset(shard_paths(dataset, "train"))}
+    fcfg = FeatureConfig.from_conf(load_conf("model/features/default"))
+    checked = 0
+    for b in dm(dataset, train_batches_per_epoch=3).train_dataloader():
+        for i, key in enumerate(b["key"]):
+            gkey, k = key.split("/")
+            g, k = groups[gkey], int(k)
+            full = build_features(g.perceived_scene(k), g.labels["failure"][k], g.plans, fcfg)["plans"]
+            valid = np.flatnonzero(g.plans.mask)
+            rows = []
+            for j in np.flatnonzero(b["plans_mask"][i].numpy()):
+                hit = [n for n in valid if np.array_equal(full[n], b["plans"][i, j].numpy())]
+                assert len(hit) == 1, (key, j)
+                n = hit[0]
+                rows.append(n)
+                assert b["cls"][i, j] == int(g.labels["cls"][k, n])
+                assert float(b["reward"][i, j]) == float(g.labels["reward"][k, n])
+                checked += 1
+            assert len(set(rows)) == len(rows) and rows[0] == int(g.labels["candidate"][k])
+    assert checked > 3 * 4 * 10  # most of the kept plans are not the candidate
+
+
+def test_agent_inputs_come_from_the_perceived_scene(dataset):
+    """The missed agent (branch 3) is absent from the agent inputs; every other agent is there."""
+    from sparq.failures import BRANCH_MISSED_AGENT
+
+    groups = {g.key: g for g in iter_dataset(shard_paths(dataset, "val"))}
+    fcfg = FeatureConfig.from_conf(load_conf("model/features/default"))
+    missed = 0
+    for b in dm(dataset).val_dataloader():
+        for i, key in enumerate(b["key"]):
+            gkey, k = key.split("/")
+            g, k = groups[gkey], int(k)
+            seen = b["agents_mask"][i, :, -1].numpy()
+            xy = b["agents"][i, seen, -1, :2].numpy() * fcfg.position_scale  # ego frame = scene frame here
+            expected = g.scene.agents[:, -1, :2]
+            if int(g.labels["branch"][k]) == BRANCH_MISSED_AGENT:
+                j = int(g.labels["failure_agent"][k])
+                assert not np.any(np.all(np.abs(xy - expected[j]) < 1e-3, axis=1)), key
+                expected = np.delete(expected, j, axis=0)
+                missed += 1
+            assert len(xy) == len(expected), key
+            for p in expected:
+                assert np.any(np.all(np.abs(xy - p) < 1e-3, axis=1)), key
+    assert missed >= 5
 
 
 def test_subsampling_pads_when_a_scene_has_few_plans(dataset):
