@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import hydra
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -238,3 +239,44 @@ def test_multirun_jobs_get_their_own_folder_and_wandb_run(dataset, tmp_path):
     backbones = sorted((p / ".hydra" / "overrides.yaml").read_text().split("model/backbone=")[1].split()[0]
                        for p in (tmp_path / "0", tmp_path / "1"))
     assert backbones == ["axial", "full"]
+
+
+def _predict(model, loader) -> tuple[np.ndarray, np.ndarray]:
+    model.eval()
+    cls, probs = [], []
+    for batch in loader:
+        c, p = model.predict_plans(batch)
+        cls.append(c[batch["plans_mask"]].numpy())
+        probs.append(p[batch["plans_mask"]].numpy())
+    return np.concatenate(cls), np.concatenate(probs)
+
+
+def test_checkpoint_round_trip_best_checkpoint_tested_and_a_test_only_run(dataset, tmp_path):
+    from sparq.models.module import SparqModule
+
+    common = [f"data.dir={dataset}", "data.train_batches_per_epoch=2", "logger=csv", "callbacks=minimal",
+              "trainer.num_sanity_val_steps=0", "model.optimizer.lr=0.02", *SMALL, RECORD]
+    train(make_cfg([*common, "trainer.max_epochs=3"], tmp_path / "fit"))
+    tested_cls = np.concatenate([c for c, _ in RecordPredictions.last.seen["test"]])
+    tested_probs = np.concatenate(RecordPredictions.last.probs["test"])
+    ckpts = tmp_path / "fit" / "checkpoints"
+    (best,) = [p for p in ckpts.glob("epoch_*.ckpt")]
+    last = torch.load(ckpts / "last.ckpt", weights_only=False)
+    state = torch.load(best, weights_only=False)
+    assert state["epoch"] < last["epoch"]  # the best is not the last epoch: testing the last would differ
+    import csv
+    rows = list(csv.DictReader((tmp_path / "fit" / "csv" / "version_0" / "metrics.csv").open()))
+    f1 = {int(r["epoch"]): float(r["val/f1_macro"]) for r in rows if r.get("val/f1_macro")}
+    assert state["epoch"] == max(f1, key=lambda e: (f1[e], -e))  # the first epoch of the best val F1
+    # load_from_checkpoint rebuilds the model from the checkpoint alone and predicts what trainer.test saw
+    model = SparqModule.load_from_checkpoint(best)
+    dm = hydra.utils.instantiate(make_cfg(common, tmp_path / "x").data)
+    cls, probs = _predict(model, dm.test_dataloader())
+    np.testing.assert_array_equal(cls, tested_cls)
+    np.testing.assert_allclose(probs, tested_probs, atol=1e-6)
+    last_model = SparqModule.load_from_checkpoint(ckpts / "last.ckpt")
+    assert not np.allclose(_predict(last_model, dm.test_dataloader())[1], tested_probs, atol=1e-4)
+    # a test-only run of the best checkpoint: no fitting, the same predictions, no error
+    assert train(make_cfg([*common, "train=false", f"ckpt_path={best}"], tmp_path / "test_only")) is None
+    np.testing.assert_array_equal(np.concatenate([c for c, _ in RecordPredictions.last.seen["test"]]), tested_cls)
+    assert not (tmp_path / "test_only" / "checkpoints").exists()

@@ -66,7 +66,8 @@ def metrics_table(metrics: Mapping[str, Any], stage: str = "test") -> str:
 
 
 def train(cfg: DictConfig) -> float | None:
-    """Fit and test the model described by ``cfg``; returns ``cfg.optimized_metric``."""
+    """Fit and test the model described by ``cfg``; returns ``cfg.optimized_metric`` (None in a
+    test-only run, ``train=false``, when it is a validation metric)."""
     _check(cfg)
     if cfg.get("seed") is not None:
         L.seed_everything(int(cfg.seed), workers=True)
@@ -95,6 +96,9 @@ def train(cfg: DictConfig) -> float | None:
                 print(metrics_table(metric_dict, "test"), flush=True)
         name = cfg.get("optimized_metric")
         if name is None:
+            return None
+        if name not in metric_dict and not cfg.get("train", True) and str(name).startswith("val/"):
+            log.info("test-only run: %s is a validation metric and there was no validation; returning None", name)
             return None
         if name not in metric_dict:
             raise ConfigError(f"{name!r} was not logged "
