@@ -383,3 +383,42 @@ def test_several_sets_are_generated_each_with_its_scenes_failures_and_seeds(tmp_
     seeds = {name: {int(g.meta["seed"]) for g in gs} for name, gs in found.items()}
     assert not seeds["multi"] & seeds["single"]
     assert {tar.name.split("-")[0] for tar in tmp_path.glob("*/*.tar")} == {"multi", "single"}
+
+
+def test_dataset_report_command_recounts_the_shards(small_dataset, tmp_path):
+    """``python -m sparq.dataset.report DIR``: the JSON's shares equal counts taken from the shards
+    themselves, and the figures are written as readable images."""
+    from PIL import Image
+
+    r = subprocess.run([sys.executable, "-m", "sparq.dataset.report", str(small_dataset), "--samples", "2",
+                        "--images-dir", str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads((tmp_path / "report.json").read_text())
+    cls_all, cls_cand, violations, plans, samples = np.zeros(3), np.zeros(3), np.zeros(7), 0, 0
+    branch = collections.Counter()
+    for split in ("train", "val", "test"):
+        for path in shard_paths(small_dataset, split):
+            for g in iter_shard(path):
+                lab, mask = g.labels, g.plans.mask
+                for k in range(g.num_failures):
+                    cls_all += np.bincount(lab["cls"][k][mask], minlength=3)
+                    cls_cand[lab["cls"][k][lab["candidate"][k]]] += 1
+                    violations += (lab["robustness"][k][mask] <= 0).sum(axis=0)
+                    plans += int(mask.sum())
+                    samples += 1
+                    branch[int(lab["branch"][k])] += 1
+    names = ("Safe", "Risky", "Critical")
+    assert data["samples"] == samples == 36 and data["plans"] == plans
+    for i, c in enumerate(names):
+        assert data["class_shares"][c] == pytest.approx(cls_all[i] / plans)
+        assert data["candidate_class_shares"][c] == pytest.approx(cls_cand[i] / samples)
+    assert data["rule_violation_rates"]["collision"] == pytest.approx(violations[0] / plans)
+    assert data["rule_violation_rates"]["progression"] == pytest.approx(violations[4] / plans)
+    assert data["branch_samples"]["missed_agent"] == branch[BRANCH_MISSED_AGENT]
+    for name, size in (("report.png", (1000, 300)), ("samples.png", (600, 300))):
+        with Image.open(tmp_path / name) as im:
+            im.verify()
+        with Image.open(tmp_path / name) as im:
+            assert im.size[0] >= size[0] and im.size[1] >= size[1], (name, im.size)
+            assert len(set(im.convert("L").getdata())) > 20  # something was drawn
+    assert f"json: {tmp_path / 'report.json'}" in r.stdout

@@ -30,3 +30,43 @@ def test_plot_scene_with_overlays(tmp_path):
     ax.figure.savefig(tmp_path / "s.png")
     assert (tmp_path / "s.png").stat().st_size > 10_000
     plt.close("all")
+
+
+def test_gallery_draws_one_panel_per_seed_of_the_source(tmp_path, monkeypatch):
+    """``python -m sparq.viz.gallery`` (run by ``make demo``): one panel per seed showing that seed's
+    scene; with ``--labelled`` the tree coloured by its labels and the candidate."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from PIL import Image
+
+    from sparq.config import load_conf
+    from sparq.planning.labeller import label_plans
+    from sparq.planning.tree import TreeConfig, build_tree
+    from sparq.scenes.synthetic import SyntheticSource
+    from sparq.viz import gallery
+
+    drawn = []
+    real = gallery.plot_scene
+    monkeypatch.setattr(gallery, "plot_scene", lambda scene, **kw: drawn.append((scene, kw)) or real(scene, **kw))
+    out = gallery.render_gallery(tmp_path / "g.png", [3, 5, 8], cols=2, labelled=True)
+    src = SyntheticSource.from_conf(load_conf("generator/synthetic"))
+    tcfg = TreeConfig.from_conf(load_conf("planner/tree"))
+    assert [s.seed for s, _ in drawn] == [3, 5, 8]
+    for (scene, kw), seed in zip(drawn, (3, 5, 8)):
+        want = src.scene(seed).to_ego_frame()
+        assert scene.equals(want)
+        plans = build_tree(want, tcfg).as_plans()
+        lab = label_plans(want, plans)
+        np.testing.assert_array_equal(kw["plan_classes"], lab.cls)
+        assert kw["candidate"] == lab.candidate and f"seed {seed}" in kw["title"]
+    with Image.open(out) as im:
+        assert im.size == (int(4.2 * 2 * 90), int(4.2 * 2 * 90))  # 2 x 2 panels at 90 dpi
+    repo = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "-m", "sparq.viz.gallery", "--out", str(tmp_path / "cli.png"), "--seeds",
+                        "0", "1", "--cols", "2"], cwd=repo, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with Image.open(tmp_path / "cli.png") as im:
+        assert im.size == (int(4.2 * 2 * 90), int(4.2 * 90)) and len(set(im.convert("L").getdata())) > 20
+    plt.close("all")

@@ -88,7 +88,8 @@ def plot_report(manifest: dict[str, Any], out: Path) -> None:
 
 
 def render_samples(out_dir: Path, out: Path, count: int = 4, split: str = "val") -> None:
-    """Perceived scene, failure marker and plans coloured by their label, for a few samples."""
+    """Perceived scene, failure marker and plans coloured by their label, for ``count`` samples
+    (one per scene: of ``split``, then of train when it has fewer scenes)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -96,14 +97,14 @@ def render_samples(out_dir: Path, out: Path, count: int = 4, split: str = "val")
     from sparq.failures import BRANCH_NAMES
     from sparq.viz import plot_scene
 
-    paths = shard_paths(out_dir, split) or shard_paths(out_dir, "train")
+    paths = shard_paths(out_dir, split) + shard_paths(out_dir, "train")
     picked = []
-    for group in iter_shard(paths[0]):
+    for group in (g for path in paths for g in iter_shard(path)):  # one failure per scene, shard after shard
+        if len(picked) >= count:
+            break
         # Prefer failures whose candidate plan is not Safe: they are the interesting ones.
         ks = np.argsort(-(group.labels["cls"][np.arange(group.num_failures), group.labels["candidate"]]), kind="stable")
         picked.append((group, int(ks[0])))
-        if len(picked) >= count:
-            break
     fig, axes = plt.subplots(1, len(picked), figsize=(4.6 * len(picked), 4.6), squeeze=False)
     for ax, (g, k) in zip(axes.flat, picked):
         lab = g.labels
