@@ -129,3 +129,45 @@ def test_failure_labels_follow_the_perceived_and_monitored_scenes(cfg):
         np.testing.assert_array_equal(again, stored.reward)
         np.testing.assert_array_equal(classify(again.astype(np.float64), rcfg)[plans.mask], stored.cls[plans.mask])
         assert lab.stored(perceived).candidate == int(np.argmax(np.where(plans.mask, lab.stored(perceived).reward, -np.inf)))
+
+def test_anchor_weights_are_exactly_the_documented_formula(cfg):
+    """On a straight route along +x from the ego (arc length = x, lateral offset = y):
+    w_j ~ exp(-max(s_j, 0) / (v tau) - |d_j| / lambda), times the behind weight where s_j < 0."""
+    from sparq.failures.injection import anchor_weights
+
+    agents = [((30.0, 0.0, 0.0, 5.0), VEHICLE), ((60.0, 3.5, 0.0, 5.0), VEHICLE), ((-20.0, 0.0, 0.0, 5.0), VEHICLE),
+              ((15.0, -1.0, 0.0, 0.0), VEHICLE), ((5.0, 3.5, 0.0, 5.0), VEHICLE)]
+    for ego_speed in (10.0, 0.5):  # 0.5 m/s: below anchor_min_speed, which then sets the reach
+        sc = make_scene(straight_road(2), (0.0, 0.0, 0.0, ego_speed), agents=agents)
+        reach = max(ego_speed, cfg.anchor_min_speed) * cfg.anchor_time_scale
+        raw = []
+        for (x, y, _, _), _ in agents:
+            w = np.exp(-max(x, 0.0) / reach - abs(y) / cfg.anchor_lateral_scale)
+            raw.append(w * (cfg.anchor_behind_weight if x < 0 else 1.0))
+        want = np.array(raw) / np.sum(raw)
+        got = anchor_weights(sc, np.arange(len(agents)), cfg)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-15)
+        # a subset of agents is weighted among itself
+        np.testing.assert_allclose(anchor_weights(sc, np.array([0, 2]), cfg), want[[0, 2]] / want[[0, 2]].sum(),
+                                   rtol=1e-9)
+    uniform = FailureConfig.from_conf(load_conf("failure/paper", anchor_time_scale=None, anchor_behind_weight=1.0))
+    assert anchor_weights(sc, np.arange(len(agents)), uniform) is None
+    behind_only = FailureConfig.from_conf(load_conf("failure/paper", anchor_time_scale=None))
+    w = anchor_weights(sc, np.arange(len(agents)), behind_only)
+    np.testing.assert_allclose(w, np.array([1, 1, cfg.anchor_behind_weight, 1, 1]) / (4 + cfg.anchor_behind_weight))
+
+
+def test_sampled_anchors_follow_the_weights(cfg):
+    """With every monitor position on its anchor (tiny sigma_near, p_near = 1), the missed agents
+    are drawn in proportion to the anchor weights (chi-square, 4 degrees of freedom, p = 0.001)."""
+    from sparq.failures.injection import anchor_weights
+
+    tight = FailureConfig.from_conf(load_conf("failure/paper", p_near=1.0, sigma_near=0.01, r_near=0.5))
+    sc = road_scene([((12, 0, 0, 5), VEHICLE), ((30, 3.5, 0, 5), VEHICLE), ((-8, 0, 0, 5), VEHICLE),
+                     ((20, 0, 0, 5), VEHICLE), ((45, 0, 0, 5), VEHICLE)])
+    n = 6000
+    fs = sample_failures(sc, np.random.default_rng(11), tight, num=n)
+    assert all(f.branch == BRANCH_MISSED_AGENT for f in fs)
+    counts = np.bincount([f.agent_index for f in fs], minlength=5)
+    expected = n * anchor_weights(sc, np.arange(5), tight)
+    assert np.sum((counts - expected) ** 2 / expected) < 18.47, (counts, expected)
