@@ -458,7 +458,7 @@ def test_sample_cache_parses_each_log_once(scenarionet_dir):
 
 def test_sample_logged_plans_rarely_critical(sample):
     """The ego's own logged future, evaluated as a plan, is not Critical in >= 90 % of scenes."""
-    labeller = pytest.importorskip("sparq.planning.labeller", reason="sparq.planning.labeller not available")
+    from sparq.planning import labeller
     from sparq.planning.plans import Plans
 
     classes, rob = [], []
