@@ -573,6 +573,75 @@ def test_compiled_end_sample_checks_equal_the_numpy_definition():
     np.testing.assert_array_equal(got, want)
 
 
+def test_end_sample_checks_agree_with_the_plain_edge_reference():
+    """Independent of the numpy program above: a candidate the end-sample check rules out is
+    infeasible by the plain per-sample reference (:func:`reference_edge`), and one it keeps passes
+    the limits at the reference's first sample and, for whole-stage edges, its last one."""
+    from sparq.planning.tree import _end_samples_feasible
+    rng = np.random.default_rng(9)
+    n, C = 12, 40
+    pos = rng.normal(0.0, 50.0, (n, 2))
+    heading = rng.uniform(-np.pi, np.pi, n)
+    u_node = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    speed = np.where(rng.random(n) < 0.2, rng.uniform(0.0, 0.6, n), rng.uniform(0.0, 30.0, n))
+    dur = np.where(rng.random((n, C)) < 0.7, CFG.stage_duration, rng.uniform(0.3, 2.5, (n, C)))
+    ahead = speed[:, None] * dur * rng.uniform(0.8, 1.2, (n, C))
+    side = rng.normal(0.0, 1.0, (n, C))
+    normal = np.stack([-u_node[:, 1], u_node[:, 0]], axis=-1)
+    p1 = pos[:, None] + ahead[..., None] * u_node[:, None] + side[..., None] * normal[:, None]
+    turn = heading[:, None] + rng.normal(0.0, 0.1, (n, C))
+    v1 = (speed[:, None] * rng.uniform(0.7, 1.3, (n, C)))[..., None] * np.stack([np.cos(turn), np.sin(turn)], axis=-1)
+    got = _end_samples_feasible(pos, speed, u_node, p1, v1, dur, np.ones((n, C), bool), CFG)
+    assert 0.1 < got.mean() < 0.9
+    A, B, kmax = CFG.max_longitudinal_acceleration, CFG.max_lateral_acceleration, CFG.max_curvature
+    for i in range(n):
+        for c in range(C):
+            samples, feasible = reference_edge(pos[i], speed[i] * u_node[i], p1[i, c], v1[i, c], dur[i, c], heading[i])
+            if not got[i, c]:
+                assert not feasible, (i, c)
+                continue
+            ends = [0] + ([CFG.steps_per_stage] if dur[i, c] >= CFG.stage_duration - 1e-9 else [])
+            for k in ends:
+                sp, a_lon, kappa = abs(samples[k, PSPEED]), samples[k, PACCEL], samples[k, PCURVATURE]
+                assert abs(a_lon) <= A + 1e-9, (i, c, k)
+                if sp >= CFG.curvature_min_speed:
+                    assert abs(kappa) <= kmax + 1e-9 and abs(kappa) * sp * sp <= B + 1e-9, (i, c, k)
+
+
+def test_ranking_keeps_one_of_each_distinct_terminal_primitives_and_centre_lane_first():
+    """Properties of the compiled ranking that do not depend on how its keys are drawn: every
+    feasible candidate with a terminal (position, velocity, arrival rounded to the quantum) not
+    seen before is kept exactly once; the two primitives come first; lane terminals on the lane's
+    centre (offset 0) come before the offset ones."""
+    from sparq.planning import _tree_kernels
+    from sparq.planning.tree import _HASH, _QUANTUM, _layout
+    rng = np.random.default_rng(17)
+    n, na, off = 10, len(CFG.accelerations), np.asarray(CFG.lateral_offsets)
+    cs, ca, co = _layout(na, len(off))
+    C = 2 + len(cs)
+    lane_ok = rng.random((n, 3)) < 0.8
+    ok = rng.random((n, C)) < 0.8
+    ok[:, 2:] &= lane_ok[:, cs]
+    p1 = rng.integers(0, 4, (n, C, 2)) * 0.5
+    v1 = rng.integers(0, 2, (n, C, 2)) * 0.25
+    dur = np.where(rng.random((n, C)) < 0.8, 2.5, 1.5)
+    u = rng.random((n, na + 3 + 3 * na))
+    rank, kept = _tree_kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, off, cs, ca, co, 1.0 / _QUANTUM, _HASH)
+    centre = np.concatenate([[True, True], off[co] == 0.0])
+    for i in range(n):
+        terminal = {c: tuple(np.rint(np.r_[p1[i, c], v1[i, c], dur[i, c]] / _QUANTUM).astype(int))
+                    for c in np.flatnonzero(ok[i])}
+        order = list(rank[i, :kept[i]])
+        assert kept[i] == len(set(terminal.values())) < ok[i].sum()  # duplicates were dropped
+        assert sorted({terminal[c] for c in order}) == sorted(set(terminal.values()))
+        assert all(ok[i, c] for c in order)
+        prims = [c for c in (0, 1) if ok[i, c]]
+        assert order[:len(prims)] == prims
+        tiers = [0 if c < 2 else (1 if centre[c] else 2) for c in order]
+        assert tiers == sorted(tiers)
+        assert sorted(rank[i]) == list(range(C))
+
+
 def _chain_maps():
     return [straight_road(3, breaks=(40.0, 90.0)), curved_road(60.0, 2), curved_road(300.0, 3)]
 
