@@ -34,7 +34,7 @@ from sparq.planning.labeller import Labeller, default_config
 from sparq.planning.lanegraph import lane_graph
 from sparq.planning.predict import predict_agents, scene_states_at_t0
 from sparq.planning.rules import (
-    EgoFootprints, MapRules, agent_sizes, collision_per_agent, drivable_area_for, route_frame,
+    OFFROAD, EgoFootprints, MapRules, agent_sizes, collision_per_agent, drivable_area_for, route_frame,
 )
 from sparq.planning.tree import TreeConfig, build_tree
 from sparq.scene.model import LENGTH, VEHICLE, WIDTH, Scene
@@ -178,8 +178,10 @@ def main() -> None:
         lab = Labeller(sc, plans, cfg, futures=fut)
         fast = lab.labels().robustness[plans.mask]
         fast_ms.append(median_ms(lambda: Labeller(sc, plans, cfg, futures=fut).labels(), reps))
-        err = float(np.abs(ref - fast).max())
-        print(f"  reference scene: {ref_ms[-1]:9.1f} ms vs fast {fast_ms[-1]:.2f} ms, max |diff| {err:.2e}")
+        diff = np.abs(ref - fast)
+        err, offroad = float(np.delete(diff, OFFROAD, axis=1).max()), float(diff[:, OFFROAD].max())
+        print(f"  reference scene: {ref_ms[-1]:9.1f} ms vs fast {fast_ms[-1]:.2f} ms, max |diff| {err:.2e} "
+              f"(offroad, raster vs exact polygons: {offroad:.3f} m)")
     if ref_ms:
         print(f"reference (loops) median {np.median(ref_ms):.1f} ms per scene over {len(ref_ms)} scenes; "
               f"fast / reference speed-up x{np.median(ref_ms) / np.median(fast_ms):.0f} (rules only, same futures)")

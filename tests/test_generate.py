@@ -142,7 +142,7 @@ def test_stored_samples_relabel_from_their_seed(small_dataset):
                     rng = np.random.default_rng(k)
                     pick = np.union1d(rng.choice(np.flatnonzero(plans.mask), 8), [int(lab["candidate"][k])])
                     ref = reference.label_plans(monitored, plans.traj[pick], predict_agents(monitored, lcfg.predictor),
-                                                lcfg.rules, lcfg.reward, gap=0.005)
+                                                lcfg.rules, lcfg.reward)
                     assert (np.abs(ref.robustness - lab["robustness"][k][pick]) <= tol).all(), g.key
     assert {BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY} <= branches
 

@@ -113,9 +113,6 @@ def _synthetic_cases(seeds):
         yield sc, build_tree(sc, tcfg)
 
 
-# Gaps narrower than 2 x 5 mm between touching lane strips are no gaps: 1 m chords of
-# concentric arcs leave sub-millimetre slivers that no raster cell can resolve.
-REF_GAP = 0.005
 PLANS_PER_SCENE = 32  # the reference is slow: a random subset of each tree (and its candidate)
 
 
@@ -126,7 +123,7 @@ def assert_labels_match_reference(sc, plans, lab, fut, rng, num_plans=PLANS_PER_
     class wherever the tolerance cannot change them."""
     valid = np.flatnonzero(plans.mask)
     pick = np.union1d(rng.choice(valid, min(num_plans, len(valid)), replace=False), [lab.candidate])
-    ref = reference.label_plans(sc, plans.traj[pick], fut, CFG.rules, CFG.reward, gap=REF_GAP)
+    ref = reference.label_plans(sc, plans.traj[pick], fut, CFG.rules, CFG.reward)
     tol = reference.fast_path_tolerance(CFG.rules)
     err = np.abs(lab.robustness[pick] - ref.robustness)
     assert (err <= tol).all(), f"seed {sc.seed}: worst |fast - reference| per rule {err.max(axis=0)}"

@@ -11,8 +11,9 @@ from the scene alone, sharing none of the fast path's geometry:
 - exact polygons instead of the raster for the drivable area: every lane strip is the set of
   points within half the lane width of its centerline with flat ends (a shapely buffer), united
   with the map's area polygons; the margin of a point is its exact distance to the boundary of
-  that union, positive inside. Gaps narrower than ``gap`` m between touching strips (the chords
-  of concentric arcs leave sub-millimetre slivers) are closed first when ``gap > 0``;
+  that union, positive inside. Gaps narrower than ``2 gap`` between touching strips (the chords
+  of concentric arcs leave sub-millimetre slivers, which no raster cell resolves) are closed
+  first (:data:`SLIVER_GAP`, part of the reference's definition);
 - its own agent sizes (length and width at each agent's last valid history step);
 - box distances from shapely where the boxes are apart, the penetration depth (the smallest
   overlap on the four edge normals) where they overlap; only (plan, agent, step) triples whose
@@ -38,6 +39,8 @@ from sparq.planning.plans import PHEADING, PSPEED, PX, PY
 from sparq.planning.reward import CRITICAL, RISKY, SAFE, RewardConfig
 from sparq.planning.rules import NUM_RULES, OFFROAD, RuleConfig
 from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene
+
+SLIVER_GAP = 0.005  # m: gaps narrower than 2 x this between touching lane strips are closed
 
 
 def _wrap(a: float) -> float:
@@ -260,7 +263,7 @@ class RouteLine:
 # ---------------------------------------------------------------------------------------------
 # drivable area
 # ---------------------------------------------------------------------------------------------
-def drivable_polygon(m: MapData, gap: float = 0.0) -> shapely.Geometry:
+def drivable_polygon(m: MapData, gap: float = SLIVER_GAP) -> shapely.Geometry:
     """The drivable area as one exact (multi)polygon: the union of every lane strip (points
     within half the lane width of the centerline, flat ends) and every area polygon of at least
     3 vertices; with ``gap > 0`` gaps narrower than ``2 gap`` are closed (a morphological closing)."""
@@ -322,7 +325,7 @@ def fast_path_tolerance(cfg: RuleConfig) -> np.ndarray:
 
 
 def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig, route: RouteLine | None = None,
-              margin: ExactMargin | None = None, gap: float = 0.0) -> np.ndarray:
+              margin: ExactMargin | None = None, gap: float = SLIVER_GAP) -> np.ndarray:
     """``[N, 6]`` robustness of rules 2..7, plainly."""
     N, T = traj.shape[0], traj.shape[1] - 1
     length, width = float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH])
@@ -369,7 +372,7 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig, route: RouteLine 
 
 
 def rule_robustness(scene: Scene, traj: np.ndarray, futures: np.ndarray, cfg: RuleConfig,
-                    agents: np.ndarray | None = None, gap: float = 0.0) -> np.ndarray:
+                    agents: np.ndarray | None = None, gap: float = SLIVER_GAP) -> np.ndarray:
     """``[N, 7]`` robustness of plans ``traj [N, T+1, 6]`` against ``futures [A, T, 3]`` of the
     scene's agents; ``agents`` (indices) restricts the collision rule to those agents; ``gap``:
     see :func:`drivable_polygon`."""
@@ -397,7 +400,7 @@ class ReferenceLabels:
 
 
 def label_plans(scene: Scene, traj: np.ndarray, futures: np.ndarray, rules: RuleConfig,
-                rewards: RewardConfig, gap: float = 0.0) -> ReferenceLabels:
+                rewards: RewardConfig, gap: float = SLIVER_GAP) -> ReferenceLabels:
     """Robustness (per rule and per agent), reward, class and candidate of plans ``traj [N, T+1, 6]``
     against every agent's future ``futures [A, T, 3]``, plainly."""
     traj = np.asarray(traj, dtype=np.float64)
@@ -446,5 +449,5 @@ def classify(r: np.ndarray, cfg: RewardConfig) -> np.ndarray:
 
 
 __all__ = ["box_signed_distance", "box_corners", "agent_sizes", "collision_per_agent", "RouteLine",
-           "drivable_polygon", "ExactMargin", "raster_error_bound", "fast_path_tolerance", "map_rules",
+           "SLIVER_GAP", "drivable_polygon", "ExactMargin", "raster_error_bound", "fast_path_tolerance", "map_rules",
            "rule_robustness", "ReferenceLabels", "label_plans", "reward", "classify"]
