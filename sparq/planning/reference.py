@@ -142,6 +142,8 @@ def collision_per_agent(traj: np.ndarray, ego_size: tuple[float, float], futures
     N, T = traj.shape[0], traj.shape[1] - 1
     A = len(futures)
     el, ew = ego_size
+    # the waiver's lateral bound on the follower, where the rules have one (unbounded otherwise)
+    max_beside = float(getattr(cfg, "rear_end_max_lateral_offset", math.inf))
     out = np.full((N, A), cfg.clip)
     for a in range(A):
         al, aw = float(sizes[a][0]), float(sizes[a][1])
@@ -161,8 +163,11 @@ def collision_per_agent(traj: np.ndarray, ego_size: tuple[float, float], futures
             first_contact = next((t for t in range(T) if dists[t] <= 0), None)
             if cfg.ignore_rear_end and first_contact is not None:
                 t = first_contact
-                along = math.cos(eh[n, t]) * (ax[n, t] - ex[n, t]) + math.sin(eh[n, t]) * (ay[n, t] - ey[n, t])
-                if along < -0.5 * el and abs(_wrap(ah[n, t] - eh[n, t])) < cfg.rear_end_max_heading_diff:
+                dx, dy = ax[n, t] - ex[n, t], ay[n, t] - ey[n, t]
+                along = math.cos(eh[n, t]) * dx + math.sin(eh[n, t]) * dy
+                beside = math.cos(eh[n, t]) * dy - math.sin(eh[n, t]) * dx
+                if (along < -0.5 * el and abs(beside) <= max_beside
+                        and abs(_wrap(ah[n, t] - eh[n, t])) < cfg.rear_end_max_heading_diff):
                     dists = dists[:first_contact]
             value = min(dists) if dists else cfg.clip
             out[n, a] = max(-cfg.clip, min(cfg.clip, value))
@@ -263,10 +268,11 @@ class RouteLine:
 # ---------------------------------------------------------------------------------------------
 # drivable area
 # ---------------------------------------------------------------------------------------------
-def drivable_polygon(m: MapData, gap: float = SLIVER_GAP) -> shapely.Geometry:
+def drivable_polygon(m: MapData, gap: float = SLIVER_GAP, pad: float = 0.0) -> shapely.Geometry:
     """The drivable area as one exact (multi)polygon: the union of every lane strip (points
     within half the lane width of the centerline, flat ends) and every area polygon of at least
-    3 vertices; with ``gap > 0`` gaps narrower than ``2 gap`` are closed (a morphological closing)."""
+    3 vertices; with ``gap > 0`` gaps narrower than ``2 gap`` are closed (a morphological
+    closing); with ``pad > 0`` grown by ``pad`` (the points within ``pad`` of the union)."""
     parts = []
     for i in range(m.num_lanes):
         c = m.lane(i)
@@ -279,6 +285,8 @@ def drivable_polygon(m: MapData, gap: float = SLIVER_GAP) -> shapely.Geometry:
     area = shapely.union_all(parts)
     if gap > 0:
         area = area.buffer(gap, join_style="mitre").buffer(-gap, join_style="mitre")
+    if pad > 0:
+        area = area.buffer(pad)
     return area
 
 
@@ -330,7 +338,8 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig, route: RouteLine 
     N, T = traj.shape[0], traj.shape[1] - 1
     length, width = float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH])
     route = RouteLine.build(scene.map, scene.route, cfg.route_extension) if route is None else route
-    margin = ExactMargin(drivable_polygon(scene.map, gap), cfg.clip) if margin is None else margin
+    if margin is None:  # the rules' pad of the drivable area, where they have one
+        margin = ExactMargin(drivable_polygon(scene.map, gap, float(getattr(cfg, "raster_pad", 0.0))), cfg.clip)
     horizon = T * float(scene.dt)
     enforced_states = {LIGHT_RED, LIGHT_YELLOW} if cfg.yellow_is_red else {LIGHT_RED}
     bounds = cfg.rule_clips()[1:]
