@@ -1,5 +1,6 @@
 """Dataset generation end to end: contents, determinism, resume after SIGKILL, multi-job runs."""
 
+import collections
 import hashlib
 import json
 import os
@@ -19,6 +20,7 @@ from sparq.dataset.generate import generate, plan_shards
 from sparq.dataset.manifest import shard_paths
 from sparq.dataset.manifest import iter_shard
 from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY
+from sparq.planning import reference
 from sparq.planning.labeller import LabellerConfig
 from sparq.planning.reward import classify, reward
 
@@ -63,10 +65,11 @@ def test_dataset_contents_are_consistent(small_dataset):
                 assert g.key not in seen, f"scene {g.key} in {seen.get(g.key)} and {split}"
                 seen[g.key] = split
                 lab = g.labels
-                # reward from stored robustness, class from stored reward: exactly what is stored
-                np.testing.assert_array_equal(reward(lab["robustness"].astype(np.float64), rcfg).astype(np.float32),
-                                              lab["reward"])
-                np.testing.assert_array_equal(classify(lab["reward"].astype(np.float64), rcfg), lab["cls"])
+                # reward from stored robustness, class from stored reward, by the plain reference
+                # (loops over the rules and thresholds), exactly what is stored
+                np.testing.assert_array_equal(
+                    reference.reward(lab["robustness"].astype(np.float64), rcfg).astype(np.float32), lab["reward"])
+                np.testing.assert_array_equal(reference.classify(lab["reward"].astype(np.float64), rcfg), lab["cls"])
                 for k in range(g.num_failures):
                     rp = np.where(g.plans.mask, lab["reward_perceived"][k], -np.inf)
                     assert lab["candidate"][k] == int(np.argmax(rp))
@@ -77,6 +80,71 @@ def test_dataset_contents_are_consistent(small_dataset):
                         assert g.perceived_scene(k).num_agents == g.scene.num_agents - 1
                 assert g.plans.traj.shape == (256, 51, 6) and g.plans.mask.sum() >= 1
     assert len(seen) == 12
+
+
+def test_stored_samples_relabel_from_their_seed(small_dataset):
+    """Every stored group rebuilt from its provenance: the scene from its seed, the tree, the
+    failure (the removed agent is ``failure_agent``, its state is the stored ``failure``), and the
+    labels on the monitored scene recomputed -- by the one-shot labeller (the generator relabels
+    incrementally) and by the reference on a subset of plans -- against the stored robustness,
+    reward, class and candidate."""
+    from hydra.utils import instantiate
+
+    from sparq.failures import BRANCH_NO_AGENTS
+    from sparq.planning.labeller import label_plans
+    from sparq.planning.predict import predict_agents
+    from sparq.planning.tree import TreeConfig, build_tree
+
+    cfg = make_cfg(small_dataset, *SMALL)
+    source = instantiate(cfg.generator)
+    lcfg = LabellerConfig.from_conf(cfg.planner.rules, cfg.planner.predictor)
+    tcfg = TreeConfig.from_conf(cfg.planner.tree)
+    tol = reference.fast_path_tolerance(lcfg.rules) + 1e-4  # + float32 storage
+    branches = set()
+    for split in ("train", "val", "test"):
+        for path in shard_paths(small_dataset, split):
+            for g in iter_shard(path):
+                scene = source.scene(int(g.meta["seed"])).to_ego_frame()
+                assert scene.equals(g.scene), g.key
+                plans = build_tree(scene, tcfg).as_plans()
+                np.testing.assert_array_equal(plans.traj.astype(np.float32), g.plans.traj)
+                np.testing.assert_array_equal(plans.mask, g.plans.mask)
+                lab = g.labels
+                for k in range(g.num_failures):
+                    branch, j, f = int(lab["branch"][k]), int(lab["failure_agent"][k]), lab["failure"][k]
+                    branches.add(branch)
+                    if branch == BRANCH_NO_AGENTS:
+                        assert scene.num_agents == 0 and j == -1 and f[7] == 1.0
+                    else:
+                        st = scene.agents[j, -1]
+                        want = [st[0], st[1], st[2], np.hypot(st[3], st[4]), st[5], st[6], scene.agents_type[j], 1.0]
+                        np.testing.assert_array_equal(f, np.float32(want))
+                    if branch == BRANCH_MISSED_AGENT:
+                        perceived, monitored = scene.remove_agent(j), scene
+                        assert scene.agents_valid[j, -1]
+                        np.testing.assert_array_equal(np.delete(scene.agents_id, j), perceived.agents_id)
+                    else:
+                        perceived = scene
+                        if branch == BRANCH_NO_AGENTS:  # a random plausible vehicle, moving along its heading
+                            x, y, h, v, length, width = (float(a) for a in f[:6])
+                            added = np.array([x, y, h, v * np.cos(h), v * np.sin(h), length, width])
+                            monitored = scene.add_agent(added, int(f[6]))
+                        else:
+                            monitored = scene.add_agent(scene.agents[j], int(scene.agents_type[j]))
+                    full = label_plans(monitored, plans, lcfg)
+                    np.testing.assert_allclose(full.robustness, lab["robustness"][k], atol=1e-5, rtol=0)
+                    np.testing.assert_array_equal(full.cls, lab["cls"][k])
+                    np.testing.assert_allclose(full.reward, lab["reward"][k], atol=1e-3, rtol=0)
+                    seen = label_plans(perceived, plans, lcfg)
+                    assert seen.candidate == int(lab["candidate"][k])
+                    np.testing.assert_allclose(seen.reward, lab["reward_perceived"][k], atol=1e-3, rtol=0)
+                    # the reference on the candidate and a few other valid plans
+                    rng = np.random.default_rng(k)
+                    pick = np.union1d(rng.choice(np.flatnonzero(plans.mask), 8), [int(lab["candidate"][k])])
+                    ref = reference.label_plans(monitored, plans.traj[pick], predict_agents(monitored, lcfg.predictor),
+                                                lcfg.rules, lcfg.reward)
+                    assert (np.abs(ref.robustness - lab["robustness"][k][pick]) <= tol).all(), g.key
+    assert {BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY} <= branches
 
 
 def test_same_config_and_seed_give_identical_shards(small_dataset, tmp_path):
@@ -254,3 +322,103 @@ def test_scene_sources_follow_the_protocols_and_finite_ones_give_split_groups():
     fitted, groups = fit_to_source(cfg, Logs())
     assert fitted.dataset.num_scenes == 5 and groups.tolist() == [0, 0, 0, 1, 1]
     assert fit_to_source(cfg, synthetic) == (cfg, None)
+
+def _groups(out: Path) -> dict[str, list]:
+    return {split: [g for p in shard_paths(out, split) for g in iter_shard(p)] for split in ("train", "val", "test")}
+
+
+def test_scenarionet_generation_uses_every_scene_once_split_by_log(scenarionet_dir, tmp_path):
+    """Real logs end to end: ``num_scenes: null`` takes every scene of the source, scene ``i`` is
+    built from seed ``i``, and all scenes cut from one log land in one split."""
+    from hydra.utils import instantiate
+
+    over = ("generator=scenarionet", f"generator.paths=[{scenarionet_dir}]", "generator.stride=40",
+            "dataset.num_scenes=null", "dataset.failures_per_scene=1", "dataset.scenes_per_shard=4",
+            "dataset.splits={train: 0.6, val: 0.2, test: 0.2}")
+    cfg = make_cfg(tmp_path, *over)
+    source = instantiate(cfg.generator)
+    n, logs = len(source), source.split_groups()
+    assert n == 25 and len(set(logs.tolist())) == 5
+    generate(cfg)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert sum(m["splits"][s]["groups"] for s in ("train", "val", "test")) == n
+    groups = _groups(tmp_path)
+    split_of_log: dict[int, str] = {}
+    indices = []
+    for split, gs in groups.items():
+        for g in gs:
+            i = int(g.meta["scene_index"])
+            indices.append(i)
+            assert int(g.meta["seed"]) == i  # a finite source is indexed directly
+            assert g.scene.equals(source.scene(i).to_ego_frame()), g.key
+            assert g.meta["log_id"] == g.scene.log_id
+            assert split_of_log.setdefault(int(logs[i]), split) == split, f"log {logs[i]} in two splits"
+    assert sorted(indices) == list(range(n))
+    assert sorted(collections.Counter(split_of_log.values()).values()) == [1, 1, 3]  # 3 / 1 / 1 logs
+    with pytest.raises(ConfigError, match="dataset.num_scenes: 26 requested but the source has only 25"):
+        generate(make_cfg(tmp_path / "more", *over[:-4], "dataset.num_scenes=26"))
+    with pytest.raises(ConfigError, match="dataset.sets"):
+        generate(make_cfg(tmp_path / "sets", *over, "dataset.sets=[{name: a, num_scenes: 2, failures_per_scene: 1}]"))
+
+
+def test_several_sets_are_generated_each_with_its_scenes_failures_and_seeds(tmp_path):
+    from sparq.dataset.generate import scene_seed, set_specs
+
+    sets = "dataset.sets=[{name: multi, num_scenes: 4, failures_per_scene: 3}, {name: single, num_scenes: 5, failures_per_scene: 1}]"
+    cfg = make_cfg(tmp_path, sets, "dataset.scenes_per_shard=2", "dataset.splits={train: 0.6, val: 0.2, test: 0.2}")
+    generate(cfg)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["stats"]["samples"] == 4 * 3 + 5 * 1
+    found: dict[str, list] = {"multi": [], "single": []}
+    for gs in _groups(tmp_path).values():
+        for g in gs:
+            found[g.meta["set"]].append(g)
+            assert g.key == f"{g.meta['set']}-{int(g.meta['scene_index']):07d}"
+    spec = {s.name: s for s in set_specs(cfg.dataset)}
+    for name, n, k in (("multi", 4, 3), ("single", 5, 1)):
+        assert sorted(int(g.meta["scene_index"]) for g in found[name]) == list(range(n))
+        assert all(g.num_failures == k for g in found[name])
+        for g in found[name]:  # each set draws its own scenes: seeds depend on the set's name
+            assert int(g.meta["seed"]) == scene_seed(cfg.dataset, spec[name], int(g.meta["scene_index"]))
+    seeds = {name: {int(g.meta["seed"]) for g in gs} for name, gs in found.items()}
+    assert not seeds["multi"] & seeds["single"]
+    assert {tar.name.split("-")[0] for tar in tmp_path.glob("*/*.tar")} == {"multi", "single"}
+
+
+def test_dataset_report_command_recounts_the_shards(small_dataset, tmp_path):
+    """``python -m sparq.dataset.report DIR``: the JSON's shares equal counts taken from the shards
+    themselves, and the figures are written as readable images."""
+    from PIL import Image
+
+    r = subprocess.run([sys.executable, "-m", "sparq.dataset.report", str(small_dataset), "--samples", "2",
+                        "--images-dir", str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads((tmp_path / "report.json").read_text())
+    cls_all, cls_cand, violations, plans, samples = np.zeros(3), np.zeros(3), np.zeros(7), 0, 0
+    branch = collections.Counter()
+    for split in ("train", "val", "test"):
+        for path in shard_paths(small_dataset, split):
+            for g in iter_shard(path):
+                lab, mask = g.labels, g.plans.mask
+                for k in range(g.num_failures):
+                    cls_all += np.bincount(lab["cls"][k][mask], minlength=3)
+                    cls_cand[lab["cls"][k][lab["candidate"][k]]] += 1
+                    violations += (lab["robustness"][k][mask] <= 0).sum(axis=0)
+                    plans += int(mask.sum())
+                    samples += 1
+                    branch[int(lab["branch"][k])] += 1
+    names = ("Safe", "Risky", "Critical")
+    assert data["samples"] == samples == 36 and data["plans"] == plans
+    for i, c in enumerate(names):
+        assert data["class_shares"][c] == pytest.approx(cls_all[i] / plans)
+        assert data["candidate_class_shares"][c] == pytest.approx(cls_cand[i] / samples)
+    assert data["rule_violation_rates"]["collision"] == pytest.approx(violations[0] / plans)
+    assert data["rule_violation_rates"]["progression"] == pytest.approx(violations[4] / plans)
+    assert data["branch_samples"]["missed_agent"] == branch[BRANCH_MISSED_AGENT]
+    for name, size in (("report.png", (1000, 300)), ("samples.png", (600, 300))):
+        with Image.open(tmp_path / name) as im:
+            im.verify()
+        with Image.open(tmp_path / name) as im:
+            assert im.size[0] >= size[0] and im.size[1] >= size[1], (name, im.size)
+            assert len(set(im.convert("L").getdata())) > 20  # something was drawn
+    assert f"json: {tmp_path / 'report.json'}" in r.stdout
