@@ -7,6 +7,7 @@ is not started through Hydra (tests, notebooks, benchmarks).
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -35,3 +36,13 @@ def require(cond: bool, key: str, problem: str) -> None:
     """Raise :class:`ConfigError` naming ``key`` unless ``cond`` holds."""
     if not cond:
         raise ConfigError(f"config key {key!r}: {problem}")
+
+
+def code_version() -> str:
+    """The git commit of the code (``unknown`` outside a checkout)."""
+    try:
+        root = Path(__file__).resolve().parents[1]
+        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"

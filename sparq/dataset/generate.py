@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 import time
 import zlib
 from collections.abc import Iterator
@@ -203,16 +202,6 @@ class Pipeline:
         self.timings["tree"] += t2 - t1
         self.timings["label"] += t3 - t2
         return scene, plans, out
-
-
-def code_version() -> str:
-    """The git commit of the code (``unknown`` outside a checkout)."""
-    try:
-        root = Path(__file__).resolve().parents[2]
-        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=5).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupStats,

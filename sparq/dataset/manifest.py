@@ -29,7 +29,8 @@ def read_shard_infos(out_dir: Path) -> list[dict[str, Any]]:
 
 
 def build_manifest(out_dir: Path, cfg: DictConfig | None) -> dict[str, Any]:
-    from sparq.dataset.generate import code_version, config_for_manifest
+    from sparq.config import code_version
+    from sparq.dataset.generate import config_for_manifest
 
     infos = read_shard_infos(out_dir)
     splits: dict[str, Any] = {}

@@ -1,0 +1,226 @@
+"""The runtime monitor: score every plan of a scene under a monitor report, repair the candidate.
+
+    monitor = SparqMonitor.load("bundle_dir")          # or a Lightning .ckpt; backend by config
+    scores = monitor.score(scene, report, plans)         # PlanScores: probs [N, 3], classes [N]
+    fix = monitor.repair(scene, report, plans, candidate)  # Repair: index, cls, reason
+
+Inputs go through :func:`sparq.models.features.build_features`, the function the training data
+went through, and :func:`sparq.models.features.collate` (agent and polyline padding cut to the
+elements present). ``report`` is the monitor's 8-vector (x, y, heading, speed, length, width,
+type, valid; SPEC 7) in the scene's frame, or ``None``; valid = 0 also means "no report".
+Scenes with more agents or polylines than the model takes keep the nearest ones, exactly as in
+training (``features.max_agents`` agents within ``agent_radius`` of the ego by last observed
+position, ``max_polylines`` road-polyline chunks within ``map_radius`` by nearest point).
+
+Only valid plans (``plans.mask``) are sent to the network (a plan's output does not depend on
+the other plans); padded plans get class Critical and probabilities (0, 0, 1), as in the labels.
+A stream of scenes on one map reuses what depends on the map alone (the lane index of the
+route projection, the non-finite check of the map) and, for the same scene and plans objects,
+the road and plan features (:class:`sparq.models.features.FeatureCache`).
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sparq.config import load_conf
+from sparq.models.features import FAILURE_DIM, FeatureCache, FeatureConfig, build_features, collate
+from sparq.models.heads import CRITICAL, SAFE, build_head
+from sparq.monitor.backends import BACKENDS, OnnxBackend, Pt2Backend, TorchBackend
+from sparq.monitor.bundle import (
+    ONNX_FILE, BundleError, bundle_model, model_from_checkpoint, read_bundle_info,
+)
+from sparq.monitor.net import NET_INPUTS
+from sparq.monitor.repair import Repair, choose_repair
+from sparq.planning.labeller import Labeller
+from sparq.planning.plans import Plans
+from sparq.scene.model import Scene
+
+REPORT_FIELDS = ("x", "y", "heading", "speed", "length", "width", "type", "valid")
+
+
+@dataclass(frozen=True, eq=False)
+class PlanScores:
+    """The monitor's verdict on ``N`` plans.
+
+    ``probs [N, 3]`` class probabilities (Safe, Risky, Critical), ``classes [N]`` (0 Safe,
+    1 Risky, 2 Critical), ``mask [N]`` the valid plans; ``reward [N]`` the predicted reward R
+    (regression head only, else None).
+    """
+
+    probs: np.ndarray
+    classes: np.ndarray
+    mask: np.ndarray
+    reward: np.ndarray | None = None
+
+    @property
+    def p_critical(self) -> np.ndarray:
+        return self.probs[:, CRITICAL]
+
+    def __len__(self) -> int:
+        return len(self.classes)
+
+
+def monitor_config(**overrides: Any) -> dict[str, Any]:
+    """``conf/monitor/default.yaml`` with ``overrides`` applied (keys checked)."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(load_conf("monitor/default"), resolve=True)
+    unknown = sorted(set(overrides) - set(cfg))
+    if unknown:
+        raise ValueError(f"monitor config: unknown keys {unknown} (known: {sorted(cfg)})")
+    cfg.update({k: v for k, v in overrides.items() if v is not None})
+    return cfg
+
+
+def _check_report(report: Any) -> np.ndarray | None:
+    if report is None:
+        return None
+    r = np.asarray(report, dtype=np.float64).reshape(-1)
+    if r.shape != (FAILURE_DIM,):
+        raise ValueError(f"report: expected {FAILURE_DIM} values {REPORT_FIELDS}, got shape {np.shape(report)}")
+    bad = ~np.isfinite(r)
+    if bad.any():
+        raise ValueError(f"report: non-finite value in field(s) {[REPORT_FIELDS[i] for i in np.flatnonzero(bad)]}")
+    return None if r[7] < 0.5 else r
+
+
+def _as_plans(plans: Plans | np.ndarray) -> Plans:
+    if isinstance(plans, Plans):
+        if not np.isfinite(plans.traj).all():  # the arrays may have been edited since construction
+            bad = np.flatnonzero(~np.isfinite(plans.traj).all(axis=(1, 2)))
+            raise ValueError(f"plans.traj: non-finite values (NaN or inf) in plan(s) {bad[:8].tolist()}")
+        return plans
+    traj = np.asarray(plans, dtype=np.float64)
+    return Plans(traj=traj, mask=np.ones(traj.shape[0], bool))  # (Plans refuses non-finite rows)
+
+
+class SparqMonitor:
+    """Scores plans with a trained SPARQ network through one backend (see the module docstring)."""
+
+    def __init__(self, model: torch.nn.Module, head: torch.nn.Module, features: FeatureConfig, backend: Any,
+                 scene_dt: float, info: Mapping[str, Any] | None = None):
+        self.model, self.head, self.features, self.backend = model, head, features, backend
+        self.scene_dt = float(scene_dt)
+        self.info = dict(info or {})
+        self._cache = FeatureCache()
+        self._checked_maps: weakref.WeakSet = weakref.WeakSet()
+
+    # ---- loading --------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path, backend: str | None = None, threads: int | None = None,
+             **config: Any) -> SparqMonitor:
+        """A monitor from a bundle directory (:func:`sparq.monitor.export.export_bundle`) or a
+        Lightning ``.ckpt``. ``backend`` (eager, compile, pt2, onnx), ``threads`` and the other
+        keys of ``conf/monitor/default.yaml`` default to that file; a checkpoint has the eager
+        and compile backends only."""
+        cfg = monitor_config(backend=backend, threads=threads, **config)
+        name, threads = str(cfg["backend"]), int(cfg["threads"])
+        if name not in BACKENDS:
+            raise ValueError(f"monitor.backend: must be one of {BACKENDS}, got {name!r}")
+        path = Path(path)
+        if path.is_dir():
+            info = read_bundle_info(path, verify=bool(cfg["verify_bundle"]))
+            model, features, program = bundle_model(path, info)
+            scene_dt = float(info["scene"]["dt"])
+            hp = info["hparams"]
+        elif path.is_file():
+            if name in ("pt2", "onnx"):
+                raise BundleError(f"{path}: the {name} backend needs an exported bundle "
+                                  f"(python export.py ckpt_path={path} out_dir=...)")
+            model, features, hp = model_from_checkpoint(path)
+            info, program, scene_dt = {"checkpoint": str(path), "hparams": hp}, None, float(cfg["scene_dt"])
+        else:
+            raise BundleError(f"{path}: neither a bundle directory nor a checkpoint file")
+        if name == "eager":
+            runner: Any = TorchBackend(model, threads)
+        elif name == "compile":
+            runner = TorchBackend.compiled(model, threads)
+        elif name == "pt2":
+            runner = Pt2Backend(program, threads)
+        else:
+            runner = OnnxBackend(path / ONNX_FILE, threads, str(cfg["onnx_graph_optimization"]))
+        return cls(model, build_head(hp["head"]), features, runner, scene_dt, info)
+
+    # ---- inputs ---------------------------------------------------------------------------
+    def check_scene(self, scene: Scene) -> None:
+        """Refuse a scene the model was not trained for (history, time step) or holding NaN/inf."""
+        if not isinstance(scene, Scene):
+            raise TypeError(f"scene: expected a sparq Scene, got {type(scene).__name__}")
+        if scene.history != self.features.history:
+            raise ValueError(f"scene.ego: {scene.history} history steps, but the model was trained on "
+                             f"{self.features.history} (features.history); resample the scene's history")
+        if abs(scene.dt - self.scene_dt) > 1e-9:
+            raise ValueError(f"scene.dt: {scene.dt} s, but the model was trained on scenes with dt = {self.scene_dt} s")
+        if not np.isfinite(scene.ego).all():
+            raise ValueError("scene.ego: non-finite values (NaN or inf)")
+        if scene.num_agents and not np.isfinite(scene.agents[scene.agents_valid]).all():
+            rows = np.flatnonzero((~np.isfinite(scene.agents).all(axis=2) & scene.agents_valid).any(axis=1))
+            raise ValueError(f"scene.agents: non-finite values (NaN or inf) in agent(s) {rows[:8].tolist()}")
+        m = scene.map
+        if m not in self._checked_maps:
+            for name in m.array_names():
+                a = getattr(m, name)
+                if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
+                    raise ValueError(f"scene.map.{name}: non-finite values (NaN or inf)")
+            self._checked_maps.add(m)
+
+    def inputs(self, scene: Scene, report: Any, plans: Plans | np.ndarray) -> tuple[tuple[np.ndarray, ...], Plans]:
+        """The network inputs (:data:`NET_INPUTS` order, batch of 1, valid plans only) and the plans."""
+        self.check_scene(scene)
+        report = _check_report(report)
+        plans = _as_plans(plans)
+        x = build_features(scene, report, plans, self.features, self._cache)
+        if not x["plans_mask"].all():
+            x = {**x, "plans": x["plans"][x["plans_mask"]], "plans_mask": x["plans_mask"][x["plans_mask"]]}
+        batch = collate([x], trim=True)
+        return tuple(np.ascontiguousarray(batch[k].numpy()) for k in NET_INPUTS), plans
+
+    # ---- scoring and repair -----------------------------------------------------------------
+    def score(self, scene: Scene, report: Any, plans: Plans | np.ndarray) -> PlanScores:
+        """Class probabilities and classes of every plan (see :class:`PlanScores`)."""
+        plans = _as_plans(plans)
+        N, mask = plans.traj.shape[0], np.asarray(plans.mask, bool)
+        probs = np.zeros((N, 3), np.float32)
+        probs[:, CRITICAL] = 1.0
+        classes = np.full(N, CRITICAL, np.int64)
+        reward = np.full(N, np.nan, np.float32) if self.head.out_dim == 1 else None
+        if not mask.any():
+            self.check_scene(scene)
+            _check_report(report)
+            return PlanScores(probs, classes, mask, reward)
+        x, plans = self.inputs(scene, report, plans)
+        p, out = self.backend(x)
+        out_t = torch.from_numpy(out)
+        probs[mask] = p[0]
+        classes[mask] = self.head.classes(out_t)[0].numpy()
+        if reward is not None:
+            reward[mask] = self.head.reward(out_t)[0].numpy()
+        return PlanScores(probs, classes, mask, reward)
+
+    def planner_reward(self, scene: Scene, plans: Plans | np.ndarray) -> np.ndarray:
+        """The planner's ranking of the plans on the perceived scene: its reward (rule hierarchy,
+        :class:`sparq.planning.Labeller`); padded plans get the lowest."""
+        plans = _as_plans(plans)
+        return Labeller(scene, plans).labels().reward
+
+    def repair(self, scene: Scene, report: Any, plans: Plans | np.ndarray, candidate: int,
+               planner_reward: np.ndarray | None = None, scores: PlanScores | None = None) -> Repair:
+        """The plan to execute (:func:`sparq.monitor.repair.choose_repair`). ``planner_reward``:
+        the planner's scores of the plans on the perceived scene, when the caller has them
+        (computed with :meth:`planner_reward` otherwise); ``scores``: from :meth:`score`."""
+        plans = _as_plans(plans)
+        scores = self.score(scene, report, plans) if scores is None else scores
+        cand = int(candidate)
+        if planner_reward is None:
+            keep = 0 <= cand < len(scores) and scores.classes[cand] == SAFE
+            # the candidate stays when predicted Safe: no ranking needed then
+            planner_reward = np.zeros(len(scores)) if keep else self.planner_reward(scene, plans)
+        return choose_repair(scores.classes, scores.p_critical, planner_reward, cand, scores.mask)
