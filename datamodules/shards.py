@@ -186,3 +186,22 @@ class SparqDataModule(L.LightningDataModule):
 
     def test_dataloader(self) -> wds.WebLoader:
         return self._loader(self.eval_dataset("test"), persistent=False)
+
+
+def monitor_inputs(data_dir: str | Path, features: FeatureConfig, split: str = "test",
+                   limit: int | None = None) -> Iterator[tuple[tuple[np.ndarray, ...], np.ndarray]]:
+    """``(network inputs, plans_mask)`` of the samples of ``split``, one sample per batch with
+    every plan, as the runtime monitor sends them (for export parity checks). ``limit``: at most
+    that many samples, taken one per scene group first (the first failure of each group), then
+    the following failures."""
+    from sparq.monitor.net import NET_INPUTS
+
+    urls = shard_paths(Path(data_dir), split)
+    if not urls:
+        raise FileNotFoundError(f"{Path(data_dir) / MANIFEST}: no {split} shards listed")
+    groups = [decode_group(raw) for raw in group_by_keys(tar_file_expander(open_local_shards({"url": str(u)} for u in urls)))]
+    order = [(g, k) for k in range(max((g.num_failures for g in groups), default=0)) for g in groups if k < g.num_failures]
+    for g, k in order[:limit]:
+        x = build_features(g.perceived_scene(k), g.labels["failure"][k], g.plans, features)
+        batch = collate([x], trim=True)
+        yield tuple(batch[n].numpy() for n in NET_INPUTS), batch["plans_mask"].numpy()

@@ -44,3 +44,12 @@ checkpoint_artifacts:      # best + last checkpoint as a wandb artifact (works o
 data_throughput:           # per-rank batches, samples/s and data-wait share per epoch
   _target_: callbacks.DataThroughput
   out_dir: ${paths.output_dir}
+
+export_bundle:             # the best checkpoint -> a runtime monitor bundle at the end of fitting (off by default)
+  _target_: callbacks.ExportMonitorBundle
+  out_dir: ${paths.output_dir}/bundle
+  enabled: false
+  parity_split: test
+  parity_samples: 200
+  parity_tolerance: 1.0e-4
+  scene_dt: 0.1

@@ -7,3 +7,4 @@ lr_monitor: null
 plot_scenes: null
 checkpoint_artifacts: null
 data_throughput: null
+export_bundle: null
