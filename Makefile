@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 JOBS   ?= 2
 
-.PHONY: setup demo test test-slow bench clean
+.PHONY: setup demo monitor-demo test test-slow bench clean
 
 setup: $(STAMP)
 
@@ -27,6 +27,14 @@ demo: setup
 	$(PY) generate.py +dataset=quickstart out_dir=$(QUICKSTART)
 	MPLBACKEND=Agg $(PY) train.py +experiment=quickstart
 
+# The runtime monitor on one synthetic scene (docs/images/monitor_demo.png): trains the runtime
+# model on the quickstart data (exporting its bundle when fitting ends) unless BUNDLE is given.
+BUNDLE ?= outputs/runtime/bundle
+monitor-demo: setup
+	$(PY) generate.py +dataset=quickstart out_dir=$(QUICKSTART)
+	test -f $(BUNDLE)/monitor.json || MPLBACKEND=Agg $(PY) train.py +experiment=runtime callbacks.export_bundle.out_dir=$(abspath $(BUNDLE))
+	$(PY) -m sparq.monitor.demo $(BUNDLE) --backend onnx --out docs/images/monitor_demo.png
+
 test: setup
 	$(PY) -m pytest -q -n $(JOBS)
 
@@ -40,6 +48,7 @@ bench: setup
 	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_scenarionet.py
 	$(PY) benchmarks/bench_generate.py
 	$(PY) benchmarks/bench_training.py
+	$(PY) benchmarks/bench_monitor.py --model runtime --model default
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis outputs multirun

@@ -4,7 +4,7 @@ the monitor report and the repaired plan, beside the true classes on the monitor
     python -m sparq.monitor.demo MODEL [--out docs/images/monitor_demo.png] [--backend onnx]
 
 ``MODEL``: a bundle directory (``python export.py``) or a Lightning ``.ckpt``. The scene is the
-first synthetic scene (seeds from ``--seed``) with a missed-agent failure (paper Algorithm 1,
+first synthetic scene (seeds from ``--seed``) with a missed-agent failure within 40 m (paper Algorithm 1,
 ``conf/failure/paper.yaml``) under which the planner's candidate is predicted not Safe, so that a
 repair is shown; the planner is the trajectory tree on the perceived scene
 (``conf/planner/tree.yaml``), its ranking the rule-hierarchy reward there.
@@ -33,8 +33,9 @@ from sparq.scenes.synthetic import SyntheticSource  # noqa: E402
 from sparq.viz.plot import CLASS_NAMES, plot_scene  # noqa: E402
 
 
-def find_case(monitor: SparqMonitor, seed: int, tries: int):
-    """The first (seed, scene, failure, plans, ...) whose candidate is predicted not Safe."""
+def find_case(monitor: SparqMonitor, seed: int, tries: int, view: float = 40.0):
+    """The first (seed, scene, failure, plans, ...) with a missed agent within ``view`` m of the ego
+    whose candidate is predicted not Safe (else the first with a missed agent in view)."""
     gen = OmegaConf.to_container(load_conf("generator/synthetic"), resolve=True)
     gen.pop("_target_", None)
     source = SyntheticSource(**gen)
@@ -44,8 +45,8 @@ def find_case(monitor: SparqMonitor, seed: int, tries: int):
     for s in range(seed, seed + tries):
         scene = source.scene(s).to_ego_frame()
         for f in sample_failures(scene, np.random.default_rng(s), fcfg, num=10):
-            if f.branch != BRANCH_MISSED_AGENT:
-                continue
+            if f.branch != BRANCH_MISSED_AGENT or np.abs(f.state[:2]).max() > view:
+                continue  # a missed agent in view
             perceived = f.perceived(scene)
             plans = build_tree(perceived, tree_cfg).as_plans()
             planner = Labeller(perceived, plans).labels()
@@ -75,14 +76,16 @@ def render(model: Path, out: Path, backend: str, seed: int = 0, tries: int = 60)
               f"repair -> plan {fix.index} ({CLASS_NAMES[fix.cls]}, {fix.reason})",
               f"true classes on the monitored scene: candidate {CLASS_NAMES[truth.cls[cand]]}, "
               f"repaired plan {CLASS_NAMES[truth.cls[fix.index]]}")
-    for ax, cls, title in zip(axes, (scores.classes, truth.cls), titles):
-        plot_scene(perceived, plans=plans, plan_classes=cls, failure=f.state, ax=ax, extent=45.0,
+    for ax, shown, cls, title in zip(axes, (perceived, f.monitored(scene)), (scores.classes, truth.cls), titles):
+        plot_scene(shown, plans=plans, plan_classes=cls, failure=f.state, ax=ax, extent=45.0,
                    candidate=cand, title=title)
         r = plans.traj[fix.index, :, :2]
         ax.plot(r[:, 0], r[:, 1], color="#1a1aff", linewidth=2.6, linestyle="--", zorder=12, label="repaired plan")
         ax.legend(loc="upper right", fontsize=7)
+    src = monitor.info.get("checkpoint")
+    src = src.get("name") if isinstance(src, dict) else Path(str(src)).name
     fig.suptitle(f"synthetic seed {s}: {scene.num_agents} agents, the reported (missed) agent dashed red; "
-                 f"{plans.num_valid} plans", fontsize=10)
+                 f"{plans.num_valid} plans; model {src}", fontsize=10)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.stem + ".tmp" + out.suffix)
