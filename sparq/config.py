@@ -16,6 +16,7 @@ import types
 import typing
 from collections.abc import Mapping
 from dataclasses import MISSING, dataclass, field, fields
+import subprocess
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -210,3 +211,13 @@ def read_value(tp: Any, v: Any, key: str, bounds: Bounds = Bounds()) -> Any:
     if dataclasses.is_dataclass(tp):
         return read_config(tp, v, key)
     raise TypeError(f"{key}: read_config cannot read type {tp!r}")
+
+
+def code_version() -> str:
+    """The git commit of the code (``unknown`` outside a checkout)."""
+    try:
+        root = Path(__file__).resolve().parents[1]
+        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"

@@ -6,24 +6,14 @@ against it) and the manifest (which stores both) read them from here.
 
 from __future__ import annotations
 
-import subprocess
-from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from sparq.config import code_version  # noqa: F401  (re-exported: the monitor records it too)
+
 # Dataset keys that differ between the jobs of one dataset (job number, progress bar).
 JOB_KEYS = ("job", "num_jobs", "progress")
-
-
-def code_version() -> str:
-    """The git commit of the code (``unknown`` outside a checkout)."""
-    try:
-        root = Path(__file__).resolve().parents[2]
-        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=5).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def without_job_keys(cfg: DictConfig) -> DictConfig:
