@@ -10,7 +10,8 @@ The dataset generator and the runtime both call it:
 - :class:`Labeller`: the same for one (scene, plans) with everything that does not depend on the
   agents computed once -- the map rules, the ego footprints -- and the collision robustness kept
   per agent, so that the failure injector's edits are cheap: :meth:`Labeller.without_agent`
-  drops one column, :meth:`Labeller.with_agent` predicts and evaluates only the new agent, and
+  drops one column, :meth:`Labeller.with_agent` predicts and evaluates only the new agent
+  (:meth:`Labeller.with_column` adds a collision column computed elsewhere), and
   :meth:`Labeller.for_scene` relabels another agent set on the same map, route and plans.
 
 Padded plans (``mask == False``) are not evaluated; they get robustness ``-clip`` on every rule
@@ -156,7 +157,14 @@ class Labeller:
     def with_agent(self, state: np.ndarray, agent_type: int) -> PlanLabels:
         """Labels on the scene with one more agent (``scene.add_agent(state, agent_type)``),
         predicting only that agent."""
-        col = self.agent_column(state, agent_type)
+        return self.with_column(self.agent_column(state, agent_type))
+
+    def with_column(self, column: np.ndarray) -> PlanLabels:
+        """Labels with one more collision column ``[N_valid]`` (clipped robustness of the valid
+        plans against something that is not an agent of the scene, e.g. a reachable tube)."""
+        col = np.asarray(column, dtype=np.float64).reshape(-1)
+        if col.shape != (len(self.valid),):
+            raise ValueError(f"with_column: expected {len(self.valid)} values (the valid plans), got {col.shape}")
         return self._labels(np.concatenate([self.columns, col[:, None]], axis=1))
 
     def for_scene(self, scene: Scene, futures: np.ndarray | None = None) -> Labeller:

@@ -1,0 +1,1 @@
+"""Stage 8 of the pipeline: evaluation of the monitor and its baselines."""
