@@ -18,10 +18,10 @@ from sparq.evaluation.baselines import query, tables
 from sparq.failures.injection import Failure, BRANCH_MISSED_AGENT
 from sparq.planning.labeller import label_plans
 from sparq.planning.tree import TreeConfig, build_tree
-from sparq.scene.model import PEDESTRIAN, STATIC, VEHICLE
+from sparq.scene.model import STATIC, VEHICLE
 from sparq.scenes.handmade import make_scene, straight_road
 
-SMALL = {"frt3d.grid": [61, 61, 24], "frt4d.grid": [35, 35, 16, 9], "game.grid": [41, 41, 24],
+SMALL = {"frt3d.grid": [51, 51, 24], "frt4d.grid": [31, 31, 12, 9], "game.grid": [31, 31, 16],
          "frt4d.speed_edges.vehicle": [0.0, 8.0, 25.0], "game.speed_shares": [0.0, 0.5, 1.0]}
 MC_TRAJECTORIES = 10_000
 
@@ -54,8 +54,9 @@ def frt4d(cfg) -> FRT4D:
 
 
 @pytest.fixture(scope="session")
-def game(cfg) -> TwoPlayerGame:
-    return TwoPlayerGame(cfg, progress=False)
+def game(cache_dir) -> TwoPlayerGame:
+    # first-order scheme: the game's properties tested here do not need more, and it compiles fast
+    return TwoPlayerGame(small_cfg(cache_dir, accuracy="low"), progress=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -175,40 +176,44 @@ def test_game_head_on_close_unsafe_far_safe(game, cfg):
     assert query.game_margins(ego, agent, 1.0, 5.0, table)[0] > 10.0
 
 
-def test_game_matches_hj_reachability_air3d_example(tmp_path):
+@pytest.mark.parametrize("resolution", [
+    pytest.param("coarse", id="coarse"),
+    pytest.param("example", id="example", marks=pytest.mark.slow)])
+def test_game_matches_hj_reachability_air3d_example(tmp_path, resolution):
     """hj_reachability's air3d example (speeds 5 and 5, turn rates 1, collision radius 5, 2.8 s,
-    the evader avoiding): the same values from our unit-speed table scaled back."""
+    the evader avoiding; domain [-6, 20] x [-10, 10] m): the same values from our unit-speed
+    table scaled back. ``coarse`` halves the example's resolution (fast suite)."""
     import hj_reachability as hj
     import jax.numpy as jnp
 
     T = 2.8
+    ours, theirs, accuracy = (([61, 61, 36], (51, 40, 36), "medium") if resolution == "example"
+                              else ([41, 41, 18], (27, 21, 18), "low"))
     over = {"game.horizon": T, "game.ego_max_turn_rate": 1.0, "agents.pedestrian.max_turn_rate": 1.0,
-            "game.ego_mode": "max", "game.agent_mode": "min", "game.grid": [61, 61, 36], "accuracy": "medium"}
+            "game.ego_mode": "max", "game.agent_mode": "min", "game.grid": ours, "accuracy": accuracy}
     c = small_cfg(tmp_path, **over)
     spec = tables.game_spec(c, "pedestrian", c.game_extent)
     spec.params["shares"] = [0.4, 0.5]  # only equal speeds are compared (share 0.5)
     table = tables.load_tables([spec], c.cache_dir, progress=False)[0]
     grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(
-        hj.sets.Box(np.array([-6.0, -10.0, 0.0]), np.array([20.0, 10.0, 2 * np.pi])), (51, 40, 36), periodic_dims=2)
+        hj.sets.Box(np.array([-6.0, -10.0, 0.0]), np.array([20.0, 10.0, 2 * np.pi])), theirs, periodic_dims=2)
     v0 = jnp.linalg.norm(grid.states[..., :2], axis=-1) - 5.0
-    settings = hj.SolverSettings.with_accuracy("medium", hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
+    settings = hj.SolverSettings.with_accuracy(accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
     ref = np.asarray(hj.step(settings, hj.systems.Air3d(), grid, 0.0, v0, -T, progress_bar=False))
-    # compare on the example's interior nodes, as the game value of a relative state
+    # compare on the example's interior nodes (3 cells from its border), as game values
     xs, ys, ps = (np.asarray(v) for v in grid.coordinate_vectors)
-    I, J, L = np.meshgrid(np.arange(5, 46, 2), np.arange(5, 35, 2), np.arange(0, 36, 3), indexing="ij")
+    nx, ny, npsi = theirs
+    I, J, L = np.meshgrid(np.arange(3, nx - 3), np.arange(3, ny - 3), np.arange(npsi), indexing="ij")
     rel = np.stack([xs[I], ys[J], ps[L]], -1).reshape(-1, 3)
-    n = len(rel)
-    ego = np.zeros((n, 2, 4))
-    ego[:, :, 3] = 5.0
-    mine = np.empty(n)
-    for i in range(n):
-        agent = np.array([[rel[i, 0], rel[i, 1], rel[i, 2]]])
-        mine[i] = query.game_margins(ego[i:i + 1], agent, 5.0, 5.0, table)[0]
+    ego = np.zeros((1, len(rel) + 1, 4))
+    ego[..., 3] = 5.0
+    mine = query.game_step_values_reference(ego, rel, 5.0, table)[0] - 5.0
     want = ref[I, J, L].reshape(-1)
     err = np.abs(mine - want)
-    cell = 0.5  # the example's grid spacing (m)
+    cell = 26.0 / (nx - 1)  # the example's grid spacing (m)
     assert np.median(err) < 0.5 * cell and np.quantile(err, 0.99) < 2 * cell, (np.median(err), err.max())
-    assert ((mine < 0) == (want < 0)).mean() > 0.97
+    away = np.abs(want) > cell  # inside / outside the example's tube, away from its boundary
+    assert ((mine < 0) == (want < 0))[away].mean() > 0.995
 
 
 # ---------------------------------------------------------------------------------------------
@@ -278,16 +283,16 @@ def test_classify_missed_oncoming_car_is_critical(scene_and_plans, cfg):
     np.testing.assert_array_equal(b.classify(sc, vec, plans)[0], b.classify(sc, fail, plans)[0])
 
 
-def test_frt_margin_equals_distance_for_standing_pedestrian(cfg):
-    """At speed 0 the FRT-3D tube is the reported point (to within the initial set, which scales
-    with the speed): the margin is the circle-cover distance to it."""
-    b = FRT3D(cfg, progress=False)
+def test_frt3d_margin_equals_distance_for_standing_agent(frt3d, cfg):
+    """At speed 0 the FRT-3D tube is the reported point (its initial set and margins scale with
+    the speed): the margin is the circle-cover distance to it."""
+    b = frt3d
     m = straight_road(2)
     sc = make_scene(m, (0.0, -1.75, 0.0, 10.0))
     tr = np.zeros((1, 51, 6))
     tr[0, :, 0] = np.linspace(0, 20, 51)
     tr[0, :, 1] = -1.75
-    rep = Report(np.array([30.0, 3.0, 1.0, 0.0, 0.0, 0.6, 0.6]), PEDESTRIAN)
+    rep = Report(np.array([30.0, 3.0, 1.0, 0.0, 0.0, 4.0, 1.8]), VEHICLE)
     got = b.margin(sc, rep, tr)[0]
     offsets, r = ego_circles(4.6, 1.9, cfg.ego_circles)
     front = np.array([20.0 + offsets[-1], -1.75])
@@ -297,7 +302,7 @@ def test_frt_margin_equals_distance_for_standing_pedestrian(cfg):
 
 # ---------------------------------------------------------------------------------------------
 def test_cache_reuses_rebuilds_and_refuses(tmp_path):
-    tiny = {"frt3d.grid": [31, 31, 12], "plan_steps": 5}
+    tiny = {"frt3d.grid": [31, 31, 12], "plan_steps": 3, "accuracy": "low"}
     c = small_cfg(tmp_path, **tiny)
     spec = tables.frt3d_spec(c, "vehicle")
     with pytest.raises(FileNotFoundError, match="build them"):
@@ -337,7 +342,7 @@ def test_config_errors_name_the_key(tmp_path):
 
 
 def test_too_small_grid_is_refused(tmp_path):
-    tiny = {"frt3d.grid": [31, 31, 12], "plan_steps": 5}
+    tiny = {"frt3d.grid": [31, 31, 12], "plan_steps": 3, "accuracy": "low"}
     c = small_cfg(tmp_path, **tiny)
     spec = tables.frt3d_spec(c, "vehicle")
     spec.params["extent"] = [[-0.2, 0.2], [-0.2, 0.2]]  # far smaller than 5 steps of travel

@@ -49,17 +49,17 @@ frt3d:
   # FRT-3D: (x, y, th) at constant speed, relative to the reported pose. One table per agent type
   # solved at unit speed: at speed v the reachable positions are exactly v times those at speed 1
   # (same headings), so the table is the value function parameterised by v, exact at every v.
-  grid: [121, 121, 36]         # cells in x, y, th (th periodic)
+  grid: [101, 101, 36]         # cells in x, y, th (th periodic)
 
 frt4d:
   # FRT-4D: (x, y, th, v) with bounded acceleration and turn rate. One table per agent type and
   # reported-speed interval: the initial set holds every speed of the interval, so the tube
   # bounds that of any reported speed in it.
-  grid: [61, 61, 24, 13]       # cells in x, y, th, v (th periodic; v spans the type's speed range)
+  grid: [51, 51, 20, 11]       # cells in x, y, th, v (th periodic; v spans the type's speed range)
   speed_edges:
-    vehicle: [0.0, 3.0, 7.0, 12.0, 18.0, 25.0]
-    cyclist: [0.0, 4.0, 8.0, 12.0]
-    pedestrian: [0.0, 1.5, 3.0]
+    vehicle: [0.0, 5.0, 12.0, 25.0]
+    cyclist: [0.0, 6.0, 12.0]
+    pedestrian: [0.0, 3.0]
 
 game:
   # 2P-Game: backward reachable tube of the relative state (agent in the ego frame: x, y and
@@ -71,8 +71,8 @@ game:
   ego_max_turn_rate: 0.6       # rad/s
   ego_mode: min                # min: the ego steers to collide (the paper's game); max: to avoid
   agent_mode: min              # min: the agent steers to collide
-  grid: [101, 101, 36]         # cells in x, y, heading difference (periodic)
-  speed_shares: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+  grid: [81, 81, 30]           # cells in x, y, heading difference (periodic)
+  speed_shares: [0.0, 0.25, 0.5, 0.75, 1.0]
   # Half-width of the (x, y) grid in horizons of unit-speed travel (> 1: every state from which
   # the players can meet lies inside; beyond it the value is bounded by |p| - (v_ego + v_agent) T).
   extent: 1.3
