@@ -19,10 +19,10 @@ Tables come from the cache (built first if missing: see ``python -m sparq.evalua
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
+from bench_labelling import median_ms  # noqa: E402  (benchmarks/ is the script's folder)
 from sparq.config import load_conf
 from sparq.evaluation.baselines import BaselineConfig, make_baselines
 from sparq.failures.injection import FailureConfig, sample_failures
@@ -31,19 +31,10 @@ from sparq.planning.tree import TreeConfig, build_tree
 from sparq.scenes.synthetic import SyntheticSource
 
 
-def median_ms(fn, reps: int) -> float:
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=50)
-    ap.add_argument("--reps", type=int, default=5, help="runs per timing (median)")
+    ap.add_argument("--reps", type=int, default=20, help="runs per timing (median)")
     ap.add_argument("--cache-dir", default=None, help="table cache (default: baseline.cache_dir)")
     args = ap.parse_args()
     conf = load_conf("baseline/default")

@@ -232,17 +232,23 @@ def random_plans(rng, n, steps=50):
 def test_compiled_lookups_equal_references(frt3d, frt4d, game):
     rng = np.random.default_rng(3)
     tr = random_plans(rng, 64)
+    tr[1:12, :20] = tr[0, :20]  # plans sharing a prefix (as a tree's do) reuse its steps
+    tr[30:34, :35] = tr[29, :35]
     offsets = np.array([-1.5, 0.0, 1.5])
     pose = np.array([10.0, 2.0, 2.5])
     for table, scale in ((frt3d.table("vehicle"), 7.0), (frt3d.table("vehicle"), 0.0), (frt4d.table("vehicle", 5.0), 1.0)):
         fast = query.frt_margins(tr[..., :2], tr[..., 2], offsets, 2.0, pose, scale, table)
         ref = query.frt_step_margins_reference(tr[..., :2], tr[..., 2], offsets, 2.0, pose, scale, table).min(axis=1)
         np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-9)
+        capped = query.frt_margins(tr[..., :2], tr[..., 2], offsets, 2.0, pose, scale, table, cap=3.0)
+        np.testing.assert_allclose(capped, np.minimum(ref, 3.0), rtol=1e-9, atol=1e-9)
     agent = np.stack([np.linspace(30, -10, 50), np.linspace(3, -3, 50), np.full(50, 3.0)], -1)
     for va in (0.0, 4.0, 12.0):
         fast = query.game_margins(tr[..., :4], agent, va, 4.0, game.table("vehicle"))
         ref = query.game_step_values_reference(tr[..., :4], agent, va, game.table("vehicle")).min(axis=1) - 4.0
         np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-9)
+        capped = query.game_margins(tr[..., :4], agent, va, 4.0, game.table("vehicle"), cap=2.0)
+        np.testing.assert_allclose(capped, np.minimum(ref, 2.0), rtol=1e-9, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -35,32 +35,64 @@ def _bilinear(grid, k, u, w):
             + fu * ((1 - fw) * grid[k, i + 1, j] + fw * grid[k, i + 1, j + 1]))
 
 
+@nb.njit(cache=True, inline="always")
+def _shared_steps(ego, n):
+    """Leading steps of plan ``n`` equal to plan ``n - 1``'s (a tree's plans share their prefix)."""
+    if n == 0:
+        return 0
+    K1 = ego.shape[1]
+    for k in range(K1):
+        for c in range(ego.shape[2]):
+            if ego[n, k, c] != ego[n - 1, k, c]:
+                return k
+    return K1
+
+
 @nb.njit(cache=True)
-def _frt_kernel(xy, heading, offsets, radius, x0, y0, c0, s0, scale, sdf, lo, inv, bbox, out):
-    N, K1 = heading.shape
+def _frt_kernel(ego, offsets, radius, x0, y0, c0, s0, scale, sdf, lo, inv, bbox, cap, out):
+    """``ego [N, K+1, 3]`` x, y, heading. Steps whose lower bound (distance of the ego's centre to
+    the set's box, less the circles' reach) is at least ``cap`` or the plan's best so far are
+    skipped; results above ``cap`` are ``cap``. Steps a plan shares with the previous plan reuse
+    its per-step values."""
+    N, K1 = ego.shape[0], ego.shape[1]
     nx, ny = sdf.shape[1], sdf.shape[2]
     inv_scale = 1.0 / scale
+    reach = 0.0
+    for c in range(offsets.shape[0]):
+        reach = max(reach, abs(offsets[c]))
+    prefix = np.empty(K1)  # running min over steps 1..k of the last plan that computed step k
     for n in range(N):
-        best = np.inf
-        for k in range(1, K1):
-            ch = math.cos(heading[n, k])
-            sh = math.sin(heading[n, k])
-            for c in range(offsets.shape[0]):
-                px = xy[n, k, 0] + offsets[c] * ch - x0
-                py = xy[n, k, 1] + offsets[c] * sh - y0
-                qx = (c0 * px + s0 * py) * inv_scale
-                qy = (-s0 * px + c0 * py) * inv_scale
-                u = (qx - lo[0]) * inv[0]
-                w = (qy - lo[1]) * inv[1]
-                if 0.0 <= u <= nx - 1 and 0.0 <= w <= ny - 1:
-                    d = _bilinear(sdf, k, u, w)
-                else:
-                    gx = max(bbox[k, 0] - qx, 0.0, qx - bbox[k, 1])
-                    gy = max(bbox[k, 2] - qy, 0.0, qy - bbox[k, 3])
-                    d = math.sqrt(gx * gx + gy * gy)
-                m = d * scale - radius
-                if m < best:
-                    best = m
+        shared = _shared_steps(ego, n)
+        best = cap
+        if shared > 1:
+            best = prefix[shared - 1]
+        for k in range(max(shared, 1), K1):
+            px = ego[n, k, 0] - x0
+            py = ego[n, k, 1] - y0
+            qx = (c0 * px + s0 * py) * inv_scale
+            qy = (-s0 * px + c0 * py) * inv_scale
+            gx = max(bbox[k, 0] - qx, 0.0, qx - bbox[k, 1])
+            gy = max(bbox[k, 2] - qy, 0.0, qy - bbox[k, 3])
+            m_step = cap
+            if math.sqrt(gx * gx + gy * gy) * scale - reach - radius < cap:
+                ch = math.cos(ego[n, k, 2])
+                sh = math.sin(ego[n, k, 2])
+                for c in range(offsets.shape[0]):
+                    px = ego[n, k, 0] + offsets[c] * ch - x0
+                    py = ego[n, k, 1] + offsets[c] * sh - y0
+                    qx = (c0 * px + s0 * py) * inv_scale
+                    qy = (-s0 * px + c0 * py) * inv_scale
+                    u = (qx - lo[0]) * inv[0]
+                    w = (qy - lo[1]) * inv[1]
+                    if 0.0 <= u <= nx - 1 and 0.0 <= w <= ny - 1:
+                        d = _bilinear(sdf, k, u, w)
+                    else:
+                        gx = max(bbox[k, 0] - qx, 0.0, qx - bbox[k, 1])
+                        gy = max(bbox[k, 2] - qy, 0.0, qy - bbox[k, 3])
+                        d = math.sqrt(gx * gx + gy * gy)
+                    m_step = min(m_step, d * scale - radius)
+            best = min(best, m_step)
+            prefix[k] = best
         out[n] = best
 
 
@@ -71,15 +103,16 @@ def _circle_points(xy: np.ndarray, heading: np.ndarray, offsets: np.ndarray) -> 
 
 
 def frt_margins(xy: np.ndarray, heading: np.ndarray, offsets: np.ndarray, radius: float,
-                pose: np.ndarray, scale: float, table) -> np.ndarray:
+                pose: np.ndarray, scale: float, table, cap: float = np.inf) -> np.ndarray:
     """``[N]`` margin of plans (centres ``xy [N, K+1, 2]``, ``heading [N, K+1]``) to an FRT table
-    (:class:`~sparq.evaluation.baselines.tables.FrtTable`); ``pose`` = reported (x, y, heading)."""
+    (:class:`~sparq.evaluation.baselines.tables.FrtTable`); ``pose`` = reported (x, y, heading).
+    Margins above ``cap`` are returned as ``cap`` (the steps that cannot go below it are skipped)."""
     out = np.empty(xy.shape[0])
     th = float(pose[2])
-    _frt_kernel(np.ascontiguousarray(xy, np.float64), np.ascontiguousarray(heading, np.float64),
-                np.asarray(offsets, np.float64), float(radius), float(pose[0]), float(pose[1]),
+    ego = np.concatenate([np.asarray(xy, np.float64), np.asarray(heading, np.float64)[..., None]], axis=-1)
+    _frt_kernel(ego, np.asarray(offsets, np.float64), float(radius), float(pose[0]), float(pose[1]),
                 math.cos(th), math.sin(th), max(float(scale), MIN_SCALE), table.sdf, table.lo,
-                1.0 / table.spacing, table.bbox, out)
+                1.0 / table.spacing, table.bbox, float(cap), out)
     return out
 
 
@@ -127,57 +160,65 @@ def _trilinear(v, s, u, w, z, npsi):
 
 
 @nb.njit(cache=True)
-def _game_kernel(ego, agent, v_agent, radius, value, lo, inv, shares, horizon, out):
+def _game_kernel(ego, agent, v_agent, radius, value, lo, inv, shares, horizon, cap, out):
+    """``ego [N, K+1, 4]``; steps whose lower bound ``|p| - (v_ego + v_agent) T - radius`` is at least
+    ``cap`` are skipped (results above ``cap`` are ``cap``); shared plan prefixes are reused."""
     N, K1 = ego.shape[0], ego.shape[1]
     nx, ny, npsi = value.shape[1], value.shape[2], value.shape[3]
     S = shares.shape[0]
     two_pi = 2.0 * math.pi
+    prefix = np.empty(K1)
     for n in range(N):
-        best = np.inf
-        for k in range(1, K1):
+        shared = _shared_steps(ego, n)
+        best = cap
+        if shared > 1:
+            best = prefix[shared - 1]
+        for k in range(max(shared, 1), K1):
             ex, ey, eth, ev = ego[n, k, 0], ego[n, k, 1], ego[n, k, 2], max(ego[n, k, 3], 0.0)
             dx = agent[k - 1, 0] - ex
             dy = agent[k - 1, 1] - ey
-            c = math.cos(eth)
-            s = math.sin(eth)
-            px = c * dx + s * dy
-            py = -s * dx + c * dy
             total = ev + v_agent
-            if total < 1e-6:
-                val = math.sqrt(px * px + py * py)
-            else:
-                qx = px / total
-                qy = py / total
-                u = (qx - lo[0]) * inv[0]
-                w = (qy - lo[1]) * inv[1]
-                if 0.0 <= u <= nx - 1 and 0.0 <= w <= ny - 1:
-                    psi = (agent[k - 1, 2] - eth - lo[2]) % two_pi
-                    z = psi * inv[2]
-                    share = v_agent / total
-                    m = 0
-                    while m < S - 2 and shares[m + 1] < share:
-                        m += 1
-                    f = (share - shares[m]) / (shares[m + 1] - shares[m])
-                    f = min(max(f, 0.0), 1.0)
-                    val = ((1 - f) * _trilinear(value, m, u, w, z, npsi)
-                           + f * _trilinear(value, m + 1, u, w, z, npsi))
+            dist = math.sqrt(dx * dx + dy * dy)
+            if dist - total * horizon - radius < min(cap, best):
+                c = math.cos(eth)
+                s = math.sin(eth)
+                px = c * dx + s * dy
+                py = -s * dx + c * dy
+                if total < 1e-6:
+                    val = dist
                 else:
-                    val = max(math.sqrt(qx * qx + qy * qy) - horizon, 0.0)
-                val *= total
-            mm = val - radius
-            if mm < best:
-                best = mm
+                    qx = px / total
+                    qy = py / total
+                    u = (qx - lo[0]) * inv[0]
+                    w = (qy - lo[1]) * inv[1]
+                    if 0.0 <= u <= nx - 1 and 0.0 <= w <= ny - 1:
+                        psi = (agent[k - 1, 2] - eth - lo[2]) % two_pi
+                        z = psi * inv[2]
+                        share = v_agent / total
+                        m = 0
+                        while m < S - 2 and shares[m + 1] < share:
+                            m += 1
+                        f = (share - shares[m]) / (shares[m + 1] - shares[m])
+                        f = min(max(f, 0.0), 1.0)
+                        val = ((1 - f) * _trilinear(value, m, u, w, z, npsi)
+                               + f * _trilinear(value, m + 1, u, w, z, npsi))
+                    else:
+                        val = max(math.sqrt(qx * qx + qy * qy) - horizon, 0.0)
+                    val *= total
+                best = min(best, val - radius)
+            prefix[k] = best
         out[n] = best
 
 
-def game_margins(ego: np.ndarray, agent: np.ndarray, v_agent: float, radius: float, table) -> np.ndarray:
+def game_margins(ego: np.ndarray, agent: np.ndarray, v_agent: float, radius: float, table,
+                 cap: float = np.inf) -> np.ndarray:
     """``[N]`` min over plan steps 1..K of the game value minus ``radius``: ``ego [N, K+1, 4]``
     (x, y, heading, speed of the plans), ``agent [K, 3]`` (x, y, heading of the agent's nominal
-    future at steps 1..K) at speed ``v_agent``."""
+    future at steps 1..K) at speed ``v_agent``. Margins above ``cap`` are returned as ``cap``."""
     out = np.empty(ego.shape[0])
     _game_kernel(np.ascontiguousarray(ego, np.float64), np.ascontiguousarray(agent, np.float64),
                  float(v_agent), float(radius), table.value, table.lo, 1.0 / table.spacing,
-                 table.shares, float(table.horizon), out)
+                 table.shares, float(table.horizon), float(cap), out)
     return out
 
 

@@ -114,12 +114,13 @@ class ReachabilityBaseline(ABC):
     # ---- per plan ---------------------------------------------------------------------------
     @abstractmethod
     def _moving_margin(self, scene: Scene, report: Report, agent: str, traj: np.ndarray,
-                       offsets: np.ndarray, ego_radius: float) -> np.ndarray:
+                       offsets: np.ndarray, ego_radius: float, cap: float) -> np.ndarray:
         """Unclipped margins ``[N]`` of plans ``traj [N, K+1, 6]`` to a moving agent's tube."""
 
-    def margin(self, scene: Scene, report, traj: np.ndarray) -> np.ndarray:
-        """Unclipped signed margin (m) ``[N]`` of plans ``traj [N, K+1, 6]`` to the reported agent's
-        tube (``+inf`` without a report). A static agent's tube is its box's circumcircle."""
+    def margin(self, scene: Scene, report, traj: np.ndarray, cap: float = np.inf) -> np.ndarray:
+        """Signed margin (m) ``[N]`` of plans ``traj [N, K+1, 6]`` to the reported agent's tube
+        (``+inf`` without a report), margins above ``cap`` returned as ``cap``. A static agent's
+        tube is its box's circumcircle."""
         rep = Report.from_any(report)
         traj = np.asarray(traj, dtype=np.float64)
         self.cfg.check_plans(traj.shape[1] - 1)
@@ -132,14 +133,14 @@ class ReachabilityBaseline(ABC):
             xy = traj[:, 1:, None, [PX, PY]] + offsets[None, None, :, None] * np.stack(
                 [np.cos(traj[:, 1:, PHEADING]), np.sin(traj[:, 1:, PHEADING])], -1)[:, :, None, :]
             d = np.hypot(xy[..., 0] - rep.state[X], xy[..., 1] - rep.state[Y])
-            return d.min(axis=(1, 2)) - ego_radius - rep.radius
-        return self._moving_margin(scene, rep, agent, traj, offsets, ego_radius)
+            return np.minimum(d.min(axis=(1, 2)) - ego_radius - rep.radius, cap)
+        return self._moving_margin(scene, rep, agent, traj, offsets, ego_radius, cap)
 
     def collision_column(self, scene: Scene, report, plans: Plans) -> np.ndarray:
         """The collision robustness ``[N_valid]`` against the reported agent: the margin clipped to
         the collision rule's ``[-clip, clip]``."""
         clip = self.labeller_cfg.rules.clip
-        return np.clip(self.margin(scene, report, plans.traj[plans.mask]), -clip, clip)
+        return np.clip(self.margin(scene, report, plans.traj[plans.mask], cap=clip), -clip, clip)
 
     def labels(self, perceived_scene: Scene, report, plans: Plans | np.ndarray,
                labeller: Labeller | None = None) -> PlanLabels:
@@ -172,9 +173,9 @@ class FRT3D(ReachabilityBaseline):
     def table(self, agent: str) -> FrtTable:
         return self.tables(agent)[0]
 
-    def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius):
+    def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
         return frt_margins(traj[..., [PX, PY]], traj[..., PHEADING], offsets, ego_radius + report.radius,
-                           report.state[[X, Y, HEADING]], report.speed, self.table(agent))
+                           report.state[[X, Y, HEADING]], report.speed, self.table(agent), cap)
 
 
 class FRT4D(ReachabilityBaseline):
@@ -192,9 +193,9 @@ class FRT4D(ReachabilityBaseline):
         i = int(np.clip(np.searchsorted(edges, v, side="right") - 1, 0, len(edges) - 2))
         return self.tables(agent)[i]
 
-    def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius):
+    def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
         return frt_margins(traj[..., [PX, PY]], traj[..., PHEADING], offsets, ego_radius + report.radius,
-                           report.state[[X, Y, HEADING]], 1.0, self.table(agent, report.speed))
+                           report.state[[X, Y, HEADING]], 1.0, self.table(agent, report.speed), cap)
 
 
 class TwoPlayerGame(ReachabilityBaseline):
@@ -211,12 +212,12 @@ class TwoPlayerGame(ReachabilityBaseline):
     def table(self, agent: str) -> GameTable:
         return self.tables(agent)[0]
 
-    def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius):
+    def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
         future = predict_agent_state(scene, report.state, report.agent_type, self.labeller_cfg.predictor)
         ego = scene.ego[-1]
         radius = 0.5 * float(np.hypot(ego[LENGTH], ego[WIDTH])) + report.radius
         return game_margins(traj[..., [PX, PY, PHEADING, PSPEED]], future, report.speed, radius,
-                            self.table(agent))
+                            self.table(agent), cap)
 
 
 BASELINES: dict[str, type[ReachabilityBaseline]] = {"frt3d": FRT3D, "frt4d": FRT4D, "game": TwoPlayerGame}
