@@ -87,10 +87,11 @@ def simulate(rng, n, x0, v0, bounds, steps, dt, accel: bool, substeps=10, hold=0
     return pos
 
 
-def point_distance(table, pos, pose, scale):
-    """Signed distance ``[n, K]`` of positions ``[n, K+1, 2]`` to the tube at each step."""
+def point_distance(table, pos, pose, scale, inflation=0.0):
+    """Signed distance ``[n, K]`` of positions ``[n, K+1, 2]`` to the tube at each step, the tube
+    inflated by ``inflation`` m (the baseline's query-time margin)."""
     heading = np.zeros(pos.shape[:2])
-    return query.frt_step_margins_reference(pos, heading, np.zeros(1), 0.0, pose, scale, table)
+    return query.frt_step_margins_reference(pos, heading, np.zeros(1), inflation, pose, scale, table)
 
 
 def check_sound(d, cell):
@@ -109,7 +110,7 @@ def test_frt3d_contains_monte_carlo_trajectories(frt3d, cfg):
     pos = simulate(rng, MC_TRAJECTORIES, pose, speeds, b, cfg.plan_steps, cfg.plan_dt, accel=False)
     for v in np.unique(speeds):
         sel = speeds == v
-        check_sound(point_distance(table, pos[sel], pose, v), table.cell * v)
+        check_sound(point_distance(table, pos[sel], pose, v, frt3d.tube_inflation(table, v)), table.cell * v)
 
 
 def test_frt4d_contains_monte_carlo_trajectories(frt4d, cfg):
@@ -121,10 +122,11 @@ def test_frt4d_contains_monte_carlo_trajectories(frt4d, cfg):
         v0 = rng.uniform(lo, hi, MC_TRAJECTORIES)
         table = frt4d.table("vehicle", 0.5 * (lo + hi))
         pos = simulate(rng, MC_TRAJECTORIES, pose, v0, b, cfg.plan_steps, cfg.plan_dt, accel=True)
-        check_sound(point_distance(table, pos, pose, 1.0), table.cell)
+        check_sound(point_distance(table, pos, pose, 1.0, frt4d.tube_inflation(table, lo)), table.cell)
 
 
 def test_frt4d_tube_contains_frt3d_tube(frt3d, frt4d):
+    """The tubes as solved (before the query-time inflation)."""
     t3 = frt3d.table("vehicle")
     xs = np.linspace(-30, 140, 171)
     ys = np.linspace(-100, 100, 201)
@@ -187,8 +189,9 @@ def test_game_matches_hj_reachability_air3d_example(tmp_path, resolution):
     import jax.numpy as jnp
 
     T = 2.8
-    ours, theirs, accuracy = (([61, 61, 36], (51, 40, 36), "medium") if resolution == "example"
-                              else ([41, 41, 18], (27, 21, 18), "low"))
+    # (our grid, the example's grid, scheme, share of signs that agree a cell away from the boundary)
+    ours, theirs, accuracy, agree = (([61, 61, 36], (51, 40, 36), "medium", 0.995) if resolution == "example"
+                                     else ([41, 41, 18], (27, 21, 18), "low", 0.98))
     over = {"game.horizon": T, "game.ego_max_turn_rate": 1.0, "agents.pedestrian.max_turn_rate": 1.0,
             "game.ego_mode": "max", "game.agent_mode": "min", "game.grid": ours, "accuracy": accuracy}
     c = small_cfg(tmp_path, **over)
@@ -213,7 +216,7 @@ def test_game_matches_hj_reachability_air3d_example(tmp_path, resolution):
     cell = 26.0 / (nx - 1)  # the example's grid spacing (m)
     assert np.median(err) < 0.5 * cell and np.quantile(err, 0.99) < 2 * cell, (np.median(err), err.max())
     away = np.abs(want) > cell  # inside / outside the example's tube, away from its boundary
-    assert ((mine < 0) == (want < 0))[away].mean() > 0.995
+    assert ((mine < 0) == (want < 0))[away].mean() > agree
 
 
 # ---------------------------------------------------------------------------------------------

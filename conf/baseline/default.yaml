@@ -39,23 +39,27 @@ cfl: 0.75
 initial_cells: 1.5
 # Cells kept free between a reachable set and the grid's border (a set that comes closer means
 # the grid is too small; the build refuses it).
-border_cells: 3
-# The FRTs' numerical tube lags the true one by up to ~2 cells where its boundary curls (an agent
-# turning at its limit for seconds; Monte Carlo, 61 x 61 x 24 cells): the stored tube is inflated
-# by this many cells (of its (x, y) grid).
-margin_cells: 2.0
+border_cells: 5
 
 frt3d:
   # FRT-3D: (x, y, th) at constant speed, relative to the reported pose. One table per agent type
   # solved at unit speed: at speed v the reachable positions are exactly v times those at speed 1
   # (same headings), so the table is the value function parameterised by v, exact at every v.
   grid: [101, 101, 36]         # cells in x, y, th (th periodic)
+  # The numerical tube lags the true one where its boundary curls (the agent turning at its limit
+  # for seconds): thin in th there, the set falls between th nodes. Monte Carlo on this grid
+  # (10 000 random-control trajectories) found misses up to 5.3 cells beyond it; the query
+  # inflates the tube by this many cells of its (x, y) grid (scaled with the speed).
+  margin_cells: 6.0
 
 frt4d:
   # FRT-4D: (x, y, th, v) with bounded acceleration and turn rate. One table per agent type and
   # reported-speed interval: the initial set holds every speed of the interval, so the tube
   # bounds that of any reported speed in it.
-  grid: [51, 51, 20, 11]       # cells in x, y, th, v (th periodic; v spans the type's speed range)
+  grid: [41, 41, 16, 11]       # cells in x, y, th, v (th periodic; v spans the type's speed range)
+  # The 4D tube from a speed interval is wide and dissipative: Monte Carlo found no miss (the
+  # deepest miss was 0.7 cells inside), so it is not inflated.
+  margin_cells: 0.0
   speed_edges:
     vehicle: [0.0, 5.0, 12.0, 25.0]
     cyclist: [0.0, 6.0, 12.0]
@@ -71,7 +75,7 @@ game:
   ego_max_turn_rate: 0.6       # rad/s
   ego_mode: min                # min: the ego steers to collide (the paper's game); max: to avoid
   agent_mode: min              # min: the agent steers to collide
-  grid: [81, 81, 30]           # cells in x, y, heading difference (periodic)
+  grid: [61, 61, 24]           # cells in x, y, heading difference (periodic)
   speed_shares: [0.0, 0.25, 0.5, 0.75, 1.0]
   # Half-width of the (x, y) grid in horizons of unit-speed travel (> 1: every state from which
   # the players can meet lies inside; beyond it the value is bounded by |p| - (v_ego + v_agent) T).

@@ -40,9 +40,10 @@ class BaselineConfig:
     cfl: float
     initial_cells: float
     border_cells: int
-    margin_cells: float
     frt3d_grid: tuple[int, int, int]
     frt4d_grid: tuple[int, int, int, int]
+    frt3d_margin_cells: float
+    frt4d_margin_cells: float
     frt4d_speed_edges: dict[str, tuple[float, ...]]
     game_horizon: float
     game_ego_max_turn_rate: float
@@ -90,9 +91,9 @@ class BaselineConfig:
             plan_steps=int(d["plan_steps"]), plan_dt=float(d["plan_dt"]), agents=agents,
             ego_circles=int(d["ego_circles"]), accuracy=str(d["accuracy"]), cfl=float(d["cfl"]),
             initial_cells=float(d["initial_cells"]), border_cells=int(d["border_cells"]),
-            margin_cells=float(d["margin_cells"]),
             frt3d_grid=tuple(int(n) for n in d["frt3d"]["grid"]),
             frt4d_grid=tuple(int(n) for n in d["frt4d"]["grid"]), frt4d_speed_edges=edges,
+            frt3d_margin_cells=float(d["frt3d"]["margin_cells"]), frt4d_margin_cells=float(d["frt4d"]["margin_cells"]),
             game_horizon=float(g["horizon"]), game_ego_max_turn_rate=float(g["ego_max_turn_rate"]),
             game_ego_mode=str(g["ego_mode"]), game_agent_mode=str(g["agent_mode"]),
             game_grid=tuple(int(n) for n in g["grid"]),
@@ -107,7 +108,8 @@ class BaselineConfig:
         require(self.accuracy in ACCURACIES, "baseline.accuracy", f"must be one of {ACCURACIES}, got {self.accuracy!r}")
         require(0 < self.cfl <= 1, "baseline.cfl", f"must be in (0, 1], got {self.cfl}")
         require(self.initial_cells >= 1, "baseline.initial_cells", f"must be >= 1 cell, got {self.initial_cells}")
-        require(self.margin_cells >= 0, "baseline.margin_cells", f"must be >= 0 cells, got {self.margin_cells}")
+        for key, m in (("frt3d", self.frt3d_margin_cells), ("frt4d", self.frt4d_margin_cells)):
+            require(m >= 0, f"baseline.{key}.margin_cells", f"must be >= 0 cells, got {m}")
         require(self.border_cells >= 1, "baseline.border_cells", f"must be >= 1 cell, got {self.border_cells}")
         for key, grid, n in (("frt3d.grid", self.frt3d_grid, 3), ("frt4d.grid", self.frt4d_grid, 4),
                              ("game.grid", self.game_grid, 3)):

@@ -27,19 +27,23 @@ from sparq.evaluation.baselines.reachability import DISPLAY_NAMES, Report, make_
 from sparq.failures.injection import BRANCH_MISSED_AGENT, FailureConfig, sample_failures  # noqa: E402
 from sparq.planning.labeller import Labeller, label_plans  # noqa: E402
 from sparq.planning.tree import TreeConfig, build_tree  # noqa: E402
+from sparq.scene.model import VEHICLE  # noqa: E402
 from sparq.scenes.synthetic import SyntheticSource  # noqa: E402
 from sparq.viz.plot import plot_scene  # noqa: E402
 
 TUBE_TIMES = (1.0, 3.0, 5.0)  # s
 TUBE_COLORS = ("#fdd49e", "#fc8d59", "#d7301f")
+MIN_SPEED = 5.0  # m/s, the missed vehicle shown moves at least this fast
 
 
 def _pick_scene(src, tcfg, fcfg, seed: int | None):
-    """A scene whose failure is a missed agent and whose ground truth has both Safe and Critical plans."""
+    """A scene whose failure is a moving missed vehicle and whose ground truth has both Safe and
+    Critical plans."""
     for s in ([seed] if seed is not None else range(200)):
         scene = src.scene(s).to_ego_frame()
         for f in sample_failures(scene, np.random.default_rng(s), fcfg, num=10):
-            if f.branch != BRANCH_MISSED_AGENT or np.hypot(*f.state[:2]) > 40:
+            if (f.branch != BRANCH_MISSED_AGENT or f.agent_type != VEHICLE or np.hypot(*f.state[:2]) > 40
+                    or np.hypot(*f.state[3:5]) < MIN_SPEED):
                 continue
             perceived = f.perceived(scene)
             plans = build_tree(perceived, tcfg)
@@ -50,7 +54,7 @@ def _pick_scene(src, tcfg, fcfg, seed: int | None):
     raise RuntimeError("no scene with a relevant missed agent found")
 
 
-def _draw_tube(ax, table, pose, scale, dt):
+def _draw_tube(ax, table, pose, scale, dt, inflation):
     xs = table.lo[0] + table.spacing[0] * np.arange(table.sdf.shape[1])
     ys = table.lo[1] + table.spacing[1] * np.arange(table.sdf.shape[2])
     X, Y = np.meshgrid(xs * scale, ys * scale, indexing="ij")
@@ -58,7 +62,7 @@ def _draw_tube(ax, table, pose, scale, dt):
     GX, GY = pose[0] + c * X - s * Y, pose[1] + s * X + c * Y
     for t, col in zip(TUBE_TIMES[::-1], TUBE_COLORS[::-1]):
         k = int(round(t / dt))
-        ax.contourf(GX, GY, table.sdf[k], levels=[-1e9, 0.0], colors=[col], alpha=0.45, zorder=7)
+        ax.contourf(GX, GY, table.sdf[k], levels=[-1e9, inflation / scale], colors=[col], alpha=0.45, zorder=7)
         ax.plot([], [], color=col, linewidth=6, alpha=0.6, label=f"tube by {t:g} s")
 
 
@@ -78,12 +82,14 @@ def scene_figure(out: Path, cfg: BaselineConfig, seed: int | None = None) -> Pat
         plot_scene(perceived, plans, cls, failure=fail.state, ax=ax, extent=45.0,
                    title=f"{DISPLAY_NAMES[name]}: plans by class")
         if name == "frt3d":
-            _draw_tube(ax, b.table(_agent(rep)), rep.state[:3], max(rep.speed, 1e-6), cfg.plan_dt)
+            t = b.table(_agent(rep))
+            _draw_tube(ax, t, rep.state[:3], max(rep.speed, 1e-6), cfg.plan_dt, b.tube_inflation(t, rep.speed))
         elif name == "frt4d":
-            _draw_tube(ax, b.table(_agent(rep), rep.speed), rep.state[:3], 1.0, cfg.plan_dt)
+            t = b.table(_agent(rep), rep.speed)
+            _draw_tube(ax, t, rep.state[:3], 1.0, cfg.plan_dt, b.tube_inflation(t, rep.speed))
         ax.legend(loc="upper right", fontsize=7)
     fig.suptitle(f"Reachability baselines on a missed agent (reported speed {rep.speed:.1f} m/s); "
-                 "tubes without the footprints", fontsize=11)
+                 "tubes as queried (inflated by their margin), without the footprints", fontsize=11)
     fig.tight_layout()
     path = out / "baselines_scene.png"
     fig.savefig(path, dpi=110)
@@ -102,7 +108,7 @@ def game_figure(out: Path, cfg: BaselineConfig, v_ego: float = 10.0, v_agent: fl
     radius = 2 * 0.5 * np.hypot(4.6, 1.9)  # two cars' circumradii
     xs = np.linspace(-60, 60, 241)
     X, Y = np.meshgrid(xs, xs, indexing="ij")
-    fig, axes = plt.subplots(1, 3, figsize=(15, 5))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5), layout="constrained")
     for ax, psi, label in zip(axes, (np.pi, np.pi / 2, 0.0), ("head-on", "crossing from the right", "same direction")):
         agent = np.stack([X.ravel(), Y.ravel(), np.full(X.size, psi)], -1)
         ego = np.zeros((1, len(agent) + 1, 4))

@@ -173,9 +173,15 @@ class FRT3D(ReachabilityBaseline):
     def table(self, agent: str) -> FrtTable:
         return self.tables(agent)[0]
 
+    def tube_inflation(self, table: FrtTable, speed: float) -> float:
+        """Metres the tube is inflated by at query time (``frt3d.margin_cells`` cells at ``speed``)."""
+        return self.cfg.frt3d_margin_cells * table.cell * speed
+
     def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
-        return frt_margins(traj[..., [PX, PY]], traj[..., PHEADING], offsets, ego_radius + report.radius,
-                           report.state[[X, Y, HEADING]], report.speed, self.table(agent), cap)
+        t = self.table(agent)
+        return frt_margins(traj[..., [PX, PY]], traj[..., PHEADING], offsets,
+                           ego_radius + report.radius + self.tube_inflation(t, report.speed),
+                           report.state[[X, Y, HEADING]], report.speed, t, cap)
 
 
 class FRT4D(ReachabilityBaseline):
@@ -193,9 +199,15 @@ class FRT4D(ReachabilityBaseline):
         i = int(np.clip(np.searchsorted(edges, v, side="right") - 1, 0, len(edges) - 2))
         return self.tables(agent)[i]
 
+    def tube_inflation(self, table: FrtTable, speed: float) -> float:
+        """Metres the tube is inflated by at query time (``frt4d.margin_cells`` cells)."""
+        return self.cfg.frt4d_margin_cells * table.cell
+
     def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
-        return frt_margins(traj[..., [PX, PY]], traj[..., PHEADING], offsets, ego_radius + report.radius,
-                           report.state[[X, Y, HEADING]], 1.0, self.table(agent, report.speed), cap)
+        t = self.table(agent, report.speed)
+        return frt_margins(traj[..., [PX, PY]], traj[..., PHEADING], offsets,
+                           ego_radius + report.radius + self.tube_inflation(t, report.speed),
+                           report.state[[X, Y, HEADING]], 1.0, t, cap)
 
 
 class TwoPlayerGame(ReachabilityBaseline):

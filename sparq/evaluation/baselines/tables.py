@@ -131,7 +131,7 @@ class TableSpec:
 
 def _solver_params(cfg: BaselineConfig) -> dict:
     return {"accuracy": cfg.accuracy, "cfl": cfg.cfl, "initial_cells": cfg.initial_cells,
-            "border_cells": cfg.border_cells, "margin_cells": cfg.margin_cells}
+            "border_cells": cfg.border_cells}
 
 
 def _axis(lo: float, hi: float, n: int, pad_cells: float) -> tuple[float, float]:
@@ -156,7 +156,7 @@ def _frt_extent(reach: float, max_speed: float, turn: float, horizon: float, gri
 
 
 def _pad_cells(cfg: BaselineConfig) -> float:
-    return cfg.initial_cells + cfg.border_cells + cfg.margin_cells + 1.0
+    return cfg.initial_cells + cfg.border_cells + 1.0
 
 
 def frt3d_spec(cfg: BaselineConfig, agent: str) -> TableSpec:
@@ -332,7 +332,6 @@ def _solve_frt(spec: TableSpec, bar) -> dict:
     settings = _settings(hj, s, tube=True)
     axes = tuple(range(2, len(extent)))
     K, dt = p["steps"], p["dt"]
-    margin = s["margin_cells"] * float(spacing.max())
     sdf = np.empty((K + 1, len(xs), len(ys)), np.float32)
     bbox = np.empty((K + 1, 4))
     for k in range(K + 1):
@@ -340,10 +339,8 @@ def _solve_frt(spec: TableSpec, bar) -> dict:
             values = hj.step(settings, dyn, grid, -(k - 1) * dt, values, -k * dt, progress_bar=False)
         inside = np.asarray(jnp.min(values, axis=axes)) <= 0.0
         _check_border(inside, spec, s["border_cells"], k)
-        # the numerical tube lags the true one by up to ~2 cells where its boundary curls (the
-        # agent turning at its limit); the stored tube is inflated by margin_cells
-        sdf[k] = _signed_distance(inside, spacing) - margin
-        bbox[k] = _bbox(inside, xs, ys, spacing) + np.array([-margin, margin, -margin, margin])
+        sdf[k] = _signed_distance(inside, spacing)
+        bbox[k] = _bbox(inside, xs, ys, spacing)
         bar.update(1)
     interval = [0.0, np.inf] if spec.kind == "frt3d" else p["speed_interval"]
     return {"sdf": sdf, "lo": np.array([xs[0], ys[0]]), "spacing": spacing, "bbox": bbox,
