@@ -13,7 +13,7 @@ still get its report), prints the medians over scenes of:
 
 Tables come from the cache (built first if missing: see ``python -m sparq.evaluation.baselines.build``).
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_baselines.py [--scenes 50] [--cache-dir DIR]
+    OMP_NUM_THREADS=1 python benchmarks/bench_baselines.py [--scenes 50] [--vehicles-only] [key=value ...]
 """
 
 from __future__ import annotations
@@ -24,10 +24,12 @@ import numpy as np
 
 from bench_labelling import median_ms  # noqa: E402  (benchmarks/ is the script's folder)
 from sparq.config import load_conf
-from sparq.evaluation.baselines import BaselineConfig, make_baselines
+from sparq.evaluation.baselines import make_baselines
+from sparq.evaluation.baselines.build import config_from_overrides
 from sparq.failures.injection import FailureConfig, sample_failures
 from sparq.planning.labeller import Labeller
 from sparq.planning.tree import TreeConfig, build_tree
+from sparq.scene.model import VEHICLE
 from sparq.scenes.synthetic import SyntheticSource
 
 
@@ -35,13 +37,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=50)
     ap.add_argument("--reps", type=int, default=20, help="runs per timing (median)")
-    ap.add_argument("--cache-dir", default=None, help="table cache (default: baseline.cache_dir)")
+    ap.add_argument("overrides", nargs="*", help="key=value overrides of conf/baseline/default.yaml")
+    ap.add_argument("--vehicles-only", action="store_true",
+                    help="only scenes whose report is a vehicle (needs only the vehicle tables)")
     args = ap.parse_args()
-    conf = load_conf("baseline/default")
-    if args.cache_dir:
-        conf.cache_dir = args.cache_dir
-    cfg = BaselineConfig.from_conf(conf)
-    baselines = {k: b.prepare() for k, b in make_baselines(cfg).items()}
+    cfg = config_from_overrides(args.overrides)
+    baselines = make_baselines(cfg)
+    if not args.vehicles_only:
+        for b in baselines.values():
+            b.prepare()
     src = SyntheticSource.from_conf(load_conf("generator/synthetic"))
     tcfg = TreeConfig.from_conf(load_conf("planner/tree"))
     fcfg = FailureConfig.from_conf(load_conf("failure/paper"))
@@ -49,9 +53,13 @@ def main() -> None:
     labels = {k: [] for k in baselines}
     shares = {k: np.zeros(3) for k in baselines}
     lab_ms, plan_counts = [], []
-    for seed in range(args.scenes):
+    seed = -1
+    while len(plan_counts) < args.scenes:
+        seed += 1
         scene = src.scene(seed).to_ego_frame()
         fail = sample_failures(scene, np.random.default_rng(seed), fcfg, num=1)[0]
+        if args.vehicles_only and fail.agent_type != VEHICLE:
+            continue
         perceived = fail.perceived(scene)
         plans = build_tree(perceived, tcfg)
         plan_counts.append(plans.num_valid)
@@ -63,7 +71,7 @@ def main() -> None:
             labels[k].append(median_ms(lambda: b.labels(perceived, fail, plans, lab), args.reps))
             cls = b.labels(perceived, fail, plans, lab).cls[plans.mask]
             shares[k] += np.bincount(cls, minlength=3)
-    print(f"{args.scenes} synthetic scenes, plans per scene median {np.median(plan_counts):.0f} x {cfg.plan_steps} steps")
+    print(f"{args.scenes} synthetic scenes (seeds 0..{seed}){' with a vehicle report' if args.vehicles_only else ''}, plans per scene median {np.median(plan_counts):.0f} x {cfg.plan_steps} steps")
     print(f"labeller of the perceived scene (shared): median {np.median(lab_ms):.2f} ms")
     for k in baselines:
         q, lb = np.array(query[k]), np.array(labels[k])

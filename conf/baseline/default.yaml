@@ -56,7 +56,7 @@ frt4d:
   # FRT-4D: (x, y, th, v) with bounded acceleration and turn rate. One table per agent type and
   # reported-speed interval: the initial set holds every speed of the interval, so the tube
   # bounds that of any reported speed in it.
-  grid: [41, 41, 16, 11]       # cells in x, y, th, v (th periodic; v spans the type's speed range)
+  grid: [51, 51, 16, 11]       # cells in x, y, th, v (th periodic; v spans the type's speed range)
   # The 4D tube from a speed interval is wide and dissipative: Monte Carlo found no miss (the
   # deepest miss was 0.7 cells inside), so it is not inflated.
   margin_cells: 0.0

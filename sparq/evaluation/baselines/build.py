@@ -20,6 +20,18 @@ from sparq.evaluation.baselines.config import BaselineConfig
 from sparq.evaluation.baselines.tables import KINDS, all_specs, load_tables
 
 
+def config_from_overrides(overrides: list[str]) -> BaselineConfig:
+    """:class:`BaselineConfig` of ``conf/baseline/default.yaml`` with ``key=value`` overrides
+    (values parsed as YAML)."""
+    over = {}
+    for o in overrides:
+        if "=" not in o:
+            raise SystemExit(f"override {o!r} is not key=value")
+        key, value = o.split("=", 1)
+        over[key] = yaml.safe_load(value)
+    return BaselineConfig.from_conf(load_conf("baseline/default", **over))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default=",".join(KINDS), help=f"comma-separated kinds among {KINDS}")
@@ -29,13 +41,7 @@ def main(argv: list[str] | None = None) -> None:
     for k in kinds:
         if k not in KINDS:
             ap.error(f"--only: unknown kind {k!r} (kinds: {KINDS})")
-    over = {}
-    for o in args.overrides:
-        if "=" not in o:
-            ap.error(f"override {o!r} is not key=value")
-        key, value = o.split("=", 1)
-        over[key] = yaml.safe_load(value)
-    cfg = BaselineConfig.from_conf(load_conf("baseline/default", **over))
+    cfg = config_from_overrides(args.overrides)
     specs = all_specs(cfg, kinds)
     t0 = time.perf_counter()
     tables = load_tables(specs, cfg.cache_dir)

@@ -6,7 +6,7 @@
 - ``baselines_game_slice.png``: slices of the 2P-Game tube, the relative positions of the agent
   (in the ego frame) from which both can steer into a collision within the game's horizon.
 
-    python -m sparq.evaluation.baselines.figures --out docs/images [--seed N]
+    python -m sparq.evaluation.baselines.figures --out docs/images [--seed N] [key=value ...]
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sparq.config import load_conf  # noqa: E402
+from sparq.evaluation.baselines.build import config_from_overrides  # noqa: E402
 from sparq.evaluation.baselines.config import BaselineConfig  # noqa: E402
 from sparq.evaluation.baselines.query import game_step_values_reference  # noqa: E402
 from sparq.evaluation.baselines.reachability import DISPLAY_NAMES, Report, make_baselines  # noqa: E402
@@ -134,12 +135,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/images"))
     ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("overrides", nargs="*", help="key=value overrides of conf/baseline/default.yaml")
     args = ap.parse_args()
-    conf = load_conf("baseline/default")
-    if args.cache_dir:
-        conf.cache_dir = args.cache_dir
-    cfg = BaselineConfig.from_conf(conf)
+    cfg = config_from_overrides(args.overrides)
     args.out.mkdir(parents=True, exist_ok=True)
     print(scene_figure(args.out, cfg, args.seed))
     print(game_figure(args.out, cfg))

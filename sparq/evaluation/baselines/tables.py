@@ -176,7 +176,9 @@ def frt4d_specs(cfg: BaselineConfig, agent: str) -> list[TableSpec]:
         # farthest distance in T: full throttle from v_hi up to the max speed
         t_sat = min(T, (b.speed[1] - v_hi) / b.accel[1]) if b.accel[1] > 0 else 0.0
         reach = v_hi * t_sat + 0.5 * b.accel[1] * t_sat ** 2 + b.speed[1] * (T - t_sat)
-        ext = _frt_extent(reach, b.speed[1], b.max_turn_rate, T, cfg.frt4d_grid, _pad_cells(cfg))
+        # the 4D set spreads a few cells beyond its analytic bound (numerical dissipation over
+        # 5 s on a coarse grid): border_cells more cells of room
+        ext = _frt_extent(reach, b.speed[1], b.max_turn_rate, T, cfg.frt4d_grid, _pad_cells(cfg) + cfg.border_cells)
         out.append(TableSpec("frt4d", agent, i, {
             "max_turn_rate": b.max_turn_rate, "accel": list(b.accel), "speed": list(b.speed),
             "speed_interval": [v_lo, v_hi], "steps": cfg.plan_steps, "dt": cfg.plan_dt,
