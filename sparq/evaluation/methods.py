@@ -1,0 +1,111 @@
+"""The methods the evaluation compares, behind one small interface.
+
+A *method* has a ``name`` and ``classify(sample) -> MethodOutput``: the class of every plan of
+the sample (0 Safe, 1 Risky, 2 Critical) and, where it has one, a Critical score (higher = more
+critical: SPARQ's P(Critical), a baseline's negated reward) and class probabilities. It sees only
+what a deployed monitor sees (perceived scene, report, plans). ``timed`` says whether its
+runtime means anything: the evaluation times ``classify`` of timed methods, features included.
+
+- :class:`SparqMethod`: anything with ``score(scene, report, plans)`` returning ``probs [N, 3]``
+  and ``classes [N]`` (the runtime monitor's interface).
+- :class:`BaselineMethod`: anything with ``classify(perceived_scene, report, plans)`` returning
+  ``classes [N]`` and ``reward [N]`` (the reachability baselines' interface).
+- :class:`IgnoreMonitor`: the planner's own view, the labels of the perceived scene (what
+  happens without a monitor).
+- :class:`AlwaysCritical`: flags every plan (the trivially safe, useless reference).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from sparq.evaluation.samples import EvalSample
+from sparq.planning.reward import CRITICAL, RewardConfig, classify
+
+
+@dataclass(frozen=True)
+class MethodOutput:
+    """Per-plan output of a method on one sample (``[N]`` over every plan row, valid or not)."""
+
+    classes: np.ndarray
+    critical_score: np.ndarray | None = None
+    probs: np.ndarray | None = None
+
+
+class Method(Protocol):
+    name: str
+    timed: bool
+
+    def classify(self, sample: EvalSample) -> MethodOutput: ...
+
+
+def _as_numpy(x: Any) -> np.ndarray:
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def _check_output(name: str, out: MethodOutput, n: int) -> MethodOutput:
+    if out.classes.shape != (n,):
+        raise ValueError(f"method {name!r}: classes have shape {out.classes.shape}, expected ({n},)")
+    if out.critical_score is not None and out.critical_score.shape != (n,):
+        raise ValueError(f"method {name!r}: critical scores have shape {out.critical_score.shape}, expected ({n},)")
+    return out
+
+
+class SparqMethod:
+    """SPARQ through a scorer with the runtime monitor's ``score(scene, report, plans)``."""
+
+    timed = True
+
+    def __init__(self, scorer: Any, name: str = "SPARQ"):
+        self.scorer, self.name = scorer, name
+
+    def classify(self, sample: EvalSample) -> MethodOutput:
+        s = self.scorer.score(sample.perceived_scene, sample.report, sample.plans)
+        probs = _as_numpy(s.probs).astype(np.float64)
+        out = MethodOutput(classes=_as_numpy(s.classes).astype(np.int64), critical_score=probs[:, CRITICAL],
+                           probs=probs)
+        return _check_output(self.name, out, len(sample.plans.mask))
+
+
+class BaselineMethod:
+    """A baseline with ``classify(perceived_scene, report, plans)`` -> ``classes``, ``reward``."""
+
+    timed = True
+
+    def __init__(self, baseline: Any, name: str):
+        self.baseline, self.name = baseline, name
+
+    def classify(self, sample: EvalSample) -> MethodOutput:
+        r = self.baseline.classify(sample.perceived_scene, sample.report, sample.plans)
+        get = (lambda k: r[k]) if isinstance(r, dict) else (lambda k: getattr(r, k))
+        reward = get("reward")
+        out = MethodOutput(classes=_as_numpy(get("classes")).astype(np.int64),
+                           critical_score=None if reward is None else -_as_numpy(reward).astype(np.float64))
+        return _check_output(self.name, out, len(sample.plans.mask))
+
+
+class IgnoreMonitor:
+    """The labels of the perceived scene: the planner's belief, as if no monitor existed."""
+
+    name = "Ignore monitor"
+    timed = False  # the planner computes these anyway; nothing runs at monitoring time
+
+    def __init__(self, reward_config: RewardConfig):
+        self.reward_config = reward_config
+
+    def classify(self, sample: EvalSample) -> MethodOutput:
+        r = np.asarray(sample.reward_perceived, np.float64)
+        return MethodOutput(classes=classify(r, self.reward_config).astype(np.int64), critical_score=-r)
+
+
+class AlwaysCritical:
+    """Every plan Critical."""
+
+    name = "Always Critical"
+    timed = False
+
+    def classify(self, sample: EvalSample) -> MethodOutput:
+        return MethodOutput(classes=np.full(len(sample.plans.mask), CRITICAL, np.int64))

@@ -1,0 +1,127 @@
+"""The evaluation's unit of work: one monitored scene (a scene group and one of its failures).
+
+A method sees what a deployed monitor sees: the perceived scene, the monitor's report and the
+planner's plans. The truth it is scored against is the label of every plan on the monitored
+scene (``cls``); the planner's own view is ``reward_perceived`` (its ranking of the plans and
+the candidate it would execute).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sparq.dataset.manifest import MANIFEST
+from sparq.dataset.schema import SceneGroup
+from sparq.dataset.shards import ShardError, iter_shard
+from sparq.planning.plans import Plans
+from sparq.planning.reward import RewardConfig
+from sparq.scene.model import Scene
+
+
+@dataclass(frozen=True)
+class EvalSample:
+    """One monitored scene: inputs of a method and the labels it is scored against."""
+
+    group: SceneGroup
+    k: int                      # failure index within the group
+    perceived_scene: Scene      # what the planner saw
+    report: np.ndarray          # [8] the monitor report (SPEC 7)
+    plans: Plans                # the planner's plans (traj [N, 51, 6], mask [N])
+    cls: np.ndarray             # [N] true class on the monitored scene
+    reward: np.ndarray          # [N] true reward on the monitored scene
+    reward_perceived: np.ndarray  # [N] reward on the perceived scene (the planner's ranking)
+    candidate: int              # the plan the planner would execute
+    branch: int                 # Algorithm 1 branch (1 no agents, 2 not nearby, 3 missed agent)
+
+    @property
+    def key(self) -> str:
+        return f"{self.group.key}/{self.k}"
+
+    @property
+    def scene_key(self) -> str:
+        return self.group.key
+
+    @property
+    def log_id(self) -> str:
+        return str(self.group.meta.get("log_id") or self.group.key)
+
+
+def samples_of(group: SceneGroup) -> Iterator[EvalSample]:
+    """The monitored scenes (one per failure) of a scene group."""
+    lab = group.labels
+    for k in range(group.num_failures):
+        yield EvalSample(group=group, k=k, perceived_scene=group.perceived_scene(k),
+                         report=np.asarray(lab["failure"][k], np.float64), plans=group.plans,
+                         cls=np.asarray(lab["cls"][k], np.int64), reward=np.asarray(lab["reward"][k]),
+                         reward_perceived=np.asarray(lab["reward_perceived"][k]),
+                         candidate=int(lab["candidate"][k]), branch=int(lab["branch"][k]))
+
+
+def read_manifest(data_dir: str | Path) -> dict:
+    path = Path(data_dir) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no manifest (is {data_dir} a dataset written by generate.py?)")
+    return json.loads(path.read_text())
+
+
+def read_groups(data_dir: str | Path, split: str, max_groups: int | None = None) -> Iterator[SceneGroup]:
+    """The scene groups of ``split``, shard by shard, in manifest order; a shard holding fewer or
+    more groups than the manifest lists raises :class:`ShardError` naming it."""
+    data_dir = Path(data_dir)
+    shards = [s for s in read_manifest(data_dir)["shards"] if s["split"] == split]
+    if not shards:
+        raise ValueError(f"{data_dir}: the manifest lists no shard of split {split!r}")
+    seen = 0
+    for info in shards:
+        path = data_dir / info["path"]
+        n = 0
+        for group in iter_shard(path):
+            n += 1
+            yield group
+            seen += 1
+            if max_groups is not None and seen >= max_groups:
+                return
+        if n != int(info["num_groups"]):
+            raise ShardError(f"{path}: holds {n} scene groups, the manifest lists {info['num_groups']}")
+
+
+def dataset_reward_config(data_dir: str | Path) -> RewardConfig:
+    """The reward and class thresholds the dataset was labelled with (from its manifest)."""
+    cfg = read_manifest(data_dir).get("config") or {}
+    rules = (cfg.get("planner") or {}).get("rules")
+    if rules is None:
+        raise ValueError(f"{Path(data_dir) / MANIFEST}: no planner.rules config recorded")
+    return RewardConfig.from_conf({"reward": rules["reward"], "classes": rules["classes"]})
+
+
+def path_length(plans: Plans) -> np.ndarray:
+    """``[N]`` distance (m) each plan drives over its horizon: its progress."""
+    xy = np.asarray(plans.traj[..., :2], np.float64)
+    return np.linalg.norm(np.diff(xy, axis=1), axis=-1).sum(axis=1)
+
+
+@dataclass(frozen=True)
+class SampleRecord:
+    """What the experiments need of a sample once every method has classified it (the scene
+    itself is not kept: a test split would not fit in memory)."""
+
+    key: str
+    scene_key: str
+    log_id: str
+    branch: int
+    candidate: int
+    mask: np.ndarray              # [N] valid plans
+    cls: np.ndarray               # [N] true class (monitored scene)
+    reward_perceived: np.ndarray  # [N] the planner's ranking (perceived scene)
+    progress: np.ndarray          # [N] path length (m)
+
+    @classmethod
+    def of(cls, s: EvalSample) -> SampleRecord:
+        return cls(key=s.key, scene_key=s.scene_key, log_id=s.log_id, branch=s.branch, candidate=s.candidate,
+                   mask=np.asarray(s.plans.mask, bool), cls=s.cls.astype(np.int8),
+                   reward_perceived=s.reward_perceived.astype(np.float64), progress=path_length(s.plans))

@@ -1,0 +1,114 @@
+"""General safety filter and plan repair on hand-built samples whose answers are known."""
+
+import numpy as np
+import pytest
+
+from sparq.evaluation.methods import MethodOutput
+from sparq.evaluation.plan_repair import (KEPT, LEAST_CRITICAL, REPAIRED_RISKY, REPAIRED_SAFE, choose_repair,
+                                          repair_report)
+from sparq.evaluation.safety_filter import safety_filter_report
+from sparq.evaluation.samples import SampleRecord
+
+S, R, C = 0, 1, 2
+
+
+def rec(key, cls, cand=0, branch=3, rank=None, progress=None, mask=None):
+    cls = np.asarray(cls, np.int8)
+    n = len(cls)
+    return SampleRecord(key=f"{key}/0", scene_key=key, log_id=key, branch=branch, candidate=cand,
+                        mask=np.ones(n, bool) if mask is None else np.asarray(mask, bool), cls=cls,
+                        reward_perceived=np.arange(n, 0, -1.0) if rank is None else np.asarray(rank, float),
+                        progress=np.full(n, 50.0) if progress is None else np.asarray(progress, float))
+
+
+def out(classes, score=None):
+    return MethodOutput(classes=np.asarray(classes, np.int64),
+                        critical_score=None if score is None else np.asarray(score, float))
+
+
+# ---- the rule -----------------------------------------------------------------------------
+def test_rule_keeps_a_candidate_called_safe():
+    assert choose_repair(np.array([S, C, S]), np.array([1.0, 3, 2]), np.ones(3, bool), 0).index == 0
+
+
+def test_rule_takes_the_highest_ranked_safe_plan():
+    rep = choose_repair(np.array([C, S, S, R]), np.array([9.0, 1, 5, 8]), np.ones(4, bool), 0)
+    assert (rep.index, rep.reason) == (2, REPAIRED_SAFE)
+
+
+def test_rule_falls_back_to_risky_then_least_critical_and_skips_invalid_plans():
+    mask = np.array([True, True, True, False])
+    rep = choose_repair(np.array([C, R, R, S]), np.array([9.0, 1, 5, 99]), mask, 0)
+    assert (rep.index, rep.reason) == (2, REPAIRED_RISKY)  # the invalid Safe plan is never chosen
+    rep = choose_repair(np.array([C, C, C, S]), np.array([9.0, 1, 5, 99]), mask, 0, np.array([0.9, 0.2, 0.5, 0.0]))
+    assert (rep.index, rep.reason) == (1, LEAST_CRITICAL)
+    rep = choose_repair(np.array([C, C, C, C]), np.ones(4), mask, 1)
+    assert (rep.index, rep.reason) == (1, LEAST_CRITICAL)  # no score: keep the candidate
+
+
+def test_rule_refuses_an_invalid_candidate():
+    with pytest.raises(ValueError, match="candidate"):
+        choose_repair(np.array([S, S]), np.ones(2), np.array([False, True]), 0)
+
+
+# ---- repair evaluation ----------------------------------------------------------------------
+def test_repair_report_shares():
+    records = [
+        rec("a", [C, S, C]),            # needs repair; method -> plan 1 (truly Safe)
+        rec("b", [C, C, R]),            # needs repair; method -> plan 1 (truly Critical)
+        rec("c", [R, S, S]),            # needs repair; method keeps the candidate (miss): truly Risky
+        rec("d", [C, C, C], progress=[50, 40, 30]),  # method calls all Critical: least critical = plan 2
+        rec("e", [S, C, C]),            # candidate Safe: no repair needed, not counted
+    ]
+    outputs = [out([C, S, S]), out([C, S, C]), out([S, C, C]), out([C, C, C], [0.9, 0.8, 0.1]), out([C, C, C])]
+    rep = repair_report(records, outputs, replicates=50)
+    assert rep["samples"] == 4
+    assert rep["true_safe"]["value"] == pytest.approx(1 / 4)
+    assert rep["true_risky"]["value"] == pytest.approx(1 / 4)
+    assert rep["true_critical"]["value"] == pytest.approx(2 / 4)
+    assert rep[f"reason_{KEPT}"]["count"] == 1
+    assert rep[f"reason_{REPAIRED_SAFE}"]["count"] == 2
+    assert rep["no_repair"]["count"] == 1 and rep["no_safe_repair"]["count"] == 1
+    assert rep["changed"] == 3
+    # progress lost over the changed samples: a 0, b 0, d 50 - 30 = 20
+    assert rep["progress_lost_m"]["value"] == pytest.approx(20 / 3)
+    assert rep["rule_latency_ms"]["median"] >= 0
+
+
+def test_perfect_method_repairs_to_safe_whenever_a_safe_plan_exists():
+    rng = np.random.default_rng(0)
+    records, outputs = [], []
+    for i in range(30):
+        cls = rng.choice(3, size=20)
+        cls[0] = C
+        cls[rng.integers(1, 20)] = S
+        records.append(rec(f"s{i}", cls))
+        outputs.append(out(cls))
+    rep = repair_report(records, outputs, replicates=50)
+    assert rep["true_safe"]["value"] == 1.0 and rep["no_repair"]["count"] == 0
+
+
+# ---- safety filter --------------------------------------------------------------------------
+def test_safety_filter_shares_on_branch_2_only():
+    records = [
+        rec("a", [R, S, C], branch=2),  # unsafe candidate, flagged
+        rec("b", [C, S, S], branch=2),  # unsafe candidate, missed
+        rec("c", [S, C, C], branch=2),  # safe candidate, false alarm
+        rec("d", [C, C, C], branch=3),  # branch 3: ignored
+    ]
+    outputs = [out([C, S, S]), out([S, S, S]), out([R, C, S]), out([S, S, S])]
+    f = safety_filter_report(records, outputs, replicates=50)
+    assert f["samples"] == 3
+    assert (f["candidates"]["unsafe"], f["candidates"]["flagged"]) == (2, 1)
+    assert f["candidates"]["value"] == pytest.approx(0.5)
+    # all plans of a, b, c: unsafe = a0, a2, b0, c1, c2 (5); flagged among them: a0, c1 (2)
+    assert (f["all_plans"]["unsafe"], f["all_plans"]["flagged"]) == (5, 2)
+    assert f["all_plans"]["value"] == pytest.approx(2 / 5)
+    assert f["false_alarm_candidates"]["value"] == pytest.approx(1.0)   # c's Safe candidate flagged
+    assert f["false_alarm_all_plans"]["value"] == pytest.approx(1 / 4)  # a1, b1, b2, c0 -> c0 flagged
+
+
+def test_safety_filter_ignores_invalid_plans():
+    records = [rec("a", [S, C, C], branch=2, mask=[True, True, False])]
+    f = safety_filter_report(records, [out([S, C, S])], replicates=20)
+    assert (f["all_plans"]["unsafe"], f["all_plans"]["flagged"]) == (1, 1)
