@@ -1,0 +1,50 @@
+# python evaluate.py ckpt=PATH data.dir=DIR [key=value ...]   (docs/evaluation.md)
+# Table I, the general safety filter, plan repair, the conformal Critical threshold and the
+# figures for one SPARQ checkpoint on one dataset split; everything lands in the run directory.
+defaults:
+  - _self_
+  - paths: default
+  - hydra: default
+
+task_name: evaluate        # run directory: outputs/evaluate/runs/<time>
+ckpt: ???                  # SPARQ checkpoint (train.py writes outputs/<task>/runs/<time>/checkpoints/*.ckpt)
+out_dir: ${paths.output_dir}
+
+data:
+  dir: ${paths.data_dir}/quickstart   # a dataset written by generate.py (has manifest.json)
+  split: test                         # the split every method is scored on
+  calibration_split: val              # the conformal threshold is calibrated here (null: skip)
+  max_scenes: null                    # only the first N scene groups of the split (null: all)
+  max_calibration_scenes: null
+
+methods:                   # Table I rows, in this order
+  sparq: true              # SPARQ through the runtime scorer
+  baselines: []            # reachability baselines by name
+  ignore_monitor: true     # the labels of the perceived scene (no monitor)
+  always_critical: true    # every plan Critical
+
+runtime:
+  threads: 2               # torch threads (the runtime target is 2 CPU threads)
+  warmup: 3                # first calls per method left out of the runtime (compilation, caches)
+
+metrics:
+  replicates: 1000         # bootstrap resamples for the intervals
+  auroc_replicates: 200    # resamples for the AUROC interval (each costs a pass over the plans)
+  confidence: 0.95
+  seed: 0
+  cluster: scene           # bootstrap unit: scene, or log (real logs: the scenes of a log overlap in time)
+
+conformal:
+  alpha: 0.05              # target: Critical plans missed in at most alpha of the scenes
+  mode: all_critical       # all_critical (every Critical plan of a scene) or scene_recall (mean per-scene miss rate)
+
+calibration:
+  bins: 10                 # reliability-diagram bins of P(Critical)
+
+figures:
+  enabled: true
+  repair_examples: 2       # plan-repair figures (paper Fig. 6a-d)
+  repair_pool: 200         # candidate samples kept in memory to choose them from
+  heatmap:                 # P(Critical) of the candidate over report positions (Fig. 6e)
+    half_width: 40.0       # m around the ego
+    step: 2.5              # m

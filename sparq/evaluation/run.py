@@ -1,0 +1,302 @@
+"""``evaluate(cfg)``: the paper's experiments on one dataset split for one SPARQ checkpoint.
+
+Every plan of every sample of the split is classified by every method (SPARQ, the baselines,
+"ignore the monitor", "always Critical"); then Table I (all plans and candidate plans), the
+general safety filter, plan repair, the conformal Critical threshold (calibrated on another
+split) and the figures are computed and written to the run directory. See docs/evaluation.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from sparq.config import require
+from sparq.evaluation import figures
+from sparq.evaluation.conformal import calibrate, reliability
+from sparq.evaluation.methods import AlwaysCritical, IgnoreMonitor, Method, MethodOutput, SparqMethod
+from sparq.evaluation.metrics import classification_report, confusion, estimates_to_dict, ratio_estimate
+from sparq.evaluation.plan_repair import choose_repair, repair_report
+from sparq.evaluation.safety_filter import safety_filter_report
+from sparq.evaluation.samples import (EvalSample, SampleRecord, dataset_reward_config, read_groups,
+                                      read_manifest, samples_of)
+from sparq.evaluation.tables import table1_text, write_tables
+from sparq.planning.reward import CRITICAL, SAFE, RewardConfig, classify
+
+log = logging.getLogger(__name__)
+CLUSTERS = ("scene", "log")
+
+
+def load_sparq_scorer(ckpt: str | Path) -> Any:
+    """The scorer SPARQ is evaluated through (``score(scene, report, plans)``)."""
+    from sparq.evaluation.checkpoint_scorer import CheckpointScorer
+
+    return CheckpointScorer.load(ckpt)
+
+
+def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> list[Method]:
+    """The methods of ``cfg.methods`` in Table I order."""
+    m = cfg.methods
+    out: list[Method] = []
+    if m.sparq:
+        out.append(SparqMethod(scorer))
+    for name in m.get("baselines") or []:
+        raise NotImplementedError(f"methods.baselines: baseline {name!r} is not available in this build")
+    if m.ignore_monitor:
+        out.append(IgnoreMonitor(reward_config))
+    if m.always_critical:
+        out.append(AlwaysCritical())
+    require(len(out) > 0, "methods", "enables no method")
+    return out
+
+
+class Collection:
+    """Records of every sample and every method's output and timing on it."""
+
+    def __init__(self, methods: Sequence[Method]):
+        self.methods = list(methods)
+        self.records: list[SampleRecord] = []
+        self.rewards: list[np.ndarray] = []
+        self.outputs: dict[str, list[MethodOutput]] = {m.name: [] for m in methods}
+        self.seconds: dict[str, list[float]] = {m.name: [] for m in methods}
+
+    def add(self, sample: EvalSample) -> dict[str, MethodOutput]:
+        self.records.append(SampleRecord.of(sample))
+        self.rewards.append(np.asarray(sample.reward, np.float32))
+        got = {}
+        for m in self.methods:
+            t0 = time.perf_counter()
+            o = m.classify(sample)
+            dt = time.perf_counter() - t0
+            o = MethodOutput(classes=o.classes.astype(np.int8),
+                             critical_score=None if o.critical_score is None else o.critical_score.astype(np.float32),
+                             probs=None if o.probs is None else o.probs.astype(np.float32))
+            self.outputs[m.name].append(o)
+            self.seconds[m.name].append(dt)
+            got[m.name] = o
+        return got
+
+
+def _cluster_of(r: SampleRecord, cluster: str) -> str:
+    return r.log_id if cluster == "log" else r.scene_key
+
+
+def populations(records: Sequence[SampleRecord], cluster: str) -> dict[str, dict[str, np.ndarray]]:
+    """Index arrays of the two populations over the concatenated plans of ``records``:
+    ``all_plans`` (every valid plan) and ``candidates`` (each sample's candidate)."""
+    offs = np.cumsum([0] + [len(r.mask) for r in records])
+    valid = np.concatenate([r.mask for r in records]) if records else np.zeros(0, bool)
+    clusters = np.concatenate([np.full(len(r.mask), _cluster_of(r, cluster), dtype=object) for r in records])
+    cand = np.array([offs[i] + r.candidate for i, r in enumerate(records)], np.int64)
+    return {"all_plans": {"index": np.flatnonzero(valid), "cluster": clusters},
+            "candidates": {"index": cand, "cluster": clusters}}
+
+
+def _concat(arrays: Iterable[np.ndarray | None]) -> np.ndarray | None:
+    arrays = list(arrays)
+    if any(a is None for a in arrays):
+        return None
+    return np.concatenate(arrays)
+
+
+def _runtime(seconds: Sequence[float], warmup: int) -> dict[str, float] | None:
+    s = np.asarray(seconds[warmup:] if len(seconds) > warmup else seconds, np.float64)
+    if len(s) == 0:
+        return None
+    return {"hz": float(1.0 / s.mean()), "mean_ms": float(s.mean() * 1e3), "p50_ms": float(np.median(s) * 1e3),
+            "p90_ms": float(np.quantile(s, 0.9) * 1e3), "calls": int(len(s))}
+
+
+def method_metrics(col: Collection, cfg: DictConfig) -> dict[str, Any]:
+    """Table I, safety filter and plan repair of every method."""
+    mc = cfg.metrics
+    kw = dict(replicates=int(mc.replicates), confidence=float(mc.confidence), seed=int(mc.seed))
+    pops = populations(col.records, mc.cluster)
+    y = np.concatenate([r.cls for r in col.records]).astype(np.int64)
+    out: dict[str, Any] = {}
+    for m in col.methods:
+        outs = col.outputs[m.name]
+        pred = np.concatenate([o.classes for o in outs]).astype(np.int64)
+        score = _concat(o.critical_score for o in outs)
+        res: dict[str, Any] = {}
+        for pop, p in pops.items():
+            i = p["index"]
+            est = classification_report(y[i], pred[i], p["cluster"][i], None if score is None else score[i],
+                                        auroc_replicates=int(mc.auroc_replicates), **kw)
+            res[pop] = estimates_to_dict(est)
+            res[pop]["confusion"] = confusion(y[i], pred[i]).tolist()
+        res["runtime"] = _runtime(col.seconds[m.name], int(cfg.runtime.warmup)) if m.timed else None
+        res["safety_filter"] = safety_filter_report(col.records, outs, cluster=mc.cluster, **kw)
+        res["plan_repair"] = repair_report(col.records, outs, cluster=mc.cluster, **kw)
+        if res["runtime"] and res["plan_repair"].get("rule_latency_ms"):
+            res["plan_repair"]["score_and_repair_ms"] = (res["runtime"]["mean_ms"]
+                                                         + res["plan_repair"]["rule_latency_ms"]["median"])
+        out[m.name] = res
+    return out
+
+
+def _per_scene(records: Sequence[SampleRecord], outs: Sequence[MethodOutput]) -> tuple[list, list, list]:
+    """P(Critical) and "truly Critical" of every valid plan, grouped by scene group."""
+    keys: dict[str, int] = {}
+    ps: list[list[np.ndarray]] = []
+    cs: list[list[np.ndarray]] = []
+    for r, o in zip(records, outs):
+        j = keys.setdefault(r.scene_key, len(keys))
+        if j == len(ps):
+            ps.append([])
+            cs.append([])
+        ps[j].append(np.asarray(o.critical_score)[r.mask])
+        cs[j].append((r.cls == CRITICAL)[r.mask])
+    return [np.concatenate(p) for p in ps], [np.concatenate(c) for c in cs], list(keys)
+
+
+def conformal_metrics(col: Collection, calib: Collection, name: str, cfg: DictConfig) -> dict[str, Any]:
+    """Calibrate the P(Critical) threshold on ``calib`` and measure it on ``col``."""
+    c = cfg.conformal
+    cal_p, cal_c, _ = _per_scene(calib.records, calib.outputs[name])
+    th = calibrate(cal_p, cal_c, float(c.alpha), str(c.mode))
+    mc = cfg.metrics
+    kw = dict(replicates=int(mc.replicates), confidence=float(mc.confidence), seed=int(mc.seed))
+    pops = populations(col.records, mc.cluster)
+    y = np.concatenate([r.cls for r in col.records]) == CRITICAL
+    p = np.concatenate([o.critical_score for o in col.outputs[name]])
+    test: dict[str, Any] = {}
+    for pop, pp in pops.items():
+        i, cl = pp["index"], pp["cluster"][pp["index"]]
+        flag = p[i] >= th.tau
+        test[pop] = {"recall_critical": ratio_estimate((flag & y[i]).astype(float), y[i].astype(float), cl, **kw).as_dict(),
+                     "precision_critical": ratio_estimate((flag & y[i]).astype(float), flag.astype(float), cl,
+                                                          **kw).as_dict(),
+                     "flagged": ratio_estimate(flag.astype(float), np.ones(len(i)), cl, **kw).as_dict()}
+    te_p, te_c, keys = _per_scene(col.records, col.outputs[name])
+    has = np.array([bool(cc.any()) for cc in te_c])
+    caught = np.array([bool(np.all(pp[cc] >= th.tau)) for pp, cc in zip(te_p, te_c)])
+    test["scenes_with_critical"] = int(has.sum())
+    test["scenes_all_caught"] = ratio_estimate(caught[has].astype(float), np.ones(int(has.sum())),
+                                               np.array(keys, dtype=object)[has], **kw).as_dict()
+    return {"alpha": th.alpha, "mode": th.mode, "tau": th.tau, "calibration_split": str(cfg.data.calibration_split),
+            "calibration_scenes": th.calibration_scenes,
+            "calibration_scenes_with_critical": th.calibration_scenes_with_critical, "test": test}
+
+
+def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: int | None, keep: Any = None,
+             desc: str = "") -> Collection:
+    col = Collection(methods)
+    n_groups = read_manifest(data_dir)["splits"][split]["groups"]
+    total = n_groups if max_scenes is None else min(n_groups, int(max_scenes))
+    with tqdm(total=total, desc=desc, unit="scene", disable=None) as bar:
+        for group in read_groups(data_dir, split, max_scenes):
+            for s in samples_of(group):
+                got = col.add(s)
+                if keep is not None:
+                    keep(s, got)
+            bar.update(1)
+    require(len(col.records) > 0, "data.split", f"{data_dir}: split {split!r} holds no sample")
+    return col
+
+
+class _Examples:
+    """Keeps the few samples the figures need (the scenes are not kept otherwise)."""
+
+    def __init__(self, sparq: str | None, repair_pool: int):
+        self.sparq, self.pool = sparq, repair_pool
+        self.heatmap: EvalSample | None = None
+        self.repairs: list[tuple[EvalSample, dict[str, MethodOutput]]] = []
+
+    def __call__(self, s: EvalSample, got: dict[str, MethodOutput]) -> None:
+        if self.sparq is None:
+            return
+        crit = s.cls[s.candidate] == CRITICAL
+        if self.heatmap is None and s.branch == 3 and crit:
+            self.heatmap = s
+        o = got[self.sparq]
+        if crit and o.classes[s.candidate] != SAFE and len(self.repairs) < self.pool:
+            self.repairs.append((s, got))
+
+
+def _figures(col: Collection, ex: _Examples, metrics: dict, scorer: Any, reward_config: RewardConfig,
+             cfg: DictConfig, out_dir: Path) -> list[str]:
+    fc = cfg.figures
+    paths = []
+    cms = {name: np.asarray(m["all_plans"]["confusion"]) for name, m in metrics["methods"].items()}
+    paths.append(figures.plot_confusions(cms, out_dir / "confusion_matrices.png"))
+    cms_c = {name: np.asarray(m["candidates"]["confusion"]) for name, m in metrics["methods"].items()}
+    paths.append(figures.plot_confusions(cms_c, out_dir / "confusion_matrices_candidates.png", "candidate plans"))
+    r_all = np.concatenate([r[rec.mask] for r, rec in zip(col.rewards, col.records)])
+    r_cand = np.array([r[rec.candidate] for r, rec in zip(col.rewards, col.records)])
+    paths.append(figures.plot_reward_histogram(r_all, r_cand, reward_config, out_dir / "reward_histogram.png"))
+    if ex.sparq is not None:
+        rel = metrics.get("calibration")
+        if rel:
+            tau = (metrics.get("conformal") or {}).get("tau")
+            paths.append(figures.plot_reliability(rel, out_dir / "reliability.png", ex.sparq, tau))
+        if ex.heatmap is not None:
+            xs, ys, p = figures.candidate_critical_map(scorer, ex.heatmap, float(fc.heatmap.half_width),
+                                                       float(fc.heatmap.step))
+            paths.append(figures.plot_critical_map(ex.heatmap, xs, ys, p, out_dir / "critical_map.png"))
+        # repair examples: prefer a repair that is truly Safe, then one truly Risky (paper Fig. 6)
+        chosen: list[tuple[EvalSample, dict, int]] = []
+        for want in (SAFE, 1, 2):
+            for s, got in ex.repairs:
+                o = got[ex.sparq]
+                rep = choose_repair(o.classes, s.reward_perceived, s.plans.mask, s.candidate, o.critical_score)
+                if int(s.cls[rep.index]) == want and all(c[0] is not s for c in chosen):
+                    chosen.append((s, got, rep.index))
+                    break
+        other_name = next((m.name for m in col.methods if m.name.startswith("FRT")), None)
+        for n, (s, got, idx) in enumerate(chosen[: int(fc.repair_examples)]):
+            planner = classify(s.reward_perceived, reward_config)
+            other = (other_name, got[other_name].classes) if other_name else None
+            paths.append(figures.plot_repair_example(s, planner, got[ex.sparq].classes, idx, other,
+                                                     out_dir / f"repair_example_{n + 1}.png"))
+    return [str(p) for p in paths]
+
+
+def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
+    """Run every experiment (module docstring); returns the metrics written to ``metrics.json``."""
+    require(cfg.metrics.cluster in CLUSTERS, "metrics.cluster", f"must be one of {CLUSTERS}, got {cfg.metrics.cluster!r}")
+    out_dir = Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(int(cfg.runtime.threads))
+    data_dir = str(cfg.data.dir)
+    reward_config = dataset_reward_config(data_dir)
+    if cfg.methods.sparq and scorer is None:
+        require(cfg.get("ckpt") is not None, "ckpt", "SPARQ needs a checkpoint: ckpt=PATH")
+        scorer = load_sparq_scorer(cfg.ckpt)
+    methods = build_methods(cfg, scorer, reward_config)
+    sparq_name = methods[0].name if isinstance(methods[0], SparqMethod) else None
+    ex = _Examples(sparq_name, int(cfg.figures.repair_pool))
+    col = _collect(data_dir, str(cfg.data.split), methods, cfg.data.max_scenes, ex, desc=f"{cfg.data.split}")
+    metrics: dict[str, Any] = {
+        "data_dir": data_dir, "split": str(cfg.data.split), "ckpt": str(cfg.get("ckpt")),
+        "cluster": str(cfg.metrics.cluster), "confidence": float(cfg.metrics.confidence),
+        "threads": int(cfg.runtime.threads),
+        "populations": {}, "methods": method_metrics(col, cfg),
+    }
+    pops = populations(col.records, cfg.metrics.cluster)
+    for pop, p in pops.items():
+        metrics["populations"][pop] = {"plans": int(len(p["index"])), "samples": len(col.records),
+                                       "scenes": len({r.scene_key for r in col.records}),
+                                       "logs": len({r.log_id for r in col.records})}
+    if sparq_name is not None:
+        p = np.concatenate([o.critical_score for o in col.outputs[sparq_name]])[pops["all_plans"]["index"]]
+        y = (np.concatenate([r.cls for r in col.records]) == CRITICAL)[pops["all_plans"]["index"]]
+        metrics["calibration"] = reliability(p, y, int(cfg.calibration.bins))
+        if cfg.data.calibration_split:
+            calib = _collect(data_dir, str(cfg.data.calibration_split), [methods[0]], cfg.data.max_calibration_scenes,
+                             desc=f"{cfg.data.calibration_split} (calibration)")
+            metrics["conformal"] = conformal_metrics(col, calib, sparq_name, cfg)
+    if cfg.figures.enabled:
+        metrics["figures"] = _figures(col, ex, metrics, scorer, reward_config, cfg, out_dir)
+    metrics["files"] = {k: str(v) for k, v in write_tables(metrics, out_dir).items()}
+    print(table1_text(metrics))
+    print(f"wrote {', '.join(metrics['files'].values())}")
+    return metrics

@@ -1,0 +1,154 @@
+"""evaluate.py end to end on small shard sets; the >= 200-scene and real-log runs (slow)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from model_data import write_dataset
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from sparq.config import load_conf
+from sparq.dataset.shards import ShardError
+from sparq.evaluation.checkpoint_scorer import CheckpointScorer
+from sparq.evaluation.run import evaluate
+from sparq.evaluation.samples import read_groups
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = REPO / "conf"
+SMALL = ["data.batch_size=4", "data.eval_batch_size=8", "data.num_workers=0", "data.plans_per_sample=16",
+         "model.net.d_model=32", "model.net.num_heads=4"]
+FAST = ["metrics.replicates=50", "metrics.auroc_replicates=10", "figures.heatmap.half_width=10",
+        "figures.heatmap.step=5", "runtime.warmup=1"]
+
+
+def _compose(name: str, overrides: list[str], out: Path) -> DictConfig:
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose(name, overrides=overrides, return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(REPO)
+        cfg.paths.output_dir = str(out)
+    return cfg
+
+
+def _with_rules(data_dir: Path) -> Path:
+    """Record the shipped rule settings in a toy manifest, as generate.py does."""
+    m = json.loads((data_dir / "manifest.json").read_text())
+    m["config"] = {"planner": {"rules": OmegaConf.to_container(load_conf("planner/rules"))}}
+    (data_dir / "manifest.json").write_text(json.dumps(m))
+    return data_dir
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory) -> Path:
+    d = write_dataset(tmp_path_factory.mktemp("evaltoy"), {"train": 4, "val": 20, "test": 6},
+                      groups_per_shard=4, failures=3, num_plans=24)
+    return _with_rules(d)
+
+
+@pytest.fixture(scope="module")
+def ckpt(toy, tmp_path_factory) -> Path:
+    from sparq.models.train import train
+
+    out = tmp_path_factory.mktemp("evaltrain")
+    cfg = _compose("train", [f"data.dir={toy}", "data.train_batches_per_epoch=2", "logger=csv", "callbacks=minimal",
+                             "trainer.num_sanity_val_steps=0", "+trainer.limit_val_batches=1", "test=false",
+                             "trainer.max_epochs=1", *SMALL], out)
+    train(cfg)
+    return out / "checkpoints" / "last.ckpt"
+
+
+def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys):
+    cfg = _compose("evaluate", [f"ckpt={ckpt}", f"data.dir={toy}", *FAST], tmp_path)
+    m = evaluate(cfg)
+    printed = capsys.readouterr().out
+    assert "Table I, all plans" in printed and "SPARQ" in printed and "Always Critical" in printed
+    for f in ("table1.md", "table1.csv", "metrics.json", "confusion_matrices.png", "reward_histogram.png",
+              "reliability.png"):
+        assert (tmp_path / f).is_file(), f
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert list(saved["methods"]) == ["SPARQ", "Ignore monitor", "Always Critical"]
+    assert saved["populations"]["all_plans"]["scenes"] == 6
+    assert saved["populations"]["candidates"]["plans"] == 18  # 6 scenes x 3 failures
+    sparq = saved["methods"]["SPARQ"]
+    assert sparq["runtime"]["hz"] > 0 and saved["methods"]["Always Critical"]["runtime"] is None
+    # always Critical: Critical recall 1 and precision = the Critical share
+    ac = saved["methods"]["Always Critical"]["all_plans"]
+    assert ac["recall_critical"]["value"] == 1.0
+    cm = np.array(ac["confusion"])
+    assert ac["precision_critical"]["value"] == pytest.approx(cm[2].sum() / cm.sum())
+    # ignore the monitor on the toy labels (reward_perceived == reward): perfect
+    assert saved["methods"]["Ignore monitor"]["all_plans"]["f1_macro"]["value"] == pytest.approx(1.0)
+    assert "auroc_critical" in sparq["all_plans"] and "auroc_critical" not in ac
+    # conformal threshold calibrated on the 20 validation scenes
+    c = saved["conformal"]
+    assert c["calibration_scenes"] == 20 and 0.0 <= c["tau"] <= 1.0
+    rows = list(csv.DictReader((tmp_path / "table1.csv").open()))
+    assert {r["method"] for r in rows} == {"SPARQ", "Ignore monitor", "Always Critical"}
+    assert any(r["population"] == "runtime" and r["method"] == "SPARQ" for r in rows)
+    md = (tmp_path / "table1.md").read_text()
+    assert "Table I, candidate plans" in md and "General safety filter" in md and "Plan repair" in md
+    assert m["methods"]["SPARQ"]["all_plans"]["f1_macro"]["value"] == saved["methods"]["SPARQ"]["all_plans"]["f1_macro"]["value"]
+
+
+def test_checkpoint_scorer_matches_the_lightning_module(toy, ckpt):
+    """What evaluate scores is what the training loop's network predicts, batch or not."""
+    from sparq.models.features import build_features, collate
+    from sparq.models.module import SparqModule
+
+    scorer = CheckpointScorer.load(ckpt)
+    module = SparqModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
+    group = next(iter(read_groups(toy, "test")))
+    xs = [build_features(group.perceived_scene(k), group.labels["failure"][k], group.plans, module.feature_config)
+          for k in range(group.num_failures)]
+    classes, probs = module.predict_plans(collate(xs))
+    for k in range(group.num_failures):
+        s = scorer.score(group.perceived_scene(k), group.labels["failure"][k], group.plans)
+        np.testing.assert_allclose(s.probs, probs[k].numpy(), atol=1e-5)
+        np.testing.assert_array_equal(s.classes, classes[k].numpy())
+
+
+def test_a_shard_short_of_the_manifest_is_refused(toy, tmp_path):
+    import shutil
+
+    d = tmp_path / "short"
+    shutil.copytree(toy, d)
+    m = json.loads((d / "manifest.json").read_text())
+    for s in m["shards"]:
+        if s["split"] == "test":
+            s["num_groups"] += 1
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ShardError, match="manifest lists"):
+        list(read_groups(d, "test"))
+
+
+def test_bad_configs_are_refused_naming_the_key(toy, ckpt, tmp_path):
+    from sparq.config import ConfigError
+
+    cfg = _compose("evaluate", [f"ckpt={ckpt}", f"data.dir={toy}", "metrics.cluster=plan", *FAST], tmp_path)
+    with pytest.raises(ConfigError, match="metrics.cluster"):
+        evaluate(cfg)
+    cfg = _compose("evaluate", [f"ckpt={tmp_path / 'missing.ckpt'}", f"data.dir={toy}", *FAST], tmp_path)
+    with pytest.raises(FileNotFoundError, match="missing.ckpt"):
+        evaluate(cfg)
+
+
+def test_command_line(toy, ckpt, tmp_path):
+    env = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    r = subprocess.run([sys.executable, "evaluate.py", f"ckpt={ckpt}", f"data.dir={toy}", f"hydra.run.dir={tmp_path}",
+                        "figures.enabled=false", *FAST], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "Table I, candidate plans" in r.stdout
+    assert (tmp_path / "table1.md").is_file()
