@@ -16,6 +16,7 @@ data:
   calibration_split: val              # the conformal threshold is calibrated here (null: skip)
   max_scenes: null                    # only the first N scene groups of the split (null: all)
   max_calibration_scenes: null
+  failures_per_scene: null            # only the first K failures of each scene (null: all)
 
 methods:                   # Table I rows, in this order
   sparq: true              # SPARQ through the runtime scorer

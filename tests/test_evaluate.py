@@ -152,3 +152,42 @@ def test_command_line(toy, ckpt, tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "Table I, candidate plans" in r.stdout
     assert (tmp_path / "table1.md").is_file()
+
+
+def _generate(args: list[str], timeout: int = 1800) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "generate.py", "dataset.progress=false", *args], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_conformal_threshold_reaches_critical_recall_on_200_test_scenes(ckpt, tmp_path):
+    """The guarantee is distribution-free: whatever the model, the threshold calibrated on 200
+    validation scenes gives test Critical recall >= 1 - alpha on 300 exchangeable test scenes."""
+    data = tmp_path / "data"
+    _generate(["dataset.name=conformal", "dataset.set_name=conformal", "dataset.seed=5", "dataset.num_scenes=500",
+               "dataset.failures_per_scene=2", "dataset.splits={train: 0.0, val: 0.4, test: 0.6}", f"out_dir={data}"])
+    cfg = _compose("evaluate", [f"ckpt={ckpt}", f"data.dir={data}", "methods.ignore_monitor=false",
+                                "methods.always_critical=false", "figures.enabled=false", *FAST], tmp_path / "run")
+    m = evaluate(cfg)
+    c = m["conformal"]
+    assert c["calibration_scenes"] == 200 and m["populations"]["all_plans"]["scenes"] == 300
+    assert c["test"]["all_plans"]["recall_critical"]["value"] >= 0.95
+    assert c["test"]["scenes_all_caught"]["value"] >= 0.9
+
+
+def test_real_logs_every_log_in_the_test_split(scenarionet_dir, ckpt, tmp_path):
+    """The evaluation on a dataset generated from the shared ScenarioNet logs, all in test."""
+    data = tmp_path / "real"
+    _generate(["generator=scenarionet", f"generator.paths=[{scenarionet_dir}]", "dataset.num_scenes=null",
+               "dataset.name=real", "dataset.set_name=real", "dataset.failures_per_scene=1",
+               "dataset.splits={train: 0.0, val: 0.0, test: 1.0}", f"out_dir={data}"])
+    manifest = json.loads((data / "manifest.json").read_text())
+    assert manifest["splits"]["train"]["groups"] == 0 and manifest["splits"]["test"]["groups"] > 100
+    cfg = _compose("evaluate", [f"ckpt={ckpt}", f"data.dir={data}", "data.calibration_split=null",
+                                "metrics.cluster=log", "figures.enabled=false", *FAST], tmp_path / "run")
+    m = evaluate(cfg)
+    assert m["populations"]["all_plans"]["logs"] == 5 and m["cluster"] == "log"
+    assert m["populations"]["candidates"]["plans"] == manifest["splits"]["test"]["samples"]
+    assert (tmp_path / "run" / "table1.md").is_file()

@@ -187,14 +187,14 @@ def conformal_metrics(col: Collection, calib: Collection, name: str, cfg: DictCo
             "calibration_scenes_with_critical": th.calibration_scenes_with_critical, "test": test}
 
 
-def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: int | None, keep: Any = None,
-             desc: str = "") -> Collection:
+def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: int | None,
+             max_failures: int | None, keep: Any = None, desc: str = "") -> Collection:
     col = Collection(methods)
     n_groups = read_manifest(data_dir)["splits"][split]["groups"]
     total = n_groups if max_scenes is None else min(n_groups, int(max_scenes))
     with tqdm(total=total, desc=desc, unit="scene", disable=None) as bar:
         for group in read_groups(data_dir, split, max_scenes):
-            for s in samples_of(group):
+            for s in samples_of(group, max_failures):
                 got = col.add(s)
                 if keep is not None:
                     keep(s, got)
@@ -274,7 +274,8 @@ def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
     methods = build_methods(cfg, scorer, reward_config)
     sparq_name = methods[0].name if isinstance(methods[0], SparqMethod) else None
     ex = _Examples(sparq_name, int(cfg.figures.repair_pool))
-    col = _collect(data_dir, str(cfg.data.split), methods, cfg.data.max_scenes, ex, desc=f"{cfg.data.split}")
+    col = _collect(data_dir, str(cfg.data.split), methods, cfg.data.max_scenes, cfg.data.failures_per_scene, ex,
+                   desc=f"{cfg.data.split}")
     metrics: dict[str, Any] = {
         "data_dir": data_dir, "split": str(cfg.data.split), "ckpt": str(cfg.get("ckpt")),
         "cluster": str(cfg.metrics.cluster), "confidence": float(cfg.metrics.confidence),
@@ -292,7 +293,7 @@ def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
         metrics["calibration"] = reliability(p, y, int(cfg.calibration.bins))
         if cfg.data.calibration_split:
             calib = _collect(data_dir, str(cfg.data.calibration_split), [methods[0]], cfg.data.max_calibration_scenes,
-                             desc=f"{cfg.data.calibration_split} (calibration)")
+                             cfg.data.failures_per_scene, desc=f"{cfg.data.calibration_split} (calibration)")
             metrics["conformal"] = conformal_metrics(col, calib, sparq_name, cfg)
     if cfg.figures.enabled:
         metrics["figures"] = _figures(col, ex, metrics, scorer, reward_config, cfg, out_dir)

@@ -51,10 +51,12 @@ class EvalSample:
         return str(self.group.meta.get("log_id") or self.group.key)
 
 
-def samples_of(group: SceneGroup) -> Iterator[EvalSample]:
-    """The monitored scenes (one per failure) of a scene group."""
+def samples_of(group: SceneGroup, max_failures: int | None = None) -> Iterator[EvalSample]:
+    """The monitored scenes (one per failure) of a scene group; ``max_failures``: only the first
+    that many (failures are drawn independently, so the first K are a fair subsample)."""
     lab = group.labels
-    for k in range(group.num_failures):
+    n = group.num_failures if max_failures is None else min(group.num_failures, int(max_failures))
+    for k in range(n):
         yield EvalSample(group=group, k=k, perceived_scene=group.perceived_scene(k),
                          report=np.asarray(lab["failure"][k], np.float64), plans=group.plans,
                          cls=np.asarray(lab["cls"][k], np.int64), reward=np.asarray(lab["reward"][k]),
