@@ -27,28 +27,34 @@ def out(classes, score=None):
 
 
 # ---- the rule -----------------------------------------------------------------------------
+Z4 = np.zeros(4)
+
+
 def test_rule_keeps_a_candidate_called_safe():
-    assert choose_repair(np.array([S, C, S]), np.array([1.0, 3, 2]), np.ones(3, bool), 0).index == 0
+    assert choose_repair(np.array([S, C, S]), np.zeros(3), np.array([1.0, 3, 2]), 0).index == 0
 
 
 def test_rule_takes_the_highest_ranked_safe_plan():
-    rep = choose_repair(np.array([C, S, S, R]), np.array([9.0, 1, 5, 8]), np.ones(4, bool), 0)
-    assert (rep.index, rep.reason) == (2, REPAIRED_SAFE)
+    rep = choose_repair(np.array([C, S, S, R]), Z4, np.array([9.0, 1, 5, 8]), 0)
+    assert (rep.index, rep.cls, rep.reason) == (2, S, REPAIRED_SAFE)
+    # equal planner reward: the lower Critical score wins
+    rep = choose_repair(np.array([C, S, S, R]), np.array([0, 0.5, 0.1, 0]), np.array([9.0, 5, 5, 8]), 0)
+    assert rep.index == 2
 
 
 def test_rule_falls_back_to_risky_then_least_critical_and_skips_invalid_plans():
     mask = np.array([True, True, True, False])
-    rep = choose_repair(np.array([C, R, R, S]), np.array([9.0, 1, 5, 99]), mask, 0)
+    rep = choose_repair(np.array([C, R, R, S]), Z4, np.array([9.0, 1, 5, 99]), 0, mask)
     assert (rep.index, rep.reason) == (2, REPAIRED_RISKY)  # the invalid Safe plan is never chosen
-    rep = choose_repair(np.array([C, C, C, S]), np.array([9.0, 1, 5, 99]), mask, 0, np.array([0.9, 0.2, 0.5, 0.0]))
-    assert (rep.index, rep.reason) == (1, LEAST_CRITICAL)
-    rep = choose_repair(np.array([C, C, C, C]), np.ones(4), mask, 1)
-    assert (rep.index, rep.reason) == (1, LEAST_CRITICAL)  # no score: keep the candidate
+    rep = choose_repair(np.array([C, C, C, S]), np.array([0.9, 0.2, 0.5, 0.0]), np.array([9.0, 1, 5, 99]), 0, mask)
+    assert (rep.index, rep.cls, rep.reason) == (1, C, LEAST_CRITICAL)
+    rep = choose_repair(np.array([C, C, C, C]), Z4, np.array([1.0, 7, 2, 99]), 0, mask)
+    assert (rep.index, rep.reason) == (1, LEAST_CRITICAL)  # no score: the planner's favourite
 
 
 def test_rule_refuses_an_invalid_candidate():
     with pytest.raises(ValueError, match="candidate"):
-        choose_repair(np.array([S, S]), np.ones(2), np.array([False, True]), 0)
+        choose_repair(np.array([S, S]), np.zeros(2), np.ones(2), 0, np.array([False, True]))
 
 
 # ---- repair evaluation ----------------------------------------------------------------------

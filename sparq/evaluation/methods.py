@@ -9,7 +9,7 @@ runtime means anything: the evaluation times ``classify`` of timed methods, feat
 - :class:`SparqMethod`: anything with ``score(scene, report, plans)`` returning ``probs [N, 3]``
   and ``classes [N]`` (the runtime monitor's interface).
 - :class:`BaselineMethod`: anything with ``classify(perceived_scene, report, plans)`` returning
-  ``classes [N]`` and ``reward [N]`` (the reachability baselines' interface).
+  ``(robustness [N, 7], reward [N], classes [N])`` (the reachability baselines' interface).
 - :class:`IgnoreMonitor`: the planner's own view, the labels of the perceived scene (what
   happens without a monitor).
 - :class:`AlwaysCritical`: flags every plan (the trivially safe, useless reference).
@@ -71,7 +71,8 @@ class SparqMethod:
 
 
 class BaselineMethod:
-    """A baseline with ``classify(perceived_scene, report, plans)`` -> ``classes``, ``reward``."""
+    """A baseline with ``classify(perceived_scene, report, plans)`` returning
+    ``(robustness [N, 7], reward [N], classes [N])`` (the reachability baselines' interface)."""
 
     timed = True
 
@@ -79,11 +80,9 @@ class BaselineMethod:
         self.baseline, self.name = baseline, name
 
     def classify(self, sample: EvalSample) -> MethodOutput:
-        r = self.baseline.classify(sample.perceived_scene, sample.report, sample.plans)
-        get = (lambda k: r[k]) if isinstance(r, dict) else (lambda k: getattr(r, k))
-        reward = get("reward")
-        out = MethodOutput(classes=_as_numpy(get("classes")).astype(np.int64),
-                           critical_score=None if reward is None else -_as_numpy(reward).astype(np.float64))
+        _, reward, classes = self.baseline.classify(sample.perceived_scene, sample.report, sample.plans)
+        out = MethodOutput(classes=_as_numpy(classes).astype(np.int64),
+                           critical_score=-_as_numpy(reward).astype(np.float64))
         return _check_output(self.name, out, len(sample.plans.mask))
 
 

@@ -3,7 +3,8 @@
 The rule (the runtime monitor's, SPEC 11): keep the candidate when the method calls it Safe;
 otherwise the plan called Safe that the planner ranks highest on the perceived scene; else the
 highest-ranked plan called Risky; else the plan with the lowest Critical score (P(Critical) for
-SPARQ; with no score at all, the candidate is kept). The same rule runs on every method's classes
+SPARQ, the negated reward for a baseline; with no score at all, the plan the planner ranks
+highest). The same rule runs on every method's classes
 so the comparison measures the classifier, not the rule.
 
 The evaluation takes the samples whose candidate is not Safe on the monitored scene (the ones
@@ -25,34 +26,49 @@ from sparq.evaluation.metrics import ratio_estimate
 from sparq.evaluation.samples import SampleRecord
 from sparq.planning.reward import CRITICAL, RISKY, SAFE
 
-# How the rule chose (``Repair.reason``).
-KEPT, REPAIRED_SAFE, REPAIRED_RISKY, LEAST_CRITICAL = "candidate_safe", "safe", "risky", "least_critical"
+# How the rule chose (``Repair.reason``); the runtime monitor's names.
+KEPT, REPAIRED_SAFE, REPAIRED_RISKY, LEAST_CRITICAL = "candidate_safe", "safe_alternative", "risky_alternative", "least_critical"
 REASONS = (KEPT, REPAIRED_SAFE, REPAIRED_RISKY, LEAST_CRITICAL)
 
 
 @dataclass(frozen=True)
 class Repair:
     index: int      # the plan to execute
+    cls: int        # its predicted class
     reason: str     # one of REASONS
 
 
-def choose_repair(classes: np.ndarray, planner_score: np.ndarray, mask: np.ndarray, candidate: int,
-                  critical_score: np.ndarray | None = None) -> Repair:
-    """The repair rule (module docstring) on one sample's predicted ``classes [N]``;
-    ``planner_score [N]``: the planner's ranking (higher is preferred), ``mask [N]``: valid plans."""
-    classes, mask = np.asarray(classes), np.asarray(mask, bool)
-    if not 0 <= candidate < len(classes) or not mask[candidate]:
-        raise ValueError(f"candidate {candidate} is not a valid plan of {len(classes)} (mask)")
+def choose_repair(classes: np.ndarray, p_critical: np.ndarray, planner_reward: np.ndarray, candidate: int,
+                  valid: np.ndarray | None = None) -> Repair:
+    """The repair rule (module docstring) on one sample's predicted ``classes [N]``.
+
+    ``p_critical [N]``: the method's Critical score (lower is safer; zeros for a method without
+    one); ``planner_reward [N]``: the planner's ranking on the perceived scene (higher is
+    preferred); ``valid [N]``: plan mask. Ties among Safe or Risky plans go to the lower Critical
+    score, then the lower index; among all-Critical plans to the higher planner reward.
+    This is the runtime monitor's rule with its signature, reasons and tie-breaks; it is kept
+    here until the evaluation imports the monitor's own function.
+    """
+    classes = np.asarray(classes, np.int64)
+    n = len(classes)
+    p_critical = np.asarray(p_critical, np.float64)
+    planner_reward = np.asarray(planner_reward, np.float64)
+    valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
+    if p_critical.shape != (n,) or planner_reward.shape != (n,) or valid.shape != (n,):
+        raise ValueError(f"choose_repair: p_critical, planner_reward and valid must have shape ({n},)")
+    candidate = int(candidate)
+    if not 0 <= candidate < n or not valid[candidate]:
+        raise ValueError(f"choose_repair: candidate {candidate} is not a valid plan index (N = {n})")
     if classes[candidate] == SAFE:
-        return Repair(int(candidate), KEPT)
-    rank = np.where(mask, np.asarray(planner_score, np.float64), -np.inf)
+        return Repair(candidate, SAFE, KEPT)
     for cls, reason in ((SAFE, REPAIRED_SAFE), (RISKY, REPAIRED_RISKY)):
-        ok = mask & (classes == cls)
-        if ok.any():
-            return Repair(int(np.argmax(np.where(ok, rank, -np.inf))), reason)
-    if critical_score is None:
-        return Repair(int(candidate), LEAST_CRITICAL)
-    return Repair(int(np.argmin(np.where(mask, np.asarray(critical_score, np.float64), np.inf))), LEAST_CRITICAL)
+        pool = np.flatnonzero(valid & (classes == cls))
+        if len(pool):
+            best = pool[np.lexsort((pool, p_critical[pool], -planner_reward[pool]))[0]]
+            return Repair(int(best), cls, reason)
+    pool = np.flatnonzero(valid)
+    best = pool[np.lexsort((pool, -planner_reward[pool], p_critical[pool]))[0]]
+    return Repair(int(best), int(classes[best]), LEAST_CRITICAL)
 
 
 def repair_report(records: Sequence[SampleRecord], outputs: Sequence[MethodOutput], *, replicates: int = 1000,
@@ -75,7 +91,8 @@ def repair_report(records: Sequence[SampleRecord], outputs: Sequence[MethodOutpu
     for i in idx:
         r, o = records[i], outputs[i]
         t0 = time.perf_counter()
-        rep = choose_repair(o.classes, r.reward_perceived, r.mask, r.candidate, o.critical_score)
+        score = np.zeros(len(o.classes)) if o.critical_score is None else o.critical_score
+        rep = choose_repair(o.classes, score, r.reward_perceived, r.candidate, r.mask)
         seconds.append(time.perf_counter() - t0)
         true_cls.append(int(r.cls[rep.index]))
         reasons.append(rep.reason)

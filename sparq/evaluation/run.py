@@ -247,7 +247,7 @@ def _figures(col: Collection, ex: _Examples, metrics: dict, scorer: Any, reward_
         for want in (SAFE, 1, 2):
             for s, got in ex.repairs:
                 o = got[ex.sparq]
-                rep = choose_repair(o.classes, s.reward_perceived, s.plans.mask, s.candidate, o.critical_score)
+                rep = choose_repair(o.classes, o.critical_score, s.reward_perceived, s.candidate, s.plans.mask)
                 if int(s.cls[rep.index]) == want and all(c[0] is not s for c in chosen):
                     chosen.append((s, got, rep.index))
                     break
