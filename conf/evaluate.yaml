@@ -18,9 +18,13 @@ data:
   max_calibration_scenes: null
   failures_per_scene: null            # only the first K failures of each scene (null: all)
 
+sparq:
+  scorer: checkpoint       # monitor: through sparq.monitor.SparqMonitor (what is deployed); checkpoint: the
+                           # Lightning checkpoint scored sample by sample (same features and network)
+
 methods:                   # Table I rows, in this order
   sparq: true              # SPARQ through the runtime scorer
-  baselines: []            # reachability baselines by name
+  baselines: []            # reachability baselines by name: frt3d, frt4d, game (sparq.evaluation.baselines)
   ignore_monitor: true     # the labels of the perceived scene (no monitor)
   always_critical: true    # every plan Critical
 

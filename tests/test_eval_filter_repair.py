@@ -118,3 +118,22 @@ def test_safety_filter_ignores_invalid_plans():
     records = [rec("a", [S, C, C], branch=2, mask=[True, True, False])]
     f = safety_filter_report(records, [out([S, C, S])], replicates=20)
     assert (f["all_plans"]["unsafe"], f["all_plans"]["flagged"]) == (1, 1)
+
+
+def test_baseline_adapter_reads_robustness_reward_classes():
+    from sparq.evaluation.methods import BaselineMethod
+    from sparq.planning.plans import Plans
+
+    class Fake:
+        def classify(self, perceived_scene, report, plans):
+            n = len(plans.mask)
+            reward = np.linspace(100, 250, n)
+            return np.zeros((n, 7)), reward, np.where(reward > 225, 0, np.where(reward < 150, 2, 1))
+
+    class Sample:
+        perceived_scene, report = None, np.zeros(8)
+        plans = Plans(traj=np.zeros((5, 51, 6), np.float32), mask=np.ones(5, bool))
+
+    o = BaselineMethod(Fake(), "fake").classify(Sample())
+    np.testing.assert_array_equal(o.classes, [2, 2, 1, 1, 0])
+    assert o.critical_score[0] > o.critical_score[-1]  # lower reward = more critical

@@ -22,7 +22,8 @@ from tqdm import tqdm
 from sparq.config import require
 from sparq.evaluation import figures
 from sparq.evaluation.conformal import calibrate, reliability
-from sparq.evaluation.methods import AlwaysCritical, IgnoreMonitor, Method, MethodOutput, SparqMethod
+from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput,
+                                     SparqMethod)
 from sparq.evaluation.metrics import classification_report, confusion, estimates_to_dict, ratio_estimate
 from sparq.evaluation.plan_repair import choose_repair, repair_report
 from sparq.evaluation.safety_filter import safety_filter_report
@@ -35,8 +36,18 @@ log = logging.getLogger(__name__)
 CLUSTERS = ("scene", "log")
 
 
-def load_sparq_scorer(ckpt: str | Path) -> Any:
-    """The scorer SPARQ is evaluated through (``score(scene, report, plans)``)."""
+SCORERS = ("checkpoint", "monitor")
+
+
+def load_sparq_scorer(ckpt: str | Path, scorer: str = "checkpoint", threads: int | None = None) -> Any:
+    """The scorer SPARQ is evaluated through (``score(scene, report, plans)``): ``monitor``, the
+    runtime monitor (``sparq.monitor.SparqMonitor``, what is deployed), or ``checkpoint``, the
+    Lightning checkpoint scored one sample at a time (builds without the monitor)."""
+    require(scorer in SCORERS, "sparq.scorer", f"must be one of {SCORERS}, got {scorer!r}")
+    if scorer == "monitor":
+        from sparq.monitor import SparqMonitor
+
+        return SparqMonitor.load(ckpt, threads=threads)
     from sparq.evaluation.checkpoint_scorer import CheckpointScorer
 
     return CheckpointScorer.load(ckpt)
@@ -48,8 +59,14 @@ def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> 
     out: list[Method] = []
     if m.sparq:
         out.append(SparqMethod(scorer))
-    for name in m.get("baselines") or []:
-        raise NotImplementedError(f"methods.baselines: baseline {name!r} is not available in this build")
+    names = list(m.get("baselines") or [])
+    if names:
+        from sparq.evaluation.baselines import DISPLAY_NAMES, make_baselines
+
+        unknown = [n for n in names if n not in DISPLAY_NAMES]
+        require(not unknown, "methods.baselines", f"unknown baselines {unknown}; known: {sorted(DISPLAY_NAMES)}")
+        for name, baseline in make_baselines(names=tuple(names)).items():
+            out.append(BaselineMethod(baseline.prepare(), DISPLAY_NAMES[name]))
     if m.ignore_monitor:
         out.append(IgnoreMonitor(reward_config))
     if m.always_critical:
@@ -270,7 +287,7 @@ def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
     reward_config = dataset_reward_config(data_dir)
     if cfg.methods.sparq and scorer is None:
         require(cfg.get("ckpt") is not None, "ckpt", "SPARQ needs a checkpoint: ckpt=PATH")
-        scorer = load_sparq_scorer(cfg.ckpt)
+        scorer = load_sparq_scorer(cfg.ckpt, str(cfg.sparq.scorer), int(cfg.runtime.threads))
     methods = build_methods(cfg, scorer, reward_config)
     sparq_name = methods[0].name if isinstance(methods[0], SparqMethod) else None
     ex = _Examples(sparq_name, int(cfg.figures.repair_pool))
