@@ -32,8 +32,8 @@ def _save(fig: plt.Figure, path: Path) -> Path:
 def plot_confusions(confusions: Mapping[str, np.ndarray], path: Path, title: str = "all plans") -> Path:
     """One row-normalised confusion matrix per method (counts in the cells)."""
     n = len(confusions)
-    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.3), squeeze=False)
-    for ax, (name, cm) in zip(axes[0], confusions.items()):
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.3), squeeze=False, constrained_layout=True)
+    for k, (ax, (name, cm)) in enumerate(zip(axes[0], confusions.items())):
         cm = np.asarray(cm, float)
         rows = cm.sum(1, keepdims=True)
         norm = np.divide(cm, rows, out=np.zeros_like(cm), where=rows > 0)
@@ -45,7 +45,8 @@ def plot_confusions(confusions: Mapping[str, np.ndarray], path: Path, title: str
         ax.set_xticks(range(3), CLASS_NAMES, fontsize=7)
         ax.set_yticks(range(3), CLASS_NAMES, fontsize=7)
         ax.set_xlabel("predicted", fontsize=8)
-        ax.set_ylabel("true", fontsize=8)
+        if k == 0:
+            ax.set_ylabel("true", fontsize=8)
         ax.set_title(name, fontsize=9)
     fig.suptitle(f"Confusion matrices ({title}; rows sum to 1)", fontsize=10)
     return _save(fig, path)
