@@ -16,8 +16,9 @@ import numpy as np  # noqa: E402
 
 from sparq.evaluation.samples import EvalSample  # noqa: E402
 from sparq.planning.plans import Plans  # noqa: E402
+from sparq.planning.reward import CLASS_TITLES as CLASS_NAMES  # noqa: E402
 from sparq.planning.reward import CRITICAL, RewardConfig  # noqa: E402
-from sparq.viz.plot import CLASS_COLORS, CLASS_NAMES, plot_scene  # noqa: E402
+from sparq.viz.plot import CLASS_COLORS, plot_scene  # noqa: E402
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
