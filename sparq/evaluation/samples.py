@@ -98,7 +98,7 @@ def dataset_reward_config(data_dir: str | Path) -> RewardConfig:
     rules = (cfg.get("planner") or {}).get("rules")
     if rules is None:
         raise ValueError(f"{Path(data_dir) / MANIFEST}: no planner.rules config recorded")
-    return RewardConfig.from_conf({"reward": rules["reward"], "classes": rules["classes"]})
+    return RewardConfig.from_conf(rules)
 
 
 def path_length(plans: Plans) -> np.ndarray:
