@@ -1,1 +1,2 @@
-"""Stage 8 of the pipeline: evaluation of the monitor and its baselines."""
+"""Stage 8: evaluation: the paper's experiments (Table I, the general safety filter, plan repair),
+calibration, figures, and the reachability baselines (``sparq.evaluation.baselines``)."""
