@@ -3,6 +3,8 @@
 # figures for one SPARQ checkpoint on one dataset split; everything lands in the run directory.
 defaults:
   - _self_
+  - time: default
+  - baseline: default      # reachability tables: bounds, grids, horizons, cache (conf/baseline)
   - paths: default
   - hydra: default
 
@@ -19,12 +21,12 @@ data:
   failures_per_scene: null            # only the first K failures of each scene (null: all)
 
 sparq:
-  scorer: checkpoint       # monitor: through sparq.monitor.SparqMonitor (what is deployed); checkpoint: the
+  scorer: monitor          # monitor: through sparq.monitor.SparqMonitor (what is deployed); checkpoint: the
                            # Lightning checkpoint scored sample by sample (same features and network)
 
 methods:                   # Table I rows, in this order
   sparq: true              # SPARQ through the runtime scorer
-  baselines: []            # reachability baselines by name: frt3d, frt4d, game (sparq.evaluation.baselines)
+  baselines: [frt3d, frt4d, game]  # reachability baselines by name: frt3d, frt4d, game (sparq.evaluation.baselines)
   ignore_monitor: true     # the labels of the perceived scene (no monitor)
   always_critical: true    # every plan Critical
 

@@ -36,7 +36,7 @@ import torch
 import webdataset as wds
 
 from sparq.config import require, require_int
-from sparq.dataset.manifest import MANIFEST, shard_entries
+from sparq.dataset.manifest import MANIFEST, iter_shard, shard_entries
 from sparq.dataset.schema import decode_group
 from sparq.dataset.shards import iter_raw_groups, verify_shard
 from sparq.models.features import FeatureCache, FeatureConfig, build_features, collate
@@ -294,10 +294,10 @@ def monitor_inputs(data_dir: str | Path, features: FeatureConfig, split: str = "
     the following failures."""
     from sparq.monitor.net import NET_INPUTS
 
-    urls = shard_paths(Path(data_dir), split)
-    if not urls:
+    entries = shard_entries(Path(data_dir), split)
+    if not entries:
         raise FileNotFoundError(f"{Path(data_dir) / MANIFEST}: no {split} shards listed")
-    groups = [decode_group(raw) for raw in group_by_keys(tar_file_expander(open_local_shards({"url": str(u)} for u in urls)))]
+    groups = [g for e in entries for g in iter_shard(e["path"], record=e)]  # each shard checked against its entry
     order = [(g, k) for k in range(max((g.num_failures for g in groups), default=0)) for g in groups if k < g.num_failures]
     for g, k in order[:limit]:
         x = build_features(g.perceived_scene(k), g.labels["failure"][k], g.plans, features)

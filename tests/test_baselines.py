@@ -192,7 +192,7 @@ def test_game_matches_hj_reachability_air3d_example(tmp_path, resolution):
     # (our grid, the example's grid, scheme, share of signs that agree a cell away from the boundary)
     ours, theirs, accuracy, agree = (([61, 61, 36], (51, 40, 36), "medium", 0.995) if resolution == "example"
                                      else ([41, 41, 18], (27, 21, 18), "low", 0.98))
-    over = {"game.horizon": T, "game.ego_max_turn_rate": 1.0, "agents.pedestrian.max_turn_rate": 1.0,
+    over = {"game.duration": T, "game.ego_max_turn_rate": 1.0, "agents.pedestrian.max_turn_rate": 1.0,
             "game.ego_mode": "max", "game.agent_mode": "min", "game.grid": ours, "accuracy": accuracy}
     c = small_cfg(tmp_path, **over)
     spec = tables.game_spec(c, "pedestrian", c.game_extent)

@@ -29,7 +29,10 @@ CONF = REPO / "conf"
 SMALL = ["data.batch_size=4", "data.eval_batch_size=8", "data.num_workers=0", "data.plans_per_sample=16",
          "model.net.d_model=32", "model.net.num_heads=4"]
 FAST = ["metrics.replicates=50", "metrics.auroc_replicates=10", "figures.heatmap.half_width=10",
-        "figures.heatmap.step=5", "runtime.warmup=1"]
+        "figures.heatmap.step=5", "runtime.warmup=1", "methods.baselines=[]"]
+# the reachability baselines on small grids (tables built once per module, in a temporary cache)
+SMALL_BASELINES = ["baseline.frt3d.grid=[51,51,24]", "baseline.frt4d.grid=[31,31,12,9]", "baseline.game.grid=[31,31,16]",
+                   "baseline.frt4d.speed_edges.vehicle=[0.0,8.0,25.0]", "baseline.game.speed_shares=[0.0,0.5,1.0]"]
 
 
 def _compose(name: str, overrides: list[str], out: Path) -> DictConfig:
@@ -101,6 +104,18 @@ def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys)
     md = (tmp_path / "table1.md").read_text()
     assert "Table I, candidate plans" in md and "General safety filter" in md and "Plan repair" in md
     assert m["methods"]["SPARQ"]["all_plans"]["f1_macro"]["value"] == saved["methods"]["SPARQ"]["all_plans"]["f1_macro"]["value"]
+
+
+def test_evaluate_scores_every_reachability_baseline_like_sparq(toy, ckpt, tmp_path, tmp_path_factory):
+    cache = tmp_path_factory.mktemp("baseline_tables")
+    over = [f"ckpt={ckpt}", f"data.dir={toy}", *FAST, "methods.baselines=[frt3d,frt4d,game]", "figures.enabled=false",
+            f"baseline.cache_dir={cache}", *SMALL_BASELINES]
+    m = evaluate(_compose("evaluate", over, tmp_path))
+    assert list(m["methods"]) == ["SPARQ", "FRT (3D)", "FRT (4D)", "2P-Game", "Ignore monitor", "Always Critical"]
+    for name in ("FRT (3D)", "FRT (4D)", "2P-Game"):
+        res = m["methods"][name]
+        assert 0.0 <= res["all_plans"]["f1_macro"]["value"] <= 1.0 and res["runtime"]["hz"] > 0
+        assert sum(map(sum, res["all_plans"]["confusion"])) == m["populations"]["all_plans"]["plans"]
 
 
 def test_checkpoint_scorer_matches_the_lightning_module(toy, ckpt):

@@ -128,7 +128,7 @@ GROUP_OPTIONS = {
     "logger": {"csv": ["CSVLogger"], "none": [], "wandb": ["CSVLogger", "WandbLogger"]},
     "callbacks": {
         "default": sorted(["ModelCheckpoint", "ModelCheckpoint", "EarlyStopping", "LearningRateMonitor",
-                           "TQDMProgressBar", "PlotValidationScenes", "WandbCheckpointArtifacts", "DataThroughput"]),
+                           "TQDMProgressBar", "PlotValidationScenes", "WandbCheckpointArtifacts", "DataThroughput", "ExportMonitorBundle"]),
         "minimal": ["ModelCheckpoint", "ModelCheckpoint", "TQDMProgressBar"],
     },
 }

@@ -6,10 +6,9 @@
 # folder ($XDG_CACHE_HOME or ~/.cache, then sparq/baselines).
 cache_dir: null
 
-# Plan time grid the FRT slices are stored on; must equal planner/predictor.yaml
-# (horizon_steps * dt = the 5 s plan horizon).
-plan_steps: 50
-plan_dt: 0.1
+# Plan time grid the FRT slices are stored on: the time base (conf/time).
+plan_steps: ${time.horizon}
+plan_dt: ${time.dt}
 
 # Control bounds of the missed agent's unicycle [v cos th, v sin th, omega, a], per agent type.
 # static agents do not move (their tube is their footprint).
@@ -71,7 +70,7 @@ game:
   # (hj_reachability's air3d relative dynamics). Solved at unit total speed v_ego + v_agent:
   # the value scales exactly with it; one table per agent type and speed share
   # v_agent / (v_ego + v_agent), linear in between.
-  horizon: 3.0                 # s
+  duration: 3.0                # s: the backward reachable tube's horizon (not the plan time base)
   ego_max_turn_rate: 0.6       # rad/s
   ego_mode: min                # min: the ego steers to collide (the paper's game); max: to avoid
   agent_mode: min              # min: the agent steers to collide

@@ -17,58 +17,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from sparq.evaluation.methods import MethodOutput
 from sparq.evaluation.metrics import ratio_estimate
 from sparq.evaluation.samples import SampleRecord
+from sparq.monitor.repair import REASONS, choose_repair
 from sparq.planning.reward import CRITICAL, RISKY, SAFE
 
-# How the rule chose (``Repair.reason``); the runtime monitor's names.
-KEPT, REPAIRED_SAFE, REPAIRED_RISKY, LEAST_CRITICAL = "candidate_safe", "safe_alternative", "risky_alternative", "least_critical"
-REASONS = (KEPT, REPAIRED_SAFE, REPAIRED_RISKY, LEAST_CRITICAL)
-
-
-@dataclass(frozen=True)
-class Repair:
-    index: int      # the plan to execute
-    cls: int        # its predicted class
-    reason: str     # one of REASONS
-
-
-def choose_repair(classes: np.ndarray, p_critical: np.ndarray, planner_reward: np.ndarray, candidate: int,
-                  valid: np.ndarray | None = None) -> Repair:
-    """The repair rule (module docstring) on one sample's predicted ``classes [N]``.
-
-    ``p_critical [N]``: the method's Critical score (lower is safer; zeros for a method without
-    one); ``planner_reward [N]``: the planner's ranking on the perceived scene (higher is
-    preferred); ``valid [N]``: plan mask. Ties among Safe or Risky plans go to the lower Critical
-    score, then the lower index; among all-Critical plans to the higher planner reward.
-    This is the runtime monitor's rule with its signature, reasons and tie-breaks; it is kept
-    here until the evaluation imports the monitor's own function.
-    """
-    classes = np.asarray(classes, np.int64)
-    n = len(classes)
-    p_critical = np.asarray(p_critical, np.float64)
-    planner_reward = np.asarray(planner_reward, np.float64)
-    valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
-    if p_critical.shape != (n,) or planner_reward.shape != (n,) or valid.shape != (n,):
-        raise ValueError(f"choose_repair: p_critical, planner_reward and valid must have shape ({n},)")
-    candidate = int(candidate)
-    if not 0 <= candidate < n or not valid[candidate]:
-        raise ValueError(f"choose_repair: candidate {candidate} is not a valid plan index (N = {n})")
-    if classes[candidate] == SAFE:
-        return Repair(candidate, SAFE, KEPT)
-    for cls, reason in ((SAFE, REPAIRED_SAFE), (RISKY, REPAIRED_RISKY)):
-        pool = np.flatnonzero(valid & (classes == cls))
-        if len(pool):
-            best = pool[np.lexsort((pool, p_critical[pool], -planner_reward[pool]))[0]]
-            return Repair(int(best), cls, reason)
-    pool = np.flatnonzero(valid)
-    best = pool[np.lexsort((pool, -planner_reward[pool], p_critical[pool]))[0]]
-    return Repair(int(best), int(classes[best]), LEAST_CRITICAL)
+# How the rule chose (``Repair.reason``): the runtime monitor's one rule and its names.
+KEPT, REPAIRED_SAFE, REPAIRED_RISKY, LEAST_CRITICAL = REASONS
 
 
 def repair_report(records: Sequence[SampleRecord], outputs: Sequence[MethodOutput], *, replicates: int = 1000,

@@ -61,11 +61,12 @@ def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> 
         out.append(SparqMethod(scorer))
     names = list(m.get("baselines") or [])
     if names:
-        from sparq.evaluation.baselines import DISPLAY_NAMES, make_baselines
+        from sparq.evaluation.baselines import DISPLAY_NAMES, BaselineConfig, make_baselines
 
         unknown = [n for n in names if n not in DISPLAY_NAMES]
         require(not unknown, "methods.baselines", f"unknown baselines {unknown}; known: {sorted(DISPLAY_NAMES)}")
-        for name, baseline in make_baselines(names=tuple(names)).items():
+        for name, baseline in make_baselines(BaselineConfig.from_conf(cfg.baseline) if "baseline" in cfg else None,
+                                                names=tuple(names)).items():
             out.append(BaselineMethod(baseline.prepare(), DISPLAY_NAMES[name]))
     if m.ignore_monitor:
         out.append(IgnoreMonitor(reward_config))

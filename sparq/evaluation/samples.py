@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sparq.dataset.manifest import MANIFEST
+from sparq.dataset.manifest import MANIFEST, iter_shard
 from sparq.dataset.schema import SceneGroup
-from sparq.dataset.shards import ShardError, iter_shard
+from sparq.dataset.shards import ShardError
 from sparq.planning.plans import Plans
 from sparq.planning.reward import RewardConfig
 from sparq.scene.model import Scene

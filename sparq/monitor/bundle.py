@@ -33,7 +33,7 @@ import torch
 
 from sparq.config import code_version
 from sparq.models.features import FeatureConfig
-from sparq.models.heads import CLASS_NAMES
+from sparq.planning.reward import CLASS_NAMES
 from sparq.monitor.backends import OnnxBackend, TorchBackend
 from sparq.monitor.net import (
     NET_INPUTS, NET_OUTPUTS, InferenceNet, build_inference_net, count_parameters, example_inputs, load_state,

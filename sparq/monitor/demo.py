@@ -30,7 +30,8 @@ from sparq.monitor.repair import choose_repair  # noqa: E402
 from sparq.planning.labeller import Labeller  # noqa: E402
 from sparq.planning.tree import TreeConfig, build_tree  # noqa: E402
 from sparq.scenes.synthetic import SyntheticSource  # noqa: E402
-from sparq.viz.plot import CLASS_NAMES, plot_scene  # noqa: E402
+from sparq.planning.reward import CLASS_TITLES  # noqa: E402
+from sparq.viz.plot import plot_scene  # noqa: E402
 
 
 def find_case(monitor: SparqMonitor, seed: int, tries: int, view: float = 40.0):
@@ -72,10 +73,10 @@ def render(model: Path, out: Path, backend: str, seed: int = 0, tries: int = 60)
     ms = (time.perf_counter() - t) * 1e3
     truth = Labeller(f.monitored(scene), plans).labels()
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.5))
-    titles = (f"SPARQ ({backend}, {ms:.0f} ms): candidate {CLASS_NAMES[scores.classes[cand]]}, "
-              f"repair -> plan {fix.index} ({CLASS_NAMES[fix.cls]}, {fix.reason})",
-              f"true classes on the monitored scene: candidate {CLASS_NAMES[truth.cls[cand]]}, "
-              f"repaired plan {CLASS_NAMES[truth.cls[fix.index]]}")
+    titles = (f"SPARQ ({backend}, {ms:.0f} ms): candidate {CLASS_TITLES[scores.classes[cand]]}, "
+              f"repair -> plan {fix.index} ({CLASS_TITLES[fix.cls]}, {fix.reason})",
+              f"true classes on the monitored scene: candidate {CLASS_TITLES[truth.cls[cand]]}, "
+              f"repaired plan {CLASS_TITLES[truth.cls[fix.index]]}")
     for ax, shown, cls, title in zip(axes, (perceived, f.monitored(scene)), (scores.classes, truth.cls), titles):
         plot_scene(shown, plans=plans, plan_classes=cls, failure=f.state, ax=ax, extent=45.0,
                    candidate=cand, title=title)

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SAFE, RISKY, CRITICAL = 0, 1, 2
+from sparq.planning.reward import CRITICAL, RISKY, SAFE
+
 REASONS = ("candidate_safe", "safe_alternative", "risky_alternative", "least_critical")
 
 

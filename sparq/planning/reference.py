@@ -143,7 +143,7 @@ def collision_per_agent(traj: np.ndarray, ego_size: tuple[float, float], futures
     A = len(futures)
     el, ew = ego_size
     # the waiver's lateral bound on the follower, where the rules have one (unbounded otherwise)
-    max_beside = float(getattr(cfg, "rear_end_max_lateral_offset", math.inf))
+    max_beside = float(cfg.rear_end_max_lateral_offset)
     out = np.full((N, A), cfg.clip)
     for a in range(A):
         al, aw = float(sizes[a][0]), float(sizes[a][1])
@@ -325,10 +325,11 @@ def raster_error_bound(resolution: float) -> float:
 
 def fast_path_tolerance(cfg: RuleConfig) -> np.ndarray:
     """``[7]`` the largest difference allowed between the fast path's robustness and this
-    reference's, per rule: :func:`raster_error_bound` for offroad, 1e-6 (floating-point
-    noise of the same formulas) for the others."""
+    reference's, per rule: :func:`raster_error_bound` plus the raster's pad (cells within the
+    pad of the union count as inside) for offroad, 1e-6 (floating-point noise of the same
+    formulas) for the others."""
     tol = np.full(NUM_RULES, 1e-6)
-    tol[OFFROAD] = raster_error_bound(cfg.raster_resolution)
+    tol[OFFROAD] = raster_error_bound(cfg.raster_resolution) + cfg.raster_pad
     return tol
 
 
@@ -338,8 +339,8 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig, route: RouteLine 
     N, T = traj.shape[0], traj.shape[1] - 1
     length, width = float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH])
     route = RouteLine.build(scene.map, scene.route, cfg.route_extension) if route is None else route
-    if margin is None:  # the rules' pad of the drivable area, where they have one
-        margin = ExactMargin(drivable_polygon(scene.map, gap, float(getattr(cfg, "raster_pad", 0.0))), cfg.clip)
+    if margin is None:  # the exact union: the raster's pad is part of its error, not of the definition
+        margin = ExactMargin(drivable_polygon(scene.map, gap), cfg.clip)
     horizon = T * float(scene.dt)
     enforced_states = {LIGHT_RED, LIGHT_YELLOW} if cfg.yellow_is_red else {LIGHT_RED}
     bounds = cfg.rule_clips()[1:]

@@ -94,7 +94,7 @@ class BaselineConfig:
             frt3d_grid=tuple(int(n) for n in d["frt3d"]["grid"]),
             frt4d_grid=tuple(int(n) for n in d["frt4d"]["grid"]), frt4d_speed_edges=edges,
             frt3d_margin_cells=float(d["frt3d"]["margin_cells"]), frt4d_margin_cells=float(d["frt4d"]["margin_cells"]),
-            game_horizon=float(g["horizon"]), game_ego_max_turn_rate=float(g["ego_max_turn_rate"]),
+            game_horizon=float(g["duration"]), game_ego_max_turn_rate=float(g["ego_max_turn_rate"]),
             game_ego_mode=str(g["ego_mode"]), game_agent_mode=str(g["agent_mode"]),
             game_grid=tuple(int(n) for n in g["grid"]),
             game_speed_shares=tuple(float(s) for s in g["speed_shares"]), game_extent=float(g["extent"]))
@@ -115,7 +115,7 @@ class BaselineConfig:
                              ("game.grid", self.game_grid, 3)):
             require(len(grid) == n and all(k >= 8 for k in grid), f"baseline.{key}",
                     f"needs {n} sizes of >= 8 cells, got {list(grid)}")
-        require(self.game_horizon > 0, "baseline.game.horizon", f"must be > 0 s, got {self.game_horizon}")
+        require(self.game_horizon > 0, "baseline.game.duration", f"must be > 0 s, got {self.game_horizon}")
         require(self.game_ego_max_turn_rate > 0, "baseline.game.ego_max_turn_rate",
                 f"must be > 0 rad/s, got {self.game_ego_max_turn_rate}")
         for key, mode in (("ego_mode", self.game_ego_mode), ("agent_mode", self.game_agent_mode)):
