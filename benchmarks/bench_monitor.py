@@ -67,16 +67,10 @@ def random_bundle(name: str, out: Path) -> Path:
 def bench_scene(data: Path):
     """(scene, report, plans, candidate, planner rewards) of the benchmark."""
     if (data / "manifest.json").is_file():
-        from webdataset.tariterators import group_by_keys, tar_file_expander
+        from sparq.dataset.manifest import iter_shard, shard_entries
 
-        from datamodules.shards import open_local_shards
-        from sparq.dataset.manifest import shard_paths
-        from sparq.dataset.schema import decode_group
-
-        src = group_by_keys(tar_file_expander(open_local_shards({"url": str(u)} for u in shard_paths(data, "test"))))
         best = None
-        for raw in src:
-            g = decode_group(raw)
+        for g in (g for e in shard_entries(data, "test") for g in iter_shard(e["path"], record=e)):
             if best is None or g.plans.num_valid > best.plans.num_valid:
                 best = g
             if g.plans.num_valid == g.plans.traj.shape[0] == 256:

@@ -21,7 +21,9 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from sparq.config import load_conf
 from sparq.dataset.shards import ShardError
 from sparq.evaluation.checkpoint_scorer import CheckpointScorer
+from sparq.dataset.manifest import ManifestError
 from sparq.evaluation.run import evaluate
+from sparq.monitor.bundle import BundleError
 from sparq.evaluation.samples import read_groups
 
 REPO = Path(__file__).resolve().parents[1]
@@ -145,7 +147,7 @@ def test_a_shard_short_of_the_manifest_is_refused(toy, tmp_path):
         if s["split"] == "test":
             s["num_groups"] += 1
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(ShardError, match="manifest lists"):
+    with pytest.raises(ManifestError, match=r"num_groups 5 \(its record toy-000000.json: 4\)"):
         list(read_groups(d, "test"))
 
 
@@ -156,7 +158,7 @@ def test_bad_configs_are_refused_naming_the_key(toy, ckpt, tmp_path):
     with pytest.raises(ConfigError, match="metrics.cluster"):
         evaluate(cfg)
     cfg = _compose("evaluate", [f"ckpt={tmp_path / 'missing.ckpt'}", f"data.dir={toy}", *FAST], tmp_path)
-    with pytest.raises(FileNotFoundError, match="missing.ckpt"):
+    with pytest.raises(BundleError, match="missing.ckpt: neither a bundle directory nor a checkpoint file"):
         evaluate(cfg)
 
 

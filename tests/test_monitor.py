@@ -24,8 +24,7 @@ from model_data import fan_of_plans, write_dataset
 from omegaconf import open_dict
 
 from datamodules.shards import SparqDataModule
-from sparq.dataset.manifest import shard_paths
-from sparq.dataset.schema import decode_group
+from sparq.dataset.manifest import iter_shard, shard_paths
 from sparq.models.features import build_features, collate
 from sparq.models.train import train
 from sparq.monitor import BundleError, SparqMonitor, choose_repair
@@ -66,12 +65,7 @@ def trained(tmp_path_factory) -> dict:
 
 def load_test_samples(data: Path) -> list:
     """(key, perceived scene, report, plans, group) of failure 0 of every test scene group."""
-    groups = []
-    for path in shard_paths(data, "test"):
-        from webdataset.tariterators import group_by_keys, tar_file_expander
-
-        from datamodules.shards import open_local_shards
-        groups += [decode_group(r) for r in group_by_keys(tar_file_expander(open_local_shards([{"url": str(path)}])))]
+    groups = [g for path in shard_paths(data, "test") for g in iter_shard(path)]
     return [(g.key + "/0", g.perceived_scene(0), g.labels["failure"][0], g.plans, g) for g in groups]
 
 

@@ -52,4 +52,4 @@ export_bundle:             # the best checkpoint -> a runtime monitor bundle at 
   parity_split: test
   parity_samples: 200
   parity_tolerance: 1.0e-4
-  scene_dt: 0.1
+  scene_dt: ${time.dt}
