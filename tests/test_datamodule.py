@@ -187,3 +187,17 @@ def test_invalid_settings_name_the_key(dataset):
     with pytest.raises(FileNotFoundError, match="manifest"):
         SparqDataModule(str(dataset / "nowhere"), load_conf("model/features/default")).train_dataloader()
 
+
+
+def test_each_epoch_reshuffles_with_its_own_seed(dataset):
+    """The training stream is a pure function of (seed, epoch, position): the same epoch twice
+    gives the same batches, the next epoch another order (not the first epoch's replayed)."""
+    loader = dm(dataset).train_dataloader()
+
+    def keys(epoch: int) -> list[str]:
+        loader.position = lambda: (epoch, 0)
+        return [str(k) for b in loader for k in b["key"]]
+
+    first, again, second = keys(0), keys(0), keys(1)
+    assert first == again
+    assert first != second and len(first) == len(second) == 20
