@@ -44,12 +44,14 @@ frt3d:
   # FRT-3D: (x, y, th) at constant speed, relative to the reported pose. One table per agent type
   # solved at unit speed: at speed v the reachable positions are exactly v times those at speed 1
   # (same headings), so the table is the value function parameterised by v, exact at every v.
-  grid: [101, 101, 36]         # cells in x, y, th (th periodic)
+  grid: [61, 61, 36]           # cells in x, y, th (th periodic); a unit-speed cell is 0.18 m
   # The numerical tube lags the true one where its boundary curls (the agent turning at its limit
-  # for seconds): thin in th there, the set falls between th nodes. Monte Carlo on this grid
-  # (10 000 random-control trajectories) found misses up to 5.3 cells beyond it; the query
-  # inflates the tube by this many cells of its (x, y) grid (scaled with the speed).
-  margin_cells: 6.0
+  # for seconds): thin in th there, the set falls between th nodes. The lag grows with time:
+  # Monte Carlo (80 000 random-control trajectories, 8 seeds) found no miss before ~2.8 s and
+  # misses up to 2.25 cells by the horizon on this grid (a finer 101x101x36 grid, less
+  # dissipative, missed by up to 10.4 of its 0.095 m cells). The query inflates the tube by
+  # margin_cells x t / horizon cells of its (x, y) grid at plan time t (scaled with the speed).
+  margin_cells: 3.0
 
 frt4d:
   # FRT-4D: (x, y, th, v) with bounded acceleration and turn rate. One table per agent type and

@@ -63,7 +63,8 @@ def _draw_tube(ax, table, pose, scale, dt, inflation):
     GX, GY = pose[0] + c * X - s * Y, pose[1] + s * X + c * Y
     for t, col in zip(TUBE_TIMES[::-1], TUBE_COLORS[::-1]):
         k = int(round(t / dt))
-        ax.contourf(GX, GY, table.sdf[k], levels=[-1e9, inflation / scale], colors=[col], alpha=0.45, zorder=7)
+        level = np.broadcast_to(inflation, (table.sdf.shape[0],))[k] / scale  # the query's inflation at step k
+        ax.contourf(GX, GY, table.sdf[k], levels=[-1e9, level], colors=[col], alpha=0.45, zorder=7)
         ax.plot([], [], color=col, linewidth=6, alpha=0.6, label=f"tube by {t:g} s")
 
 

@@ -74,7 +74,7 @@ def _frt_kernel(ego, offsets, radius, x0, y0, c0, s0, scale, sdf, lo, inv, bbox,
             gx = max(bbox[k, 0] - qx, 0.0, qx - bbox[k, 1])
             gy = max(bbox[k, 2] - qy, 0.0, qy - bbox[k, 3])
             m_step = cap
-            if math.sqrt(gx * gx + gy * gy) * scale - reach - radius < cap:
+            if math.sqrt(gx * gx + gy * gy) * scale - reach - radius[k] < cap:
                 ch = math.cos(ego[n, k, 2])
                 sh = math.sin(ego[n, k, 2])
                 for c in range(offsets.shape[0]):
@@ -90,7 +90,7 @@ def _frt_kernel(ego, offsets, radius, x0, y0, c0, s0, scale, sdf, lo, inv, bbox,
                         gx = max(bbox[k, 0] - qx, 0.0, qx - bbox[k, 1])
                         gy = max(bbox[k, 2] - qy, 0.0, qy - bbox[k, 3])
                         d = math.sqrt(gx * gx + gy * gy)
-                    m_step = min(m_step, d * scale - radius)
+                    m_step = min(m_step, d * scale - radius[k])
             best = min(best, m_step)
             prefix[k] = best
         out[n] = best
@@ -102,21 +102,23 @@ def _circle_points(xy: np.ndarray, heading: np.ndarray, offsets: np.ndarray) -> 
     return xy[:, :, None, :] + offsets[None, None, :, None] * d[:, :, None, :]
 
 
-def frt_margins(xy: np.ndarray, heading: np.ndarray, offsets: np.ndarray, radius: float,
+def frt_margins(xy: np.ndarray, heading: np.ndarray, offsets: np.ndarray, radius: float | np.ndarray,
                 pose: np.ndarray, scale: float, table, cap: float = np.inf) -> np.ndarray:
     """``[N]`` margin of plans (centres ``xy [N, K+1, 2]``, ``heading [N, K+1]``) to an FRT table
-    (:class:`~sparq.evaluation.baselines.tables.FrtTable`); ``pose`` = reported (x, y, heading).
+    (:class:`~sparq.evaluation.baselines.tables.FrtTable`); ``pose`` = reported (x, y, heading);
+    ``radius`` (m) is subtracted from every distance: a scalar or one value per step ``[K+1]``.
     Margins above ``cap`` are returned as ``cap`` (the steps that cannot go below it are skipped)."""
     out = np.empty(xy.shape[0])
     th = float(pose[2])
     ego = np.concatenate([np.asarray(xy, np.float64), np.asarray(heading, np.float64)[..., None]], axis=-1)
-    _frt_kernel(ego, np.asarray(offsets, np.float64), float(radius), float(pose[0]), float(pose[1]),
+    radius = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, np.float64), (ego.shape[1],)))
+    _frt_kernel(ego, np.asarray(offsets, np.float64), radius, float(pose[0]), float(pose[1]),
                 math.cos(th), math.sin(th), max(float(scale), MIN_SCALE), table.sdf, table.lo,
                 1.0 / table.spacing, table.bbox, float(cap), out)
     return out
 
 
-def frt_step_margins_reference(xy: np.ndarray, heading: np.ndarray, offsets: np.ndarray, radius: float,
+def frt_step_margins_reference(xy: np.ndarray, heading: np.ndarray, offsets: np.ndarray, radius: float | np.ndarray,
                                pose: np.ndarray, scale: float, table) -> np.ndarray:
     """Plain numpy version of :func:`frt_margins`, per step: ``[N, K]`` (steps 1..K)."""
     scale = max(float(scale), MIN_SCALE)
@@ -138,7 +140,8 @@ def frt_step_margins_reference(xy: np.ndarray, heading: np.ndarray, offsets: np.
     gx = np.maximum(np.maximum(b[..., 0] - q[..., 0], 0.0), q[..., 0] - b[..., 1])
     gy = np.maximum(np.maximum(b[..., 2] - q[..., 1], 0.0), q[..., 1] - b[..., 3])
     d = np.where(inside, val, np.hypot(gx, gy))
-    return (d * scale - radius).min(axis=2)
+    r = np.broadcast_to(np.asarray(radius, np.float64), (K + 1,))[1:, None]  # per step
+    return (d * scale - r).min(axis=2)
 
 
 # ---------------------------------------------------------------------------------------------

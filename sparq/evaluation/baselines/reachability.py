@@ -173,9 +173,12 @@ class FRT3D(ReachabilityBaseline):
     def table(self, agent: str) -> FrtTable:
         return self.tables(agent)[0]
 
-    def tube_inflation(self, table: FrtTable, speed: float) -> float:
-        """Metres the tube is inflated by at query time (``frt3d.margin_cells`` cells at ``speed``)."""
-        return self.cfg.frt3d_margin_cells * table.cell * speed
+    def tube_inflation(self, table: FrtTable, speed: float) -> np.ndarray:
+        """Metres ``[K+1]`` the tube is inflated by at query time at each plan step: growing
+        linearly from 0 at t0 to ``frt3d.margin_cells`` cells at the horizon, at ``speed`` (the
+        level set's lag behind the true tube grows with time: conf/baseline/default.yaml)."""
+        K1 = table.sdf.shape[0]
+        return self.cfg.frt3d_margin_cells * table.cell * speed * np.arange(K1) / max(K1 - 1, 1)
 
     def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
         t = self.table(agent)
@@ -200,7 +203,7 @@ class FRT4D(ReachabilityBaseline):
         return self.tables(agent)[i]
 
     def tube_inflation(self, table: FrtTable, speed: float) -> float:
-        """Metres the tube is inflated by at query time (``frt4d.margin_cells`` cells)."""
+        """Metres the tube is inflated by at query time (``frt4d.margin_cells`` cells, every step)."""
         return self.cfg.frt4d_margin_cells * table.cell
 
     def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
