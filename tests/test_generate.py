@@ -92,7 +92,7 @@ def test_stored_samples_relabel_from_their_seed(small_dataset):
 
     from sparq.failures import BRANCH_NO_AGENTS
     from sparq.planning.labeller import label_plans
-    from sparq.planning.predict import predict_agents
+    from sparq.planning.reference_predict import reference_predict
     from sparq.planning.tree import TreeConfig, build_tree
 
     cfg = make_cfg(small_dataset, *SMALL)
@@ -141,8 +141,8 @@ def test_stored_samples_relabel_from_their_seed(small_dataset):
                     # the reference on the candidate and a few other valid plans
                     rng = np.random.default_rng(k)
                     pick = np.union1d(rng.choice(np.flatnonzero(plans.mask), 8), [int(lab["candidate"][k])])
-                    ref = reference.label_plans(monitored, plans.traj[pick], predict_agents(monitored, lcfg.predictor),
-                                                lcfg.rules, lcfg.reward)
+                    ref = reference.label_plans(monitored, plans.traj[pick],
+                                                reference_predict(monitored, lcfg.predictor), lcfg.rules, lcfg.reward)
                     assert (np.abs(ref.robustness - lab["robustness"][k][pick]) <= tol).all(), g.key
     assert {BRANCH_MISSED_AGENT, BRANCH_NOT_NEARBY} <= branches
 

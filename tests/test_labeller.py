@@ -10,6 +10,7 @@ from sparq.planning import reference
 from sparq.planning.labeller import Labeller, PlanLabels, choose_candidate, default_config, label_plans
 from sparq.planning.plans import Plans
 from sparq.planning.predict import predict_agents, scene_states_at_t0
+from sparq.planning.reference_predict import reference_predict
 from sparq.planning.reward import CRITICAL, SAFE
 from sparq.planning.rules import COLLISION, rule_robustness
 from sparq.planning.tree import TreeConfig, build_tree
@@ -68,7 +69,8 @@ def test_incremental_relabelling_equals_full_relabelling():
     # the cached labeller against the one-shot fast rules and the reference
     np.testing.assert_allclose(lab.labels().robustness, rule_robustness(sc, plans, lab.futures, CFG.rules),
                                atol=1e-12)
-    err = np.abs(lab.labels().robustness - reference.rule_robustness(sc, plans, lab.futures, CFG.rules))
+    ref = reference.rule_robustness(sc, plans, reference_predict(sc, CFG.predictor), CFG.rules)
+    err = np.abs(lab.labels().robustness - ref)
     assert (err <= reference.fast_path_tolerance(CFG.rules)).all(), err.max(axis=0)
     for i in (0, sc.num_agents - 1):
         inc = lab.without_agent(i)
@@ -116,14 +118,15 @@ def _synthetic_cases(seeds):
 PLANS_PER_SCENE = 32  # the reference is slow: a random subset of each tree (and its candidate)
 
 
-def assert_labels_match_reference(sc, plans, lab, fut, rng, num_plans=PLANS_PER_SCENE):
-    """The labeller's labels ``lab`` of ``plans`` on ``sc`` against the reference's, on every agent
-    and a random subset of the plans (with the candidate): each rule within
+def assert_labels_match_reference(sc, plans, lab, rng, num_plans=PLANS_PER_SCENE):
+    """The labeller's labels ``lab`` of ``plans`` on ``sc`` against the reference's (its own
+    predictor, route and exact drivable area: nothing shared with the fast path but the scene and
+    the configs), on every agent and a random subset of the plans (with the candidate): each rule within
     :func:`reference.fast_path_tolerance`, every per-agent collision column, and the reward and
     class wherever the tolerance cannot change them."""
     valid = np.flatnonzero(plans.mask)
     pick = np.union1d(rng.choice(valid, min(num_plans, len(valid)), replace=False), [lab.candidate])
-    ref = reference.label_plans(sc, plans.traj[pick], fut, CFG.rules, CFG.reward)
+    ref = reference.label_plans(sc, plans.traj[pick], reference_predict(sc, CFG.predictor), CFG.rules, CFG.reward)
     tol = reference.fast_path_tolerance(CFG.rules)
     err = np.abs(lab.robustness[pick] - ref.robustness)
     assert (err <= tol).all(), f"seed {sc.seed}: worst |fast - reference| per rule {err.max(axis=0)}"
@@ -144,9 +147,8 @@ def assert_labels_match_reference(sc, plans, lab, fut, rng, num_plans=PLANS_PER_
 def _check_scenes(seeds, num_plans=PLANS_PER_SCENE):
     shares = []
     for sc, plans in _synthetic_cases(seeds):
-        fut = predict_agents(sc, CFG.predictor)
-        lab = Labeller(sc, plans, CFG, futures=fut).labels()  # the generator's path, all agents
-        shares.append(assert_labels_match_reference(sc, plans, lab, fut, np.random.default_rng(sc.seed), num_plans))
+        lab = Labeller(sc, plans, CFG, futures=predict_agents(sc, CFG.predictor)).labels()  # the generator's path
+        shares.append(assert_labels_match_reference(sc, plans, lab, np.random.default_rng(sc.seed), num_plans))
     settled, away = np.mean(shares, axis=0)
     assert settled > 0.8 and away > 0.8  # the classes were compared on most plans
 

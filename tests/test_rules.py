@@ -9,6 +9,7 @@ from handplans import make_plan, stack
 from sparq.config import ConfigError, load_conf
 from sparq.planning import reference
 from sparq.planning.predict import PredictorConfig, predict_agents
+from sparq.planning.reference_predict import reference_predict
 from sparq.planning.rules import (
     COLLISION, OFFROAD, PROGRESSION, ROUTE_ALIGNMENT, ROUTE_CENTERLINE_DISTANCE, RULE_NAMES,
     SPEED_LIMIT, TRAFFIC_LIGHT, EgoFootprints, RuleConfig, box_signed_distance, collision_per_agent,
@@ -135,7 +136,8 @@ def test_cut_in_in_front_of_a_faster_car_is_a_collision():
     fut = predict_agents(sc, PRED)
     fast = rule_robustness(sc, cut_in, fut, CFG)[0, COLLISION]
     assert fast < -0.5
-    assert reference.rule_robustness(sc, cut_in, fut, CFG)[0, COLLISION] == pytest.approx(fast, abs=1e-9)
+    ref_fut = reference_predict(sc, PRED)
+    assert reference.rule_robustness(sc, cut_in, ref_fut, CFG)[0, COLLISION] == pytest.approx(fast, abs=1e-9)
     # the first contact is behind the rear edge, within the heading bound, beyond the lateral bound
     t = next(t for t in range(50) if reference.box_signed_distance(
         (*cut_in[0, t + 1, :3], 4.6, 1.9), (*fut[0, t], 4.6, 1.9)) <= 0)
@@ -146,7 +148,7 @@ def test_cut_in_in_front_of_a_faster_car_is_a_collision():
     # with a lateral bound wider than the offset it would be waived (the old behaviour)
     wide = RuleConfig.from_conf(load_conf("planner/rules", **{"collision.rear_end_max_lateral_offset": 3.0}))
     assert rule_robustness(sc, cut_in, fut, wide)[0, COLLISION] > 0
-    assert reference.rule_robustness(sc, cut_in, fut, wide)[0, COLLISION] > 0
+    assert reference.rule_robustness(sc, cut_in, ref_fut, wide)[0, COLLISION] > 0
     # a genuine follower in the ego's lane (starting 0.6 m off its axis) running into the braking
     # ego:
     # still waived, by both implementations
@@ -156,7 +158,7 @@ def test_cut_in_in_front_of_a_faster_car_is_a_collision():
     strict = RuleConfig.from_conf(load_conf("planner/rules", **{"collision.ignore_rear_end": False}))
     assert rule_robustness(follow, brake, fut, strict)[0, COLLISION] < 0
     assert rule_robustness(follow, brake, fut, CFG)[0, COLLISION] > 0
-    assert reference.rule_robustness(follow, brake, fut, CFG)[0, COLLISION] > 0
+    assert reference.rule_robustness(follow, brake, reference_predict(follow, PRED), CFG)[0, COLLISION] > 0
 
 
 def _random_box(rng):
@@ -222,7 +224,7 @@ def test_fast_matches_reference_on_hand_built_traffic(seed, ignore_rear_end):
     plans = _hand_plans(np.random.default_rng(seed))
     fut = predict_agents(sc, PRED)
     fast = rule_robustness(sc, plans, fut, cfg)
-    ref = reference.rule_robustness(sc, plans, fut, cfg)
+    ref = reference.rule_robustness(sc, plans, reference_predict(sc, PRED), cfg)
     np.testing.assert_allclose(fast, ref, atol=1e-4)
     assert (fast[:, COLLISION] < 0).any() and (fast[:, COLLISION] > 0).any()
 
@@ -288,7 +290,7 @@ def test_distinct_states_and_shared_prefixes_change_nothing():
     base = rule_robustness(sc, plans, fut, CFG)
     perm = np.random.default_rng(0).permutation(len(plans))  # breaks most of the sharing
     np.testing.assert_allclose(rule_robustness(sc, plans[perm], fut, CFG), base[perm], atol=1e-12)
-    np.testing.assert_allclose(reference.rule_robustness(sc, plans, fut, CFG), base, atol=1e-4)
+    np.testing.assert_allclose(reference.rule_robustness(sc, plans, reference_predict(sc, PRED), CFG), base, atol=1e-4)
 
 
 def test_route_projection_is_exact_whatever_the_grid_cell():
@@ -337,7 +339,7 @@ def test_contacts_in_the_shared_prefix_and_in_the_suffixes_match_reference(ignor
                             ((25.0, 3.5, 0.0, 9.0), VEHICLE), ((50.0, -6.0, np.pi / 2, 1.4), PEDESTRIAN)])
     fut = predict_agents(sc, PRED)
     fast = rule_robustness(sc, plans, fut, cfg)
-    ref = reference.rule_robustness(sc, plans, fut, cfg)
+    ref = reference.rule_robustness(sc, plans, reference_predict(sc, PRED), cfg)
     np.testing.assert_allclose(fast, ref, atol=1e-9)
     sizes = sc.agents[:, -1, 5:7]
     cols = collision_per_agent(ego, fut, sizes, cfg)

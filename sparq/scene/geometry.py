@@ -198,9 +198,11 @@ class LaneIndex(MapWeakRef):
     def lookup(self, points: np.ndarray, headings: np.ndarray | None = None, *,
                max_offset: float | None = None, max_heading_error: float = np.pi / 4,
                heading_weight: float = 5.0, require_inside: bool = True) -> LaneMatch:
-        """Best lane per point: among lanes whose foot point lies inside the lane (not beyond
-        its ends), within ``max_offset`` (default: half the lane width) and, when headings are
-        given, within ``max_heading_error``, minimise ``|d| + heading_weight * |dheading|``."""
+        """Best lane per point: among the point's projections on the lanes' segments (the
+        perpendicular foot, or an interior vertex where the point lies in the wedge outside the
+        corner; with ``require_inside`` none beyond a lane's ends), within ``max_offset``
+        (default: half the lane width) and, when headings are given, within
+        ``max_heading_error``, minimise ``|d| + heading_weight * |dheading|``."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         M = len(pts)
         if M == 0:
@@ -232,9 +234,19 @@ class LaneIndex(MapWeakRef):
         s = self.vertex_s[a_idx] + t * np.sqrt(L2)
         ok = np.ones_like(dist, dtype=bool)
         if require_inside:
-            before = (a_idx == self.lane_first[lane2]) & (t_raw < -1e-9)
-            after = (b_idx == self.lane_last[lane2]) & (t_raw > 1 + 1e-9)
-            ok &= ~before & ~after
+            first, last = self.lane_first[lane2], self.lane_last[lane2]
+            before = (a_idx == first) & (t_raw < -1e-9)
+            after = (b_idx == last) & (t_raw > 1 + 1e-9)
+            # A foot clamped to an interior vertex is the point's projection only in the wedge
+            # outside the corner there (past the end of the segment before it, or before the
+            # start of the segment after it); elsewhere the adjacent segment holds the projection.
+            prev = xy[np.maximum(a_idx - 1, first)]
+            nxt = xy[np.minimum(b_idx + 1, last)]
+            not_past_prev = np.sum((pts[:, None, :] - A) * (A - prev), axis=-1) <= 0
+            not_before_next = np.sum((pts[:, None, :] - B) * (nxt - B), axis=-1) >= 0
+            clamped_off = ((t_raw < 0) & (a_idx > first) & not_past_prev) | (
+                (t_raw > 1) & (b_idx < last) & not_before_next)
+            ok &= ~before & ~after & ~clamped_off
         limit = self.map.lane_width[lane2] / 2 if max_offset is None else max_offset
         ok &= dist <= limit
         if headings is not None:
