@@ -251,3 +251,21 @@ def test_lane_match_refuses_mismatched_or_non_finite_input():
         g.match(np.array([[1.0, 0.0], [1.0, 3.5]]), np.zeros(1), 2.0, 0.78, 5.0)
     with pytest.raises(ValueError, match="not finite"):
         g.match(np.array([[np.nan, 0.0]]), np.zeros(1), 2.0, 0.78, 5.0)
+
+
+def test_compiled_lane_match_equals_the_lane_index_with_projections_only():
+    """The predictor's compiled lane match is ``LaneIndex.lookup`` restricted to the point's
+    projections (SPEC 4), point for point."""
+    rng = np.random.default_rng(3)
+    for m in (straight_road(3), curved_map(40.0), fork_map()):
+        g = lane_graph(m)
+        v = rng.integers(0, len(m.lane_xy), 600)
+        pts = m.lane_xy[v] + rng.normal(0.0, 1.5, (600, 2))
+        heading = rng.uniform(-np.pi, np.pi, 600)
+        lane, s, d = g.match(pts, heading, CFG.lane_max_offset, CFG.lane_max_heading_error, CFG.lane_heading_weight)
+        want = g.index.lookup(pts, heading, max_offset=CFG.lane_max_offset, max_heading_error=CFG.lane_max_heading_error,
+                              heading_weight=CFG.lane_heading_weight, projections_only=True)
+        np.testing.assert_array_equal(lane, want.lane)
+        np.testing.assert_allclose(s, want.s, atol=1e-12)
+        np.testing.assert_allclose(d, want.d, atol=1e-12)
+        assert (lane >= 0).sum() > 100

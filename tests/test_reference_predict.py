@@ -212,3 +212,33 @@ def test_fast_matches_reference_on_the_real_logs(scenarionet_dir):
     scenes = [src.scene(i) for i in range(0, len(src), 2)]  # world frame: coordinates of kilometres
     assert {sc.source for sc in scenes} == {"scenarionet/nuscenes", "scenarionet/waymo"}
     assert assert_agree(scenes) > 4000
+
+
+# ---- independence -------------------------------------------------------------------------------
+FAST_GEOMETRY = {"sparq.planning.predict", "sparq.planning.lanegraph", "sparq.planning._tree_kernels",
+                 "sparq.planning.tree", "sparq.planning.collision_kernel", "sparq.planning.map_rules_kernel",
+                 "sparq.planning.labeller", "sparq.scene.geometry", "sparq.scene.kernels"}
+
+
+@pytest.mark.parametrize("module", ["reference", "reference_predict"])
+def test_the_reference_shares_only_the_scene_and_the_configs_with_the_fast_path(module):
+    """The reference modules import from the project nothing but the scene model, settings
+    classes and named constants (column indices, rule and class numbers): no function or
+    structure of the fast path, so a fast-path mistake cannot cancel out in the comparison."""
+    import ast
+    from pathlib import Path
+
+    import sparq.planning
+    path = Path(sparq.planning.__file__).parent / f"{module}.py"
+    shared = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            assert not any(a.name.startswith("sparq") for a in node.names), ast.unparse(node)
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("sparq"):
+            assert node.module not in FAST_GEOMETRY, ast.unparse(node)
+            for alias in node.names:
+                name = alias.name
+                assert name.isupper() or name.endswith("Config") or name in ("Scene", "MapData") or (
+                    node.module == "sparq.planning.reference_predict"), f"{module}: {ast.unparse(node)}"
+                shared.append(name)
+    assert "Scene" in shared

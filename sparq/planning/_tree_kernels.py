@@ -649,12 +649,12 @@ def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: n
 def lane_lookup(pts: np.ndarray, headings: np.ndarray, vi: np.ndarray, vertex_lane: np.ndarray,
                 lane_first: np.ndarray, lane_last: np.ndarray, xy: np.ndarray, seg_heading: np.ndarray,
                 vertex_s: np.ndarray, lane_width: np.ndarray, max_offset: float,
-                max_heading_error: float, heading_weight: float):
+                max_heading_error: float, heading_weight: float, projections_only: bool = False):
     """Best lane, arc length and signed offset ``[M]`` of points with headings (-1 / nan where
-    none): the same values as :meth:`sparq.scene.geometry.LaneIndex.lookup` (the point's
-    projections, none beyond a lane's ends) given the same nearest vertices ``vi [M, k]``.
-    ``max_offset`` nan: half the lane width. ``seg_heading [V]``: heading of the segment from
-    each vertex to the next."""
+    none): the same values as :meth:`sparq.scene.geometry.LaneIndex.lookup` (foot point inside
+    the lane; with ``projections_only`` only the point's projections) given the same nearest
+    vertices ``vi [M, k]``. ``max_offset`` nan: half the lane width. ``seg_heading [V]``: heading
+    of the segment from each vertex to the next."""
     M, k = vi.shape
     lane = np.full(M, -1, np.int64)
     s_out = np.full(M, np.nan)
@@ -685,10 +685,10 @@ def lane_lookup(pts: np.ndarray, headings: np.ndarray, vi: np.ndarray, vertex_la
                 # a foot clamped to an interior vertex is the point's projection only in the wedge
                 # outside the corner there (past the end of the segment before it / before the
                 # start of the segment after it); elsewhere the adjacent segment holds the projection
-                if t_raw < 0.0 and a > first and (px - xy[a, 0]) * (xy[a, 0] - xy[a - 1, 0]) + (
+                if projections_only and t_raw < 0.0 and a > first and (px - xy[a, 0]) * (xy[a, 0] - xy[a - 1, 0]) + (
                         py - xy[a, 1]) * (xy[a, 1] - xy[a - 1, 1]) <= 0.0:
                     continue
-                if t_raw > 1.0 and b < last and (px - xy[b, 0]) * (xy[b + 1, 0] - xy[b, 0]) + (
+                if projections_only and t_raw > 1.0 and b < last and (px - xy[b, 0]) * (xy[b + 1, 0] - xy[b, 0]) + (
                         py - xy[b, 1]) * (xy[b + 1, 1] - xy[b, 1]) >= 0.0:
                     continue
                 if not dist <= (lane_width[ln] / 2 if math.isnan(max_offset) else max_offset):

@@ -168,7 +168,8 @@ class LaneGraph(MapWeakRef):
     def match(self, points: np.ndarray, headings: np.ndarray, max_offset: float, max_heading_error: float,
               heading_weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Lane, arc length and signed offset ``[M]`` of points with headings (-1 / nan where
-        none): :meth:`LaneIndex.lookup` (foot point inside the lane), compiled."""
+        none): :meth:`LaneIndex.lookup` with ``projections_only`` (the point's projections,
+        none beyond a lane's ends: SPEC 4), compiled."""
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
         hdg = np.ascontiguousarray(headings, dtype=np.float64).reshape(-1)
         if len(hdg) != len(pts):
@@ -178,7 +179,7 @@ class LaneGraph(MapWeakRef):
         if len(pts) == 0:
             return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
         return lane_lookup(pts, hdg, self.nearest_vertices(pts), *self.lookup_tables(), float(max_offset),
-                           float(max_heading_error), float(heading_weight))
+                           float(max_heading_error), float(heading_weight), True)
 
     def next_lane(self, lane: int, route: tuple[int, ...] = ()) -> int:
         """The lane after ``lane``: the route's next lane when the route continues through

@@ -24,7 +24,9 @@ from the scene alone, sharing none of the fast path's geometry:
 The fast path reads the drivable area from a raster of ``offroad.raster_resolution`` m cells
 (:class:`sparq.scene.geometry.DrivableArea`), so its offroad value may differ from the exact one
 here by up to :func:`raster_error_bound`; every other rule agrees to floating-point noise
-(:func:`fast_path_tolerance`). The agents' futures are an input (the predictor's).
+(:func:`fast_path_tolerance`). The agents' futures are an input: give it those of the plain
+reference predictor (:func:`sparq.planning.reference_predict.reference_predict`, as the tests
+do), and the comparison with the fast path shares nothing with it but the scene and the configs.
 """
 
 from __future__ import annotations

@@ -197,12 +197,14 @@ class LaneIndex(MapWeakRef):
 
     def lookup(self, points: np.ndarray, headings: np.ndarray | None = None, *,
                max_offset: float | None = None, max_heading_error: float = np.pi / 4,
-               heading_weight: float = 5.0, require_inside: bool = True) -> LaneMatch:
-        """Best lane per point: among the point's projections on the lanes' segments (the
-        perpendicular foot, or an interior vertex where the point lies in the wedge outside the
-        corner; with ``require_inside`` none beyond a lane's ends), within ``max_offset``
-        (default: half the lane width) and, when headings are given, within
-        ``max_heading_error``, minimise ``|d| + heading_weight * |dheading|``."""
+               heading_weight: float = 5.0, require_inside: bool = True,
+               projections_only: bool = False) -> LaneMatch:
+        """Best lane per point: among the foot points on the lanes' segments near it (with
+        ``require_inside`` none beyond a lane's ends; with ``projections_only`` also, only the
+        point's projections: a foot clamped to an interior vertex counts only where the point
+        lies in the wedge outside the corner there), within ``max_offset`` (default: half the lane
+        width) and, when headings are given, within ``max_heading_error``, minimise
+        ``|d| + heading_weight * |dheading|``."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         M = len(pts)
         if M == 0:
@@ -237,6 +239,9 @@ class LaneIndex(MapWeakRef):
             first, last = self.lane_first[lane2], self.lane_last[lane2]
             before = (a_idx == first) & (t_raw < -1e-9)
             after = (b_idx == last) & (t_raw > 1 + 1e-9)
+            ok &= ~before & ~after
+        if projections_only:
+            first, last = self.lane_first[lane2], self.lane_last[lane2]
             # A foot clamped to an interior vertex is the point's projection only in the wedge
             # outside the corner there (past the end of the segment before it, or before the
             # start of the segment after it); elsewhere the adjacent segment holds the projection.
@@ -246,7 +251,7 @@ class LaneIndex(MapWeakRef):
             not_before_next = np.sum((pts[:, None, :] - B) * (nxt - B), axis=-1) >= 0
             clamped_off = ((t_raw < 0) & (a_idx > first) & not_past_prev) | (
                 (t_raw > 1) & (b_idx < last) & not_before_next)
-            ok &= ~before & ~after & ~clamped_off
+            ok &= ~clamped_off
         limit = self.map.lane_width[lane2] / 2 if max_offset is None else max_offset
         ok &= dist <= limit
         if headings is not None:
