@@ -350,6 +350,30 @@ def test_vectorised_edges_equal_the_plain_reference():
         np.testing.assert_allclose(e.samples[i], ref[i][0], atol=1e-7, rtol=1e-9)
 
 
+def test_each_acceleration_limit_decides_edges_as_the_plain_reference_does():
+    """Lane changes at speed (lateral acceleration the binding limit: curvature stays far below
+    its limit above 10 m/s) and hard speed changes in a straight line (longitudinal), each
+    straddling its limit: the compiled edges are feasible exactly where the plain reference is."""
+    rng = np.random.default_rng(11)
+    E = 300
+    h0 = rng.uniform(-np.pi, np.pi, E)
+    u = np.stack([np.cos(h0), np.sin(h0)], axis=1)
+    n = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    speed = rng.uniform(10.0, 25.0, E)
+    tau = CFG.stage_duration
+    lateral = np.where(np.arange(E) < E // 2, rng.uniform(2.0, 9.0, E), 0.0)  # peak 6 d / tau^2
+    dv = np.where(np.arange(E) < E // 2, 0.0, rng.uniform(-20.0, 20.0, E))  # peak |dv| / tau * 1.5
+    p0 = rng.normal(0.0, 30.0, (E, 2))
+    v0 = speed[:, None] * u
+    v1 = np.maximum(speed + dv, 0.5)[:, None] * u
+    p1 = p0 + ((speed + np.maximum(speed + dv, 0.5)) / 2 * tau)[:, None] * u + lateral[:, None] * n
+    e = hermite_edges(p0, v0, p1, v1, np.full(E, tau), h0, CFG)
+    ref = np.array([reference_edge(p0[i], v0[i], p1[i], v1[i], tau, h0[i])[1] for i in range(E)])
+    np.testing.assert_array_equal(e.feasible, ref)
+    for part in (slice(0, E // 2), slice(E // 2, E)):
+        assert 0.2 < ref[part].mean() < 0.8  # each half straddles its limit
+
+
 def test_stopping_edge_brakes_at_constant_deceleration_then_stands_still():
     v0, a = 6.0, -3.0
     ds, v_end, arrival = longitudinal_targets(v0, a, 2.5, CFG.v_max)
