@@ -293,12 +293,20 @@ class ScenarioNetSource:
             light_lane=light_lane, light_state=light_state, dt=c.dt,
             source=f"scenarionet/{log.dataset}", log_id=log.scenario_id, time_index=e.t0, seed=seed)
 
-    def _lights(self, log: LogData, e: SceneEntry) -> tuple[np.ndarray, np.ndarray]:
-        """Light state of each approach lane over t0..t0+horizon. An approach lane that feeds
-        several controlled lanes takes the one the route continues into, else the one it enters
-        most straight. Past the end of the log the last state is held."""
+    def light_series(self, index: int, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """Light lanes of scene ``index`` and their states ``[L, count]`` from its t0 on (the
+        last logged state held past the end of the log): what a replay of the log needs."""
+        e = self.entry(index)
+        return self._lights(self.log(e.file), e, count)
+
+    def _lights(self, log: LogData, e: SceneEntry, count: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Light state of each approach lane over t0..t0+horizon (or ``count`` steps). An
+        approach lane that feeds several controlled lanes takes the one the route continues
+        into, else the one it enters most straight. Past the end of the log the last state is
+        held."""
         T = log.num_steps
-        steps = np.minimum(np.arange(e.t0, e.t0 + self.cfg.horizon + 1), T - 1)
+        count = self.cfg.horizon + 1 if count is None else int(count)
+        steps = np.minimum(np.arange(e.t0, e.t0 + count), T - 1)
         route = [int(x) for x in e.route]
         index = {fid: i for i, fid in enumerate(log.map.lane_ids)}
         best: dict[int, tuple[tuple, np.ndarray]] = {}

@@ -48,6 +48,15 @@ class IDMBodies:
     event_row: np.ndarray  # [M, E] row of the state table that says whether the stop applies
 
 
+@dataclass
+class IDMState:
+    """Arc lengths, speeds and yellow-light decisions of the bodies at one moment ``[M]``."""
+
+    s: np.ndarray
+    v: np.ndarray
+    committed: np.ndarray  # [M, E] decided to stop at that (yellow) stop
+
+
 class IDMSimulation:
     """Steps :class:`IDMBodies` forward; ``run`` returns arc lengths and speeds per step.
 
@@ -143,12 +152,13 @@ class IDMSimulation:
         safe = np.minimum(np.sqrt(vj * vj + 2 * c.comfort_decel * room), room / self.pair_headway + vj)
         return np.minimum.reduceat(safe, self.seg)
 
-    def stop_gaps(self, t: int, s: np.ndarray, v: np.ndarray, states: np.ndarray,
+    def stop_gaps(self, states: np.ndarray, s: np.ndarray, v: np.ndarray,
                   committed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bumper gap to the nearest stop that applies at step ``t`` (red light, yellow light the
-        body has decided to stop at, occupied crossing), and the updated yellow decisions."""
+        """Bumper gap to the nearest stop that applies under the event rows' ``states [R]`` (red
+        light, yellow light the body has decided to stop at, occupied crossing), and the updated
+        yellow decisions."""
         b, c = self.b, self.cfg
-        st = states[b.event_row, t]
+        st = states[b.event_row]
         egap = b.event_s - (s + b.half_length)[:, None]
         yellow = st == LIGHT_YELLOW
         committed = (committed | (yellow & (egap > (v * v / (2 * c.yellow_decel))[:, None]))) & (st != LIGHT_GREEN)
@@ -159,41 +169,58 @@ class IDMSimulation:
         """Simulate steps of lengths ``dts [T]``; ``states [R, T]`` holds the light/crossing
         state of each event row per step. Returns arc lengths and speeds ``[M, T + 1]`` and the
         (constant) acceleration of each step ``[M, T]`` (zero while standing)."""
-        b, c = self.b, self.cfg
         steps = len(dts)
-        s, v = b.s.astype(np.float64).copy(), b.v.astype(np.float64).copy()
+        st = self.start()
         S, V = np.empty((self.M, steps + 1)), np.empty((self.M, steps + 1))
         A = np.empty((self.M, steps))
-        S[:, 0], V[:, 0] = s, v
-        committed = np.zeros(b.event_s.shape, bool)
+        S[:, 0], V[:, 0] = st.s, st.v
+        for t, dt in enumerate(dts):
+            A[:, t] = self.step(st, states[:, t], dt)
+            S[:, t + 1], V[:, t + 1] = st.s, st.v
+        return S, V, A
+
+    def start(self, s: np.ndarray | None = None, v: np.ndarray | None = None) -> IDMState:
+        """The state to :meth:`step` from: the bodies' initial arc lengths and speeds, or the
+        given ones (e.g. the end of a warm-up)."""
+        b = self.b
+        s = b.s if s is None else s
+        v = b.v if v is None else v
+        return IDMState(s=np.asarray(s, np.float64).copy(), v=np.asarray(v, np.float64).copy(),
+                        committed=np.zeros(b.event_s.shape, bool))
+
+    def step(self, st: IDMState, states: np.ndarray, dt: float) -> np.ndarray:
+        """Advance ``st`` in place by one step of length ``dt``; ``states [R]`` is the
+        light/crossing state of each event row during the step. Returns the step's (constant)
+        acceleration of each body. A caller may overwrite ``st.s`` and ``st.v`` of a body
+        between steps (a body driven from outside, e.g. the ego in closed loop): the others
+        react to it as to any leader."""
+        b, c = self.b, self.cfg
+        s, v = st.s, st.v
         moving = ~b.parked
         v_des = np.maximum(b.v_des, 0.1)
         gap_e = np.full(self.M, np.inf)
         rows = self.rows
-        for t, dt in enumerate(dts):
-            k = np.sum(s[:, None] >= b.lane_start, axis=1) - 1
-            lane = b.lanes[rows, k]
-            z_v = self.interaction(s, v, k, lane)
-            if self.has_events:
-                gap_e, committed = self.stop_gaps(t, s, v, states, committed)
-            # Desired speed: the limit and the current curve; the next curve is reached at its
-            # comfortable speed by braking at the constant deceleration that just suffices.
-            if self.has_curves:
-                v0 = np.maximum(np.minimum(v_des, self.curve_speed[rows, k]), 0.1)
-                a = self.acceleration(v, v0, z_v, gap_e)
-                vc = np.minimum(self.curve_speed[rows, k + 1], 1e3)
-                dist_next = np.clip(b.lane_start[rows, k + 1] - s, 0.5, 1e6)
-                a = np.where(v > vc, np.maximum(np.minimum(a, (vc * vc - v * v) / (2 * dist_next)), -c.max_decel), a)
-            else:
-                a = self.acceleration(v, v_des, z_v, gap_e)
-            a = a * moving
-            A[:, t] = a
-            v_new = v + a * dt
-            ds = np.where(v_new < 0, v * v / (2 * np.maximum(-a, 1e-9)), 0.5 * (v + v_new) * dt)
-            v = np.maximum(v_new, 0.0)
-            s = s + ds
-            S[:, t + 1], V[:, t + 1] = s, v
-        return S, V, A
+        k = np.sum(s[:, None] >= b.lane_start, axis=1) - 1
+        lane = b.lanes[rows, k]
+        z_v = self.interaction(s, v, k, lane)
+        if self.has_events:
+            gap_e, st.committed = self.stop_gaps(states, s, v, st.committed)
+        # Desired speed: the limit and the current curve; the next curve is reached at its
+        # comfortable speed by braking at the constant deceleration that just suffices.
+        if self.has_curves:
+            v0 = np.maximum(np.minimum(v_des, self.curve_speed[rows, k]), 0.1)
+            a = self.acceleration(v, v0, z_v, gap_e)
+            vc = np.minimum(self.curve_speed[rows, k + 1], 1e3)
+            dist_next = np.clip(b.lane_start[rows, k + 1] - s, 0.5, 1e6)
+            a = np.where(v > vc, np.maximum(np.minimum(a, (vc * vc - v * v) / (2 * dist_next)), -c.max_decel), a)
+        else:
+            a = self.acceleration(v, v_des, z_v, gap_e)
+        a = a * moving
+        v_new = v + a * dt
+        ds = np.where(v_new < 0, v * v / (2 * np.maximum(-a, 1e-9)), 0.5 * (v + v_new) * dt)
+        st.v = np.maximum(v_new, 0.0)
+        st.s = s + ds
+        return a
 
     def acceleration(self, v: np.ndarray, v0: np.ndarray, z_v: np.ndarray, gap_e: np.ndarray) -> np.ndarray:
         """IDM acceleration from the free-road term, the leaders' interaction term ``z_v`` and

@@ -8,6 +8,7 @@ Scenes are in the world frame; consumers call :meth:`Scene.to_ego_frame`.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -18,7 +19,8 @@ from sparq.scene.model import MapData, Scene
 from sparq.scenes.synthetic.config import SyntheticConfig, pick
 from sparq.scenes.synthetic.maps import World, build_world
 from sparq.scenes.synthetic.overlap import box_overlaps, keep_non_overlapping
-from sparq.scenes.synthetic.traffic import SimResult, Scenario, populate, simulate
+from sparq.scenes.synthetic.live import SyntheticWorld, frame_states
+from sparq.scenes.synthetic.traffic import LiveTraffic, SimResult, Scenario, populate, simulate
 
 SOURCE_NAME = "synthetic"
 
@@ -51,6 +53,22 @@ class SyntheticSource:
     def scene(self, seed: int, family: str | None = None) -> Scene:
         """The scene of ``seed`` (same seed and config -> byte-identical scene). ``family``
         forces a map family instead of drawing one by weight (the rest stays seeded)."""
+        scenario, result, rng = self._draw(seed, family)
+        return self._assemble(scenario, result, rng, int(seed))
+
+    def world(self, seed: int, num_steps: int, family: str | None = None,
+              visible_lateral: float = 2.0) -> SyntheticWorld:
+        """The world of ``seed`` driven on from the scene's t0 for ``num_steps`` steps, with the
+        ego driven from outside and the traffic reacting to it (closed loop).
+        ``world(seed, n).scene()`` at the start equals ``scene(seed)`` in its agents' states."""
+        scenario, result, rng = self._draw(seed, family)
+        frame_rng = copy.deepcopy(rng)
+        scene = self._assemble(scenario, result, rng, int(seed))
+        rot, shift, yaw = self._frame(frame_rng)
+        traffic = LiveTraffic(scenario, self.config, num_steps)
+        return SyntheticWorld(scene, traffic, result, rot, shift, yaw, scenario.world, visible_lateral)
+
+    def _draw(self, seed: int, family: str | None) -> tuple[Scenario, SimResult, np.random.Generator]:
         cfg = self.config
         rng = np.random.default_rng(int(seed))
         forced = family
@@ -66,7 +84,14 @@ class SyntheticSource:
             if (speed >= cfg.ego.crawl_speed or attempt == cfg.ego.max_redraws
                     or rng.random() < cfg.ego.crawl_keep_prob):
                 break
-        return self._assemble(scenario, result, rng, int(seed))
+        return scenario, result, rng
+
+    def _frame(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+        """The random world frame of a scene: rotation, shift and yaw."""
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        shift = rng.uniform(-self.config.world_offset, self.config.world_offset, 2)
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.array([[c, -s], [s, c]]), shift, yaw
 
     def scenes(self, seed: int) -> Iterator[Scene]:
         """Endless stream: scene ``i`` is ``scene(derive_seed(seed, i))``."""
@@ -92,15 +117,9 @@ class SyntheticSource:
         times = res.times[-1] + np.arange(cfg.horizon + 1) * cfg.dt
         light_state = (w.signals.states(times)[np.asarray(w.lane_signal)[light_lane]]
                        if len(light_lane) else np.zeros((0, cfg.horizon + 1), np.int8))
-        yaw = float(rng.uniform(-np.pi, np.pi))
-        shift = rng.uniform(-cfg.world_offset, cfg.world_offset, 2)
-        c, s = np.cos(yaw), np.sin(yaw)
-        rot = np.array([[c, -s], [s, c]])
+        rot, shift, yaw = self._frame(rng)
         mp = _map_data(w, rot, shift)
-        st = states.copy()
-        st[..., 0:2] = states[..., 0:2] @ rot.T + shift
-        st[..., 3:5] = states[..., 3:5] @ rot.T
-        st[..., 2] = np.mod(states[..., 2] + yaw + np.pi, 2 * np.pi) - np.pi
+        st = frame_states(states, rot, shift, yaw)
         A, H = len(agents), cfg.history
         return Scene(ego=st[0], route=np.asarray(route, np.int64), agents=st[agents],
                      agents_valid=np.ones((A, H), bool), agents_type=res.kind[agents].astype(np.int8),

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from sparq.scene.geometry import project_to_polyline
 from sparq.scene.model import CYCLIST, LIGHT_GREEN, PEDESTRIAN, STATIC, VEHICLE
 from sparq.scenes.synthetic.config import SyntheticConfig
 from sparq.scenes.synthetic.idm import BLOCKED, IDMBodies, IDMSimulation
@@ -534,14 +535,50 @@ def _event_table(sc: Scenario, cfg: SyntheticConfig, times: np.ndarray) -> tuple
     return np.concatenate(rows, axis=0), events
 
 
-def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
-    """Run the warm-up and history; return the history states of every body."""
-    w, b = sc.world, sc.bodies.arrays()
-    dt, H = cfg.dt, cfg.history
+@dataclass
+class _Warmup:
+    """The warm-up and history run of a scenario, kept for :class:`LiveTraffic`."""
+
+    bodies: dict[str, np.ndarray]
+    idm: np.ndarray  # rows of the IDM bodies among all bodies
+    sim: IDMSimulation | None
+    S: np.ndarray  # [M, steps + 1] arc lengths of the IDM bodies at the macro steps
+    V: np.ndarray
+    A: np.ndarray  # [M, steps + 1], zero-padded
+    lane_events: dict
+
+
+def _warmup(sc: Scenario, cfg: SyntheticConfig) -> tuple[_Warmup, np.ndarray]:
+    b = sc.bodies.arrays()
     dts = cfg.step_lengths()
     times = np.concatenate([[0.0], np.cumsum(dts)])
     table, lane_events = _event_table(sc, cfg, times)
     free_row = table.shape[0] - 1
+    idm = np.flatnonzero(b["idm"])
+    sim, S, V, A = None, np.zeros((0, len(times))), np.zeros((0, len(times))), np.zeros((0, len(times)))
+    if len(idm):
+        bodies = _idm_bodies(sc, b, idm, lane_events, free_row)
+        sim = IDMSimulation(bodies, sc.world.num_lanes, _curve_speeds(sc.world, cfg), cfg.idm, cfg.dt)
+        bodies.v = _initial_speeds(sim, table[:, 0], cfg)
+        S, V, A = sim.run(table, dts)
+        A = np.pad(A, ((0, 0), (0, 1)))
+    return _Warmup(b, idm, sim, S, V, A, lane_events), times
+
+
+def _body_states(sc: Scenario, b: dict[str, np.ndarray], s: np.ndarray) -> tuple[np.ndarray, ...]:
+    """x, y, heading ``[N, T]`` of every body at arc lengths ``s [N, T]`` (lateral offsets
+    and lane changes included)."""
+    x, y, h = sc.paths.pose(b["path"], s)
+    d, dd = _lateral_offsets(b, s)
+    x, y = x - d * np.sin(h), y + d * np.cos(h)
+    return x, y, h + np.arctan(dd)
+
+
+def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
+    """Run the warm-up and history; return the history states of every body."""
+    dt, H = cfg.dt, cfg.history
+    run, times = _warmup(sc, cfg)
+    b, idm = run.bodies, run.idm
     N = len(b["kind"])
     # Fine states: one step before the history, the history, one step after t0.
     m, W = cfg.history_substeps, cfg.warmup_steps
@@ -549,18 +586,9 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     macro, tau = W + j // m, (j % m) * dt
     t_fine = times[macro] + tau
     s_win = b["s"][:, None] + b["v"][:, None] * t_fine[None, :]  # constant-speed bodies
-    idm = np.flatnonzero(b["idm"])
     if len(idm):
-        bodies = _idm_bodies(sc, b, idm, lane_events, free_row)
-        sim = IDMSimulation(bodies, w.num_lanes, _curve_speeds(w, cfg), cfg.idm, dt)
-        bodies.v = _initial_speeds(sim, table[:, 0], cfg)
-        S, V, A = sim.run(table, dts)
-        s_win[idm] = _within_steps(S[:, macro], V[:, macro], np.pad(A, ((0, 0), (0, 1)))[:, macro], tau)
-    x, y, h = sc.paths.pose(b["path"], s_win)
-    d, dd = _lateral_offsets(b, s_win)
-    nx, ny = -np.sin(h), np.cos(h)
-    x, y = x + d * nx, y + d * ny
-    heading = h + np.arctan(dd)
+        s_win[idm] = _within_steps(run.S[:, macro], run.V[:, macro], run.A[:, macro], tau)
+    x, y, heading = _body_states(sc, b, s_win)
     vx = (x[:, 2:] - x[:, :-2]) / (2 * dt)
     vy = (y[:, 2:] - y[:, :-2]) / (2 * dt)
     states = np.empty((N, H, 7))
@@ -570,6 +598,98 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     states[..., 5] = b["length"][:, None]
     states[..., 6] = b["width"][:, None]
     return SimResult(states, b["kind"], b["priority"], float(s_win[0, -2]), t_fine[1:-1])
+
+
+class LiveTraffic:
+    """The scenario's traffic driven on from t0, one ``dt`` at a time, with the ego driven from
+    outside (closed loop).
+
+    The warm-up is the one of :func:`simulate`; from t0 on, every IDM body takes IDM steps of
+    ``dt``, the other bodies keep their constant speed. Before each step the caller sets where
+    the ego is along its own path (:meth:`set_ego`): the IDM bodies whose paths share its lanes
+    react to it as to any leader (a car behind the ego brakes when the ego brakes). An ego that
+    has left its path sideways (a lane change, a swerve) by more than ``visible_lateral`` m is
+    not a leader of anyone (IDM bodies follow paths, not free space).
+    """
+
+    def __init__(self, sc: Scenario, cfg: SyntheticConfig, num_steps: int) -> None:
+        self.sc, self.cfg, self.dt = sc, cfg, cfg.dt
+        run, _ = _warmup(sc, cfg)
+        self.b, self.idm, self.sim = run.bodies, run.idm, run.sim
+        H, m, W = cfg.history, cfg.history_substeps, cfg.warmup_steps
+        macro, tau = W + (H - 1) // m, ((H - 1) % m) * cfg.dt  # history index H - 1 is t0
+        self.t0 = cfg.t0
+        self.time = self.t0
+        self.step_index = 0
+        self.times = self.t0 + np.arange(num_steps + 1) * cfg.dt
+        table, _ = _event_table(sc, cfg, self.times)
+        self.table = table
+        self.state = None
+        if self.sim is not None:
+            s = _within_steps(run.S[:, macro], run.V[:, macro], run.A[:, macro], tau)
+            t_stop = np.where(run.A[:, macro] < 0, run.V[:, macro] / np.maximum(-run.A[:, macro], 1e-12), np.inf)
+            v = np.maximum(run.V[:, macro] + run.A[:, macro] * np.minimum(tau, t_stop), 0.0)
+            self.state = self.sim.start(s, v)
+        rows = np.flatnonzero(self.idm == 0)
+        self.ego_row = int(rows[0]) if len(rows) else -1
+        # The ego's path as a polyline, for projecting the ego onto it.
+        ego_path = int(self.b["path"][0])
+        self._ego_path = np.array([ego_path])
+        grid = np.arange(-20.0, float(sc.paths.lane_start[ego_path][-1]) + 20.0, 0.5)
+        px, py, _ = sc.paths.pose(self._ego_path, grid[None, :])
+        self._ego_poly = np.stack([px[0], py[0]], axis=1)
+        self._ego_grid0 = float(grid[0])
+
+    def arc_lengths(self) -> np.ndarray:
+        """``[N]`` arc length of every body along its path now."""
+        b = self.b
+        s = b["s"] + b["v"] * self.time
+        if self.state is not None:
+            s = s.copy()
+            s[self.idm] = self.state.s
+        return s
+
+    def speeds(self) -> np.ndarray:
+        b = self.b
+        v = np.where(b["parked"], 0.0, b["v"]).astype(np.float64)
+        if self.state is not None:
+            v = v.copy()
+            v[self.idm] = self.state.v
+        return v
+
+    def states(self) -> np.ndarray:
+        """``[N, 7]`` every body's state now (the ego row is the traffic model's own ego, not
+        the driven one); velocity along the heading of the pose."""
+        b = self.b
+        s = self.arc_lengths()
+        x, y, h = _body_states(self.sc, b, s[:, None])
+        v = self.speeds()
+        out = np.empty((len(s), 7))
+        out[:, 0], out[:, 1] = x[:, 0], y[:, 0]
+        out[:, 2] = np.mod(h[:, 0] + np.pi, 2 * np.pi) - np.pi
+        out[:, 3], out[:, 4] = v * np.cos(h[:, 0]), v * np.sin(h[:, 0])
+        out[:, 5], out[:, 6] = b["length"], b["width"]
+        return out
+
+    def set_ego(self, xy: np.ndarray, speed: float, visible_lateral: float) -> None:
+        """Tell the traffic where the driven ego is (scenario frame) before the next step."""
+        if self.state is None or self.ego_row < 0:
+            return
+        proj = project_to_polyline(np.asarray(xy, np.float64)[None], self._ego_poly)
+        if abs(float(proj.d[0])) <= visible_lateral:
+            self.state.s[self.ego_row] = float(proj.s[0]) + self._ego_grid0
+        else:  # far ahead of everyone: nobody follows it
+            self.state.s[self.ego_row] = 1e7
+        self.state.v[self.ego_row] = float(speed)
+
+    def step(self) -> None:
+        """Advance every body by ``dt``."""
+        if self.step_index + 1 >= len(self.times):
+            raise IndexError(f"LiveTraffic: only {len(self.times) - 1} steps were prepared")
+        if self.state is not None:
+            self.sim.step(self.state, self.table[:, self.step_index], self.dt)
+        self.step_index += 1
+        self.time = float(self.times[self.step_index])
 
 
 def _within_steps(s: np.ndarray, v: np.ndarray, a: np.ndarray, tau: np.ndarray) -> np.ndarray:

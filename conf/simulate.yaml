@@ -1,0 +1,74 @@
+# python simulate.py [key=value ...]   (docs/closed_loop.md)
+# Closed loop: episodes in which the ego drives with the receding-horizon planner (trajectory
+# tree + rule hierarchy on the perceived scene), perception misses an agent that matters for a
+# while, and each arm reacts (or not) to the perception monitor's report. Every arm runs on the
+# same episodes and seeds; tables and figures land in the run directory.
+defaults:
+  - _self_
+  - time: default
+  - generator: synthetic
+  - planner@planner.predictor: predictor
+  - planner@planner.tree: tree
+  - planner@planner.rules: rules
+  - failure: paper          # the anchor weights that choose the missed agent (sparq.failures)
+  - baseline: default       # reachability tables (conf/baseline)
+  - paths: default
+  - hydra: default
+
+task_name: simulate         # run directory: outputs/simulate/runs/<time>
+out_dir: ${paths.output_dir}
+ckpt: null                  # SPARQ checkpoint (.ckpt) or exported bundle; needed by the sparq arm
+
+episodes:
+  source: synthetic         # synthetic (reactive IDM traffic) | scenarionet (non-reactive log replay)
+  count: 100                # episodes per arm
+  seed: 0                   # episode i uses the synthetic scene derive_seed(seed, i) (or log scene i)
+  duration: 9.0             # s of driving per episode (8-10 s; a log may end earlier)
+  replan_interval: 0.5      # s between replans; the ego follows the chosen plan in between
+  visible_lateral: 2.0      # m; an ego farther than this beside its own path is no IDM leader
+  max_redraws: 5            # scenes without an agent to miss are skipped (next seed), at most this often
+  scenarionet_paths: ["${paths.root_dir}/../shared/data/scenarionet"]   # logs for source=scenarionet
+
+perception_failure:         # the missed agent: when, how long, and what the monitor reports
+  onset: 0.0                # s after the episode start when perception loses the agent
+  duration: [1.0, 5.0]      # s it stays missed, drawn uniformly per episode
+  report:                   # the perception monitor's report of the missed agent, each replan
+    position_std: 0.5       # m, isotropic Gaussian error of the reported position
+    heading_std: 0.1        # rad
+    speed_std: 0.5          # m/s
+    miss_prob: 0.1          # probability that a replan gets no report at all
+
+arms:                       # run in this order; perfect and no_monitor are needed by the metrics
+  perfect: true             # perfect perception (the reference for progress and false interventions)
+  no_monitor: true          # failure, the planner alone
+  sparq: true               # failure + SPARQ's classes and the repair rule
+  baselines: [frt3d, frt4d, game]   # failure + each reachability baseline, same repair rule
+  brake_on_report: true     # failure + the comfortable-stop plan whenever a report arrives
+  oracle: true              # failure + the repair rule on the true labels of the monitored scene
+
+monitor:
+  backend: eager
+  threads: 1                # per worker process
+
+metrics:
+  ttc_horizon: 3.0          # s; time to collision under constant velocities, looked ahead this far
+  ttc_bound: 0.95           # s; nuPlan's time-to-collision bound
+  jerk_bound: 4.13          # m/s^3; nuPlan's longitudinal jerk comfort bound
+  making_progress: 0.2      # share of the perfect-perception progress below which an episode fails
+  score_weights:            # nuPlan-style weighted sub-scores (docs/closed_loop.md)
+    ttc: 5.0
+    progress: 5.0
+    speed_limit: 4.0
+    comfort: 2.0
+  replicates: 1000          # bootstrap resamples of the episodes for the 95 % intervals
+  confidence: 0.95
+  seed: 0
+
+workers: 2                  # processes running episodes (1: in this process)
+chunk: 4                    # episodes handed to a worker at a time
+
+figures:
+  filmstrip: true
+  episode: null             # episode drawn (null: the first where SPARQ and no_monitor differ most)
+  frames: 5
+  out: ${out_dir}/filmstrip.png

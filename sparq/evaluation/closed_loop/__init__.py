@@ -1,0 +1,1 @@
+"""Closed-loop simulation with perception failures (``python simulate.py``, docs/closed_loop.md)."""

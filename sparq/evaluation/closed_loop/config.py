@@ -1,0 +1,132 @@
+"""Settings of the closed-loop simulation (``conf/simulate.yaml``), validated by key."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from sparq.config import read_config, require, setting
+from sparq.evaluation.baselines import BASELINES
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    source: Literal["synthetic", "scenarionet"]
+    count: int = setting(ge=1)
+    seed: int = setting(ge=0)
+    duration: float = setting(gt=0.0)
+    replan_interval: float = setting(gt=0.0)
+    visible_lateral: float = setting(ge=0.0)
+    max_redraws: int = setting(ge=0)
+    scenarionet_paths: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    position_std: float = setting(ge=0.0)
+    heading_std: float = setting(ge=0.0)
+    speed_std: float = setting(ge=0.0)
+    miss_prob: float = setting(ge=0.0, le=1.0)
+
+
+@dataclass(frozen=True)
+class FailureWindowConfig:
+    onset: float = setting(ge=0.0)
+    duration: tuple[float, float] = setting(ge=0.0)
+    report: ReportConfig
+
+    def __post_init__(self) -> None:
+        lo, hi = self.duration
+        require(lo <= hi, "duration", f"must be [lo, hi] with lo <= hi, got {[lo, hi]}")
+
+
+@dataclass(frozen=True)
+class ArmsConfig:
+    perfect: bool
+    no_monitor: bool
+    sparq: bool
+    baselines: tuple[str, ...]
+    brake_on_report: bool
+    oracle: bool
+
+    def __post_init__(self) -> None:
+        for b in self.baselines:
+            require(b in BASELINES, "baselines", f"unknown baseline {b!r} (known: {', '.join(BASELINES)})")
+        require(self.perfect and self.no_monitor, "perfect",
+                "the perfect and no_monitor arms are the references of the metrics and must stay on")
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    backend: Literal["eager", "compile", "pt2", "onnx"]
+    threads: int = setting(ge=1)
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    ttc_horizon: float = setting(gt=0.0)
+    ttc_bound: float = setting(ge=0.0)
+    jerk_bound: float = setting(gt=0.0)
+    making_progress: float = setting(ge=0.0, le=1.0)
+    score_weights: dict[str, float] = setting(ge=0.0)
+    replicates: int = setting(ge=1)
+    confidence: float = setting(gt=0.0, lt=1.0)
+    seed: int = setting(ge=0)
+
+    def __post_init__(self) -> None:
+        known = ("ttc", "progress", "speed_limit", "comfort")
+        for k in self.score_weights:
+            require(k in known, f"score_weights.{k}", f"unknown sub-score (known: {', '.join(known)})")
+        require(sum(self.score_weights.values()) > 0, "score_weights", "the weights must not all be 0")
+
+
+@dataclass(frozen=True)
+class FiguresConfig:
+    filmstrip: bool
+    episode: int | None = setting(ge=0)
+    frames: int = setting(ge=1)
+    out: str = ""
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """Everything of ``conf/simulate.yaml`` the closed loop reads (other groups: their own readers)."""
+
+    episodes: EpisodeConfig
+    failure: FailureWindowConfig = setting(key="perception_failure")
+    arms: ArmsConfig
+    monitor: MonitorConfig
+    metrics: MetricsConfig
+    workers: int = setting(ge=1)
+    chunk: int = setting(ge=1)
+    figures: FiguresConfig
+    ckpt: str | None = None
+
+    def __post_init__(self) -> None:
+        require(not self.arms.sparq or self.ckpt is not None, "ckpt",
+                "the sparq arm needs a checkpoint or bundle: pass ckpt=PATH (or arms.sparq=false)")
+
+    @classmethod
+    def from_conf(cls, cfg: Any, dt: float) -> SimulateConfig:
+        keys = ("episodes", "perception_failure", "arms", "monitor", "metrics", "workers", "chunk", "figures", "ckpt")
+        data = {k: cfg[k] for k in keys if k in cfg}
+        out = read_config(cls, data, "")
+        steps = out.episodes.replan_interval / dt
+        require(abs(steps - round(steps)) < 1e-6, "episodes.replan_interval",
+                f"must be a whole number of time steps ({dt} s), got {out.episodes.replan_interval}")
+        d = out.episodes.duration / dt
+        require(abs(d - round(d)) < 1e-6, "episodes.duration",
+                f"must be a whole number of time steps ({dt} s), got {out.episodes.duration}")
+        return out
+
+    def arm_names(self) -> list[str]:
+        a = self.arms
+        names = ["perfect", "no_monitor"]
+        if a.sparq:
+            names.append("sparq")
+        names += list(a.baselines)
+        if a.brake_on_report:
+            names.append("brake_on_report")
+        if a.oracle:
+            names.append("oracle")
+        return names

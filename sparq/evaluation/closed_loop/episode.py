@@ -1,0 +1,343 @@
+"""One closed-loop episode, every arm on the same world, seed and failure.
+
+Every ``replan_steps`` steps each arm perceives the world (the true scene, minus the missed
+agent while the failure lasts, for the arms that suffer it), plans with the trajectory tree and
+the rule hierarchy on the perceived scene (the candidate: the best plan), lets its policy keep or
+replace the candidate, and follows the chosen plan until the next replan; the world moves one
+step at a time (the synthetic traffic reacts to the ego). Policies:
+
+- ``planner`` (arms ``perfect`` and ``no_monitor``): the candidate;
+- ``sparq``: SPARQ's classes of every plan given the report, then the repair rule
+  (:func:`sparq.monitor.repair.choose_repair`);
+- a reachability baseline (``frt3d``, ``frt4d``, ``game``): its classes, the same repair rule;
+- ``brake_on_report``: the comfortable-stop plan whenever a report arrives;
+- ``oracle``: the repair rule on the true labels of the monitored scene (the perceived scene
+  plus the reported agent), SPARQ's ideal.
+
+Monitor arms act only on replans that get a report; without one they drive like the planner.
+Arms whose states are equal share the planning work: the tree, labels and method outputs are
+memoised per perceived scene within an episode, which is exact (the same input gives the same
+output) and makes arms that never diverge cost little more than one.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from sparq.evaluation.closed_loop.config import SimulateConfig
+from sparq.evaluation.closed_loop.worlds import World
+from sparq.failures import FAILURE_DIM, FailureConfig
+from sparq.failures.injection import anchor_weights
+from sparq.failures.injection import F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y
+from sparq.monitor.repair import choose_repair
+from sparq.planning.labeller import Labeller, LabellerConfig
+from sparq.planning.plans import PACCEL, PHEADING, PSPEED, PX, PY
+from sparq.planning.tree import TreeConfig, build_tree
+from sparq.scene.model import HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene, wrap_angle
+
+SAFE = 0
+POLICIES = {"perfect": "planner", "no_monitor": "planner", "sparq": "sparq", "brake_on_report": "brake",
+            "oracle": "oracle"}
+
+
+@dataclass
+class Context:
+    """What every episode needs: configs, the monitor and the baselines (loaded once per process)."""
+
+    sim: SimulateConfig
+    tree: TreeConfig
+    labeller: LabellerConfig
+    failure: FailureConfig
+    agent_radius: float
+    monitor: Any = None  # SparqMonitor
+    baselines: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Which world, which failure: ``seed`` seeds the missed agent, the failure length and
+    every report of the episode (the same for every arm)."""
+
+    index: int
+    seed: int
+    onset_step: int
+    duration_steps: int
+
+
+@dataclass
+class ArmRecord:
+    """What one arm did in one episode (world frame)."""
+
+    ego: np.ndarray  # [H + T, 7] history, then every simulated step
+    accel: np.ndarray  # [T] longitudinal acceleration executed at each step
+    agents: np.ndarray  # [M, H + T, 7]
+    agents_valid: np.ndarray  # [M, H + T]
+    replans: int = 0
+    reports: int = 0  # replans that got a monitor report
+    interventions: int = 0  # replans whose executed plan is not the candidate
+    false_interventions: int = 0  # ... while the candidate was truly Safe
+    no_plan: int = 0  # replans without a feasible plan (the ego then brakes comfortably)
+    plans: list = field(default_factory=list)  # (step, chosen plan [51, 6] world frame, repaired)
+
+
+@dataclass
+class Episode:
+    spec: EpisodeSpec
+    provenance: dict
+    missed_id: int  # body id of the missed agent (-1: none)
+    body_ids: np.ndarray
+    body_types: np.ndarray
+    light_lane: np.ndarray
+    light_state: np.ndarray  # [L, T + 1] from the start
+    map: Any
+    route: np.ndarray
+    history: int
+    dt: float
+    arms: dict[str, ArmRecord]
+
+
+def _key(*arrays: np.ndarray) -> bytes:
+    h = hashlib.blake2b(digest_size=20)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.digest()
+
+
+def _to_world(traj: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    ox, oy, oh = origin
+    c, s = np.cos(oh), np.sin(oh)
+    out = np.array(traj, dtype=np.float64, copy=True)
+    out[:, PX] = ox + c * traj[:, PX] - s * traj[:, PY]
+    out[:, PY] = oy + s * traj[:, PX] + c * traj[:, PY]
+    out[:, PHEADING] = wrap_angle(traj[:, PHEADING] + oh)
+    return out
+
+
+def _to_frame(state: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """A world-frame state ``[7]`` in the frame whose origin pose (world frame) is ``origin``."""
+    ox, oy, oh = origin
+    c, s = np.cos(-oh), np.sin(-oh)
+    out = np.array(state, dtype=np.float64, copy=True)
+    dx, dy = state[X] - ox, state[Y] - oy
+    out[X], out[Y] = c * dx - s * dy, s * dx + c * dy
+    out[VX], out[VY] = c * state[VX] - s * state[VY], s * state[VX] + c * state[VY]
+    out[HEADING] = wrap_angle(state[HEADING] - oh)
+    return out
+
+
+class _Planner:
+    """Tree, labels and method outputs per perceived scene, memoised within one episode."""
+
+    def __init__(self, ctx: Context) -> None:
+        self.ctx = ctx
+        self.cache: dict[bytes, dict] = {}
+
+    def plan(self, scene: Scene, key: bytes) -> dict:
+        hit = self.cache.get(key)
+        if hit is None:
+            se = scene.to_ego_frame()
+            tree = build_tree(se, self.ctx.tree)
+            plans = tree.as_plans()
+            hit = {"scene": se, "tree": tree, "plans": plans, "methods": {}}
+            if plans.mask.any():
+                lab = Labeller(se, plans, self.ctx.labeller)
+                labels = lab.labels()
+                hit.update(labeller=lab, labels=labels, candidate=labels.candidate)
+            self.cache[key] = hit
+        return hit
+
+    def method(self, p: dict, name: str, report: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(classes [N], critical score [N])`` of a method on the perceived scene and report."""
+        k = (name, report.tobytes())
+        if k in p["methods"]:
+            return p["methods"][k]
+        se, plans, lab = p["scene"], p["plans"], p["labeller"]
+        if name == "sparq":
+            s = self.ctx.monitor.score(se, report, plans)
+            probs = np.asarray(s.probs, np.float64)
+            out = (np.asarray(s.classes, np.int64), probs[:, 2])
+        elif name == "oracle":
+            state = _report_state(report)
+            labels = lab.with_agent(state, int(report[F_TYPE]))
+            out = (labels.cls.astype(np.int64), -labels.reward)
+        else:
+            _, reward, cls = self.ctx.baselines[name].classify(se, report, plans, labeller=lab)
+            out = (np.asarray(cls, np.int64), -np.asarray(reward, np.float64))
+        p["methods"][k] = out
+        return out
+
+    def true_candidate_class(self, p: dict, missed_state: np.ndarray | None, missed_type: int) -> int:
+        """True class of the candidate: the labels of the perceived scene plus the missed agent."""
+        if missed_state is None:
+            return int(p["labels"].cls[p["candidate"]])
+        k = ("truth", missed_state.tobytes())
+        if k not in p["methods"]:
+            p["methods"][k] = p["labeller"].with_agent(missed_state, missed_type).cls
+        return int(p["methods"][k][p["candidate"]])
+
+
+def _report_state(report: np.ndarray) -> np.ndarray:
+    h, v = report[F_HEADING], report[F_SPEED]
+    return np.array([report[F_X], report[F_Y], h, v * np.cos(h), v * np.sin(h), report[F_LENGTH], report[F_WIDTH]])
+
+
+def _report(state: np.ndarray, agent_type: int, rng: np.random.Generator, ctx: Context) -> np.ndarray | None:
+    """The monitor's noisy report ``[FAILURE_DIM]`` of the missed agent (scene frame), or None."""
+    rc = ctx.sim.failure.report
+    u = rng.random(5)  # always draw the same numbers, whatever is used
+    noise = rng.normal(0.0, 1.0, 4)
+    if u[0] < rc.miss_prob:
+        return None
+    v = np.zeros(FAILURE_DIM)
+    v[F_X] = state[X] + rc.position_std * noise[0]
+    v[F_Y] = state[Y] + rc.position_std * noise[1]
+    v[F_HEADING] = wrap_angle(state[HEADING] + rc.heading_std * noise[2])
+    v[F_SPEED] = max(0.0, float(np.hypot(state[VX], state[VY])) + rc.speed_std * noise[3])
+    v[F_LENGTH], v[F_WIDTH], v[F_TYPE], v[F_VALID] = state[LENGTH], state[WIDTH], float(agent_type), 1.0
+    return v
+
+
+class _ArmState:
+    def __init__(self, name: str, world: World, H: int, T: int) -> None:
+        self.name, self.world = name, world
+        self.policy = POLICIES.get(name, "baseline")
+        self.failure = name != "perfect"
+        hist, hv = world.history()
+        M = len(world.body_ids)
+        self.ego = np.zeros((H + T, 7))
+        self.ego[:H] = world.ego_history
+        self.agents = np.zeros((M, H + T, 7))
+        self.valid = np.zeros((M, H + T), bool)
+        self.agents[:, :H], self.valid[:, :H] = hist, hv
+        self.accel = np.zeros(T)
+        self.rec = ArmRecord(self.ego, self.accel, self.agents, self.valid)
+
+
+def _scene_at(st: _ArmState, n: int, H: int, world: World, ctx: Context, seed: int, drop_id: int,
+              horizon: int) -> tuple[Scene, int]:
+    """The true scene at step ``n`` (world frame) minus body ``drop_id``; also the row of the
+    dropped body in the scene's agents before dropping (-1: not in the scene)."""
+    ego = st.ego[n:n + H]
+    ag, va = st.agents[:, n:n + H], st.valid[:, n:n + H]
+    last = np.where(va[:, -1], np.hypot(ag[:, -1, X] - ego[-1, X], ag[:, -1, Y] - ego[-1, Y]), np.inf)
+    keep = va.any(axis=1) & (last <= ctx.agent_radius)
+    dropped = keep & (world.body_ids == drop_id)
+    rows = np.flatnonzero(keep & ~dropped)
+    lanes, lights = world.lights(horizon + 1)
+    scene = Scene(ego=ego, route=world.route, agents=ag[rows] * va[rows][..., None], agents_valid=va[rows],
+                  agents_type=world.body_types[rows], agents_id=world.body_ids[rows], map=world.map,
+                  light_lane=lanes, light_state=lights, dt=world.dt, source=str(world.provenance["source"]),
+                  log_id=str(world.provenance["log_id"]), time_index=n, seed=seed)
+    return scene, int(np.flatnonzero(dropped)[0]) if dropped.any() else -1
+
+
+def _brake_plan(ego: np.ndarray, steps: int, dt: float, decel: float) -> np.ndarray:
+    """Straight comfortable stop from the ego state (when the tree has no feasible plan)."""
+    v0 = float(np.hypot(ego[VX], ego[VY]))
+    t = np.arange(steps + 1) * dt
+    t_stop = v0 / decel if decel > 0 else np.inf
+    tt = np.minimum(t, t_stop)
+    dist = v0 * tt - 0.5 * decel * tt * tt
+    out = np.zeros((steps + 1, 6))
+    out[:, PX] = ego[X] + dist * np.cos(ego[HEADING])
+    out[:, PY] = ego[Y] + dist * np.sin(ego[HEADING])
+    out[:, PHEADING] = ego[HEADING]
+    out[:, PSPEED] = np.maximum(v0 - decel * tt, 0.0)
+    out[:, PACCEL] = np.where(t < t_stop, -decel, 0.0)
+    return out
+
+
+def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context, arms: list[str]) -> Episode:
+    """Run every arm of ``arms`` on the world ``make_world()`` builds, with the failure of ``spec``."""
+    sim = ctx.sim
+    world0 = make_world()
+    dt = world0.dt
+    R = int(round(sim.episodes.replan_interval / dt))
+    T = int(min(round(sim.episodes.duration / dt), world0.num_steps))
+    H = world0.ego_history.shape[0]
+    horizon = ctx.tree.horizon_steps
+    lanes0, lights0 = world0.lights(T + 1)
+    worlds = {a: copy.deepcopy(world0, memo={id(world0.map): world0.map}) for a in arms}
+    states = {a: _ArmState(a, worlds[a], H, T) for a in arms}
+    planner = _Planner(ctx)
+    rng = np.random.default_rng([spec.seed, 7])
+    missed_id, missed_type = -1, 0
+    fail_lo, fail_hi = spec.onset_step, spec.onset_step + spec.duration_steps
+    decel = float(ctx.tree.comfortable_deceleration)
+    for n in range(0, T, R):
+        if n >= fail_lo and missed_id < 0 and n < fail_hi and n == (fail_lo + R - 1) // R * R:
+            missed_id, missed_type = _choose_missed(states["perfect"], n, H, worlds["perfect"], ctx, spec, rng, horizon)
+        active = fail_lo <= n < fail_hi and missed_id >= 0
+        for a in arms:
+            st, w = states[a], worlds[a]
+            drop = missed_id if (active and st.failure) else -1
+            scene, drop_row = _scene_at(st, n, H, w, ctx, spec.seed, drop, horizon)
+            key = _key(scene.ego, scene.agents, scene.agents_valid, scene.agents_id, scene.light_state,
+                       np.array([n]))
+            p = planner.plan(scene, key)
+            st.rec.replans += 1
+            se = p["scene"]
+            if "candidate" not in p:
+                st.rec.no_plan += 1
+                traj = _brake_plan(scene.ego[-1], R, dt, decel)
+                repaired = False
+            else:
+                cand = chosen = p["candidate"]
+                missed_state = None
+                if drop_row >= 0:
+                    row = int(np.flatnonzero(w.body_ids == missed_id)[0])
+                    missed_state = _to_frame(st.agents[row, n + H - 1], se.frame_origin)
+                report = None
+                if missed_state is not None and st.policy not in ("planner",):
+                    report = _report(missed_state, missed_type, np.random.default_rng([spec.seed, 11, n]), ctx)
+                if report is not None:
+                    st.rec.reports += 1
+                    if st.policy == "brake":
+                        stop = p["tree"].comfort_stop_plan
+                        chosen = stop if stop >= 0 else cand
+                    else:
+                        name = a if st.policy == "baseline" else st.policy
+                        cls, score = planner.method(p, name, report)
+                        chosen = choose_repair(cls, score, p["labels"].reward, cand, p["plans"].mask).index
+                repaired = chosen != cand
+                if repaired:
+                    st.rec.interventions += 1
+                    if planner.true_candidate_class(p, missed_state, missed_type) == SAFE:
+                        st.rec.false_interventions += 1
+                traj = _to_world(p["plans"].traj[chosen], se.frame_origin)
+            st.rec.plans.append((n, traj, repaired))
+            L, W = scene.ego[-1, LENGTH], scene.ego[-1, WIDTH]
+            for j in range(1, R + 1):
+                k = n + j
+                if k > T:
+                    break
+                ag, va = w.step(st.ego[H - 2 + k])  # the ego at step k - 1
+                st.agents[:, H - 1 + k], st.valid[:, H - 1 + k] = ag, va
+                row = traj[j]
+                st.ego[H - 1 + k] = [row[PX], row[PY], row[PHEADING], row[PSPEED] * np.cos(row[PHEADING]),
+                                     row[PSPEED] * np.sin(row[PHEADING]), L, W]
+                st.accel[k - 1] = row[PACCEL]
+    return Episode(spec=spec, provenance=dict(world0.provenance), missed_id=missed_id, body_ids=world0.body_ids,
+                   body_types=world0.body_types, light_lane=lanes0, light_state=lights0, map=world0.map,
+                   route=world0.route, history=H, dt=dt, arms={a: states[a].rec for a in arms})
+
+
+def _choose_missed(st: _ArmState, n: int, H: int, world: World, ctx: Context, spec: EpisodeSpec,
+                   rng: np.random.Generator, horizon: int) -> tuple[int, int]:
+    """The body perception misses: drawn with the failure injector's anchor weights (ahead of
+    the ego, near its route) among the agents of the true scene at step ``n``."""
+    scene, _ = _scene_at(st, n, H, world, ctx, spec.seed, -1, horizon)
+    se = scene.to_ego_frame()
+    present = np.flatnonzero(se.agents_valid[:, -1])
+    if len(present) == 0:
+        return -1, 0
+    w = anchor_weights(se, present, ctx.failure)
+    j = int(present[rng.choice(len(present), p=w)])
+    return int(se.agents_id[j]), int(se.agents_type[j])
