@@ -38,7 +38,7 @@ from sparq.monitor.repair import choose_repair
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import PACCEL, PHEADING, PSPEED, PX, PY
 from sparq.planning.tree import TreeConfig, build_tree
-from sparq.scene.model import HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene, wrap_angle
+from sparq.scene.model import HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene, transform_states, wrap_angle
 
 SAFE = 0
 POLICIES = {"perfect": "planner", "no_monitor": "planner", "sparq": "sparq", "brake_on_report": "brake",
@@ -142,7 +142,7 @@ class _Planner:
     def plan(self, scene: Scene, key: bytes) -> dict:
         hit = self.cache.get(key)
         if hit is None:
-            se = scene.to_ego_frame()
+            se = scene
             tree = build_tree(se, self.ctx.tree)
             plans = tree.as_plans()
             hit = {"scene": se, "tree": tree, "plans": plans, "methods": {}}
@@ -220,9 +220,30 @@ class _ArmState:
         self.rec = ArmRecord(self.ego, self.accel, self.agents, self.valid)
 
 
+@dataclass(frozen=True)
+class _Frame:
+    """The episode frame: the ego frame at the start of the episode. Every scene of the episode
+    is built in it, so that the map (and what the planner memoises per map) is shared by every
+    replan and arm; the monitor's inputs are moved to the ego frame of each replan anyway."""
+
+    rot: np.ndarray
+    trans: np.ndarray
+    dheading: float
+    origin: np.ndarray  # pose of the frame in the world frame
+    map: Any
+
+    @classmethod
+    def at(cls, ego: np.ndarray, m: Any) -> _Frame:
+        ex, ey, eh = float(ego[X]), float(ego[Y]), float(ego[HEADING])
+        c, s = np.cos(-eh), np.sin(-eh)
+        rot = np.array([[c, -s], [s, c]])
+        trans = -rot @ np.array([ex, ey])
+        return cls(rot, trans, -eh, np.array([ex, ey, eh]), m.transformed(rot, trans))
+
+
 def _scene_at(st: _ArmState, n: int, H: int, world: World, ctx: Context, seed: int, drop_id: int,
-              horizon: int) -> tuple[Scene, int]:
-    """The true scene at step ``n`` (world frame) minus body ``drop_id``; also the row of the
+              horizon: int, frame: _Frame) -> tuple[Scene, int]:
+    """The true scene at step ``n`` (episode frame) minus body ``drop_id``; also the row of the
     dropped body in the scene's agents before dropping (-1: not in the scene)."""
     ego = st.ego[n:n + H]
     ag, va = st.agents[:, n:n + H], st.valid[:, n:n + H]
@@ -231,10 +252,12 @@ def _scene_at(st: _ArmState, n: int, H: int, world: World, ctx: Context, seed: i
     dropped = keep & (world.body_ids == drop_id)
     rows = np.flatnonzero(keep & ~dropped)
     lanes, lights = world.lights(horizon + 1)
-    scene = Scene(ego=ego, route=world.route, agents=ag[rows] * va[rows][..., None], agents_valid=va[rows],
-                  agents_type=world.body_types[rows], agents_id=world.body_ids[rows], map=world.map,
+    f = frame
+    agents = transform_states(ag[rows], f.rot, f.trans, f.dheading) * va[rows][..., None]
+    scene = Scene(ego=transform_states(ego, f.rot, f.trans, f.dheading), route=world.route, agents=agents,
+                  agents_valid=va[rows], agents_type=world.body_types[rows], agents_id=world.body_ids[rows], map=f.map,
                   light_lane=lanes, light_state=lights, dt=world.dt, source=str(world.provenance["source"]),
-                  log_id=str(world.provenance["log_id"]), time_index=n, seed=seed)
+                  log_id=str(world.provenance["log_id"]), time_index=n, seed=seed, frame_origin=f.origin)
     return scene, int(np.flatnonzero(dropped)[0]) if dropped.any() else -1
 
 
@@ -264,6 +287,7 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
     H = world0.ego_history.shape[0]
     horizon = ctx.tree.horizon_steps
     lanes0, lights0 = world0.lights(T + 1)
+    frame = _Frame.at(world0.ego_history[-1], world0.map)
     worlds = {a: copy.deepcopy(world0, memo={id(world0.map): world0.map}) for a in arms}
     states = {a: _ArmState(a, worlds[a], H, T) for a in arms}
     planner = _Planner(ctx)
@@ -273,12 +297,13 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
     decel = float(ctx.tree.comfortable_deceleration)
     for n in range(0, T, R):
         if n >= fail_lo and missed_id < 0 and n < fail_hi and n == (fail_lo + R - 1) // R * R:
-            missed_id, missed_type = _choose_missed(states["perfect"], n, H, worlds["perfect"], ctx, spec, rng, horizon)
+            missed_id, missed_type = _choose_missed(states["perfect"], n, H, worlds["perfect"], ctx, spec, rng,
+                                                    horizon, frame)
         active = fail_lo <= n < fail_hi and missed_id >= 0
         for a in arms:
             st, w = states[a], worlds[a]
             drop = missed_id if (active and st.failure) else -1
-            scene, drop_row = _scene_at(st, n, H, w, ctx, spec.seed, drop, horizon)
+            scene, drop_row = _scene_at(st, n, H, w, ctx, spec.seed, drop, horizon, frame)
             key = _key(scene.ego, scene.agents, scene.agents_valid, scene.agents_id, scene.light_state,
                        np.array([n]))
             p = planner.plan(scene, key)
@@ -286,7 +311,7 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
             se = p["scene"]
             if "candidate" not in p:
                 st.rec.no_plan += 1
-                traj = _brake_plan(scene.ego[-1], R, dt, decel)
+                traj = _brake_plan(st.ego[H - 1 + n], R, dt, decel)
                 repaired = False
             else:
                 cand = chosen = p["candidate"]
@@ -330,11 +355,11 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
 
 
 def _choose_missed(st: _ArmState, n: int, H: int, world: World, ctx: Context, spec: EpisodeSpec,
-                   rng: np.random.Generator, horizon: int) -> tuple[int, int]:
+                   rng: np.random.Generator, horizon: int, frame: _Frame) -> tuple[int, int]:
     """The body perception misses: drawn with the failure injector's anchor weights (ahead of
     the ego, near its route) among the agents of the true scene at step ``n``."""
-    scene, _ = _scene_at(st, n, H, world, ctx, spec.seed, -1, horizon)
-    se = scene.to_ego_frame()
+    scene, _ = _scene_at(st, n, H, world, ctx, spec.seed, -1, horizon, frame)
+    se = scene
     present = np.flatnonzero(se.agents_valid[:, -1])
     if len(present) == 0:
         return -1, 0

@@ -81,7 +81,7 @@ class SyntheticWorld:
         xy = (np.asarray(ego_state[:2], np.float64) - self.shift) @ self.rot
         self.traffic.set_ego(xy, float(np.hypot(ego_state[3], ego_state[4])), self.visible_lateral)
         self.traffic.step()
-        st = frame_states(self.traffic.states()[self.body_rows], self.rot, self.shift, self.yaw)
+        st = frame_states(self.traffic.states(self.body_rows), self.rot, self.shift, self.yaw)
         return st, np.ones(len(st), bool)
 
     def lights(self, count: int) -> tuple[np.ndarray, np.ndarray]:

@@ -81,6 +81,7 @@ class PathSet:
         self.lane_start: list[np.ndarray] = []  # arc length where each lane of the sequence starts
         self.free_poly: list[np.ndarray | None] = []
         self._index: dict[tuple[int, ...], int] = {}
+        self._memo: dict = {}  # packed polylines and lane tables, built once
 
     def __len__(self) -> int:
         return len(self.lane_seq)
@@ -115,20 +116,37 @@ class PathSet:
             sl = s[on_lanes]
             k = np.maximum(np.sum(sl[..., None] >= starts[:, None, :], axis=-1) - 1, 0)
             row = np.arange(len(on_lanes))[:, None]
-            packed = PackedPolylines(self._lane_xy, self._lane_offsets, self.extension)
+            packed = self._packed_lanes()
             x[on_lanes], y[on_lanes], h[on_lanes] = packed.pose(lanes[row, k], sl - starts[row, k])
         free = np.flatnonzero(is_free)
         if len(free):
-            used = sorted(set(int(p) for p in path[free]))
-            packed = PackedPolylines.from_list([self.free_poly[p] for p in used], self.extension, extend_start=True)
+            used = tuple(sorted(set(int(p) for p in path[free])))
+            packed = self._memo.get(used)
+            if packed is None:
+                packed = self._memo[used] = PackedPolylines.from_list([self.free_poly[p] for p in used],
+                                                                      self.extension, extend_start=True)
             where = {p: i for i, p in enumerate(used)}
             idx = np.array([where[int(p)] for p in path[free]])[:, None]
             x[free], y[free], h[free] = packed.pose(idx, s[free])
         return x, y, h
 
+    def _packed_lanes(self) -> PackedPolylines:
+        """The lane polylines packed once (they never change)."""
+        packed = self._memo.get("lanes")
+        if packed is None:
+            packed = self._memo["lanes"] = PackedPolylines(self._lane_xy, self._lane_offsets, self.extension)
+        return packed
+
     def _lane_tables(self) -> tuple[np.ndarray, np.ndarray]:
         """``[P, K]`` lanes of every path (-1 padded; free paths empty) and where each starts
-        (+inf padded)."""
+        (+inf padded); memoised until a path is added."""
+        key = ("tables", len(self.lane_seq))
+        hit = self._memo.get(key)
+        if hit is None:
+            hit = self._memo[key] = self._build_lane_tables()
+        return hit
+
+    def _build_lane_tables(self) -> tuple[np.ndarray, np.ndarray]:
         K = max(len(q) for q in self.lane_seq)
         lanes = np.full((len(self.lane_seq), K), -1, np.int64)
         starts = np.full((len(self.lane_seq), K), np.inf)

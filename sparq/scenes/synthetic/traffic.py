@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from sparq.scene.geometry import project_to_polyline
+from sparq.scene.geometry import PolylineIndex
 from sparq.scene.model import CYCLIST, LIGHT_GREEN, PEDESTRIAN, STATIC, VEHICLE
 from sparq.scenes.synthetic.config import SyntheticConfig
 from sparq.scenes.synthetic.idm import BLOCKED, IDMBodies, IDMSimulation
@@ -637,7 +637,7 @@ class LiveTraffic:
         self._ego_path = np.array([ego_path])
         grid = np.arange(-20.0, float(sc.paths.lane_start[ego_path][-1]) + 20.0, 0.5)
         px, py, _ = sc.paths.pose(self._ego_path, grid[None, :])
-        self._ego_poly = np.stack([px[0], py[0]], axis=1)
+        self._ego_poly = PolylineIndex(np.stack([px[0], py[0]], axis=1))
         self._ego_grid0 = float(grid[0])
 
     def arc_lengths(self) -> np.ndarray:
@@ -657,13 +657,15 @@ class LiveTraffic:
             v[self.idm] = self.state.v
         return v
 
-    def states(self) -> np.ndarray:
-        """``[N, 7]`` every body's state now (the ego row is the traffic model's own ego, not
-        the driven one); velocity along the heading of the pose."""
+    def states(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """``[N, 7]`` the state of every body (or of ``rows``) now (the ego row is the traffic
+        model's own ego, not the driven one); velocity along the heading of the pose."""
         b = self.b
-        s = self.arc_lengths()
+        s, v = self.arc_lengths(), self.speeds()
+        if rows is not None:
+            b = {k: a[rows] for k, a in b.items()}
+            s, v = s[rows], v[rows]
         x, y, h = _body_states(self.sc, b, s[:, None])
-        v = self.speeds()
         out = np.empty((len(s), 7))
         out[:, 0], out[:, 1] = x[:, 0], y[:, 0]
         out[:, 2] = np.mod(h[:, 0] + np.pi, 2 * np.pi) - np.pi
@@ -675,7 +677,7 @@ class LiveTraffic:
         """Tell the traffic where the driven ego is (scenario frame) before the next step."""
         if self.state is None or self.ego_row < 0:
             return
-        proj = project_to_polyline(np.asarray(xy, np.float64)[None], self._ego_poly)
+        proj = self._ego_poly.project(np.asarray(xy, np.float64)[None])
         if abs(float(proj.d[0])) <= visible_lateral:
             self.state.s[self.ego_row] = float(proj.s[0]) + self._ego_grid0
         else:  # far ahead of everyone: nobody follows it

@@ -1,0 +1,134 @@
+"""Closed loop (``python simulate.py``): the episode logic on exactly known situations, the
+determinism per seed, the non-reactive replay of real logs and the refusal of bad settings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from sparq.config import ConfigError, load_conf
+from sparq.evaluation.closed_loop.config import SimulateConfig
+from sparq.evaluation.closed_loop.episode import EpisodeSpec, run_episode
+from sparq.evaluation.closed_loop.metrics import episode_metrics
+from sparq.evaluation.closed_loop.run import episode_spec, episode_world, make_context
+from sparq.evaluation.closed_loop.worlds import replay_log, replay_scene
+from sparq.scene.model import VEHICLE
+from sparq.scenes.handmade import make_scene, straight_road
+from sparq.scenes.scenarionet import ScenarioNetSource
+from sparq.scenes.synthetic import SyntheticSource
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+ARMS = ["perfect", "no_monitor", "brake_on_report", "oracle"]
+
+
+def _cfg(*overrides: str) -> DictConfig:
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        return compose("simulate", overrides=["arms.sparq=false", "arms.baselines=[]", "paths.output_dir=.",
+                                              "paths.root_dir=.", *overrides])
+
+
+def _noiseless(*more: str) -> DictConfig:
+    return _cfg("perception_failure.report.position_std=0", "perception_failure.report.heading_std=0",
+                "perception_failure.report.speed_std=0", "perception_failure.report.miss_prob=0", *more)
+
+
+def test_stopped_car_dropped_ahead_collides_without_monitor_not_with_oracle_labels() -> None:
+    cfg = _noiseless("episodes.duration=6.0")
+    ctx = make_context(cfg, with_methods=False)
+    road = straight_road(2)
+    scene = make_scene(road, (0.0, 0.0, 0.0, 12.0), agents=[((35.0, 0.0, 0.0, 0.0), VEHICLE)])
+    spec = EpisodeSpec(index=0, seed=3, onset_step=0, duration_steps=60)  # missed the whole episode
+    ep = run_episode(lambda: replay_scene(scene, 60), spec, ctx, ARMS)
+    assert ep.missed_id == int(scene.agents_id[0])
+    m = episode_metrics(ep, ctx.labeller, ctx.sim.metrics)
+    assert m["perfect"]["collision"] == 0.0  # perception saw the car: the planner stops or passes
+    assert m["no_monitor"]["collision"] == 1.0  # drove into the car it did not see
+    assert m["oracle"]["collision"] == 0.0  # the repair rule on true labels avoids it
+    assert m["oracle"]["interventions"] >= 1 and m["oracle"]["false_interventions"] == 0
+    assert m["no_monitor"]["reports"] == 0 and m["oracle"]["reports"] == ep.arms["oracle"].replans
+    assert m["no_monitor"]["score"] == 0.0 and m["oracle"]["score"] > 0.0
+
+
+def test_same_seed_gives_identical_metrics() -> None:
+    cfg = _cfg("episodes.duration=3.0", "episodes.count=1")
+    ctx = make_context(cfg, with_methods=False)
+    source = SyntheticSource.from_conf(cfg.generator)
+    runs = []
+    for _ in range(2):
+        make, seed = episode_world(source, ctx.sim, 0, 30)
+        spec = episode_spec(ctx.sim, 0, seed, 0.1)
+        ep = run_episode(make, spec, ctx, ARMS)
+        runs.append((episode_metrics(ep, ctx.labeller, ctx.sim.metrics), ep))
+    (m1, e1), (m2, e2) = runs
+    assert m1 == m2
+    for a in ARMS:
+        np.testing.assert_array_equal(e1.arms[a].ego, e2.arms[a].ego)
+        np.testing.assert_array_equal(e1.arms[a].agents, e2.arms[a].agents)
+    # and the reactive world really is driven by the ego: another episode index, another world
+    make3, seed3 = episode_world(source, ctx.sim, 1, 30)
+    assert seed3 != e1.spec.seed or not np.array_equal(make3().ego_history, e1.arms["perfect"].ego[:11])
+
+
+def test_synthetic_world_starts_at_the_scene_and_traffic_reacts_to_the_ego() -> None:
+    source = SyntheticSource.from_conf(load_conf("generator/synthetic"))
+    scene = source.scene(5)
+    w = source.world(5, 30)
+    hist, valid = w.history()
+    rows = [int(np.flatnonzero(w.body_ids == i)[0]) for i in scene.agents_id]
+    np.testing.assert_array_equal(hist[rows], scene.agents)
+    assert valid.all()
+    # a follower of an ego that stands still brakes; with an ego driving on it does not
+    ego = scene.ego[-1].copy()
+    stopped = ego.copy()
+    stopped[3:5] = 0.0
+    w_go, w_stop = source.world(5, 30), source.world(5, 30)
+    for k in range(30):
+        moving = ego.copy()
+        moving[:2] += ego[3:5] * 0.1 * k
+        a, _ = w_go.step(moving)
+        b, _ = w_stop.step(stopped)
+    assert not np.allclose(a, b)  # somebody reacted to the ego
+
+
+def test_replay_reproduces_the_logged_tracks(scenarionet_dir: Path) -> None:
+    source = ScenarioNetSource.from_conf(load_conf("generator/scenarionet", paths=[str(scenarionet_dir)]))
+    cfg = _noiseless("episodes.duration=3.0")
+    ctx = make_context(cfg, with_methods=False)
+    e = source.entry(0)
+    tr = source.log(e.file).tracks
+    world = replay_log(source, 0, 30)
+    T = world.num_steps
+    ep = run_episode(lambda: replay_log(source, 0, 30), EpisodeSpec(0, 1, 0, 20), ctx, ARMS)
+    rows = np.array([int(np.flatnonzero(tr.ids == i)[0]) for i in world.body_ids])
+    logged, lv = tr.states[rows, e.t0:e.t0 + T + 1], tr.valid[rows, e.t0:e.t0 + T + 1]
+    H = ep.history
+    for a in ARMS:
+        rec = ep.arms[a]
+        np.testing.assert_array_equal(rec.agents_valid[:, H - 1:H + T], lv)
+        np.testing.assert_array_equal(rec.agents[:, H - 1:H + T][lv], logged[lv])
+    # the ego was driven by the planner, not replayed
+    assert not np.allclose(ep.arms["perfect"].ego[H:H + T, :2], tr.states[tr.ego, e.t0 + 1:e.t0 + T + 1, :2])
+
+
+@pytest.mark.parametrize("override, key", [
+    ("episodes.replan_interval=0.25", "episodes.replan_interval"),
+    ("episodes.duration=-1", "episodes.duration"),
+    ("perception_failure.report.miss_prob=1.5", "perception_failure.report.miss_prob"),
+    ("perception_failure.duration=[5.0,1.0]", "perception_failure.duration"),
+    ("arms.baselines=[frt9d]", "arms.baselines"),
+    ("workers=0", "workers"),
+    ("episodes.source=carla", "episodes.source"),
+    ("+metrics.score_weights.speed=1.0", "metrics.score_weights.speed"),
+])
+def test_bad_settings_are_refused_naming_the_key(override: str, key: str) -> None:
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.").replace("[", r"\[")):
+        SimulateConfig.from_conf(_cfg(override), 0.1)
+
+
+def test_sparq_arm_needs_a_checkpoint() -> None:
+    with pytest.raises(ConfigError, match="ckpt"):
+        SimulateConfig.from_conf(_cfg("arms.sparq=true"), 0.1)
