@@ -97,7 +97,8 @@ def _worker_run(cfg_yaml: str, indices: list[int]) -> list[tuple[int, dict, floa
         spec = episode_spec(sim, i, seed, float(cfg.time.dt))
         ep = run_episode(make, spec, ctx, sim.arm_names())
         m = episode_metrics(ep, ctx.labeller, sim.metrics)
-        out.append((i, m, time.perf_counter() - t, ep if (keep is None or keep == i) else None))
+        wanted = sim.figures.filmstrip and (i == keep if keep is not None else i < 8)
+        out.append((i, m, time.perf_counter() - t, ep if wanted else None))
     return out
 
 
@@ -116,7 +117,7 @@ def run_episodes(cfg: DictConfig, indices: list[int] | None = None) -> tuple[lis
     results.sort(key=lambda r: r[0])
     keep: dict[int, Episode] = {}
     for i, _, _, ep in results:
-        if ep is not None and (sim.figures.episode is not None or len(keep) < 8):
+        if ep is not None:
             keep[i] = ep
     return [r[1] for r in results], [r[2] for r in results], keep
 
