@@ -32,6 +32,8 @@ episodes:
 perception_failure:         # the missed agent: when, how long, and what the monitor reports
   onset: 0.0                # s after the episode start when perception loses the agent
   duration: [1.0, 5.0]      # s it stays missed, drawn uniformly per episode
+  matters_only: true        # draw (anchor weights) only among agents whose absence makes the planner's
+                            # candidate truly not Safe (none such: among all); false: among all
   report:                   # the perception monitor's report of the missed agent, each replan
     position_std: 0.5       # m, isotropic Gaussian error of the reported position
     heading_std: 0.1        # rad

@@ -33,6 +33,7 @@ class ReportConfig:
 class FailureWindowConfig:
     onset: float = setting(ge=0.0)
     duration: tuple[float, float] = setting(ge=0.0)
+    matters_only: bool
     report: ReportConfig
 
     def __post_init__(self) -> None:

@@ -298,15 +298,13 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
     for n in range(0, T, R):
         if n >= fail_lo and missed_id < 0 and n < fail_hi and n == (fail_lo + R - 1) // R * R:
             missed_id, missed_type = _choose_missed(states["perfect"], n, H, worlds["perfect"], ctx, spec, rng,
-                                                    horizon, frame)
+                                                    horizon, frame, planner)
         active = fail_lo <= n < fail_hi and missed_id >= 0
         for a in arms:
             st, w = states[a], worlds[a]
             drop = missed_id if (active and st.failure) else -1
             scene, drop_row = _scene_at(st, n, H, w, ctx, spec.seed, drop, horizon, frame)
-            key = _key(scene.ego, scene.agents, scene.agents_valid, scene.agents_id, scene.light_state,
-                       np.array([n]))
-            p = planner.plan(scene, key)
+            p = planner.plan(scene, _scene_key(scene, n))
             st.rec.replans += 1
             se = p["scene"]
             if "candidate" not in p:
@@ -355,14 +353,27 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
 
 
 def _choose_missed(st: _ArmState, n: int, H: int, world: World, ctx: Context, spec: EpisodeSpec,
-                   rng: np.random.Generator, horizon: int, frame: _Frame) -> tuple[int, int]:
+                   rng: np.random.Generator, horizon: int, frame: _Frame, planner: _Planner) -> tuple[int, int]:
     """The body perception misses: drawn with the failure injector's anchor weights (ahead of
-    the ego, near its route) among the agents of the true scene at step ``n``."""
-    scene, _ = _scene_at(st, n, H, world, ctx, spec.seed, -1, horizon, frame)
-    se = scene
+    the ego, near its route) among the agents of the true scene at step ``n``; with
+    ``perception_failure.matters_only`` only among the agents whose absence makes the planner's
+    candidate truly not Safe (when there is none: among all)."""
+    se, _ = _scene_at(st, n, H, world, ctx, spec.seed, -1, horizon, frame)
     present = np.flatnonzero(se.agents_valid[:, -1])
     if len(present) == 0:
         return -1, 0
     w = anchor_weights(se, present, ctx.failure)
+    w = np.full(len(present), 1.0 / len(present)) if w is None else w
+    p = planner.plan(se, _scene_key(se, n))
+    if ctx.sim.failure.matters_only and "labeller" in p:
+        truth = p["labels"].cls
+        matters = np.array([truth[p["labeller"].without_agent(int(j)).candidate] != SAFE for j in present])
+        if matters.any():
+            w = np.where(matters, w, 0.0)
+            w = w / w.sum() if w.sum() > 0 else matters / matters.sum()
     j = int(present[rng.choice(len(present), p=w)])
     return int(se.agents_id[j]), int(se.agents_type[j])
+
+
+def _scene_key(scene: Scene, n: int) -> bytes:
+    return _key(scene.ego, scene.agents, scene.agents_valid, scene.agents_id, scene.light_state, np.array([n]))

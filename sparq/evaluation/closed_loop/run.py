@@ -92,18 +92,19 @@ def _worker_run(cfg_yaml: str, indices: list[int]) -> list[tuple[int, dict, floa
     keep = sim.figures.episode
     out = []
     for i in indices:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         make, seed = episode_world(source, sim, i, steps)
         spec = episode_spec(sim, i, seed, float(cfg.time.dt))
         ep = run_episode(make, spec, ctx, sim.arm_names())
         m = episode_metrics(ep, ctx.labeller, sim.metrics)
         wanted = sim.figures.filmstrip and (i == keep if keep is not None else i < 8)
-        out.append((i, m, time.perf_counter() - t, ep if wanted else None))
+        out.append((i, m, (time.perf_counter() - t, time.process_time() - c), ep if wanted else None))
     return out
 
 
 def run_episodes(cfg: DictConfig, indices: list[int] | None = None) -> tuple[list[dict], list[float], dict[int, Episode]]:
-    """Per-episode metrics (in episode order), seconds per episode, and the kept episodes."""
+    """Per-episode metrics (in episode order), (wall, CPU) seconds per episode, and the kept
+    episodes."""
     sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))
     idx = list(range(sim.episodes.count)) if indices is None else list(indices)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
@@ -169,7 +170,8 @@ def simulate(cfg: DictConfig) -> dict[str, Any]:
     arms = sim.arm_names()
     agg = aggregate(per_ep, arms, sim.metrics)
     agg["wall_s"] = wall
-    agg["episode_s_mean"] = float(np.mean(secs))
+    agg["episode_s_mean"] = float(np.mean([s[0] for s in secs]))
+    agg["episode_cpu_s_mean"] = float(np.mean([s[1] for s in secs]))
     agg["workers"] = sim.workers
     agg["load"] = os.getloadavg()
     md, csv = tables(agg)
@@ -183,7 +185,8 @@ def simulate(cfg: DictConfig) -> dict[str, Any]:
         render_filmstrip(ep, Path(sim.figures.out), sim.figures.frames)
     print(md)
     print(f"{len(per_ep)} episodes x {len(arms)} arms in {wall:.0f} s with {sim.workers} workers "
-          f"({agg['episode_s_mean']:.2f} s per episode, all arms, per worker)")
+          f"({agg['episode_s_mean']:.2f} s wall, {agg['episode_cpu_s_mean']:.2f} s CPU per episode, all arms; "
+          f"load {agg['load'][0]:.1f})")
     return agg
 
 
