@@ -314,8 +314,8 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
             else:
                 cand = chosen = p["candidate"]
                 missed_state = None
-                if drop_row >= 0:
-                    row = int(np.flatnonzero(w.body_ids == missed_id)[0])
+                row = int(np.flatnonzero(w.body_ids == missed_id)[0]) if drop_row >= 0 else -1
+                if row >= 0 and st.valid[row, n + H - 1]:  # the missed agent is there now
                     missed_state = _to_frame(st.agents[row, n + H - 1], se.frame_origin)
                 report = None
                 if missed_state is not None and st.policy not in ("planner",):
