@@ -130,7 +130,7 @@ COLUMNS = [("collision", "At-fault collisions", 100, "%"), ("collision_reduction
            ("offroad", "Off-road", 100, "%"), ("red_light", "Red light", 100, "%"),
            ("progress_vs_perfect", "Progress vs perfect", 100, "%"),
            ("false_interventions", "False interventions / ep.", 1, ""), ("interventions", "Repairs / ep.", 1, ""),
-           ("min_ttc", "Min TTC (s)", 1, ""), ("mean_abs_jerk", "Mean |jerk| (m/s3)", 1, ""),
+           ("min_ttc", "Min TTC (s)", 1, ""), ("mean_abs_jerk", "Mean abs. jerk (m/s3)", 1, ""),
            ("score", "nuPlan-style score", 1, "")]
 
 
