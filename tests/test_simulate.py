@@ -132,3 +132,31 @@ def test_bad_settings_are_refused_naming_the_key(override: str, key: str) -> Non
 def test_sparq_arm_needs_a_checkpoint() -> None:
     with pytest.raises(ConfigError, match="ckpt"):
         SimulateConfig.from_conf(_cfg("arms.sparq=true"), 0.1)
+
+
+def test_an_ego_that_leaves_its_route_brakes_and_the_episode_goes_on(monkeypatch) -> None:
+    """A scene cannot be built once the ego is far from its route (after a crash or a bad repair):
+    that arm gets no plan and brakes; the episode and the other arms go on."""
+    from sparq.evaluation.closed_loop import episode as episode_mod
+    from sparq.scene.model import SceneValidationError
+
+    real = episode_mod._scene_at
+
+    def scene_at(st, n, *args, **kwargs):
+        if st.name == "no_monitor" and n >= 20:
+            raise SceneValidationError("route: passes 16.2 m from the ego at t0")
+        return real(st, n, *args, **kwargs)
+
+    monkeypatch.setattr(episode_mod, "_scene_at", scene_at)
+    cfg = _noiseless("episodes.duration=4.0")
+    ctx = make_context(cfg, with_methods=False)
+    scene = make_scene(straight_road(2), (0.0, 0.0, 0.0, 12.0), agents=[((60.0, 3.5, 0.0, 10.0), VEHICLE)])
+    ep = run_episode(lambda: replay_scene(scene, 40), EpisodeSpec(index=0, seed=3, onset_step=0, duration_steps=40),
+                     ctx, ARMS)
+    lost, kept = ep.arms["no_monitor"], ep.arms["perfect"]
+    assert lost.left_route == lost.replans - 4 and lost.no_plan >= lost.left_route  # replans at n = 0, 5, 10, 15 had a scene
+    assert kept.left_route == 0 and kept.replans == lost.replans
+    H = ep.history
+    speed = np.hypot(lost.ego[:, 3], lost.ego[:, 4])
+    assert speed[H - 1 + 40] < speed[H - 1 + 20] - 3.0  # it braked once it had no scene
+    episode_metrics(ep, ctx.labeller, ctx.sim.metrics)  # the metrics take such an episode

@@ -38,7 +38,8 @@ from sparq.monitor.repair import choose_repair
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import PACCEL, PHEADING, PSPEED, PX, PY
 from sparq.planning.tree import TreeConfig, build_tree
-from sparq.scene.model import HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene, transform_states, wrap_angle
+from sparq.scene.model import (HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene, SceneValidationError, transform_states,
+                               wrap_angle)
 
 SAFE = 0
 POLICIES = {"perfect": "planner", "no_monitor": "planner", "sparq": "sparq", "brake_on_report": "brake",
@@ -82,6 +83,7 @@ class ArmRecord:
     interventions: int = 0  # replans whose executed plan is not the candidate
     false_interventions: int = 0  # ... while the candidate was truly Safe
     no_plan: int = 0  # replans without a feasible plan (the ego then brakes comfortably)
+    left_route: int = 0  # replans with the ego too far from its route for a scene (it brakes, no plan)
     plans: list = field(default_factory=list)  # (step, chosen plan [51, 6] world frame, repaired)
 
 
@@ -303,10 +305,15 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
         for a in arms:
             st, w = states[a], worlds[a]
             drop = missed_id if (active and st.failure) else -1
-            scene, drop_row = _scene_at(st, n, H, w, ctx, spec.seed, drop, horizon, frame)
-            p = planner.plan(scene, _scene_key(scene, n))
             st.rec.replans += 1
-            se = p["scene"]
+            try:
+                scene, drop_row = _scene_at(st, n, H, w, ctx, spec.seed, drop, horizon, frame)
+            except SceneValidationError:  # the ego left its route (after a crash or a bad repair)
+                scene, p = None, {}
+                st.rec.left_route += 1
+            if scene is not None:
+                p = planner.plan(scene, _scene_key(scene, n))
+                se = p["scene"]
             if "candidate" not in p:
                 st.rec.no_plan += 1
                 traj = _brake_plan(st.ego[H - 1 + n], R, dt, decel)
@@ -336,7 +343,7 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
                         st.rec.false_interventions += 1
                 traj = _to_world(p["plans"].traj[chosen], se.frame_origin)
             st.rec.plans.append((n, traj, repaired))
-            L, W = scene.ego[-1, LENGTH], scene.ego[-1, WIDTH]
+            L, W = st.ego[H - 1 + n, LENGTH], st.ego[H - 1 + n, WIDTH]
             for j in range(1, R + 1):
                 k = n + j
                 if k > T:
