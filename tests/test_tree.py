@@ -489,26 +489,35 @@ def _numpy_lane_keys(lane_ok, na, offsets, u):
     return np.where(centre, 1, 2) * 1e6 + rounds * 1e3 + j[..., None]
 
 
+def _random_ranking(rng: np.random.Generator, n: int, offsets: tuple, lane_prob: float, current_prob: float | None,
+                    levels: int):
+    """Random candidates of ``n`` nodes (coarse terminals: many duplicates) and their compiled
+    ranking: ``C, u, lane_ok, ok, p1, v1, dur, rank, kept``."""
+    from sparq.planning import _tree_kernels
+    from sparq.planning.tree import _HASH, _QUANTUM, _candidate_layout
+    layout = _candidate_layout(CFG.accelerations, tuple(offsets))
+    na, C = len(CFG.accelerations), 2 + len(layout.slot_of)
+    lane_ok = rng.random((n, 3)) < lane_prob
+    if current_prob is not None:
+        lane_ok[:, 0] |= rng.random(n) < current_prob
+    ok = rng.random((n, C)) < 0.8
+    ok[:, 2:] &= lane_ok[:, layout.slot_of]  # lane terminals exist only on existing lanes
+    p1 = rng.integers(0, levels, (n, C, 2)) * 0.5
+    v1 = rng.integers(0, 2, (n, C, 2)) * 0.25
+    dur = np.where(rng.random((n, C)) < 0.8, 2.5, 1.5)
+    u = rng.random((n, na + 3 + 3 * na))
+    rank, kept = _tree_kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, layout, 1.0 / _QUANTUM, _HASH)
+    return C, u, lane_ok, ok, p1, v1, dur, rank, kept
+
+
 @pytest.mark.parametrize("offsets", [CFG.lateral_offsets, (2.0, -2.0), (0.0,)])
 def test_compiled_ranking_equals_the_numpy_definition(offsets):
     """Keys, duplicates (same rounded terminal and arrival: the smallest key stays) and the
     stable order of the kept candidates."""
-    from sparq.planning import _tree_kernels
-    from sparq.planning.tree import _HASH, _QUANTUM, _layout
+    from sparq.planning.tree import _HASH, _QUANTUM
     rng = np.random.default_rng(7)
     n, na, off = 12, len(CFG.accelerations), np.asarray(offsets)
-    cs, ca, co = _layout(na, len(off))
-    C = 2 + len(cs)
-    lane_ok = rng.random((n, 3)) < 0.7
-    lane_ok[:, 0] |= rng.random(n) < 0.8
-    ok = rng.random((n, C)) < 0.8
-    ok[:, 2:] &= lane_ok[:, cs]  # lane terminals exist only on existing lanes
-    p1 = rng.integers(0, 3, (n, C, 2)) * 0.5  # coarse values: many duplicates
-    v1 = rng.integers(0, 2, (n, C, 2)) * 0.25
-    dur = np.where(rng.random((n, C)) < 0.8, 2.5, 1.5)
-    u = rng.random((n, na + 3 + 3 * na))
-    rank, kept = _tree_kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, off, cs, ca, co,
-                                               1.0 / _QUANTUM, _HASH)
+    C, u, lane_ok, ok, p1, v1, dur, rank, kept = _random_ranking(rng, n, offsets, 0.7, 0.8, 3)
     key = np.empty((n, C))
     key[:, 0], key[:, 1] = 0.0, 1.0
     key[:, 2:] = _numpy_lane_keys(lane_ok, na, off, u).reshape(n, -1)
@@ -551,21 +560,30 @@ def _numpy_end_samples_feasible(pos, speed, u_node, p1, v1, dur, cfg: TreeConfig
     return ok & (~full | ok_end)
 
 
-def test_compiled_end_sample_checks_equal_the_numpy_definition():
-    from sparq.planning.tree import _end_samples_feasible
-    rng = np.random.default_rng(8)
-    n, C = 20, 92
+def _random_terminals(rng: np.random.Generator, n: int, C: int, min_duration: float):
+    """``n`` random nodes (some nearly standing) and ``C`` candidate terminals each, roughly
+    ahead of the node: ``pos, heading, u_node, speed, p1, v1, dur``; most candidates run the whole
+    stage, the others ``min_duration`` to a stage."""
     pos = rng.normal(0.0, 50.0, (n, 2))
     heading = rng.uniform(-np.pi, np.pi, n)
     u_node = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
     speed = np.where(rng.random(n) < 0.2, rng.uniform(0.0, 0.6, n), rng.uniform(0.0, 30.0, n))
-    dur = np.where(rng.random((n, C)) < 0.7, 2.5, rng.uniform(0.1, 2.5, (n, C)))
+    tau = CFG.stage_duration
+    dur = np.where(rng.random((n, C)) < 0.7, tau, rng.uniform(min_duration, tau, (n, C)))
     ahead = speed[:, None] * dur * rng.uniform(0.8, 1.2, (n, C))
     side = rng.normal(0.0, 1.0, (n, C))
     normal = np.stack([-u_node[:, 1], u_node[:, 0]], axis=-1)
     p1 = pos[:, None] + ahead[..., None] * u_node[:, None] + side[..., None] * normal[:, None]
     turn = heading[:, None] + rng.normal(0.0, 0.1, (n, C))
     v1 = (speed[:, None] * rng.uniform(0.7, 1.3, (n, C)))[..., None] * np.stack([np.cos(turn), np.sin(turn)], axis=-1)
+    return pos, heading, u_node, speed, p1, v1, dur
+
+
+def test_compiled_end_sample_checks_equal_the_numpy_definition():
+    from sparq.planning.tree import _end_samples_feasible
+    rng = np.random.default_rng(8)
+    n, C = 20, 92
+    pos, heading, u_node, speed, p1, v1, dur = _random_terminals(rng, n, C, 0.1)
     valid = rng.random((n, C)) < 0.9
     got = _end_samples_feasible(pos, speed, u_node, p1, v1, dur, valid, CFG)
     want = valid & _numpy_end_samples_feasible(pos, speed, u_node, p1, v1, dur)
@@ -580,17 +598,7 @@ def test_end_sample_checks_agree_with_the_plain_edge_reference():
     from sparq.planning.tree import _end_samples_feasible
     rng = np.random.default_rng(9)
     n, C = 12, 40
-    pos = rng.normal(0.0, 50.0, (n, 2))
-    heading = rng.uniform(-np.pi, np.pi, n)
-    u_node = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    speed = np.where(rng.random(n) < 0.2, rng.uniform(0.0, 0.6, n), rng.uniform(0.0, 30.0, n))
-    dur = np.where(rng.random((n, C)) < 0.7, CFG.stage_duration, rng.uniform(0.3, 2.5, (n, C)))
-    ahead = speed[:, None] * dur * rng.uniform(0.8, 1.2, (n, C))
-    side = rng.normal(0.0, 1.0, (n, C))
-    normal = np.stack([-u_node[:, 1], u_node[:, 0]], axis=-1)
-    p1 = pos[:, None] + ahead[..., None] * u_node[:, None] + side[..., None] * normal[:, None]
-    turn = heading[:, None] + rng.normal(0.0, 0.1, (n, C))
-    v1 = (speed[:, None] * rng.uniform(0.7, 1.3, (n, C)))[..., None] * np.stack([np.cos(turn), np.sin(turn)], axis=-1)
+    pos, heading, u_node, speed, p1, v1, dur = _random_terminals(rng, n, C, 0.3)
     got = _end_samples_feasible(pos, speed, u_node, p1, v1, dur, np.ones((n, C), bool), CFG)
     assert 0.1 < got.mean() < 0.9
     A, B, kmax = CFG.max_longitudinal_acceleration, CFG.max_lateral_acceleration, CFG.max_curvature
@@ -613,21 +621,12 @@ def test_ranking_keeps_one_of_each_distinct_terminal_primitives_and_centre_lane_
     feasible candidate with a terminal (position, velocity, arrival rounded to the quantum) not
     seen before is kept exactly once; the two primitives come first; lane terminals on the lane's
     centre (offset 0) come before the offset ones."""
-    from sparq.planning import _tree_kernels
-    from sparq.planning.tree import _HASH, _QUANTUM, _layout
+    from sparq.planning.tree import _QUANTUM, _candidate_layout
     rng = np.random.default_rng(17)
-    n, na, off = 10, len(CFG.accelerations), np.asarray(CFG.lateral_offsets)
-    cs, ca, co = _layout(na, len(off))
-    C = 2 + len(cs)
-    lane_ok = rng.random((n, 3)) < 0.8
-    ok = rng.random((n, C)) < 0.8
-    ok[:, 2:] &= lane_ok[:, cs]
-    p1 = rng.integers(0, 4, (n, C, 2)) * 0.5
-    v1 = rng.integers(0, 2, (n, C, 2)) * 0.25
-    dur = np.where(rng.random((n, C)) < 0.8, 2.5, 1.5)
-    u = rng.random((n, na + 3 + 3 * na))
-    rank, kept = _tree_kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, off, cs, ca, co, 1.0 / _QUANTUM, _HASH)
-    centre = np.concatenate([[True, True], off[co] == 0.0])
+    n = 10
+    C, u, lane_ok, ok, p1, v1, dur, rank, kept = _random_ranking(rng, n, CFG.lateral_offsets, 0.8, None, 4)
+    layout = _candidate_layout(CFG.accelerations, CFG.lateral_offsets)
+    centre = np.concatenate([[True, True], layout.offsets[layout.offset_of] == 0.0])
     for i in range(n):
         terminal = {c: tuple(np.rint(np.r_[p1[i, c], v1[i, c], dur[i, c]] / _QUANTUM).astype(int))
                     for c in np.flatnonzero(ok[i])}
@@ -677,14 +676,12 @@ def test_compiled_chain_look_ups_equal_the_chain_batch():
         k = rng.integers(0, len(b.chains), 500)
         s = rng.uniform(-30.0, 1.1 * b.length.max(), 500)
         s[:5] = [0.0, b.length[k[1]], -1e-12, b.length[k[3]] + 1e-9, 1.0]
-        xy, tan = K.chain_interpolate_tangent(b.xy, b.seg_dir, b.vertex_tangent, b.cum, b.first, b.last,
-                                              b.length, b.shift, k, s)
+        xy, tan = K.chain_interpolate_tangent(b.arrays(), k, s)
         want_xy, want_tan = b.interpolate_tangent(k, s)
         np.testing.assert_array_equal(xy, want_xy)
         np.testing.assert_array_equal(tan, want_tan)
         pts = xy + rng.normal(0.0, 3.0, xy.shape)
-        for got, want in zip(K.chain_project(b.xy, b.seg_dir, b.cum, b.first, b.last, b.shift, k, pts),
-                             b.project(k, pts)):
+        for got, want in zip(K.chain_project(b.arrays(), k, pts), b.project(k, pts)):
             np.testing.assert_array_equal(got, want)
 
 

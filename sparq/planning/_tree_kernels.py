@@ -20,6 +20,7 @@ the numpy definition it replaces.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -32,6 +33,66 @@ from sparq.scene.kernels import wrap_angle_at
 # which lane of a node (current / left / right) a lane target follows.
 KIND_PADDING, KIND_LANE, KIND_CONSTANT_SPEED, KIND_COMFORT_STOP = -1, 0, 1, 2
 SLOT_NONE, SLOT_CURRENT, SLOT_LEFT, SLOT_RIGHT = -1, 0, 1, 2
+
+
+class EdgeLimits(NamedTuple):
+    """The stage duration ``tau`` and the limits an edge must keep (``conf/planner/tree.yaml``;
+    built by :meth:`sparq.planning.tree.TreeConfig.edge_limits`)."""
+
+    tau: float
+    min_speed: float
+    max_lon: float
+    max_lat: float
+    kmax: float
+    curvature_min_speed: float
+    curvature_min_speed_sq: float
+    heading_tol: float
+
+
+class CandidateLayout(NamedTuple):
+    """Lane slot, acceleration index and offset index of each lane terminal, and the lateral
+    offsets and accelerations they index (built by :func:`sparq.planning.tree._candidate_layout`)."""
+
+    slot_of: np.ndarray
+    accel_of: np.ndarray
+    offset_of: np.ndarray
+    offsets: np.ndarray
+    accels: np.ndarray
+
+
+class ChainArrays(NamedTuple):
+    """Lane chains laid end to end (built by :meth:`sparq.planning.lanegraph.ChainBatch.arrays`):
+    vertices, unit segment directions, vertex tangents and global arc lengths; each chain's first
+    and last vertex, length and arc-length shift; each chain lane's start arc length and id, and
+    each chain's first and last lane entry."""
+
+    xy: np.ndarray
+    seg_dir: np.ndarray
+    vertex_tangent: np.ndarray
+    cum: np.ndarray
+    first: np.ndarray
+    last: np.ndarray
+    length: np.ndarray
+    shift: np.ndarray
+    lane_start: np.ndarray
+    lane_ids: np.ndarray
+    lane_first: np.ndarray
+    lane_last: np.ndarray
+
+
+class LaneTables(NamedTuple):
+    """A map's lane tables as :func:`lane_lookup` reads them (built by
+    :meth:`sparq.planning.lanegraph.LaneGraph.lookup_tables`): the lane of each centerline vertex,
+    each lane's first and last vertex, the vertices, the heading of the segment from each vertex
+    to the next, each vertex's arc length on its lane, and each lane's width."""
+
+    vertex_lane: np.ndarray
+    lane_first: np.ndarray
+    lane_last: np.ndarray
+    xy: np.ndarray
+    seg_heading: np.ndarray
+    vertex_s: np.ndarray
+    lane_width: np.ndarray
 
 
 @njit(cache=True, error_model="numpy")
@@ -56,8 +117,7 @@ def hermite_coefficients(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.
 @njit(cache=True, error_model="numpy")
 def edge_samples(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, p0: np.ndarray, p1: np.ndarray,
                  v1: np.ndarray, dur_raw: np.ndarray, dur: np.ndarray, t: np.ndarray,
-                 cos_h0: np.ndarray, sin_h0: np.ndarray, min_speed: float, max_lon: float,
-                 max_lat: float, kmax: float, curvature_min_speed: float, heading_tol: float):
+                 cos_h0: np.ndarray, sin_h0: np.ndarray, limits: EdgeLimits):
     """Samples and feasibility of Hermite edges from their polynomial values (see
     :func:`sparq.planning.tree.hermite_edges` for the rules).
 
@@ -68,6 +128,8 @@ def edge_samples(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, p0: np.ndarr
     of the next three arrays), the operands of that bound: the heading change of every step is
     ``arctan2(turn_y, turn_x)`` and must be at most ``turn_limit`` (``inf`` where the step
     touches no slow sample)."""
+    min_speed, max_lon, max_lat, kmax = limits.min_speed, limits.max_lon, limits.max_lat, limits.kmax
+    curvature_min_speed, heading_tol = limits.curvature_min_speed, limits.heading_tol
     E = p0.shape[0]
     n = t.shape[0]
     samples = np.empty((E, n, 6))
@@ -232,11 +294,12 @@ def gather_stage(traj: np.ndarray, samples: np.ndarray, rows: np.ndarray, start:
 
 
 @njit(cache=True, error_model="numpy")
-def chain_project(xy: np.ndarray, seg_dir: np.ndarray, cum: np.ndarray, first: np.ndarray,
-                  last: np.ndarray, shift: np.ndarray, k: np.ndarray, pts: np.ndarray):
+def chain_project(chains: ChainArrays, k: np.ndarray, pts: np.ndarray):
     """Arc length and signed lateral offset of ``pts [M, 2]`` on chains ``k [M]``: the same
     values as :meth:`ChainBatch.project` (nearest vertex, then the foot point on its two
     adjacent segments)."""
+    xy, seg_dir, cum, first, last, shift = (chains.xy, chains.seg_dir, chains.cum, chains.first, chains.last,
+                                            chains.shift)
     M = k.shape[0]
     s_out = np.empty(M)
     d_out = np.empty(M)
@@ -280,26 +343,24 @@ def _bisect_right(a: np.ndarray, x: float) -> int:
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _chain_segment(cum: np.ndarray, first: np.ndarray, last: np.ndarray, length: np.ndarray,
-                   shift: np.ndarray, c: int, s: float) -> int:
+def _chain_segment(chains: ChainArrays, c: int, s: float) -> int:
     """Segment of chain ``c`` under arc length ``s`` (clamped to the chain)."""
-    q = min(max(s, 0.0), length[c]) + shift[c]
-    seg = _bisect_right(cum, q) - 1
-    return min(max(seg, first[c]), last[c] - 1)
+    q = min(max(s, 0.0), chains.length[c]) + chains.shift[c]
+    seg = _bisect_right(chains.cum, q) - 1
+    return min(max(seg, chains.first[c]), chains.last[c] - 1)
 
 
 @njit(cache=True, error_model="numpy")
-def chain_interpolate_tangent(xy: np.ndarray, seg_dir: np.ndarray, vertex_tangent: np.ndarray,
-                              cum: np.ndarray, first: np.ndarray, last: np.ndarray,
-                              length: np.ndarray, shift: np.ndarray, k: np.ndarray, s: np.ndarray):
+def chain_interpolate_tangent(chains: ChainArrays, k: np.ndarray, s: np.ndarray):
     """Points and unit tangents ``[M, 2]`` at arc lengths ``s [M]`` on chains ``k [M]``: the
     same values as :meth:`ChainBatch.interpolate_tangent`."""
+    xy, seg_dir, vertex_tangent, cum, shift = chains.xy, chains.seg_dir, chains.vertex_tangent, chains.cum, chains.shift
     M = k.shape[0]
     out_xy = np.empty((M, 2))
     out_tan = np.empty((M, 2))
     for i in range(M):
         c = k[i]
-        seg = _chain_segment(cum, first, last, length, shift, c, s[i])
+        seg = _chain_segment(chains, c, s[i])
         along = s[i] + shift[c] - cum[seg]  # unclamped: extrapolates at the ends
         out_xy[i, 0] = xy[seg, 0] + along * seg_dir[seg, 0]
         out_xy[i, 1] = xy[seg, 1] + along * seg_dir[seg, 1]
@@ -313,14 +374,14 @@ def chain_interpolate_tangent(xy: np.ndarray, seg_dir: np.ndarray, vertex_tangen
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _locate(lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.ndarray,
-            lane_last: np.ndarray, length: np.ndarray, shift: np.ndarray, c: int, s: float):
+def _locate(chains: ChainArrays, c: int, s: float):
     """Lane under arc length ``s`` of chain ``c``, the arc length within it, and whether ``s``
     lies on the chain."""
+    length, shift, lane_start = chains.length, chains.shift, chains.lane_start
     q = min(max(s, 0.0), length[c]) + shift[c]
     j = _bisect_right(lane_start, q) - 1
-    j = min(max(j, lane_first[c]), lane_last[c])
-    return lane_ids[j], s + shift[c] - lane_start[j], (s >= 0.0) and (s <= length[c])
+    j = min(max(j, chains.lane_first[c]), chains.lane_last[c])
+    return chains.lane_ids[j], s + shift[c] - lane_start[j], (s >= 0.0) and (s <= length[c])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -331,15 +392,15 @@ def _locate(lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.ndarray
 def candidate_terminals(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, ds: np.ndarray,
                         v_end: np.ndarray, arrival: np.ndarray, has: np.ndarray, lane_ok: np.ndarray,
                         d_lane: np.ndarray, centre: np.ndarray, tangent: np.ndarray,
-                        offsets: np.ndarray, slot_of: np.ndarray, accel_of: np.ndarray,
-                        offset_of: np.ndarray, tau: float):
+                        layout: CandidateLayout, tau: float):
     """Terminal position, velocity and arrival time ``[n, C]`` of every candidate of every
     node, and whether it exists (lane terminals need their lane).
 
     Candidate 0 is the constant-speed primitive, 1 the comfortable stop (``ds``, ``v_end``,
     ``arrival`` column ``Na``; along the node's lane keeping its offset where it has one), then
-    the lane terminals in the layout ``slot_of, accel_of, offset_of``. ``centre`` and
-    ``tangent [n, 3, Na + 1, 2]`` are the chain points and unit tangents at ``s + ds``."""
+    the lane terminals in the ``layout``. ``centre`` and ``tangent [n, 3, Na + 1, 2]`` are the
+    chain points and unit tangents at ``s + ds``."""
+    slot_of, accel_of, offset_of, offsets = layout.slot_of, layout.accel_of, layout.offset_of, layout.offsets
     n = pos.shape[0]
     L = slot_of.shape[0]
     na = ds.shape[1] - 1
@@ -388,8 +449,7 @@ def candidate_terminals(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, 
 
 @njit(cache=True, error_model="numpy")
 def end_samples_feasible(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray, p1: np.ndarray,
-                         v1: np.ndarray, dur: np.ndarray, valid: np.ndarray, tau: float,
-                         max_lon: float, max_lat: float, kmax: float, curvature_min_speed_sq: float):
+                         v1: np.ndarray, dur: np.ndarray, valid: np.ndarray, limits: EdgeLimits):
     """Whether the existing candidates pass the limits at the first sample (t = 0) of their
     edge and, for edges that run the whole stage, at the last one (the values
     :func:`edge_samples` computes there).
@@ -398,6 +458,8 @@ def end_samples_feasible(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray,
     ``cross^2 <= kmax^2 v1sq^3`` (numpy's power differs from a loop's in the last bit). The
     candidates it applies to are returned as flat indices ``pending`` into ``[n, C]`` with
     their ``cross^2`` and ``v1sq``; they count as feasible in ``ok`` until then."""
+    tau, max_lon, max_lat, kmax = limits.tau, limits.max_lon, limits.max_lat, limits.kmax
+    curvature_min_speed_sq = limits.curvature_min_speed_sq
     n, C = dur.shape
     ok = np.zeros((n, C), np.bool_)
     pending = np.empty(n * C, np.int64)
@@ -453,8 +515,7 @@ def _rank_of(values: np.ndarray, i: int) -> int:
 
 @njit(cache=True, error_model="numpy")
 def rank_candidates(u: np.ndarray, lane_ok: np.ndarray, ok: np.ndarray, p1: np.ndarray,
-                    v1: np.ndarray, dur: np.ndarray, offsets: np.ndarray, slot_of: np.ndarray,
-                    accel_of: np.ndarray, offset_of: np.ndarray, inv_quantum: float,
+                    v1: np.ndarray, dur: np.ndarray, layout: CandidateLayout, inv_quantum: float,
                     hash_weights: np.ndarray):
     """Ranking of the candidates of every node (see :func:`sparq.planning.tree._expand`):
     ``rank [n, C]`` (candidate indices, best first) and the number of candidates kept per
@@ -464,6 +525,7 @@ def rank_candidates(u: np.ndarray, lane_ok: np.ndarray, ok: np.ndarray, p1: np.n
     the random numbers ``u [n, Na + 3 + 3 Na]`` (accelerations, lanes, offset rotations).
     Duplicates (the same terminal position, velocity and arrival time, rounded to
     ``1 / inv_quantum``, folded into one integer with ``hash_weights``) keep the best key."""
+    slot_of, accel_of, offset_of, offsets = layout.slot_of, layout.accel_of, layout.offset_of, layout.offsets
     n, C = ok.shape
     na, no = accel_of.shape[0] // (3 * offsets.shape[0]), offsets.shape[0]
     others = 0
@@ -595,16 +657,15 @@ def choose(feasible: np.ndarray, row_of: np.ndarray, rank: np.ndarray, max_child
 
 @njit(cache=True, error_model="numpy")
 def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: np.ndarray,
-                      slot_of: np.ndarray, accel_of: np.ndarray, offset_of: np.ndarray,
-                      offsets: np.ndarray, accels: np.ndarray, comfortable_deceleration: float,
-                      chain: np.ndarray, st: np.ndarray, lane_width: np.ndarray,
-                      lane_start: np.ndarray, lane_ids: np.ndarray, lane_first: np.ndarray,
-                      lane_last: np.ndarray, length: np.ndarray, shift: np.ndarray):
+                      layout: CandidateLayout, comfortable_deceleration: float, chain: np.ndarray,
+                      st: np.ndarray, lane_width: np.ndarray, chains: ChainArrays):
     """Per kept child ``[M]`` (node ``pn``, candidate ``pc``): kind (``KIND_*``), lane slot
     (``SLOT_*``), lateral offset (nan: none), target acceleration,
     the lane under the terminal (-1 none) and the lane, arc length and offset the child node
     is known to lie on (lane -1: to be looked up). ``st [n, 3, Na + 1]`` are the chain arc
     lengths of the terminals (chains ``chain [n, 3]``)."""
+    slot_of, accel_of, offset_of = layout.slot_of, layout.accel_of, layout.offset_of
+    offsets, accels = layout.offsets, layout.accels
     M = pn.shape[0]
     na = st.shape[2] - 1
     kind = np.empty(M, np.int8)
@@ -631,8 +692,7 @@ def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: n
         node_d[m] = 0.0 if math.isnan(offset[m]) else offset[m]
         if slot[m] < 0:
             continue
-        lane, s_lane, inside = _locate(lane_start, lane_ids, lane_first, lane_last, length, shift,
-                                       chain[i, slot[m]], st[i, slot[m], col])
+        lane, s_lane, inside = _locate(chains, chain[i, slot[m]], st[i, slot[m], col])
         t_lane[m] = lane
         # A terminal within half a lane width of its lane's centerline lies on that lane.
         if inside and abs(offset[m]) <= lane_width[lane] / 2:
@@ -646,14 +706,14 @@ def children_metadata(pn: np.ndarray, pc: np.ndarray, has: np.ndarray, d_lane: n
 
 
 @njit(cache=True, error_model="numpy")
-def lane_lookup(pts: np.ndarray, headings: np.ndarray, vi: np.ndarray, vertex_lane: np.ndarray,
-                lane_first: np.ndarray, lane_last: np.ndarray, xy: np.ndarray, seg_heading: np.ndarray,
-                vertex_s: np.ndarray, lane_width: np.ndarray, max_offset: float,
+def lane_lookup(pts: np.ndarray, headings: np.ndarray, vi: np.ndarray, tables: LaneTables, max_offset: float,
                 max_heading_error: float, heading_weight: float):
     """Best lane, arc length and signed offset ``[M]`` of points with headings (-1 / nan where
     none): the same values as :meth:`sparq.scene.geometry.LaneIndex.lookup` (foot point inside
     the lane) given the same nearest vertices ``vi [M, k]``. ``max_offset`` nan: half the lane
-    width. ``seg_heading [V]``: heading of the segment from each vertex to the next."""
+    width."""
+    vertex_lane, lane_first, lane_last, xy = tables.vertex_lane, tables.lane_first, tables.lane_last, tables.xy
+    seg_heading, vertex_s, lane_width = tables.seg_heading, tables.vertex_s, tables.lane_width
     M, k = vi.shape
     lane = np.full(M, -1, np.int64)
     s_out = np.full(M, np.nan)

@@ -19,6 +19,7 @@ depth), else the smallest distance of a corner of either box to the other box.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -27,6 +28,46 @@ from sparq.scene.kernels import wrap_angle_at
 
 # pair states after a range of steps
 NO_CONTACT, CONTACT, REAR_END = 0, 1, 2
+
+
+class EgoBoxes(NamedTuple):
+    """The plans' footprints ``[N, T]`` (centres ``xy [N, T, 2]``, heading and its cosine and
+    sine, half length and width) and their shared prefix: plans of group ``g`` share steps
+    ``[0, split)`` with plan ``reps[g]`` (built by :meth:`sparq.planning.rules.EgoFootprints.boxes`)."""
+
+    xy: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
+    heading: np.ndarray
+    half_length: float
+    half_width: float
+    split: int
+    group: np.ndarray
+    reps: np.ndarray
+
+
+class AgentBoxes(NamedTuple):
+    """The agents' predicted boxes ``[S, T]`` (likewise), their half dims ``[S]`` and ``reach [S]``,
+    both boxes' circumradii summed."""
+
+    xy: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
+    heading: np.ndarray
+    half_length: np.ndarray
+    half_width: np.ndarray
+    reach: np.ndarray
+
+
+class CollisionSettings(NamedTuple):
+    """``clip``, the pruning ``slack`` and the first-contact (rear-end) rule
+    (``conf/planner/rules.yaml``)."""
+
+    clip: float
+    slack: float
+    ignore_rear_end: bool
+    rear_diff: float
+    rear_lateral: float
 
 
 @njit(cache=True, inline="always")
@@ -66,13 +107,17 @@ def _relative_distance(ex: float, ey: float, c: float, s: float, ax: float, ay: 
 
 
 @njit(cache=True)
-def _steps(p: int, t0: int, t1: int, a: int, best: float, state: int, logic: bool,
-           exy, ecos, esin, ehead, hl: float, hw: float, axy, acos, asin, ahead, ql: float, qw: float,
-           reach: float, clip: float, slack: float, rear_diff: float, rear_lateral: float, lb):
-    """Continue pair (plan ``p``, agent ``a``) over steps ``[t0, t1)`` from (``best``, ``state``);
-    ``logic``: the first-contact (rear-end) rule applies: a first contact with the agent's centre
-    behind the ego's rear edge, within ``rear_lateral`` of the ego's axis and heading within
-    ``rear_diff`` of the ego's ends the pair. Returns the new (best, state)."""
+def _steps(p: int, t0: int, t1: int, a: int, best: float, state: int, ego: EgoBoxes, agents: AgentBoxes,
+           cfg: CollisionSettings, lb: np.ndarray):
+    """Continue pair (plan ``p``, agent ``a``) over steps ``[t0, t1)`` from (``best``, ``state``).
+    With ``cfg.ignore_rear_end`` the first-contact (rear-end) rule applies: a first contact with
+    the agent's centre behind the ego's rear edge, within ``rear_lateral`` of the ego's axis and
+    heading within ``rear_diff`` of the ego's ends the pair. Returns the new (best, state)."""
+    exy, ecos, esin, ehead, hl, hw = ego.xy, ego.cos, ego.sin, ego.heading, ego.half_length, ego.half_width
+    axy, acos, asin, ahead = agents.xy, agents.cos, agents.sin, agents.heading
+    ql, qw, reach = agents.half_length[a], agents.half_width[a], agents.reach[a]
+    logic, clip, slack = cfg.ignore_rear_end, cfg.clip, cfg.slack
+    rear_diff, rear_lateral = cfg.rear_diff, cfg.rear_lateral
     if state == REAR_END or t1 <= t0:
         return best, state
     # lower bounds of every step, and the first possible contact
@@ -126,31 +171,22 @@ def _steps(p: int, t0: int, t1: int, a: int, best: float, state: int, logic: boo
 
 
 @njit(cache=True)
-def collision_pairs(exy: np.ndarray, ecos: np.ndarray, esin: np.ndarray, ehead: np.ndarray, hl: float, hw: float,
-                    split: int, group: np.ndarray, reps: np.ndarray,
-                    axy: np.ndarray, acos: np.ndarray, asin: np.ndarray, ahead: np.ndarray,
-                    ql: np.ndarray, qw: np.ndarray, reach: np.ndarray,
-                    clip: float, slack: float, ignore_rear_end: bool, rear_diff: float,
-                    rear_lateral: float) -> np.ndarray:
-    """``[N, S]`` unclipped collision robustness (``inf``: at least ``clip``) of plans ``exy
-    [N, T, 2]`` (cos, sin, heading ``[N, T]``; plans of group ``g`` share steps ``[0, split)``
-    with plan ``reps[g]``) against agents ``axy [S, T, 2]`` (likewise; half dims ``ql, qw``,
-    ``reach`` = both circumradii)."""
-    N, T = exy.shape[0], exy.shape[1]
-    S, G = axy.shape[0], reps.shape[0]
+def collision_pairs(ego: EgoBoxes, agents: AgentBoxes, cfg: CollisionSettings) -> np.ndarray:
+    """``[N, S]`` unclipped collision robustness (``inf``: at least ``cfg.clip``) of the plans
+    ``ego`` against the agents ``agents``."""
+    N, T = ego.xy.shape[0], ego.xy.shape[1]
+    S, G = agents.xy.shape[0], ego.reps.shape[0]
     out = np.empty((N, S))
     lb = np.empty(T)
     g_best = np.empty(G)
     g_state = np.empty(G, np.int64)
     for a in range(S):
         for g in range(G):
-            b, st = _steps(reps[g], 0, split, a, math.inf, NO_CONTACT, ignore_rear_end, exy, ecos, esin, ehead,
-                           hl, hw, axy, acos, asin, ahead, ql[a], qw[a], reach[a], clip, slack, rear_diff, rear_lateral, lb)
+            b, st = _steps(ego.reps[g], 0, ego.split, a, math.inf, NO_CONTACT, ego, agents, cfg, lb)
             g_best[g], g_state[g] = b, st
         for n in range(N):
-            g = group[n]
-            b, st = _steps(n, split, T, a, g_best[g], g_state[g], ignore_rear_end, exy, ecos, esin, ehead,
-                           hl, hw, axy, acos, asin, ahead, ql[a], qw[a], reach[a], clip, slack, rear_diff, rear_lateral, lb)
+            g = ego.group[n]
+            b, st = _steps(n, ego.split, T, a, g_best[g], g_state[g], ego, agents, cfg, lb)
             out[n, a] = b
     return out
 

@@ -27,7 +27,7 @@ from functools import cached_property
 import numpy as np
 from numba import njit
 
-from sparq.planning._tree_kernels import lane_lookup
+from sparq.planning._tree_kernels import ChainArrays, LaneTables, lane_lookup
 from sparq.scene.geometry import LaneIndex, MapWeakRef
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
@@ -157,13 +157,12 @@ class LaneGraph(MapWeakRef):
         index = self.index
         return np.asarray(index.tree.query(points, k=index.k)[1], np.int64).reshape(len(points), -1)
 
-    def lookup_tables(self) -> tuple:
+    def lookup_tables(self) -> LaneTables:
         """The map's lane tables as the compiled lane look-up
-        (``sparq.planning._tree_kernels.lane_lookup``) takes them after the points, headings and
-        nearest vertices."""
+        (``sparq.planning._tree_kernels.lane_lookup``) takes them."""
         index, m = self.index, self.map
-        return (index.vertex_lane, index.lane_first, index.lane_last, m.lane_xy, self.segment_heading,
-                index.vertex_s, m.lane_width)
+        return LaneTables(index.vertex_lane, index.lane_first, index.lane_last, m.lane_xy, self.segment_heading,
+                          index.vertex_s, m.lane_width)
 
     def match(self, points: np.ndarray, headings: np.ndarray, max_offset: float, max_heading_error: float,
               heading_weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -177,7 +176,7 @@ class LaneGraph(MapWeakRef):
             raise ValueError(f"points: {int((~np.isfinite(pts).all(axis=1)).sum())} of {len(pts)} are not finite")
         if len(pts) == 0:
             return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
-        return lane_lookup(pts, hdg, self.nearest_vertices(pts), *self.lookup_tables(), float(max_offset),
+        return lane_lookup(pts, hdg, self.nearest_vertices(pts), self.lookup_tables(), float(max_offset),
                            float(max_heading_error), float(heading_weight))
 
     def next_lane(self, lane: int, route: tuple[int, ...] = ()) -> int:
@@ -240,6 +239,11 @@ class ChainBatch:
         nl = np.array([len(c.lanes) for c in chains], np.int64)
         self.lane_first = np.concatenate([[0], np.cumsum(nl)[:-1]]).astype(np.int64)
         self.lane_last = self.lane_first + nl - 1
+
+    def arrays(self) -> ChainArrays:
+        """The chains as the compiled kernels take them."""
+        return ChainArrays(self.xy, self.seg_dir, self.vertex_tangent, self.cum, self.first, self.last, self.length,
+                           self.shift, self.lane_start, self.lane_ids, self.lane_first, self.lane_last)
 
     def interpolate_tangent(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``[..., 2]`` and unit tangents ``[..., 2]`` at arc length ``s`` on chains ``k``

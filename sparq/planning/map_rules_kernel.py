@@ -10,27 +10,50 @@ are those of the numpy code they replace, in the same order of operations.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from sparq.scene.kernels import bilinear_at, nearest_segments, wrap_angle_at
+from sparq.scene.kernels import MarginRaster, SegmentGrid, bilinear_at, nearest_segments, wrap_angle_at
+
+
+class RouteArrays(NamedTuple):
+    """The route as the map-rule terms read it (built by
+    :meth:`sparq.planning.rules.RouteFrame.arrays`): its segment grid, the arc length of each
+    vertex, each segment's length, the vertex headings, each segment's heading change, and the
+    start arc length and speed limit of each route lane."""
+
+    grid: SegmentGrid
+    cum: np.ndarray
+    seg_ds: np.ndarray
+    vertex_heading: np.ndarray
+    seg_dheading: np.ndarray
+    lane_start_s: np.ndarray
+    lane_limit: np.ndarray
+
+
+class TermSettings(NamedTuple):
+    """The ego's box and the thresholds of the per-step terms (``conf/planner/rules.yaml``)."""
+
+    length: float
+    width: float
+    speed_tolerance: float
+    centerline_tolerance: float
+    alignment_tolerance: float
+    alignment_min_speed: float
 
 
 @njit(cache=True)
-def state_terms(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray,
-                ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray, gx0: float, gy0: float, cell: float,
-                gnx: int, gny: int, gstart: np.ndarray, gitems: np.ndarray,
-                cum: np.ndarray, seg_ds: np.ndarray, vertex_heading: np.ndarray, seg_dheading: np.ndarray,
-                lane_start_s: np.ndarray, lane_limit: np.ndarray,
-                padded: np.ndarray, ox: float, oy: float, res: float, rnx: int, rny: int, outside_margin: float,
-                length: float, width: float, speed_tolerance: float, centerline_tolerance: float,
-                alignment_tolerance: float, alignment_min_speed: float):
+def state_terms(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.ndarray, route: RouteArrays,
+                raster: MarginRaster, cfg: TermSettings):
     """``(s, route heading, limit [M], terms [4, M])`` of states ``x, y, heading, speed [M]``:
     terms offroad, speed_limit, route_centerline_distance, route_alignment (``inf`` where the
     state is not faster than ``alignment_min_speed``)."""
+    cum, seg_ds, vertex_heading, seg_dheading = route.cum, route.seg_ds, route.vertex_heading, route.seg_dheading
+    lane_start_s, lane_limit, length, width = route.lane_start_s, route.lane_limit, cfg.length, cfg.width
     M = x.shape[0]
-    seg, t, d = nearest_segments(x, y, ax, ay, bx, by, gx0, gy0, cell, gnx, gny, gstart, gitems)
+    seg, t, d = nearest_segments(x, y, route.grid)
     s = np.empty(M)
     rh = np.empty(M)
     limit = np.empty(M)
@@ -51,12 +74,12 @@ def state_terms(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speed: np.nda
         for q in range(4):
             px = x[m] + (c * lx[q] - sn * ly[q])
             py = y[m] + (sn * lx[q] + c * ly[q])
-            margin = min(margin, bilinear_at(padded, ox, oy, res, rnx, rny, px, py, outside_margin))
+            margin = min(margin, bilinear_at(raster, px, py))
         terms[0, m] = margin
-        terms[1, m] = limit[m] + speed_tolerance - speed[m]
-        terms[2, m] = centerline_tolerance - abs(d[m])
-        if speed[m] > alignment_min_speed:
-            terms[3, m] = alignment_tolerance - abs(wrap_angle_at(heading[m] - rh[m]))
+        terms[1, m] = limit[m] + cfg.speed_tolerance - speed[m]
+        terms[2, m] = cfg.centerline_tolerance - abs(d[m])
+        if speed[m] > cfg.alignment_min_speed:
+            terms[3, m] = cfg.alignment_tolerance - abs(wrap_angle_at(heading[m] - rh[m]))
         else:
             terms[3, m] = math.inf
     return s, rh, limit, terms

@@ -65,8 +65,8 @@ import numpy as np
 from omegaconf import DictConfig
 
 from sparq.config import ConfigError, read_config, require
-from sparq.planning.collision_kernel import box_distances, collision_pairs
-from sparq.planning.map_rules_kernel import state_terms, worst_over_steps
+from sparq.planning.collision_kernel import AgentBoxes, CollisionSettings, EgoBoxes, box_distances, collision_pairs
+from sparq.planning.map_rules_kernel import RouteArrays, TermSettings, state_terms, worst_over_steps
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans, check_finite
 from sparq.scene.geometry import DrivableArea, PolylineIndex, route_polyline
 from sparq.scene.model import LENGTH, LIGHT_RED, LIGHT_YELLOW, WIDTH, MapData, Scene, last_valid_step, wrap_angle
@@ -321,6 +321,11 @@ class EgoFootprints:
                    half_width=0.5 * float(width), step_lo=lo, step_hi=hi, split=split, group=group,
                    reps=reps.astype(np.int64))
 
+    def boxes(self) -> EgoBoxes:
+        """The footprints as the compiled pair loop takes them."""
+        return EgoBoxes(self.xy, self.cos, self.sin, self.heading, self.half_length, self.half_width, self.split,
+                        self.group, self.reps)
+
     @property
     def num_plans(self) -> int:
         return self.xy.shape[0]
@@ -384,12 +389,11 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
     if len(agents) == 0:
         return out
     fut = futures[agents]
-    value = collision_pairs(ego.xy, ego.cos, ego.sin, ego.heading, ego.half_length, ego.half_width,
-                            ego.split, ego.group, ego.reps,
-                            np.ascontiguousarray(fut[..., :2]), np.cos(fut[..., 2]), np.sin(fut[..., 2]),
-                            np.ascontiguousarray(fut[..., 2]), 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1],
-                            reach[agents], float(clip), float(cfg.prune_slack), bool(cfg.ignore_rear_end),
-                            float(cfg.rear_end_max_heading_diff), float(cfg.rear_end_max_lateral_offset))
+    boxes = AgentBoxes(np.ascontiguousarray(fut[..., :2]), np.cos(fut[..., 2]), np.sin(fut[..., 2]),
+                       np.ascontiguousarray(fut[..., 2]), 0.5 * sizes[agents, 0], 0.5 * sizes[agents, 1], reach[agents])
+    settings = CollisionSettings(float(clip), float(cfg.prune_slack), bool(cfg.ignore_rear_end),
+                                 float(cfg.rear_end_max_heading_diff), float(cfg.rear_end_max_lateral_offset))
+    value = collision_pairs(ego.boxes(), boxes, settings)
     out[:, agents] = np.clip(value, -clip, clip)  # inf (nothing within reach) -> clip
     return out
 
@@ -446,6 +450,11 @@ class RouteFrame:
                    speed_limit=np.asarray(m.lane_speed_limit)[route],
                    index=PolylineIndex(poly, cell=cfg.projection_cell),
                    seg_ds=np.diff(cum), seg_dheading=wrap_angle(np.diff(vh)))
+
+    def arrays(self) -> RouteArrays:
+        """The route as the compiled map-rule terms take it."""
+        return RouteArrays(self.index.grid, self.cum, self.seg_ds, self.vertex_heading, self.seg_dheading,
+                           self.lane_start_s, np.asarray(self.speed_limit, np.float64))
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length, signed lateral offset (left positive) and route heading of points ``[..., 2]``."""
@@ -585,12 +594,11 @@ class MapRules:
         xy, heading, speed = states[:, PX:PY + 1], states[:, PHEADING], states[:, PSPEED]
         # route projection, speed limit and the per-step terms of each state, then the worst
         # step of each plan (compiled: sparq.planning.map_rules_kernel)
-        ix = rf.index
         s, rh, limit, terms = state_terms(
             np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), np.ascontiguousarray(heading),
-            np.ascontiguousarray(speed), *ix.grid_args(), rf.cum, rf.seg_ds, rf.vertex_heading, rf.seg_dheading,
-            rf.lane_start_s, np.asarray(rf.speed_limit, np.float64), *area.raster_args(), length, width,
-            cfg.speed_tolerance, cfg.centerline_tolerance, cfg.alignment_tolerance, cfg.alignment_min_speed)
+            np.ascontiguousarray(speed), rf.arrays(), area.raster,
+            TermSettings(length, width, float(cfg.speed_tolerance), float(cfg.centerline_tolerance),
+                         float(cfg.alignment_tolerance), float(cfg.alignment_min_speed)))
         worst = worst_over_steps(terms, index)  # [4, N] over the steps 1..T
         rho[:, OFFROAD - 1] = worst[0]
         rho[:, SPEED_LIMIT - 1] = worst[1]

@@ -95,7 +95,7 @@ from sparq.config import read_config, require
 from sparq.planning import _tree_kernels as _kernels
 from sparq.planning._tree_kernels import (
     KIND_COMFORT_STOP, KIND_CONSTANT_SPEED, KIND_LANE, KIND_PADDING, SLOT_CURRENT, SLOT_LEFT, SLOT_NONE,
-    SLOT_RIGHT,
+    SLOT_RIGHT, CandidateLayout, ChainArrays, EdgeLimits,
 )
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PLAN_DIM, PSPEED, PX, PY, Plans
@@ -187,6 +187,13 @@ class TreeConfig:
     @property
     def horizon_steps(self) -> int:
         return self.steps_per_stage * int(self.num_stages)
+
+    def edge_limits(self) -> EdgeLimits:
+        """The stage duration and edge limits as the compiled kernels take them."""
+        return EdgeLimits(float(self.stage_duration), float(self.min_speed), float(self.max_longitudinal_acceleration),
+                          float(self.max_lateral_acceleration), float(self.max_curvature),
+                          float(self.curvature_min_speed), float(self.curvature_min_speed) ** 2,
+                          float(self.heading_step_tolerance))
 
 
 @dataclass(frozen=True, eq=False)
@@ -290,9 +297,7 @@ def hermite_edges(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray
     m_pos, m_vel, m_acc = _power_matrices(K, float(cfg.dt))
     samples, ux, uy, feasible, slow_rows, turn_y, turn_x, turn_limit = _kernels.edge_samples(
         coef @ m_pos, coef[:, 1:] @ m_vel, coef[:, 2:] @ m_acc, p0, p1, v1, dur_raw, dur,
-        _sample_times(K, float(cfg.dt)), np.cos(h0), np.sin(h0), float(cfg.min_speed),
-        float(cfg.max_longitudinal_acceleration), float(cfg.max_lateral_acceleration),
-        float(cfg.max_curvature), float(cfg.curvature_min_speed), float(cfg.heading_step_tolerance))
+        _sample_times(K, float(cfg.dt)), np.cos(h0), np.sin(h0), cfg.edge_limits())
     np.arctan2(uy, ux, out=samples[..., PHEADING])
     if len(slow_rows):
         feasible[slow_rows] &= np.all(np.arctan2(turn_y, turn_x) <= turn_limit, axis=1)
@@ -360,14 +365,14 @@ def _node_lanes(graph: LaneGraph, pos: np.ndarray, heading: np.ndarray, cfg: Tre
         return lane, s, d
     pts, hdg = pos[ask], heading[ask]
     vi = graph.nearest_vertices(pts)
-    tables = graph.lookup_tables()
+    tables = graph.lookup_tables()  # LaneTables
     err = float(cfg.lane_max_heading_error)
-    lane[ask], s[ask], d[ask] = _kernels.lane_lookup(pts, hdg, vi, *tables, np.nan, err, _HEADING_WEIGHT)
+    lane[ask], s[ask], d[ask] = _kernels.lane_lookup(pts, hdg, vi, tables, np.nan, err, _HEADING_WEIGHT)
     miss = np.flatnonzero(lane[ask] == NO_LANE)
     if len(miss) and cfg.lane_fallback_max_offset > 0:
         rows = ask[miss]
         lane[rows], s[rows], d[rows] = _kernels.lane_lookup(
-            pts[miss], hdg[miss], vi[miss], *tables, float(cfg.lane_fallback_max_offset), err, _HEADING_WEIGHT)
+            pts[miss], hdg[miss], vi[miss], tables, float(cfg.lane_fallback_max_offset), err, _HEADING_WEIGHT)
     return lane, s, d
 
 
@@ -377,10 +382,8 @@ def _end_samples_feasible(pos: np.ndarray, speed: np.ndarray, u_node: np.ndarray
     (t = 0) and, for edges that run the whole stage, their last one: the same values
     :func:`hermite_edges` computes there, so a candidate failing this is infeasible."""
     kmax = float(cfg.max_curvature)
-    ok, pending, cross_sq, v1_sq = _kernels.end_samples_feasible(
-        pos, speed, u_node, p1, v1, dur, valid, float(cfg.stage_duration),
-        float(cfg.max_longitudinal_acceleration), float(cfg.max_lateral_acceleration), kmax,
-        float(cfg.curvature_min_speed) ** 2)
+    ok, pending, cross_sq, v1_sq = _kernels.end_samples_feasible(pos, speed, u_node, p1, v1, dur, valid,
+                                                                cfg.edge_limits())
     if len(pending):  # the curvature at the last sample, with numpy's power
         ok.ravel()[pending[~(cross_sq <= kmax * kmax * v1_sq ** 3)]] = False
     return ok
@@ -390,14 +393,14 @@ _HASH = np.array([1, 1000003, 998244353, 2654435761, 7919 * 104729], np.int64)
 
 
 @lru_cache(maxsize=16)
-def _layout(num_accels: int, num_offsets: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _candidate_layout(accels: tuple[float, ...], offsets: tuple[float, ...]) -> CandidateLayout:
     """Lane slot, acceleration index and offset index of each lane terminal, in the order
     ``[3 lanes, Na, No]`` flattened (the primitives come before them)."""
-    na, no = num_accels, num_offsets
+    na, no = len(accels), len(offsets)
     slot = np.repeat(np.arange(3), na * no)
     accel = np.tile(np.repeat(np.arange(na), no), 3)
     offset = np.tile(np.arange(no), 3 * na)
-    return slot, accel, offset
+    return CandidateLayout(slot, accel, offset, np.asarray(offsets), np.asarray(accels))
 
 
 def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: np.ndarray,
@@ -409,11 +412,10 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
     n = len(pos)
     mp = graph.map
     tau = float(cfg.stage_duration)
-    acc = np.asarray(cfg.accelerations)
-    off = np.asarray(cfg.lateral_offsets)
+    layout = _candidate_layout(tuple(cfg.accelerations), tuple(cfg.lateral_offsets))
+    acc = layout.accels
     na = len(acc)
-    cs, ca, co = _layout(na, len(off))
-    C = 2 + len(cs)  # the 2 primitives, then the lane terminals
+    C = 2 + len(layout.slot_of)  # the 2 primitives, then the lane terminals
     u_node = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # [n, 2]
     lane, s_lane, d_lane = _node_lanes(graph, pos, heading, cfg, known)
     has = lane != NO_LANE
@@ -431,32 +433,27 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
     uniq, chain = _kernels.lane_chains(lanes)  # chain [n, 3]: index of the lane's chain in the batch
     st = np.zeros((n, 3, na + 1))
     centre = tangent = np.zeros((n, 3, na + 1, 2))
-    lanes_of = _no_chains()
+    chains = _no_chains()
     if len(uniq):
-        batch = ChainBatch([graph.chain(int(ln), cfg.chain_lookahead, int(cfg.chain_max_lanes), route)
-                            for ln in uniq])
+        chains = ChainBatch([graph.chain(int(ln), cfg.chain_lookahead, int(cfg.chain_max_lanes), route)
+                             for ln in uniq]).arrays()
         s0 = np.repeat(np.where(has, s_lane, 0.0)[:, None], 3, axis=1)
         nb = lane_ok.copy()
         nb[:, SLOT_CURRENT] = False
         if nb.any():
             rows = np.nonzero(nb)[0]
-            s0[nb] = _kernels.chain_project(batch.xy, batch.seg_dir, batch.cum, batch.first, batch.last,
-                                            batch.shift, chain[nb], pos[rows])[0]
+            s0[nb] = _kernels.chain_project(chains, chain[nb], pos[rows])[0]
         st = s0[:, :, None] + ds[:, None, :]
-        centre, tangent = _kernels.chain_interpolate_tangent(
-            batch.xy, batch.seg_dir, batch.vertex_tangent, batch.cum, batch.first, batch.last, batch.length,
-            batch.shift, np.repeat(chain.ravel(), na + 1), st.ravel())
+        centre, tangent = _kernels.chain_interpolate_tangent(chains, np.repeat(chain.ravel(), na + 1), st.ravel())
         centre, tangent = centre.reshape(n, 3, na + 1, 2), tangent.reshape(n, 3, na + 1, 2)
-        lanes_of = (batch.lane_start, batch.lane_ids, batch.lane_first, batch.lane_last, batch.length,
-                    batch.shift)
     p1, v1, dur, valid = _kernels.candidate_terminals(pos, speed, u_node, ds, v_end, arrival, has, lane_ok,
-                                                      d_lane, centre, tangent, off, cs, ca, co, tau)
+                                                      d_lane, centre, tangent, layout, tau)
     # Exact checks of the first and last samples (cheap, [n, C]) rule out most infeasible
     # candidates before any edge is sampled.
     ok = _end_samples_feasible(pos, speed, u_node, p1, v1, dur, valid, cfg)
     # Ranking, duplicates (same node, terminal and arrival: the best key is kept) dropped.
     u = rng.random((n, na + 3 + 3 * na))
-    rank, kept = _kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, off, cs, ca, co, 1.0 / _QUANTUM, _HASH)
+    rank, kept = _kernels.rank_candidates(u, lane_ok, ok, p1, v1, dur, layout, 1.0 / _QUANTUM, _HASH)
 
     # Feasibility is evaluated lazily, in ranking order: a first window of a little more than
     # max_children candidates per node, then everything left for the nodes still short.
@@ -482,18 +479,17 @@ def _expand(graph: LaneGraph, route: tuple[int, ...], pos: np.ndarray, heading: 
 
     # Metadata of the kept children only.
     kind, slot, offset, accel, t_lane, node_lane, node_s, node_d = _kernels.children_metadata(
-        pn, pc, has, d_lane, cs, ca, co, off, acc, float(cfg.comfortable_deceleration), chain, st,
-        mp.lane_width, *lanes_of)
+        pn, pc, has, d_lane, layout, float(cfg.comfortable_deceleration), chain, st, mp.lane_width, chains)
     return _Children(parent=pn, samples=samples, kind=kind, lane=t_lane, slot=slot, offset=offset,
                      accel=accel, node_lane=node_lane, node_s=node_s, node_d=node_d)
 
 
 @lru_cache(maxsize=1)
-def _no_chains() -> tuple[np.ndarray, ...]:
+def _no_chains() -> ChainArrays:
     """Stand-ins for the chain arrays of :func:`_kernels.children_metadata` when no node has a
     lane (no child then needs them)."""
-    return (np.zeros(1), np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1),
-            np.zeros(1))
+    xy, vec, ints = np.zeros((1, 2)), np.zeros(1), np.zeros(1, np.int64)
+    return ChainArrays(xy, xy, xy, vec, ints, ints, vec, vec, vec, ints, ints, ints)
 
 
 def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph | None = None) -> TreePlans:

@@ -22,8 +22,10 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sparq.scene.kernels import (bilinear, fill_rings, lane_rings, mark_near_edges, nearest_segments, segment_grid,
-                                 signed_margin)
+from sparq.scene.kernels import (
+    MarginRaster, SegmentGrid, bilinear, fill_rings, lane_rings, mark_near_edges, nearest_segments, segment_grid,
+    signed_margin,
+)
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
 
@@ -107,15 +109,14 @@ class PolylineIndex:
             raise ValueError(f"cell must be > 0 m, got {cell}")
         self.cum = cumulative_length(self.poly)
         self.length = float(self.cum[-1])
-        self._a = (np.ascontiguousarray(self.poly[:-1, 0]), np.ascontiguousarray(self.poly[:-1, 1]))
-        self._b = (np.ascontiguousarray(self.poly[1:, 0]), np.ascontiguousarray(self.poly[1:, 1]))
+        a = (np.ascontiguousarray(self.poly[:-1, 0]), np.ascontiguousarray(self.poly[:-1, 1]))
+        b = (np.ascontiguousarray(self.poly[1:, 0]), np.ascontiguousarray(self.poly[1:, 1]))
         lo, hi = self.poly.min(axis=0), self.poly.max(axis=0)
         ext = hi - lo
         cell = max(float(cell), float(np.sqrt(ext[0] * ext[1] / (4.0 * (len(self.poly) - 1)))))
-        self.cell = cell
-        self.origin = lo
-        self.shape = (int(ext[0] // cell) + 1, int(ext[1] // cell) + 1)
-        self._grid = segment_grid(*self._a, *self._b, float(lo[0]), float(lo[1]), cell, *self.shape)
+        placement = (float(lo[0]), float(lo[1]), cell, int(ext[0] // cell) + 1, int(ext[1] // cell) + 1)
+        #: the segments and their grid, as the compiled search takes them
+        self.grid = SegmentGrid(*a, *b, *placement, *segment_grid(*a, *b, *placement))
 
     def project(self, points: np.ndarray) -> Projection:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -130,13 +131,7 @@ class PolylineIndex:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if not np.isfinite(pts).all():
             raise ValueError(f"points: {int((~np.isfinite(pts).all(axis=1)).sum())} of {len(pts)} are not finite")
-        return nearest_segments(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), *self.grid_args())
-
-    def grid_args(self) -> tuple:
-        """The segments and their grid, as :func:`sparq.scene.kernels.nearest_segments` takes them
-        after the points (for compiled callers)."""
-        return (*self._a, *self._b, float(self.origin[0]), float(self.origin[1]), self.cell, *self.shape,
-                *self._grid)
+        return nearest_segments(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), self.grid)
 
     def interpolate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``[M, 2]`` and tangent headings ``[M]`` at arc lengths ``s`` (clamped)."""
@@ -429,7 +424,9 @@ class DrivableArea:
             padded[1:-1, 1:-1] = signed_margin(inside, self.resolution, self.clip)
         elif has_in:
             padded[1:-1, 1:-1] = self.clip
-        self._padded = padded
+        #: the margin raster as the compiled look-ups take it
+        self.raster = MarginRaster(padded, float(self.origin[0]), float(self.origin[1]), self.resolution, nx, ny,
+                                   -self.clip)
         self.sdf = padded[1:-1, 1:-1]
 
     @property
@@ -447,19 +444,11 @@ class DrivableArea:
         p = np.asarray(points, dtype=np.float64)
         return self.margin_xy(p[..., 0], p[..., 1])
 
-    def raster_args(self) -> tuple:
-        """The padded margin raster and its placement, as :func:`sparq.scene.kernels.bilinear`
-        takes them (points aside), and the margin outside the rectangle (``-clip``), for compiled
-        callers."""
-        return (self._padded, float(self.origin[0]), float(self.origin[1]), self.resolution, int(self.n[0]),
-                int(self.n[1]), -self.clip)
-
     def margin_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """:meth:`margin` of points given as coordinate arrays ``x, y [...]``: bilinear in the
         cell-centre values (:func:`sparq.scene.kernels.bilinear`), ``-clip`` outside the rectangle."""
         x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
-        *raster, outside = self.raster_args()
-        val = bilinear(*raster, np.ascontiguousarray(x).ravel(), np.ascontiguousarray(y).ravel(), outside)
+        val = bilinear(self.raster, np.ascontiguousarray(x).ravel(), np.ascontiguousarray(y).ravel())
         return val.reshape(x.shape)
 
     def contains(self, points: np.ndarray) -> np.ndarray:

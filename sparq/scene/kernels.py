@@ -5,9 +5,43 @@ bilinear look-up of a raster. Their plain counterparts are :func:`sparq.scene.ge
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+
+
+class SegmentGrid(NamedTuple):
+    """A polyline's segments ``a -> b`` bucketed by the grid cells (``cell`` m, ``nx x ny`` from
+    ``(x0, y0)``) their bounding boxes touch: CSR ``(start [nx * ny + 1], items)``, cell
+    ``i * ny + j`` (:func:`segment_grid`). Built by :class:`sparq.scene.geometry.PolylineIndex`,
+    searched by :func:`nearest_segments`."""
+
+    ax: np.ndarray
+    ay: np.ndarray
+    bx: np.ndarray
+    by: np.ndarray
+    x0: float
+    y0: float
+    cell: float
+    nx: int
+    ny: int
+    start: np.ndarray
+    items: np.ndarray
+
+
+class MarginRaster(NamedTuple):
+    """Raster cells ``padded [nx + 2, ny + 2]`` (a one-cell border around ``nx x ny`` cells of
+    size ``h`` from ``(ox, oy)``) and the value ``outside`` the ``nx x ny`` rectangle, as
+    :func:`bilinear` reads them. Built by :class:`sparq.scene.geometry.DrivableArea`."""
+
+    padded: np.ndarray
+    ox: float
+    oy: float
+    h: float
+    nx: int
+    ny: int
+    outside: float
 
 
 @njit(cache=True, inline="always")
@@ -60,25 +94,24 @@ def _segment_d2(px: float, py: float, ax: float, ay: float, bx: float, by: float
 
 
 @njit(cache=True)
-def _check_cell(c: int, px: float, py: float, ax, ay, bx, by, start, items, best: float, best_s: int):
-    for k in range(start[c], start[c + 1]):
-        s = items[k]
-        d2, _ = _segment_d2(px, py, ax[s], ay[s], bx[s], by[s])
+def _check_cell(c: int, px: float, py: float, g: SegmentGrid, best: float, best_s: int):
+    for k in range(g.start[c], g.start[c + 1]):
+        s = g.items[k]
+        d2, _ = _segment_d2(px, py, g.ax[s], g.ay[s], g.bx[s], g.by[s])
         if d2 < best or (d2 == best and s < best_s):
             best, best_s = d2, s
     return best, best_s
 
 
 @njit(cache=True)
-def nearest_segments(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndarray, bx: np.ndarray,
-                     by: np.ndarray, x0: float, y0: float, cell: float, nx: int, ny: int, start: np.ndarray,
-                     items: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Foot point of each point on the nearest segment (the lowest index among equally near
+def nearest_segments(px: np.ndarray, py: np.ndarray, g: SegmentGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Foot point of each point ``px, py [M]`` on the nearest segment of ``g`` (the lowest index among equally near
     ones, as the brute force): ``(segment, t, signed offset)``, positive to the left.
 
     Cells are searched in square rings around the point's cell until the best distance is
     below the distance from the point to the searched block's boundary (every segment not yet
     seen lies beyond it), so the result is exact."""
+    ax, ay, bx, by, x0, y0, cell, nx, ny = g.ax, g.ay, g.bx, g.by, g.x0, g.y0, g.cell, g.nx, g.ny
     m = px.shape[0]
     seg = np.empty(m, np.int64)
     tt = np.empty(m)
@@ -96,16 +129,16 @@ def nearest_segments(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndar
             i_lo, i_hi = max(ci - r, 0), min(ci + r, nx - 1)
             j_lo, j_hi = max(cj - r, 0), min(cj + r, ny - 1)
             if r == 0:
-                best, best_s = _check_cell(ci * ny + cj, x, y, ax, ay, bx, by, start, items, best, best_s)
+                best, best_s = _check_cell(ci * ny + cj, x, y, g, best, best_s)
             else:
                 for j in (cj - r, cj + r):  # bottom and top rows
                     if 0 <= j < ny:
                         for i in range(i_lo, i_hi + 1):
-                            best, best_s = _check_cell(i * ny + j, x, y, ax, ay, bx, by, start, items, best, best_s)
+                            best, best_s = _check_cell(i * ny + j, x, y, g, best, best_s)
                 for i in (ci - r, ci + r):  # left and right columns, without the corners
                     if 0 <= i < nx:
                         for j in range(max(cj - r + 1, 0), min(cj + r - 1, ny - 1) + 1):
-                            best, best_s = _check_cell(i * ny + j, x, y, ax, ay, bx, by, start, items, best, best_s)
+                            best, best_s = _check_cell(i * ny + j, x, y, g, best, best_s)
             reach = r * cell + wall
             if best_s >= 0 and best < reach * reach:
                 break  # every segment not yet seen is at least `reach` away
@@ -121,15 +154,15 @@ def nearest_segments(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndar
 
 
 @njit(cache=True, inline="always")
-def bilinear_at(padded: np.ndarray, ox: float, oy: float, h: float, nx: int, ny: int, x: float, y: float,
-                outside_value: float) -> float:
+def bilinear_at(r: MarginRaster, x: float, y: float) -> float:
     """:func:`bilinear` at one point."""
+    padded, ox, oy, h, nx, ny = r.padded, r.ox, r.oy, r.h, r.nx, r.ny
     ux = (x - ox) / h
     uy = (y - oy) / h
     if not (ux == ux and uy == uy):
         return math.nan  # NaN in, NaN out (never an index from NaN)
     if ux < 0.0 or ux > nx or uy < 0.0 or uy > ny:
-        return outside_value
+        return r.outside
     gx = min(max(ux + 0.5, 0.0), nx + 0.999)
     gy = min(max(uy + 0.5, 0.0), ny + 0.999)
     ix, iy = int(gx), int(gy)
@@ -142,14 +175,12 @@ def bilinear_at(padded: np.ndarray, ox: float, oy: float, h: float, nx: int, ny:
 
 
 @njit(cache=True)
-def bilinear(padded: np.ndarray, ox: float, oy: float, h: float, nx: int, ny: int, x: np.ndarray, y: np.ndarray,
-             outside_value: float) -> np.ndarray:
-    """Bilinear look-up of raster cells ``padded [nx + 2, ny + 2]`` (a one-cell border around
-    ``nx x ny`` cells of size ``h`` from ``(ox, oy)``) at points ``x, y [M]``; points outside the
-    ``nx x ny`` rectangle get ``outside_value``."""
+def bilinear(r: MarginRaster, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear look-up of the raster ``r`` in its cell centres at points ``x, y [M]``; points
+    outside its ``nx x ny`` rectangle get ``r.outside``."""
     out = np.empty(x.shape[0])
     for k in range(x.shape[0]):
-        out[k] = bilinear_at(padded, ox, oy, h, nx, ny, x[k], y[k], outside_value)
+        out[k] = bilinear_at(r, x[k], y[k])
     return out
 
 
