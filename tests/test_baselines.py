@@ -117,7 +117,7 @@ def test_frt4d_contains_monte_carlo_trajectories(frt4d, cfg):
     rng = np.random.default_rng(1)
     b = cfg.agents["vehicle"]
     pose = np.array([-3.0, 5.0, -2.0])
-    edges = cfg.frt4d_speed_edges["vehicle"]
+    edges = cfg.frt4d.speed_edges["vehicle"]
     for lo, hi in zip(edges, edges[1:]):
         v0 = rng.uniform(lo, hi, MC_TRAJECTORIES)
         table = frt4d.table("vehicle", 0.5 * (lo + hi))
@@ -195,9 +195,9 @@ def test_game_matches_hj_reachability_air3d_example(tmp_path, resolution):
     over = {"game.duration": T, "game.ego_max_turn_rate": 1.0, "agents.pedestrian.max_turn_rate": 1.0,
             "game.ego_mode": "max", "game.agent_mode": "min", "game.grid": ours, "accuracy": accuracy}
     c = small_cfg(tmp_path, **over)
-    spec = tables.game_spec(c, "pedestrian", c.game_extent)
+    spec = tables.game_spec(c, "pedestrian", c.game.extent)
     spec.params["shares"] = [0.4, 0.5]  # only equal speeds are compared (share 0.5)
-    table = tables.load_tables([spec], c.cache_dir, progress=False)[0]
+    table = tables.load_tables([spec], c.cache_path, progress=False)[0]
     grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(
         hj.sets.Box(np.array([-6.0, -10.0, 0.0]), np.array([20.0, 10.0, 2 * np.pi])), theirs, periodic_dims=2)
     v0 = jnp.linalg.norm(grid.states[..., :2], axis=-1) - 5.0

@@ -63,6 +63,7 @@ def _readers():
     from sparq.planning.tree import TreeConfig
     from sparq.scenes.scenarionet.config import ScenarioNetConfig
     from sparq.scenes.synthetic.config import SyntheticConfig
+    from sparq.evaluation.baselines import BaselineConfig
 
     features = FeatureConfig.from_conf(load_conf("model/features/default"))
     model = load_conf("model/default")
@@ -79,6 +80,7 @@ def _readers():
         "model/backbone/full": (lambda c: NetConfig.from_conf(model.net, c, features), "model.backbone"),
         "model/head/classification": (build_head, "model.head"),
         "model/head/regression": (build_head, "model.head"),
+        "baseline/default": (BaselineConfig.from_conf, "baseline"),
     }
 
 
@@ -125,6 +127,8 @@ def test_a_model_net_typo_is_refused():
     ("planner/tree", "num_stages", 2.0, "expected an integer"),
     ("failure/paper", "plausible.speed_factor", [0.5], "expected 2 values"),
     ("model/features/default", "drivable_margin", "yes", "expected true or false"),
+    ("baseline/default", "frt3d.grid", [101, 101], "expected 3 values"),
+    ("baseline/default", "game.ego_mode", "avoid", "must be one of"),
 ])
 def test_wrong_types_and_fractional_counts_are_refused_with_the_full_path(name, key, value, problem):
     from sparq.config import ConfigError

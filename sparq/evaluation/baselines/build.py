@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = config_from_overrides(args.overrides)
     specs = all_specs(cfg, kinds)
     t0 = time.perf_counter()
-    tables = load_tables(specs, cfg.cache_dir)
+    tables = load_tables(specs, cfg.cache_path)
     dt = time.perf_counter() - t0
     total = 0
     for s, t in zip(specs, tables):
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> None:
         total += size
         print(f"{s.label:40s} {t.path.name}  {size / 2**20:6.2f} MiB on disk, {t.nbytes / 2**20:6.1f} MiB in memory")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10
-    print(f"{len(specs)} tables in {cfg.cache_dir}: {total / 2**20:.1f} MiB on disk; "
+    print(f"{len(specs)} tables in {cfg.cache_path}: {total / 2**20:.1f} MiB on disk; "
           f"built/loaded in {dt:.1f} s; peak RSS {peak:.0f} MiB")
 
 

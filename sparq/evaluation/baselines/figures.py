@@ -123,7 +123,7 @@ def game_figure(out: Path, cfg: BaselineConfig, v_ego: float = 10.0, v_agent: fl
         ax.set_xlabel("agent x in the ego frame (m)")
         ax.set_ylabel("agent y (m)")
     fig.colorbar(cf, ax=axes, shrink=0.8, label="game value - collision radius (m); black: tube boundary")
-    fig.suptitle(f"2P-Game backward reachable tube ({cfg.game_horizon:g} s, both steering to collide), "
+    fig.suptitle(f"2P-Game backward reachable tube ({cfg.game.duration:g} s, both steering to collide), "
                  f"ego {v_ego:g} m/s, vehicle {v_agent:g} m/s", fontsize=11)
     path = out / "baselines_game_slice.png"
     fig.savefig(path, dpi=110)

@@ -89,9 +89,8 @@ class ReachabilityBaseline(ABC):
         pred = self.labeller_cfg.predictor
         if int(pred.horizon_steps) != self.cfg.plan_steps or not np.isclose(pred.dt, self.cfg.plan_dt):
             from sparq.config import ConfigError
-            raise ConfigError(f"config keys 'baseline.plan_steps'/'baseline.plan_dt' ({self.cfg.plan_steps}, "
-                              f"{self.cfg.plan_dt}) must equal the predictor's horizon_steps/dt "
-                              f"({pred.horizon_steps}, {pred.dt})")
+            raise ConfigError(f"({self.cfg.plan_steps}, {self.cfg.plan_dt}) must equal the predictor's "
+                              f"horizon_steps/dt ({pred.horizon_steps}, {pred.dt})", key="baseline.plan_steps/plan_dt")
         self.build, self.progress = build, progress
         self._tables: dict[str, list] = {}
 
@@ -102,7 +101,7 @@ class ReachabilityBaseline(ABC):
 
     def tables(self, agent: str) -> list:
         if agent not in self._tables:
-            self._tables[agent] = load_tables(self.specs(agent), self.cfg.cache_dir, self.build, self.progress)
+            self._tables[agent] = load_tables(self.specs(agent), self.cfg.cache_path, self.build, self.progress)
         return self._tables[agent]
 
     def prepare(self) -> ReachabilityBaseline:
@@ -175,7 +174,7 @@ class FRT3D(ReachabilityBaseline):
 
     def tube_inflation(self, table: FrtTable, speed: float) -> float:
         """Metres the tube is inflated by at query time (``frt3d.margin_cells`` cells at ``speed``)."""
-        return self.cfg.frt3d_margin_cells * table.cell * speed
+        return self.cfg.frt3d.margin_cells * table.cell * speed
 
     def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
         t = self.table(agent)
@@ -194,14 +193,14 @@ class FRT4D(ReachabilityBaseline):
         return frt4d_specs(self.cfg, agent)
 
     def table(self, agent: str, speed: float) -> FrtTable:
-        edges = np.asarray(self.cfg.frt4d_speed_edges[agent])
+        edges = np.asarray(self.cfg.frt4d.speed_edges[agent])
         v = min(max(speed, edges[0]), edges[-1])
         i = int(np.clip(np.searchsorted(edges, v, side="right") - 1, 0, len(edges) - 2))
         return self.tables(agent)[i]
 
     def tube_inflation(self, table: FrtTable, speed: float) -> float:
         """Metres the tube is inflated by at query time (``frt4d.margin_cells`` cells)."""
-        return self.cfg.frt4d_margin_cells * table.cell
+        return self.cfg.frt4d.margin_cells * table.cell
 
     def _moving_margin(self, scene, report, agent, traj, offsets, ego_radius, cap):
         t = self.table(agent, report.speed)
@@ -219,7 +218,7 @@ class TwoPlayerGame(ReachabilityBaseline):
     name = "game"
 
     def specs(self, agent: str) -> list[TableSpec]:
-        return [game_spec(self.cfg, agent, self.cfg.game_extent)]
+        return [game_spec(self.cfg, agent, self.cfg.game.extent)]
 
     def table(self, agent: str) -> GameTable:
         return self.tables(agent)[0]

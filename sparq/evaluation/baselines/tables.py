@@ -161,15 +161,15 @@ def _pad_cells(cfg: BaselineConfig) -> float:
 
 def frt3d_spec(cfg: BaselineConfig, agent: str) -> TableSpec:
     b = cfg.agents[agent]
-    ext = _frt_extent(cfg.plan_horizon, 1.0, b.max_turn_rate, cfg.plan_horizon, cfg.frt3d_grid, _pad_cells(cfg))
+    ext = _frt_extent(cfg.plan_horizon, 1.0, b.max_turn_rate, cfg.plan_horizon, cfg.frt3d.grid, _pad_cells(cfg))
     return TableSpec("frt3d", agent, 0, {
         "max_turn_rate": b.max_turn_rate, "steps": cfg.plan_steps, "dt": cfg.plan_dt,
-        "grid": list(cfg.frt3d_grid), "extent": ext, "solver": _solver_params(cfg)})
+        "grid": list(cfg.frt3d.grid), "extent": ext, "solver": _solver_params(cfg)})
 
 
 def frt4d_specs(cfg: BaselineConfig, agent: str) -> list[TableSpec]:
     b = cfg.agents[agent]
-    edges = cfg.frt4d_speed_edges[agent]
+    edges = cfg.frt4d.speed_edges[agent]
     T = cfg.plan_horizon
     out = []
     for i, (v_lo, v_hi) in enumerate(zip(edges, edges[1:])):
@@ -178,22 +178,22 @@ def frt4d_specs(cfg: BaselineConfig, agent: str) -> list[TableSpec]:
         reach = v_hi * t_sat + 0.5 * b.accel[1] * t_sat ** 2 + b.speed[1] * (T - t_sat)
         # the 4D set spreads a few cells beyond its analytic bound (numerical dissipation over
         # 5 s on a coarse grid): border_cells more cells of room
-        ext = _frt_extent(reach, b.speed[1], b.max_turn_rate, T, cfg.frt4d_grid, _pad_cells(cfg) + cfg.border_cells)
+        ext = _frt_extent(reach, b.speed[1], b.max_turn_rate, T, cfg.frt4d.grid, _pad_cells(cfg) + cfg.border_cells)
         out.append(TableSpec("frt4d", agent, i, {
             "max_turn_rate": b.max_turn_rate, "accel": list(b.accel), "speed": list(b.speed),
             "speed_interval": [v_lo, v_hi], "steps": cfg.plan_steps, "dt": cfg.plan_dt,
-            "grid": list(cfg.frt4d_grid), "extent": ext, "solver": _solver_params(cfg)}))
+            "grid": list(cfg.frt4d.grid), "extent": ext, "solver": _solver_params(cfg)}))
     return out
 
 
 def game_spec(cfg: BaselineConfig, agent: str, extent_factor: float) -> TableSpec:
-    T = cfg.game_horizon
-    r = _axis(-extent_factor * T, extent_factor * T, cfg.game_grid[0], cfg.border_cells)
+    T = cfg.game.duration
+    r = _axis(-extent_factor * T, extent_factor * T, cfg.game.grid[0], cfg.border_cells)
     return TableSpec("game", agent, 0, {
-        "horizon": T, "ego_max_turn_rate": cfg.game_ego_max_turn_rate,
-        "agent_max_turn_rate": cfg.agents[agent].max_turn_rate, "ego_mode": cfg.game_ego_mode,
-        "agent_mode": cfg.game_agent_mode, "grid": list(cfg.game_grid), "extent": [list(r), list(r)],
-        "shares": list(cfg.game_speed_shares), "solver": _solver_params(cfg)})
+        "horizon": T, "ego_max_turn_rate": cfg.game.ego_max_turn_rate,
+        "agent_max_turn_rate": cfg.agents[agent].max_turn_rate, "ego_mode": cfg.game.ego_mode,
+        "agent_mode": cfg.game.agent_mode, "grid": list(cfg.game.grid), "extent": [list(r), list(r)],
+        "shares": list(cfg.game.speed_shares), "solver": _solver_params(cfg)})
 
 
 def all_specs(cfg: BaselineConfig, kinds: tuple[str, ...] = KINDS) -> list[TableSpec]:
@@ -205,7 +205,7 @@ def all_specs(cfg: BaselineConfig, kinds: tuple[str, ...] = KINDS) -> list[Table
         if "frt4d" in kinds:
             out.extend(frt4d_specs(cfg, agent))
         if "game" in kinds:
-            out.append(game_spec(cfg, agent, cfg.game_extent))
+            out.append(game_spec(cfg, agent, cfg.game.extent))
     return out
 
 
