@@ -65,7 +65,7 @@ class PlotValidationScenes(L.Callback):
     def render(self, pl_module: L.LightningModule, path: Path) -> Path:
         import matplotlib.pyplot as plt
 
-        from sparq.viz import plot_scene
+        from sparq.viz import plot_scene, save_figure
 
         feats = [build_features(g.perceived_scene(k), g.labels["failure"][k], g.plans, pl_module.feature_config)
                  for g, k in self._samples]
@@ -86,7 +86,4 @@ class PlotValidationScenes(L.Callback):
                 plot_scene(scene, plans=g.plans, plan_classes=cls, failure=fail, ax=ax, extent=self.extent,
                            candidate=cand, title=f"{g.key} failure {k}: {what}")
         fig.tight_layout()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=80)
-        plt.close(fig)
-        return path
+        return save_figure(fig, path, dpi=80)

@@ -44,6 +44,8 @@ def plot_report(manifest: dict[str, Any], out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from sparq.viz import save_figure
+
     st = manifest["stats"]
     data = report_data(manifest)
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.2))
@@ -81,10 +83,7 @@ def plot_report(manifest: dict[str, Any], out: Path) -> None:
     ax.set_title("Per-rule violations")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(out)
+    save_figure(fig, out)
 
 
 def render_samples(out_dir: Path, out: Path, count: int = 4, split: str = "val") -> None:
@@ -95,7 +94,7 @@ def render_samples(out_dir: Path, out: Path, count: int = 4, split: str = "val")
     import matplotlib.pyplot as plt
 
     from sparq.failures import BRANCH_NAMES
-    from sparq.viz import plot_scene
+    from sparq.viz import plot_scene, save_figure
 
     entries = shard_entries(out_dir, split) + shard_entries(out_dir, "train")
     picked = []
@@ -115,10 +114,7 @@ def render_samples(out_dir: Path, out: Path, count: int = 4, split: str = "val")
                    candidate=int(lab["candidate"][k]), ax=ax, extent=50,
                    title=f"{g.key} failure {k} ({BRANCH_NAMES[int(lab['branch'][k])]})")
     fig.tight_layout()
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(out)
+    save_figure(fig, out)
 
 
 def write_report(out_dir: Path, samples: int = 4, images_dir: Path | None = None) -> dict[str, Path]:

@@ -18,16 +18,11 @@ from sparq.evaluation.samples import EvalSample  # noqa: E402
 from sparq.planning.plans import Plans  # noqa: E402
 from sparq.planning.reward import CLASS_TITLES as CLASS_NAMES  # noqa: E402
 from sparq.planning.reward import CRITICAL, RewardConfig  # noqa: E402
-from sparq.viz.plot import CLASS_COLORS, plot_scene  # noqa: E402
+from sparq.viz.plot import CLASS_COLORS, plot_scene, save_figure  # noqa: E402
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_figure(fig, path, dpi=120, bbox_inches="tight")
 
 
 def plot_confusions(confusions: Mapping[str, np.ndarray], path: Path, title: str = "all plans") -> Path:

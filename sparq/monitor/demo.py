@@ -31,7 +31,7 @@ from sparq.planning.labeller import Labeller  # noqa: E402
 from sparq.planning.tree import TreeConfig, build_tree  # noqa: E402
 from sparq.scenes.synthetic import SyntheticSource  # noqa: E402
 from sparq.planning.reward import CLASS_TITLES  # noqa: E402
-from sparq.viz.plot import plot_scene  # noqa: E402
+from sparq.viz.plot import plot_scene, save_figure  # noqa: E402
 
 
 def find_case(monitor: SparqMonitor, seed: int, tries: int, view: float = 40.0):
@@ -88,12 +88,7 @@ def render(model: Path, out: Path, backend: str, seed: int = 0, tries: int = 60)
     fig.suptitle(f"synthetic seed {s}: {scene.num_agents} agents, the reported (missed) agent dashed red; "
                  f"{plans.num_valid} plans; model {src}", fontsize=10)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 def main() -> None:

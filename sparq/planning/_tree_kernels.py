@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from sparq.planning.plans import PACCEL as _PACCEL, PCURVATURE as _PCURVATURE, PHEADING as _PHEADING
+from sparq.planning.plans import PACCEL as _PACCEL, PCURVATURE as _PCURVATURE
 from sparq.planning.plans import PSPEED as _PSPEED, PX as _PX, PY as _PY
 from sparq.scene.kernels import wrap_angle_at
 

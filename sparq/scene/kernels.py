@@ -127,7 +127,6 @@ def nearest_segments(px: np.ndarray, py: np.ndarray, g: SegmentGrid) -> tuple[np
         best, best_s = math.inf, -1
         while True:
             i_lo, i_hi = max(ci - r, 0), min(ci + r, nx - 1)
-            j_lo, j_hi = max(cj - r, 0), min(cj + r, ny - 1)
             if r == 0:
                 best, best_s = _check_cell(ci * ny + cj, x, y, g, best, best_s)
             else:

@@ -23,7 +23,7 @@ from hydra.utils import instantiate  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from sparq.config import load_conf  # noqa: E402
-from sparq.viz.plot import plot_scene  # noqa: E402
+from sparq.viz.plot import plot_scene, save_figure  # noqa: E402
 
 
 def render_gallery(out: Path, seeds: list[int], cols: int = 4, extent: float = 55.0,
@@ -56,12 +56,7 @@ def render_gallery(out: Path, seeds: list[int], cols: int = 4, extent: float = 5
     for ax in list(axes.flat)[len(seeds):]:
         ax.axis("off")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 def main() -> None:

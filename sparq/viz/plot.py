@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -20,6 +21,18 @@ AGENT_COLORS = {0: "#3b6fb6", 1: "#d1495b", 2: "#8e5ea2", 3: "#7f7f7f"}  # vehic
 EGO_COLOR = "#2ca02c"
 CLASS_COLORS = ("#2ca02c", "#ff7f0e", "#d62728")  # Safe, Risky, Critical
 LIGHT_COLORS = {LIGHT_GREEN: "#2ca02c", LIGHT_YELLOW: "#f2c500", LIGHT_RED: "#d62728"}
+
+
+def save_figure(fig: plt.Figure, path: Path, dpi: int = 90, **savefig_kwargs) -> Path:
+    """Write ``fig`` to ``path`` (its folder created) atomically -- a temporary file in the same
+    folder, then a rename, so a reader never sees half a PNG -- and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=dpi, **savefig_kwargs)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
 
 
 def box_corners(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: np.ndarray,

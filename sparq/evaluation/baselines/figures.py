@@ -30,7 +30,7 @@ from sparq.planning.labeller import Labeller, label_plans  # noqa: E402
 from sparq.planning.tree import TreeConfig, build_tree  # noqa: E402
 from sparq.scene.model import VEHICLE  # noqa: E402
 from sparq.scenes.synthetic import SyntheticSource  # noqa: E402
-from sparq.viz.plot import plot_scene  # noqa: E402
+from sparq.viz.plot import plot_scene, save_figure  # noqa: E402
 
 TUBE_TIMES = (1.0, 3.0, 5.0)  # s
 TUBE_COLORS = ("#fdd49e", "#fc8d59", "#d7301f")
@@ -92,10 +92,7 @@ def scene_figure(out: Path, cfg: BaselineConfig, seed: int | None = None) -> Pat
     fig.suptitle(f"Reachability baselines on a missed agent (reported speed {rep.speed:.1f} m/s); "
                  "tubes as queried (inflated by their margin), without the footprints", fontsize=11)
     fig.tight_layout()
-    path = out / "baselines_scene.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out / "baselines_scene.png", dpi=110)
 
 
 def _agent(rep: Report) -> str:
@@ -125,10 +122,7 @@ def game_figure(out: Path, cfg: BaselineConfig, v_ego: float = 10.0, v_agent: fl
     fig.colorbar(cf, ax=axes, shrink=0.8, label="game value - collision radius (m); black: tube boundary")
     fig.suptitle(f"2P-Game backward reachable tube ({cfg.game.duration:g} s, both steering to collide), "
                  f"ego {v_ego:g} m/s, vehicle {v_agent:g} m/s", fontsize=11)
-    path = out / "baselines_game_slice.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out / "baselines_game_slice.png", dpi=110)
 
 
 def main() -> None:

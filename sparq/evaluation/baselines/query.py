@@ -48,6 +48,14 @@ def _shared_steps(ego, n):
     return K1
 
 
+@nb.njit(cache=True, inline="always")
+def _resume(ego, n, prefix, cap):
+    """The first step of plan ``n`` to evaluate and its running min so far: the steps it shares
+    with plan ``n - 1`` reuse that plan's running min ``prefix``."""
+    shared = _shared_steps(ego, n)
+    return max(shared, 1), (prefix[shared - 1] if shared > 1 else cap)
+
+
 @nb.njit(cache=True)
 def _frt_kernel(ego, offsets, radius, x0, y0, c0, s0, scale, sdf, lo, inv, bbox, cap, out):
     """``ego [N, K+1, 3]`` x, y, heading. Steps whose lower bound (distance of the ego's centre to
@@ -62,11 +70,8 @@ def _frt_kernel(ego, offsets, radius, x0, y0, c0, s0, scale, sdf, lo, inv, bbox,
         reach = max(reach, abs(offsets[c]))
     prefix = np.empty(K1)  # running min over steps 1..k of the last plan that computed step k
     for n in range(N):
-        shared = _shared_steps(ego, n)
-        best = cap
-        if shared > 1:
-            best = prefix[shared - 1]
-        for k in range(max(shared, 1), K1):
+        first, best = _resume(ego, n, prefix, cap)
+        for k in range(first, K1):
             px = ego[n, k, 0] - x0
             py = ego[n, k, 1] - y0
             qx = (c0 * px + s0 * py) * inv_scale
@@ -169,11 +174,8 @@ def _game_kernel(ego, agent, v_agent, radius, value, lo, inv, shares, horizon, c
     two_pi = 2.0 * math.pi
     prefix = np.empty(K1)
     for n in range(N):
-        shared = _shared_steps(ego, n)
-        best = cap
-        if shared > 1:
-            best = prefix[shared - 1]
-        for k in range(max(shared, 1), K1):
+        first, best = _resume(ego, n, prefix, cap)
+        for k in range(first, K1):
             ex, ey, eth, ev = ego[n, k, 0], ego[n, k, 1], ego[n, k, 2], max(ego[n, k, 3], 0.0)
             dx = agent[k - 1, 0] - ex
             dy = agent[k - 1, 1] - ey

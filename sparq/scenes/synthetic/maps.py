@@ -378,26 +378,11 @@ def add_road(w: World, ref: Reference, n_fwd: int, n_bwd: int, width: float, lim
     bwd_off = [(k + 0.5) * width for k in range(n_bwd)]
     L = ref.length
     road = Road(ref, width, [], [], centre - n_fwd * width, n_bwd * width if n_bwd else centre)
-    fb = [0.0, *sorted(fwd_breaks), L]
-    for p in range(len(fb) - 1):
-        ids = [w.add_lane(xy, width, limit) for xy in ref.offsets(fb[p], fb[p + 1], fwd_off, spacing)]
-        _neighbours(w, ids)
-        if p > 0:
-            for a, b in zip(road.fwd[-1], ids):
-                w.link(a, b)
-                if stop_group >= 0:
-                    w.add_stop_line(a, stop_group)
-        road.fwd.append(ids)
-    bb = [L, *sorted(bwd_breaks, reverse=True), 0.0]
-    for p in range(len(bb) - 1) if n_bwd else []:
-        ids = [w.add_lane(xy[::-1].copy(), width, limit) for xy in ref.offsets(bb[p + 1], bb[p], bwd_off, spacing)]
-        _neighbours(w, ids)
-        if p > 0:
-            for a, b in zip(road.bwd[-1], ids):
-                w.link(a, b)
-                if stop_group >= 0:
-                    w.add_stop_line(a, stop_group)
-        road.bwd.append(ids)
+    road.fwd.extend(_lane_pieces(w, ref, [0.0, *sorted(fwd_breaks), L], fwd_off, width, limit, spacing, stop_group,
+                                 against=False))
+    if n_bwd:
+        road.bwd.extend(_lane_pieces(w, ref, [L, *sorted(bwd_breaks, reverse=True), 0.0], bwd_off, width, limit,
+                                     spacing, stop_group, against=True))
     if bwd_stop_at_end >= 0 and road.bwd:
         for a in road.bwd[-1]:
             w.add_stop_line(a, bwd_stop_at_end)
@@ -408,6 +393,27 @@ def add_road(w: World, ref: Reference, n_fwd: int, n_bwd: int, width: float, lim
         w.lines.extend(ref.offsets(0.0, L, [road.right_edge, road.left_edge, *bounds], sp))
         w.line_type.extend([ROAD_EDGE, ROAD_EDGE] + [LANE_BOUNDARY] * len(bounds))
     return road
+
+
+def _lane_pieces(w: World, ref: Reference, cuts: list[float], offsets: list[float], width: float, limit: float,
+                 spacing: float, stop_group: int, against: bool) -> list[list[int]]:
+    """The lanes of one direction at lateral ``offsets``, piece ``p`` between the arc lengths
+    ``cuts[p]`` and ``cuts[p + 1]`` (in driving order; ``against``: against the reference), each
+    piece linked to the one before it, with stop lines of ``stop_group`` (>= 0) at the joints."""
+    pieces: list[list[int]] = []
+    for p in range(len(cuts) - 1):
+        if against:
+            lines = [xy[::-1].copy() for xy in ref.offsets(cuts[p + 1], cuts[p], offsets, spacing)]
+        else:
+            lines = ref.offsets(cuts[p], cuts[p + 1], offsets, spacing)
+        ids = [w.add_lane(xy, width, limit) for xy in lines]
+        _neighbours(w, ids)
+        for a, b in zip(pieces[-1] if pieces else [], ids):
+            w.link(a, b)
+            if stop_group >= 0:
+                w.add_stop_line(a, stop_group)
+        pieces.append(ids)
+    return pieces
 
 
 def _neighbours(w: World, ids: list[int]) -> None:
