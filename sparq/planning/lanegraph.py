@@ -277,18 +277,6 @@ class ChainBatch:
                     self.lane_last[k])
         return self.lane_ids[j]
 
-    def locate(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Lane under arc length ``s`` of chains ``k``, the arc length within that lane, and
-        whether ``s`` lies on the chain at all (``0 <= s <= length``)."""
-        k = np.asarray(k, np.int64)
-        s = np.asarray(s, np.float64)
-        length, shift = self.length[k], self.shift[k]
-        q = np.minimum(np.maximum(s, 0.0), length) + shift
-        j = np.searchsorted(self.lane_start, q, side="right") - 1
-        j = np.minimum(np.maximum(j, self.lane_first[k]), self.lane_last[k])
-        inside = (s >= 0.0) & (s <= length)
-        return self.lane_ids[j], s + shift - self.lane_start[j], inside
-
     def project(self, k: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Arc length ``s [M]`` and signed lateral offset ``d [M]`` (left positive) of
         ``points [M, 2]`` on chains ``k [M]``: the nearest vertex (brute force over the chain:

@@ -64,7 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 from omegaconf import DictConfig
 
-from sparq.config import ConfigError, read_config, require
+from sparq.config import ConfigError, read_config, require, setting
 from sparq.planning.collision_kernel import AgentBoxes, CollisionSettings, EgoBoxes, box_distances, collision_pairs
 from sparq.planning.map_rules_kernel import RouteArrays, TermSettings, state_terms, worst_over_steps
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans, check_finite
@@ -106,21 +106,25 @@ _RULE_KEYS = (
 CONFIG_PATH = "planner.rules"  # where the entry points compose conf/planner/rules.yaml
 
 
-# The YAML's layout (read by :func:`sparq.config.read_config`; :class:`RuleConfig` and
-# :class:`sparq.planning.reward.RewardConfig` take their values from it).
+# The YAML's layout with the bounds of its values (read by :func:`sparq.config.read_config`;
+# :class:`RuleConfig` and :class:`sparq.planning.reward.RewardConfig` take their values from it).
 @dataclass(frozen=True)
 class _Collision:
     ignore_rear_end: bool
-    rear_end_max_heading_diff: float
-    rear_end_max_lateral_offset: float
-    prune_slack: float
+    rear_end_max_heading_diff: float = setting(gt=0.0, le=np.pi)  # rad
+    rear_end_max_lateral_offset: float = setting(ge=0.0)  # m
+    prune_slack: float = setting(ge=0.0, lt=1e-3)  # m
 
 
 @dataclass(frozen=True)
 class _Offroad:
-    raster_resolution: float
+    raster_resolution: float = setting(gt=0.0, le=1.0)  # m
     raster_margin: float
-    raster_pad: float
+    raster_pad: float = setting(ge=0.0)  # m
+
+    def __post_init__(self) -> None:
+        require(self.raster_pad < 0.5 * self.raster_resolution, "raster_pad",
+                f"must be in [0, raster_resolution / 2) m, got {self.raster_pad}")
 
 
 @dataclass(frozen=True)
@@ -130,23 +134,23 @@ class _TrafficLight:
 
 @dataclass(frozen=True)
 class _SpeedLimit:
-    tolerance: float
+    tolerance: float = setting(ge=0.0)  # m/s
 
 
 @dataclass(frozen=True)
 class _Progression:
-    factor: float
-    clip: float | None
+    factor: float = setting(ge=0.0)
+    clip: float | None = setting(gt=0.0)  # m; null: the global clip
 
 
 @dataclass(frozen=True)
 class _Route:
-    centerline_tolerance: float
-    alignment_tolerance: float
-    alignment_min_speed: float
-    extension: float
-    extension_spacing: float
-    projection_cell: float
+    centerline_tolerance: float = setting(gt=0.0)  # m
+    alignment_tolerance: float = setting(gt=0.0)  # rad
+    alignment_min_speed: float = setting(ge=0.0)  # m/s
+    extension: float = setting(ge=0.0)  # m
+    extension_spacing: float = setting(gt=0.0, le=1.0)  # m (route vertices are <= 1 m apart)
+    projection_cell: float = setting(gt=0.0)  # m
 
 
 @dataclass(frozen=True)
@@ -165,7 +169,7 @@ class _Classes:
 class RulesFile:
     """``conf/planner/rules.yaml`` as it is written."""
 
-    clip: float
+    clip: float = setting(gt=0.0)
     collision: _Collision
     offroad: _Offroad
     traffic_light: _TrafficLight
@@ -174,6 +178,11 @@ class RulesFile:
     route: _Route
     reward: _Reward
     classes: _Classes
+
+    def __post_init__(self) -> None:
+        require(self.offroad.raster_margin >= self.clip, "offroad.raster_margin",
+                f"must be >= clip ({self.clip}) so that margins inside the raster saturate, "
+                f"got {self.offroad.raster_margin}")
 
     @staticmethod
     def read(conf: DictConfig | dict) -> RulesFile:
@@ -213,46 +222,12 @@ class RuleConfig:
     route_extension_spacing: float
     projection_cell: float
 
-    def __post_init__(self) -> None:
-        key = {f: (f"{s}.{k}" if s else k) for f, s, k in _RULE_KEYS}
-        require(self.clip > 0, key["clip"], f"must be > 0, got {self.clip}")
-        require(isinstance(self.ignore_rear_end, bool), key["ignore_rear_end"], "must be true or false")
-        require(0 < self.rear_end_max_heading_diff <= np.pi, key["rear_end_max_heading_diff"],
-                f"must be in (0, pi] rad, got {self.rear_end_max_heading_diff}")
-        require(np.isfinite(self.rear_end_max_lateral_offset) and self.rear_end_max_lateral_offset >= 0,
-                key["rear_end_max_lateral_offset"], f"must be a finite value >= 0 m, got {self.rear_end_max_lateral_offset}")
-        require(0 <= self.prune_slack < 1e-3, key["prune_slack"],
-                f"must be in [0, 1e-3) m, got {self.prune_slack}")
-        require(0 < self.raster_resolution <= 1.0, key["raster_resolution"],
-                f"must be in (0, 1] m, got {self.raster_resolution}")
-        require(np.isfinite(self.raster_pad) and 0 <= self.raster_pad < 0.5 * self.raster_resolution,
-                key["raster_pad"], f"must be in [0, raster_resolution / 2) m, got {self.raster_pad}")
-        require(self.raster_margin >= self.clip, key["raster_margin"],
-                f"must be >= clip ({self.clip}) so that margins inside the raster saturate, "
-                f"got {self.raster_margin}")
-        require(isinstance(self.yellow_is_red, bool), key["yellow_is_red"], "must be true or false")
-        require(self.speed_tolerance >= 0, key["speed_tolerance"], f"must be >= 0 m/s, got {self.speed_tolerance}")
-        require(self.progression_factor >= 0, key["progression_factor"],
-                f"must be >= 0, got {self.progression_factor}")
-        require(self.progression_clip is None or self.progression_clip > 0, key["progression_clip"],
-                f"must be > 0 m or null (the global clip), got {self.progression_clip}")
-        require(self.centerline_tolerance > 0, key["centerline_tolerance"],
-                f"must be > 0 m, got {self.centerline_tolerance}")
-        require(self.alignment_tolerance > 0, key["alignment_tolerance"],
-                f"must be > 0 rad, got {self.alignment_tolerance}")
-        require(self.alignment_min_speed >= 0, key["alignment_min_speed"],
-                f"must be >= 0 m/s, got {self.alignment_min_speed}")
-        require(self.route_extension >= 0, key["route_extension"], f"must be >= 0 m, got {self.route_extension}")
-        require(0 < self.route_extension_spacing <= 1.0, key["route_extension_spacing"],
-                f"must be in (0, 1] m (route vertices are <= 1 m apart), got {self.route_extension_spacing}")
-        require(self.projection_cell > 0, key["projection_cell"], f"must be > 0 m, got {self.projection_cell}")
-
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> RuleConfig:
-        """Build from ``load_conf("planner/rules")`` (see :func:`read_config`)."""
+        """Build from ``load_conf("planner/rules")`` (see :func:`read_config`; the bounds are
+        those of :class:`RulesFile`)."""
         f = RulesFile.read(conf)
-        return with_rules_path(lambda: cls(**{
-            name: getattr(getattr(f, s), k) if s else getattr(f, k) for name, s, k in _RULE_KEYS}))
+        return cls(**{name: getattr(getattr(f, s), k) if s else getattr(f, k) for name, s, k in _RULE_KEYS})
 
     def rule_clips(self) -> np.ndarray:
         """``[7]`` the clip bound of each rule (``RULE_NAMES`` order): ``clip``, except
