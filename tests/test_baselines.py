@@ -101,52 +101,44 @@ def check_sound(d, cell):
     assert d.max() <= cell, f"a miss {d.max():.3f} m outside the tube, beyond one grid cell ({cell:.3f} m)"
 
 
-def test_frt3d_contains_monte_carlo_trajectories(frt3d, cfg):
-    rng = np.random.default_rng(0)
-    b = cfg.agents["vehicle"]
+def check_frt3d_sound(frt3d, cfg, rng, pose):
+    """10 000 constant-speed trajectories at 5 speeds from ``pose`` stay in FRT-3D's tube as queried."""
     table = frt3d.table("vehicle")
-    pose = np.array([12.0, -4.0, 0.7])
     speeds = rng.choice([0.5, 4.0, 9.0, 17.0, 25.0], MC_TRAJECTORIES)
-    pos = simulate(rng, MC_TRAJECTORIES, pose, speeds, b, cfg.plan_steps, cfg.plan_dt, accel=False)
+    pos = simulate(rng, MC_TRAJECTORIES, pose, speeds, cfg.agents["vehicle"], cfg.plan_steps, cfg.plan_dt, accel=False)
     for v in np.unique(speeds):
         sel = speeds == v
         check_sound(point_distance(table, pos[sel], pose, v, frt3d.tube_inflation(table, v)), table.cell * v)
 
 
-def test_frt4d_contains_monte_carlo_trajectories(frt4d, cfg):
-    rng = np.random.default_rng(1)
-    b = cfg.agents["vehicle"]
-    pose = np.array([-3.0, 5.0, -2.0])
+def check_frt4d_sound(frt4d, cfg, rng, pose):
+    """10 000 trajectories per speed interval (bounded acceleration) stay in that FRT-4D tube."""
     edges = cfg.frt4d.speed_edges["vehicle"]
     for lo, hi in zip(edges, edges[1:]):
         v0 = rng.uniform(lo, hi, MC_TRAJECTORIES)
         table = frt4d.table("vehicle", 0.5 * (lo + hi))
-        pos = simulate(rng, MC_TRAJECTORIES, pose, v0, b, cfg.plan_steps, cfg.plan_dt, accel=True)
+        pos = simulate(rng, MC_TRAJECTORIES, pose, v0, cfg.agents["vehicle"], cfg.plan_steps, cfg.plan_dt, accel=True)
         check_sound(point_distance(table, pos, pose, 1.0, frt4d.tube_inflation(table, lo)), table.cell)
+
+
+def test_frt3d_contains_monte_carlo_trajectories(frt3d, cfg):
+    check_frt3d_sound(frt3d, cfg, np.random.default_rng(0), np.array([12.0, -4.0, 0.7]))
+
+
+def test_frt4d_contains_monte_carlo_trajectories(frt4d, cfg):
+    check_frt4d_sound(frt4d, cfg, np.random.default_rng(1), np.array([-3.0, 5.0, -2.0]))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(4))
 def test_default_tables_contain_monte_carlo_trajectories(seed):
     """The tables users get (conf/baseline/default.yaml grids and query inflation, built once into
-    the user's cache): 10 000 trajectories per seed and case stay inside the tube as queried."""
+    the user's cache), from a random reported pose per seed."""
     cfg = BaselineConfig.from_conf(load_conf("baseline/default"))
     rng = np.random.default_rng(1000 + seed)
-    b = cfg.agents["vehicle"]
-    f3, f4 = FRT3D(cfg, progress=False), FRT4D(cfg, progress=False)
-    table = f3.table("vehicle")
     pose = rng.uniform([-20.0, -20.0, -np.pi], [20.0, 20.0, np.pi])
-    speeds = rng.choice([0.5, 4.0, 9.0, 17.0, 25.0], MC_TRAJECTORIES)
-    pos = simulate(rng, MC_TRAJECTORIES, pose, speeds, b, cfg.plan_steps, cfg.plan_dt, accel=False)
-    for v in np.unique(speeds):
-        sel = speeds == v
-        check_sound(point_distance(table, pos[sel], pose, v, f3.tube_inflation(table, v)), table.cell * v)
-    edges = cfg.frt4d.speed_edges["vehicle"]
-    for lo, hi in zip(edges, edges[1:]):
-        v0 = rng.uniform(lo, hi, MC_TRAJECTORIES)
-        t4 = f4.table("vehicle", 0.5 * (lo + hi))
-        pos = simulate(rng, MC_TRAJECTORIES, pose, v0, b, cfg.plan_steps, cfg.plan_dt, accel=True)
-        check_sound(point_distance(t4, pos, pose, 1.0, f4.tube_inflation(t4, lo)), t4.cell)
+    check_frt3d_sound(FRT3D(cfg, progress=False), cfg, rng, pose)
+    check_frt4d_sound(FRT4D(cfg, progress=False), cfg, rng, pose)
 
 
 def test_frt4d_tube_contains_frt3d_tube(frt3d, frt4d):
