@@ -410,3 +410,80 @@ def test_every_parameter_gets_a_gradient(group, fcfg, backbone, head):
     mod.head.loss(mod(b)[m], cls, torch.full((int(m.sum()),), 200.0)).backward()
     unused = [n for n, p in mod.named_parameters() if p.grad is None]
     assert unused == []
+
+
+# ---- fast paths against plain references -------------------------------------------------
+def _moved(scene: Scene, x0: float, y0: float, th: float) -> Scene:
+    """``scene`` moved by a rigid transform (the same scene in another frame)."""
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    moved = {"map": scene.map.transformed(rot, np.array([x0, y0]))}
+    for name in ("ego", "agents"):
+        st = np.array(getattr(scene, name))
+        st[..., :2] = _rigid(st[..., :2], x0, y0, th)
+        st[..., 3:5] = st[..., 3:5] @ rot.T
+        st[..., 2] = wrap_angle(st[..., 2] + th)
+        moved[name] = st
+    return scene.replace(**moved)
+
+
+def _reference_margin(scene: Scene, xy: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """Plain version of the margin feature: the whole square raster of the ego-frame map."""
+    from sparq.scene.geometry import DrivableArea
+
+    reach = float(np.abs(xy).max()) + 2 * cfg.margin_clip
+    area = DrivableArea(scene.to_ego_frame().map, (0.0, 0.0), min(reach, 2 * cfg.map_radius),
+                        cfg.margin_resolution, cfg.margin_clip)
+    return area.margin(xy) / cfg.margin_clip
+
+
+@pytest.mark.parametrize("road", ["straight", "curved"])
+@pytest.mark.parametrize("frame", [(0.0, 0.0, 0.0), (310.0, -75.0, 2.1)])
+def test_margins_equal_the_whole_raster(fcfg, road, frame):
+    """The margin feature builds only the part of the raster around the plans (and culls rings):
+    it equals the margins of the whole square raster, for points inside, outside and beyond it."""
+    from sparq.models.features import MapCache, _margin_features
+    from sparq.scenes.handmade import curved_road
+
+    m = straight_road(3, breaks=(25.0, 70.0)) if road == "straight" else curved_road(60.0, 2)
+    scene = _moved(make_scene(m, (0.0, 0.0, 0.0, 8.0)), *frame)
+    rng = np.random.default_rng(0)
+    xy = np.concatenate([rng.uniform(-20, 80, (300, 2)) * [1.0, 0.3],  # near the road, both sides
+                         rng.uniform(-200, 200, (40, 2))])[None]  # some beyond the square
+    # (map_radius 40.3: no cell centre exactly on a lane edge, where the last bit of a moved vertex
+    # decides whether the cell is inside)
+    for cfg in (fcfg, dataclasses.replace(fcfg, margin_resolution=0.5, margin_clip=3.0, map_radius=40.3)):
+        pose = (float(scene.ego[-1, 0]), float(scene.ego[-1, 1]), float(scene.ego[-1, 2]))
+        got = _margin_features(scene, xy, pose, cfg, MapCache(scene.map, cfg).rings())
+        want = _reference_margin(scene, xy, cfg)
+        assert (np.abs(want) < 1).any() and (want == -1).any()  # the points meet the boundary and the outside
+        np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def test_a_stream_of_scenes_on_one_map_reuses_its_caches(fcfg):
+    """One cache over scenes on one map (other ego poses, agents, routes, reports, plans) gives
+    exactly what a fresh cache gives, and builds the map's part once per map object."""
+    m = straight_road(3, breaks=(25.0, 70.0), x_start=-60.0, x_end=250.0)
+    cache = FeatureCache()
+    maps, world_map = {}, None
+    for i, (x, lane_y) in enumerate([(0.0, 0.0), (12.0, 3.5), (40.0, 0.0), (75.0, 7.0)]):
+        s = make_scene(m, (x, lane_y, 0.02 * i, 8.0), agents=[((x + 15.0, 3.5, 0.0, 5.0), VEHICLE)],
+                       red_lanes=[i % 3])
+        plans = fan_of_plans(7.0 + i, 16)
+        traj = plans.traj.astype(np.float64).copy()
+        traj[..., :2] += [x, lane_y]
+        if i >= 2:  # the last two in a world frame, on one map object
+            s = _moved(s, 150.0, 20.0, 0.7)
+            world_map = world_map or s.map
+            s = s.replace(map=world_map)
+            traj[..., :2] = _rigid(traj[..., :2], 150.0, 20.0, 0.7)
+            traj[..., 2] = wrap_angle(traj[..., 2] + 0.7)
+        plans = Plans(traj=traj, mask=plans.mask)
+        ego = s.ego[-1]
+        report = np.array([ego[0] + 10 * np.cos(ego[2]), ego[1] + 10 * np.sin(ego[2]), ego[2], 3.0, 4.5, 1.9, 0.0, 1.0])
+        warm = build_features(s, report, plans, fcfg, cache)
+        fresh = build_features(s, report, plans, fcfg)
+        for k in fresh:
+            np.testing.assert_array_equal(warm[k], fresh[k], err_msg=f"scene {i}: {k}")
+        maps.setdefault(id(s.map), cache.map(s.map, fcfg))
+        assert cache.map(s.map, fcfg) is maps[id(s.map)]  # built once per map object
+    assert len(maps) == 2

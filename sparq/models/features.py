@@ -49,11 +49,11 @@ from sparq.config import read_config, require, setting
 from sparq.failures import (
     F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y, FAILURE_DIM, FAILURE_FEATURES,
 )
-from sparq.scene.geometry import DrivableArea, PolylineIndex, route_polyline
+from sparq.scene.geometry import DrivableArea, PolylineIndex, drivable_rings, route_polyline
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PSPEED, PX, PY, Plans
 from sparq.scene.model import (
     AGENT_TYPES, HEADING, LANE_BOUNDARY, LENGTH, LIGHT_STATES, ROAD_EDGE, VX, VY, WIDTH, X, Y,
-    Scene, last_valid_step,
+    MapData, Scene, last_valid_step,
 )
 
 EGO_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy", "speed", "length", "width")
@@ -235,9 +235,26 @@ def _densify(xy: np.ndarray, poly: np.ndarray, spacing: float) -> tuple[np.ndarr
     return xy[src] + frac[:, None] * step, poly[src]
 
 
-def _road_features(scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
-    m = scene.map
-    R, P = cfg.max_polylines, cfg.points_per_polyline
+@dataclass(frozen=True)
+class RoadGeometry:
+    """The pose-free part of the road features of one map, in the map's own frame: every
+    polyline densified and cut into chunks (computed once per map, see :class:`FeatureCache`)."""
+
+    xy: np.ndarray  # [Q, 2] densified points
+    direction: np.ndarray  # [Q, 2] unit direction of each point (towards the next point)
+    pidx: np.ndarray  # [C, P] point index of every chunk point (padding repeats the first)
+    pmask: np.ndarray  # [C, P] chunk point exists
+    kind: np.ndarray  # [C] road kind (ROAD_KINDS index)
+    lane: np.ndarray  # [C] lane of a lane chunk / of the lane a stop line controls, else -1
+    centre: np.ndarray  # [C, 2] centre of the bounding box of a chunk's points
+    radius: np.ndarray  # [C] largest distance of a chunk point from its centre
+
+
+def road_geometry(m: MapData, cfg: FeatureConfig) -> RoadGeometry | None:
+    """Steps 1-3 of the road features (None for a map without polylines): every polyline of the
+    map as points with per-polyline attributes, densified to ``point_spacing``, point
+    directions, chunks of at most ``points_per_polyline`` points sharing their end points."""
+    P = cfg.points_per_polyline
     # 1. every polyline of the map as (points, polyline id) with per-polyline attributes.
     stop_off = np.arange(len(m.stop_line_xy) + 1, dtype=np.int64) * 2
     cw_xy, cw_off = _close_rings(m.crosswalk_xy, m.crosswalk_offsets)
@@ -250,20 +267,16 @@ def _road_features(scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, 
         (m.stop_line_xy.reshape(-1, 2), stop_off, np.full(len(m.stop_line_xy), _STOP_LINE)),
         (ar_xy, ar_off, np.full(len(ar_off) - 1, _AREA)),
     ]
-    light_t0 = scene.light_state_of_lane()[:, 0] if m.num_lanes else np.zeros(0, np.int8)
-    on_route = np.zeros(m.num_lanes, bool)
-    on_route[scene.route] = True
     # Lane attributes for lanes; stop lines inherit the light of the lane they control.
     lane_of_poly = [np.arange(m.num_lanes), np.full(len(m.line_offsets) - 1, -1),
                     np.full(len(cw_off) - 1, -1), m.stop_line_lane, np.full(len(ar_off) - 1, -1)]
-    xy = np.concatenate([p[0] for p in parts]).reshape(-1, 2)
+    xy = np.concatenate([p[0] for p in parts]).reshape(-1, 2).astype(np.float64)
     counts = np.concatenate([np.diff(p[1]) for p in parts]).astype(np.int64)
     kind = np.concatenate([p[2] for p in parts]).astype(np.int64)
     lane = np.concatenate(lane_of_poly).astype(np.int64)
     poly = np.repeat(np.arange(len(counts)), counts)
     if len(xy) == 0:
-        return np.zeros((R, P, len(ROAD_FEATURES)), np.float32), np.zeros((R, P), bool)
-    xy = _to_frame(xy, pose)
+        return None
     xy, poly = _densify(xy, poly, cfg.point_spacing)
     # 2. direction of every point: towards the next point of its polyline (last: from previous).
     d = np.zeros_like(xy)
@@ -287,24 +300,52 @@ def _road_features(scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, 
     local = np.arange(P)
     pmask = local[None, :] < length[:, None]
     pidx = np.where(pmask, first[:, None] + local[None, :], first[:, None])
-    # 4. the nearest chunks within map_radius.
+    pts = xy[pidx]  # [C, P, 2] (padding repeats the first point: inside the box)
+    centre = 0.5 * (pts.min(axis=1) + pts.max(axis=1))
+    radius = np.hypot(*(pts - centre[:, None, :]).transpose(2, 0, 1)).max(axis=1)
+    geometry = RoadGeometry(xy, d, pidx, pmask, kind[chunk_poly], lane[chunk_poly], centre, radius)
+    _frozen(tuple(vars(geometry).values()))
+    return geometry
+
+
+def _road_features(scene: Scene, pose, cfg: FeatureConfig,
+                   geometry: RoadGeometry | None) -> tuple[np.ndarray, np.ndarray]:
+    """Step 4 of the road features: the map's chunks (``geometry`` of ``scene.map``) moved into
+    the ego frame, the ``max_polylines`` nearest within ``map_radius`` with their attributes."""
+    m = scene.map
+    R, P = cfg.max_polylines, cfg.points_per_polyline
+    if geometry is None:
+        return np.zeros((R, P, len(ROAD_FEATURES)), np.float32), np.zeros((R, P), bool)
+    # 4. the nearest chunks within map_radius (chunks whose bounding circle lies beyond it skipped:
+    # the same selection as measuring them all).
+    c = _to_frame(geometry.centre, pose)
+    near = np.flatnonzero(np.hypot(c[:, 0], c[:, 1]) - geometry.radius <= cfg.map_radius + 1e-6)
+    pidx, pmask = geometry.pidx[near], geometry.pmask[near]
+    if _is_identity(pose):
+        xy, d = geometry.xy, geometry.direction
+    else:  # move only the points of those chunks
+        used = np.unique(pidx)
+        xy, d = _to_frame(geometry.xy[used], pose), _rotate(geometry.direction[used], pose)
+        pidx = np.searchsorted(used, pidx)
     dist = np.where(pmask, np.hypot(xy[pidx, 0], xy[pidx, 1]), np.inf).min(axis=1)
     order = np.argsort(dist, kind="stable")
     sel = order[dist[order] <= cfg.map_radius][:R]
     n = len(sel)
-    pidx, pmask, cp = pidx[sel], pmask[sel], chunk_poly[sel]
+    pidx, pmask, kind, ln = pidx[sel], pmask[sel], geometry.kind[near[sel]], geometry.lane[near[sel]]
     out = np.zeros((R, P, len(ROAD_FEATURES)), np.float32)
     mask = np.zeros((R, P), bool)
     attrs = np.zeros((n, len(ROAD_FEATURES) - 4), np.float32)
-    attrs[np.arange(n), kind[cp]] = 1.0
-    ln = lane[cp]
+    attrs[np.arange(n), kind] = 1.0
     is_lane = ln >= 0
     k0 = len(ROAD_KINDS)
     lane_safe = np.where(is_lane, ln, 0)
     if m.num_lanes:
-        attrs[:, k0] = np.where(kind[cp] == _LANE, m.lane_is_connector[lane_safe], False)
-        attrs[:, k0 + 1] = np.where(kind[cp] == _LANE, on_route[lane_safe], False)
-        attrs[:, k0 + 2] = np.where(kind[cp] == _LANE, m.lane_speed_limit[lane_safe] / cfg.speed_scale, 0.0)
+        on_route = np.zeros(m.num_lanes, bool)
+        on_route[scene.route] = True
+        light_t0 = scene.light_state_of_lane()[:, 0]
+        attrs[:, k0] = np.where(kind == _LANE, m.lane_is_connector[lane_safe], False)
+        attrs[:, k0 + 1] = np.where(kind == _LANE, on_route[lane_safe], False)
+        attrs[:, k0 + 2] = np.where(kind == _LANE, m.lane_speed_limit[lane_safe] / cfg.speed_scale, 0.0)
         light = np.where(is_lane, light_t0[lane_safe], 0)
         attrs[np.arange(n), k0 + 3 + light] = 1.0
     else:
@@ -346,26 +387,37 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
     return out
 
 
-def _route_polyline(scene: Scene, pose) -> tuple[np.ndarray, np.ndarray]:
-    """The route's centerline in the ego frame ``[Q, 2]`` and the lane of each vertex ``[Q]``."""
-    route = np.asarray(scene.route, dtype=np.int64)
-    joined = route_polyline(scene.map, route)
+@dataclass(frozen=True)
+class RouteIndex:
+    """The route's centerline (map frame) ready for projection, and the lane of each vertex."""
+
+    index: PolylineIndex
+    lane: np.ndarray  # [Q]
+
+
+def route_index(m: MapData, route: np.ndarray) -> RouteIndex | None:
+    """:class:`RouteIndex` of ``route`` on ``m`` (None for a route of fewer than 2 points)."""
+    route = np.asarray(route, dtype=np.int64)
     if len(route) == 0:
-        return np.zeros((0, 2)), np.zeros(0, np.int64)
-    return _to_frame(joined.points, pose), route[joined.vertex_lanes]
+        return None
+    joined = route_polyline(m, route)
+    if len(joined.points) < 2:
+        return None
+    return RouteIndex(PolylineIndex(joined.points), route[joined.vertex_lanes])
 
 
 def _route_features(scene: Scene, xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, pose,
-                    cfg: FeatureConfig) -> np.ndarray:
-    """``[..., 6]`` plan points relative to the route centerline (zeros without a route)."""
+                    cfg: FeatureConfig, route: RouteIndex | None) -> np.ndarray:
+    """``[..., 6]`` plan points relative to the route centerline (zeros without a route).
+
+    ``xy`` and ``heading`` are in the scene's frame, as ``route``: progress, offset and heading
+    error do not depend on the frame, so the route is indexed once per map and route."""
     out = np.zeros((*xy.shape[:-1], 6))
-    route, lane = _route_polyline(scene, pose)
-    if len(route) < 2:
+    if route is None:
         return out
-    index = PolylineIndex(route)
-    proj = index.project(xy.reshape(-1, 2))
-    s0 = index.project(np.zeros((1, 2))).s[0]  # the ego at t0
-    limit = scene.map.lane_speed_limit[lane[proj.segment]].reshape(xy.shape[:-1])
+    proj = route.index.project(xy.reshape(-1, 2))
+    s0 = route.index.project(np.array([[pose[0], pose[1]]])).s[0]  # the ego at t0
+    limit = scene.map.lane_speed_limit[route.lane[proj.segment]].reshape(xy.shape[:-1])
     err = heading - proj.heading.reshape(xy.shape[:-1])
     out[..., 0] = (proj.s.reshape(xy.shape[:-1]) - s0) / cfg.position_scale
     out[..., 1] = proj.d.reshape(xy.shape[:-1]) / cfg.lateral_scale
@@ -375,17 +427,83 @@ def _route_features(scene: Scene, xy: np.ndarray, heading: np.ndarray, speed: np
     return out
 
 
-def _margin_features(scene: Scene, xy: np.ndarray, pose, cfg: FeatureConfig) -> np.ndarray:
-    """``[...]`` signed margin (m, positive inside) of plan points to the drivable-area boundary."""
-    if not cfg.drivable_margin or scene.map.num_lanes == 0:
-        return np.zeros(xy.shape[:-1])
-    m = scene.map if _is_identity(pose) else scene.to_ego_frame().map
+def _margin_raster(xy: np.ndarray, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The raster on which the margins of ego-frame points ``xy [..., 2]`` are defined: a square
+    around the ego of half size ``max |xy| + 2 margin_clip`` (at most ``2 map_radius``), cells of
+    ``margin_resolution``. Returns (origin, shape)."""
     reach = float(np.abs(xy).max()) + 2 * cfg.margin_clip if xy.size else cfg.map_radius
-    area = DrivableArea(m, (0.0, 0.0), min(reach, 2 * cfg.map_radius), cfg.margin_resolution, cfg.margin_clip)
-    return area.margin(xy) / cfg.margin_clip
+    half = np.full(2, min(reach, 2 * cfg.map_radius))
+    return -half, np.ceil(2 * half / cfg.margin_resolution).astype(np.int64)
 
 
-def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+def _margin_features(scene: Scene, xy: np.ndarray, pose, cfg: FeatureConfig,
+                     rings: Rings | None) -> np.ndarray:
+    """``[...]`` signed margin (m, positive inside, divided by ``margin_clip``) of ego-frame
+    plan points ``xy`` to the drivable-area boundary (``rings``: :func:`drivable_rings` of the
+    map, in its frame).
+
+    The margins are those of the raster of :func:`_margin_raster`, but only the part of it
+    around the points is built: a cell's margin depends on the cells within the distance cap of
+    :func:`sparq.scene.kernels.signed_margin` (``margin_clip`` + 2 cells), so a sub-rectangle on
+    the same cells that reaches that far beyond the points (or stops where the full square
+    stops) gives the same values at the points (tested against the full raster)."""
+    if not cfg.drivable_margin or scene.map.num_lanes == 0 or rings is None:
+        return np.zeros(xy.shape[:-1])
+    if xy.size == 0:
+        return np.zeros(xy.shape[:-1])
+    res, clip = cfg.margin_resolution, cfg.margin_clip
+    origin, shape = _margin_raster(xy, cfg)
+    pts = xy.reshape(-1, 2)
+    cap = int(np.ceil(clip / res + 0.5)) + 1  # signed_margin's distance cap (cells) ...
+    pad = cap + 3  # ... and the bilinear neighbours, with room to spare
+    lo = np.clip(np.floor((pts.min(axis=0) - origin) / res).astype(np.int64) - pad, 0, shape)
+    hi = np.clip(np.ceil((pts.max(axis=0) - origin) / res).astype(np.int64) + pad + 1, 0, shape)
+    if (hi <= lo).any():
+        return np.full(xy.shape[:-1], -1.0)  # every point outside the square
+    area = DrivableArea.from_rings(_rings_near(rings, pose, origin + lo * res, origin + hi * res),
+                                   origin + lo * res, hi - lo, res, clip)
+    return area.margin(xy) / clip
+
+
+@dataclass(frozen=True)
+class Rings:
+    """Polygons (CSR: ring ``r`` is ``xy[offsets[r]:offsets[r+1]]``) with the bounding circle of
+    each ring (``centre [K, 2]``, ``radius [K]``) for culling."""
+
+    xy: np.ndarray
+    offsets: np.ndarray
+    centre: np.ndarray
+    radius: np.ndarray
+
+    @classmethod
+    def of(cls, xy: np.ndarray, offsets: np.ndarray) -> Rings:
+        xy, offsets = np.asarray(xy, np.float64).reshape(-1, 2), np.asarray(offsets, np.int64)
+        counts = np.diff(offsets)
+        ring = np.repeat(np.arange(len(counts)), counts)
+        lo, hi = np.full((len(counts), 2), np.inf), np.full((len(counts), 2), -np.inf)
+        np.minimum.at(lo, ring, xy)
+        np.maximum.at(hi, ring, xy)
+        centre = np.where(counts[:, None] > 0, 0.5 * (lo + hi), 0.0)
+        radius = np.zeros(len(counts))
+        np.maximum.at(radius, ring, np.hypot(*(xy - centre[ring]).T))
+        return cls(xy, offsets, centre, radius)
+
+
+def _rings_near(rings: Rings, pose, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rings (moved into the frame of ``pose``) whose bounding circle meets the rectangle
+    ``[lo, hi]`` of that frame, as ``(xy, offsets)``: the others cannot mark a cell of it."""
+    c = _to_frame(rings.centre, pose)
+    gap = np.hypot(*(np.clip(c, lo, hi) - c).T)  # distance of the centre to the rectangle
+    keep = np.flatnonzero((gap <= rings.radius + 1e-6) & (np.diff(rings.offsets) > 0))
+    counts = np.diff(rings.offsets)[keep]
+    off = np.zeros(len(keep) + 1, np.int64)
+    off[1:] = np.cumsum(counts)
+    idx = np.repeat(rings.offsets[keep] - off[:-1], counts) + np.arange(off[-1])
+    return _to_frame(rings.xy[idx], pose), off
+
+
+def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig,
+                   maps: MapCache) -> tuple[np.ndarray, np.ndarray]:
     traj = plans.traj
     steps = np.arange(cfg.plan_stride, cfg.plan_horizon + 1, cfg.plan_stride)
     if traj.shape[1] <= steps[-1]:
@@ -395,8 +513,9 @@ def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig) -> tupl
     t = traj[:, steps].astype(np.float64)
     xy_m = _to_frame(t[..., [PX, PY]], pose)
     h = t[..., PHEADING] - pose[2]
-    route = _route_features(scene, xy_m, h, t[..., PSPEED], pose, cfg)
-    margin = _margin_features(scene, xy_m, pose, cfg)
+    route = _route_features(scene, t[..., [PX, PY]], t[..., PHEADING], t[..., PSPEED], pose, cfg,
+                            maps.route(scene.route))
+    margin = _margin_features(scene, xy_m, pose, cfg, maps.rings())
     out = np.concatenate([xy_m / cfg.position_scale, np.cos(h)[..., None], np.sin(h)[..., None],
                           t[..., PSPEED, None] / cfg.speed_scale, t[..., PACCEL, None] / cfg.accel_scale,
                           t[..., PCURVATURE, None] / cfg.curvature_scale, route, margin[..., None]],  # no gaps yet
@@ -437,30 +556,82 @@ def _gap_features(scene: Scene, failure: np.ndarray | None, plans: np.ndarray, p
 
 
 # ---- the one entry point ------------------------------------------------------------------
+class MapCache:
+    """The pose-free features of one map, computed on first use and kept while scenes on that map
+    arrive (a stream of scenes on one map, or a scene group): the road chunks
+    (:func:`road_geometry`), the drivable-area rings and the route indices (the last
+    ``MAX_ROUTES`` routes), all in the map's own frame. Keyed by the map object's identity and the
+    feature config."""
+
+    MAX_ROUTES = 16
+
+    def __init__(self, m: MapData, cfg: FeatureConfig) -> None:
+        self.map, self.cfg = m, cfg
+        self._road: tuple[RoadGeometry | None] | None = None
+        self._rings: Rings | None = None
+        self._routes: dict[bytes, RouteIndex | None] = {}
+
+    def matches(self, m: MapData, cfg: FeatureConfig) -> bool:
+        return m is self.map and cfg == self.cfg
+
+    def road(self) -> RoadGeometry | None:
+        if self._road is None:
+            self._road = (road_geometry(self.map, self.cfg),)
+        return self._road[0]
+
+    def rings(self) -> Rings | None:
+        """The drivable area's rings (:func:`drivable_rings`; None for a map without lanes)."""
+        if self._rings is None and self.map.num_lanes:
+            self._rings = Rings.of(*drivable_rings(self.map))
+        return self._rings
+
+    def route(self, route: np.ndarray) -> RouteIndex | None:
+        key = np.asarray(route, dtype=np.int64).tobytes()
+        if key not in self._routes:
+            if len(self._routes) >= self.MAX_ROUTES:
+                self._routes.pop(next(iter(self._routes)))
+            self._routes[key] = route_index(self.map, route)
+        return self._routes[key]
+
+
 class FeatureCache:
-    """Reuse of the road-graph and plan features between calls on the same scene and plans.
+    """Reuse of features between calls: per map (:class:`MapCache`: road chunks, drivable area,
+    routes), and per scene and plans (the road-graph and plan features).
 
     A scene group's K samples share the map, route, lights and plans (only the agents and the
-    monitor report differ), so the DataModule computes those parts once per group. Entries are
-    keyed by object identity (the cache holds the objects, so identities cannot be recycled).
+    monitor report differ), so the DataModule computes those parts once per group; a stream of
+    scenes on one map (the runtime monitor) reuses the map's part. Entries are keyed by object
+    identity (the cache holds the objects, so identities cannot be recycled).
     """
 
     def __init__(self) -> None:
+        self._map: MapCache | None = None
+        self.forget_scene()
+
+    def forget_scene(self) -> None:
+        """Drop the per-scene entries, keep the map's (what a new scene on the same map reuses)."""
         self._road_key: tuple | None = None
         self._road: tuple[np.ndarray, np.ndarray] | None = None
         self._plans_key: tuple | None = None
         self._plans: tuple[np.ndarray, np.ndarray] | None = None
 
+    def map(self, m: MapData, cfg: FeatureConfig) -> MapCache:
+        if self._map is None or not self._map.matches(m, cfg):
+            self._map = MapCache(m, cfg)
+        return self._map
+
     def road(self, scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
         key = (scene.map, scene.route, scene.light_lane, scene.light_state, pose, cfg)
         if self._road_key is None or not _same(self._road_key, key):
-            self._road_key, self._road = key, _frozen(_road_features(scene, pose, cfg))
+            self._road_key = key
+            self._road = _frozen(_road_features(scene, pose, cfg, self.map(scene.map, cfg).road()))
         return self._road
 
     def plans(self, plans: Plans, scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
         key = (plans.traj, plans.mask, scene.map, scene.route, pose, cfg)
         if self._plans_key is None or not _same(self._plans_key, key):
-            self._plans_key, self._plans = key, _frozen(_plan_features(plans, scene, pose, cfg))
+            self._plans_key = key
+            self._plans = _frozen(_plan_features(plans, scene, pose, cfg, self.map(scene.map, cfg)))
         return self._plans
 
 

@@ -407,7 +407,17 @@ class DrivableArea:
         half = np.broadcast_to(np.asarray(radius, dtype=np.float64), (2,))
         origin = np.asarray(center, dtype=np.float64) - half
         shape = np.ceil(2 * half / float(resolution)).astype(np.int64)
-        self._build(m, origin, shape, resolution, clip, pad)
+        self._build(drivable_rings(m), origin, shape, resolution, clip, pad)
+
+    @classmethod
+    def from_rings(cls, rings: tuple[np.ndarray, np.ndarray], origin: np.ndarray, shape: np.ndarray,
+                   resolution: float, clip: float, pad: float = 0.0) -> DrivableArea:
+        """A raster of the drivable area given by its rings (:func:`drivable_rings`, computed once
+        per map by a caller that builds many rasters of it): ``shape`` cells from ``origin``."""
+        area = cls.__new__(cls)
+        area._build(rings, np.asarray(origin, dtype=np.float64), np.asarray(shape, dtype=np.int64), resolution,
+                    clip, pad)
+        return area
 
     @classmethod
     def covering(cls, m: MapData, lo: np.ndarray, hi: np.ndarray, resolution: float,
@@ -418,18 +428,18 @@ class DrivableArea:
         origin = np.floor(np.asarray(lo, dtype=np.float64) / h) * h
         shape = np.maximum(np.ceil((np.asarray(hi, dtype=np.float64) - origin) / h), 1).astype(np.int64)
         area = cls.__new__(cls)
-        area._build(m, origin, shape, resolution, clip, pad)
+        area._build(drivable_rings(m), origin, shape, resolution, clip, pad)
         return area
 
-    def _build(self, m: MapData, origin: np.ndarray, shape: np.ndarray, resolution: float,
-               clip: float, pad: float) -> None:
+    def _build(self, rings: tuple[np.ndarray, np.ndarray], origin: np.ndarray, shape: np.ndarray,
+               resolution: float, clip: float, pad: float) -> None:
         self.resolution = float(resolution)
         self.pad = float(pad)
         self.clip = float(clip)
         self.origin = np.asarray(origin, dtype=np.float64)  # world coords of cell (0, 0)'s corner
         self.n = np.asarray(shape, dtype=np.int64)  # cells along x and y
         nx, ny = int(self.n[0]), int(self.n[1])
-        xy, off = drivable_rings(m)
+        xy, off = rings
         inside = rasterize_rings(xy, off, self.origin, (nx, ny), self.resolution, self.pad)
         self.inside = inside  # [ix, iy]
         # The margin raster with a border of -clip cells (bilinear look-ups never index out).
