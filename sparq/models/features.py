@@ -494,7 +494,10 @@ def _rings_near(rings: Rings, pose, lo: np.ndarray, hi: np.ndarray) -> tuple[np.
     ``[lo, hi]`` of that frame, as ``(xy, offsets)``: the others cannot mark a cell of it."""
     c = _to_frame(rings.centre, pose)
     gap = np.hypot(*(np.clip(c, lo, hi) - c).T)  # distance of the centre to the rectangle
-    keep = np.flatnonzero((gap <= rings.radius + 1e-6) & (np.diff(rings.offsets) > 0))
+    near = gap <= rings.radius + 1e-6
+    if near.all():
+        return _to_frame(rings.xy, pose), rings.offsets
+    keep = np.flatnonzero(near & (np.diff(rings.offsets) > 0))
     counts = np.diff(rings.offsets)[keep]
     off = np.zeros(len(keep) + 1, np.int64)
     off[1:] = np.cumsum(counts)
