@@ -3,8 +3,8 @@
 Every default number lives in ``conf/``; library functions take their settings as arguments
 (dataclasses or ``DictConfig``), and :func:`load_conf` gives the shipped defaults to code that
 is not started through Hydra (tests, notebooks, benchmarks). :func:`read_config` turns a config
-mapping into a frozen dataclass declared with :func:`setting` fields (types and bounds on the
-field), refusing unknown, missing and ill-typed keys with their full key path.
+mapping into a frozen dataclass whose fields carry their types and bounds (the bounded types
+below, or :func:`setting`), refusing unknown, missing and ill-typed keys with their full key path.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from dataclasses import MISSING, dataclass, field, fields
 import subprocess
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -119,10 +119,13 @@ def setting(default: Any = MISSING, *, ge: float | None = None, gt: float | None
     return field(default=default, metadata=meta)
 
 
-def probability(default: Any = MISSING) -> Any:
-    """A number in [0, 1]."""
-    return setting(default, ge=0.0, le=1.0)
-
+N = TypeVar("N")
+# Bounded field types for read_config; on a list, range or mapping the bound holds for every number.
+NonNegative = Annotated[N, Bounds(ge=0.0)]
+Positive = Annotated[N, Bounds(gt=0.0)]
+Probability = Annotated[float, Bounds(ge=0.0, le=1.0)]
+NonNegativeInt = Annotated[int, Bounds(ge=0)]
+PositiveInt = Annotated[int, Bounds(ge=1)]
 
 T = TypeVar("T")
 
@@ -138,7 +141,7 @@ def read_config(cls: type[T], data: Any, path: str = "", *, ignore: tuple[str, .
     ``float`` (a finite number), ``str``, ``Literal[...]``, ``X | None``, tuples (``tuple[X, ...]``
     or fixed length), ``dict[str, X]``, nested dataclasses (a mapping), and classes with a
     ``from_config(value, path, bounds)`` hook (e.g. a ``[min, max]`` range). Bounds come from the
-    field (:func:`setting`). Unknown and missing keys are refused. Every error is a
+    field's type (``Positive[float]``) or from :func:`setting`. Unknown and missing keys are refused. Every error is a
     :class:`ConfigError` that names the full key path (``path.key.sub``). Cross-field checks
     belong in the dataclass's ``__post_init__`` (a ``ConfigError`` it raises is re-raised with
     the path prepended when it names a relative key).
@@ -146,7 +149,7 @@ def read_config(cls: type[T], data: Any, path: str = "", *, ignore: tuple[str, .
     if OmegaConf.is_config(data):
         data = OmegaConf.to_container(data, resolve=True)
     require(isinstance(data, Mapping), path or "config", f"expected a mapping, got {data!r}")
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     fs = [f for f in fields(cls) if f.init]
     keys = {(f.metadata.get("key") or f.name): f for f in fs}
     unknown = sorted(str(k) for k in data if k not in keys and k not in ignore)
@@ -171,6 +174,8 @@ def read_value(tp: Any, v: Any, key: str, bounds: Bounds = Bounds()) -> Any:
     if OmegaConf.is_config(v):  # e.g. a list in the keyword arguments Hydra passes
         v = OmegaConf.to_container(v, resolve=True)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Annotated:
+        return read_value(args[0], v, key, next((b for b in args[1:] if isinstance(b, Bounds)), bounds))
     if origin in (typing.Union, types.UnionType):
         if v is None and type(None) in args:
             return None

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sparq.config import read_config, require, setting
+from sparq.config import NonNegative, Positive, read_config, require
 from sparq.scene.geometry import LaneIndex, project_to_polyline, route_centerline
 from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
 
@@ -44,10 +44,10 @@ MODES = ("paper", "phantom")
 class PlausibleAgentConfig:
     """Branch 1: the random plausible agent placed on a lane of a scene without agents."""
 
-    max_distance: float = setting(gt=0.0)  # m from the ego along the map
-    speed_factor: tuple[float, float] = setting(ge=0.0)  # x lane speed limit, [lo, hi]
-    vehicle_length: tuple[float, float] = setting(ge=0.0)  # m
-    vehicle_width: tuple[float, float] = setting(ge=0.0)  # m
+    max_distance: Positive[float]  # m from the ego along the map
+    speed_factor: NonNegative[tuple[float, float]]  # x lane speed limit, [lo, hi]
+    vehicle_length: NonNegative[tuple[float, float]]  # m
+    vehicle_width: NonNegative[tuple[float, float]]  # m
 
     def __post_init__(self) -> None:
         for k in ("speed_factor", "vehicle_length", "vehicle_width"):

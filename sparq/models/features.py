@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sparq.config import read_config, require, setting
+from sparq.config import Positive, PositiveInt, read_config, require, setting
 from sparq.failures import (
     F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y, FAILURE_DIM, FAILURE_FEATURES,
 )
@@ -74,26 +74,26 @@ _LANE, _EDGE, _BOUNDARY, _CROSSWALK, _STOP_LINE, _AREA = range(len(ROAD_KINDS))
 class FeatureConfig:
     """Sizes and scales of the model inputs (defaults: ``conf/model/features/default.yaml``)."""
 
-    history: int = setting(ge=1)
-    max_agents: int = setting(ge=1)
-    agent_radius: float = setting(gt=0.0)
-    max_polylines: int = setting(ge=1)
+    history: PositiveInt
+    max_agents: PositiveInt
+    agent_radius: Positive[float]
+    max_polylines: PositiveInt
     points_per_polyline: int = setting(ge=2)
-    point_spacing: float = setting(gt=0.0)
-    map_radius: float = setting(gt=0.0)
-    plan_horizon: int = setting(ge=1)
-    plan_stride: int = setting(ge=1)
-    position_scale: float = setting(gt=0.0)
-    speed_scale: float = setting(gt=0.0)
-    size_scale: float = setting(gt=0.0)
-    accel_scale: float = setting(gt=0.0)
-    curvature_scale: float = setting(gt=0.0)
-    lateral_scale: float = setting(gt=0.0)
-    drivable_margin: bool = setting()
-    margin_resolution: float = setting(gt=0.0)
-    margin_clip: float = setting(gt=0.0)
-    agent_gaps: bool = setting()
-    gap_clip: float = setting(gt=0.0)
+    point_spacing: Positive[float]
+    map_radius: Positive[float]
+    plan_horizon: PositiveInt
+    plan_stride: PositiveInt
+    position_scale: Positive[float]
+    speed_scale: Positive[float]
+    size_scale: Positive[float]
+    accel_scale: Positive[float]
+    curvature_scale: Positive[float]
+    lateral_scale: Positive[float]
+    drivable_margin: bool
+    margin_resolution: Positive[float]
+    margin_clip: Positive[float]
+    agent_gaps: bool
+    gap_clip: Positive[float]
 
     @classmethod
     def from_conf(cls, cfg: Mapping[str, Any]) -> FeatureConfig:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from omegaconf import DictConfig
 
-from sparq.config import read_config, setting
+from sparq.config import NonNegative, Positive, PositiveInt, read_config, setting
 from sparq.planning.lanegraph import ChainBatch, LaneGraph, lane_graph
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import (
@@ -45,15 +45,15 @@ PRED_X, PRED_Y, PRED_HEADING = range(3)
 class PredictorConfig:
     """Settings of the predictors; defaults in ``conf/planner/predictor.yaml``."""
 
-    horizon_steps: int = setting(ge=1)
-    dt: float = setting(gt=0.0)  # s
-    lane_max_offset: float = setting(gt=0.0)  # m
+    horizon_steps: PositiveInt
+    dt: Positive[float]  # s
+    lane_max_offset: Positive[float]  # m
     lane_max_heading_error: float = setting(gt=0.0, le=np.pi)  # rad
-    lane_heading_weight: float = setting(ge=0.0)  # m/rad
-    offset_time_constant: float = setting(gt=0.0)  # s
-    lane_keep_min_speed: float = setting(ge=0.0)  # m/s
-    successor_lookahead: float = setting(ge=0.0)  # m
-    successor_max_lanes: int = setting(ge=1)
+    lane_heading_weight: NonNegative[float]  # m/rad
+    offset_time_constant: Positive[float]  # s
+    lane_keep_min_speed: NonNegative[float]  # m/s
+    successor_lookahead: NonNegative[float]  # m
+    successor_max_lanes: PositiveInt
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> PredictorConfig:

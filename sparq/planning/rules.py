@@ -64,7 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 from omegaconf import DictConfig
 
-from sparq.config import ConfigError, read_config, require, setting
+from sparq.config import ConfigError, NonNegative, Positive, read_config, require, setting
 from sparq.planning.collision_kernel import AgentBoxes, CollisionSettings, EgoBoxes, box_distances, collision_pairs
 from sparq.planning.map_rules_kernel import RouteArrays, TermSettings, state_terms, worst_over_steps
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans, check_finite
@@ -112,7 +112,7 @@ CONFIG_PATH = "planner.rules"  # where the entry points compose conf/planner/rul
 class _Collision:
     ignore_rear_end: bool
     rear_end_max_heading_diff: float = setting(gt=0.0, le=np.pi)  # rad
-    rear_end_max_lateral_offset: float = setting(ge=0.0)  # m
+    rear_end_max_lateral_offset: NonNegative[float]  # m
     prune_slack: float = setting(ge=0.0, lt=1e-3)  # m
 
 
@@ -120,7 +120,7 @@ class _Collision:
 class _Offroad:
     raster_resolution: float = setting(gt=0.0, le=1.0)  # m
     raster_margin: float
-    raster_pad: float = setting(ge=0.0)  # m
+    raster_pad: NonNegative[float]  # m
 
     def __post_init__(self) -> None:
         require(self.raster_pad < 0.5 * self.raster_resolution, "raster_pad",
@@ -134,23 +134,23 @@ class _TrafficLight:
 
 @dataclass(frozen=True)
 class _SpeedLimit:
-    tolerance: float = setting(ge=0.0)  # m/s
+    tolerance: NonNegative[float]  # m/s
 
 
 @dataclass(frozen=True)
 class _Progression:
-    factor: float = setting(ge=0.0)
-    clip: float | None = setting(gt=0.0)  # m; null: the global clip
+    factor: NonNegative[float]
+    clip: Positive[float] | None  # m; null: the global clip
 
 
 @dataclass(frozen=True)
 class _Route:
-    centerline_tolerance: float = setting(gt=0.0)  # m
-    alignment_tolerance: float = setting(gt=0.0)  # rad
-    alignment_min_speed: float = setting(ge=0.0)  # m/s
-    extension: float = setting(ge=0.0)  # m
+    centerline_tolerance: Positive[float]  # m
+    alignment_tolerance: Positive[float]  # rad
+    alignment_min_speed: NonNegative[float]  # m/s
+    extension: NonNegative[float]  # m
     extension_spacing: float = setting(gt=0.0, le=1.0)  # m (route vertices are <= 1 m apart)
-    projection_cell: float = setting(gt=0.0)  # m
+    projection_cell: Positive[float]  # m
 
 
 @dataclass(frozen=True)
@@ -169,7 +169,7 @@ class _Classes:
 class RulesFile:
     """``conf/planner/rules.yaml`` as it is written."""
 
-    clip: float = setting(gt=0.0)
+    clip: Positive[float]
     collision: _Collision
     offroad: _Offroad
     traffic_light: _TrafficLight

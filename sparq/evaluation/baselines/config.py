@@ -9,7 +9,9 @@ from typing import Literal
 
 from omegaconf import DictConfig
 
-from sparq.config import ConfigError, load_conf, read_config, require, setting
+from sparq.config import (
+    ConfigError, NonNegative, Positive, PositiveInt, load_conf, read_config, require, setting,
+)
 from sparq.scene.model import CYCLIST, PEDESTRIAN, STATIC, VEHICLE
 
 # Agent type index (sparq.scene.model) -> name of its control bounds; static agents do not move.
@@ -31,9 +33,9 @@ def _require_types(per_type: dict, key: str) -> None:
 class AgentBounds:
     """Control bounds of one agent type's unicycle."""
 
-    max_turn_rate: float = setting(gt=0.0)  # rad/s, |omega| <= max_turn_rate
-    accel: tuple[float, float] = setting()  # m/s^2, [min, max]
-    speed: tuple[float, float] = setting(ge=0.0)  # m/s, [min, max]
+    max_turn_rate: Positive[float]  # rad/s, |omega| <= max_turn_rate
+    accel: tuple[float, float]  # m/s^2, [min, max]
+    speed: NonNegative[tuple[float, float]]  # m/s, [min, max]
 
     def __post_init__(self) -> None:
         require(self.accel[0] <= 0 <= self.accel[1], "accel", f"must be [min <= 0, max >= 0], got {list(self.accel)}")
@@ -43,14 +45,14 @@ class AgentBounds:
 @dataclass(frozen=True)
 class FRT3DSettings:
     grid: tuple[int, int, int] = setting(ge=8)  # cells in x, y, th
-    margin_cells: float = setting(ge=0.0)
+    margin_cells: NonNegative[float]
 
 
 @dataclass(frozen=True)
 class FRT4DSettings:
     grid: tuple[int, int, int, int] = setting(ge=8)  # cells in x, y, th, v
-    margin_cells: float = setting(ge=0.0)
-    speed_edges: dict[str, tuple[float, ...]] = setting()  # per agent type
+    margin_cells: NonNegative[float]
+    speed_edges: dict[str, tuple[float, ...]]  # per agent type
 
     def __post_init__(self) -> None:
         _require_types(self.speed_edges, "speed_edges")
@@ -58,12 +60,12 @@ class FRT4DSettings:
 
 @dataclass(frozen=True)
 class GameSettings:
-    duration: float = setting(gt=0.0)  # s, the backward reachable tube's horizon
-    ego_max_turn_rate: float = setting(gt=0.0)
-    ego_mode: Mode = setting()
-    agent_mode: Mode = setting()
+    duration: Positive[float]  # s, the backward reachable tube's horizon
+    ego_max_turn_rate: Positive[float]
+    ego_mode: Mode
+    agent_mode: Mode
     grid: tuple[int, int, int] = setting(ge=8)
-    speed_shares: tuple[float, ...] = setting()
+    speed_shares: tuple[float, ...]
     extent: float = setting(gt=1.0)  # the grid must hold every state that can close in within the horizon
 
     def __post_init__(self) -> None:
@@ -76,18 +78,18 @@ class GameSettings:
 class BaselineConfig:
     """Everything that defines the tables and their query (see the YAML's comments)."""
 
-    cache_dir: str | None = setting()  # null: :func:`default_cache_dir`
-    plan_steps: int = setting(ge=1)
-    plan_dt: float = setting(gt=0.0)
-    agents: dict[str, AgentBounds] = setting()
-    ego_circles: int = setting(ge=1)
-    accuracy: Literal["low", "medium", "high", "very_high"] = setting()
+    cache_dir: str | None  # null: :func:`default_cache_dir`
+    plan_steps: PositiveInt
+    plan_dt: Positive[float]
+    agents: dict[str, AgentBounds]
+    ego_circles: PositiveInt
+    accuracy: Literal["low", "medium", "high", "very_high"]
     cfl: float = setting(gt=0.0, le=1.0)
     initial_cells: float = setting(ge=1.0)
-    border_cells: int = setting(ge=1)
-    frt3d: FRT3DSettings = setting()
-    frt4d: FRT4DSettings = setting()
-    game: GameSettings = setting()
+    border_cells: PositiveInt
+    frt3d: FRT3DSettings
+    frt4d: FRT4DSettings
+    game: GameSettings
 
     def __post_init__(self) -> None:
         _require_types(self.agents, "agents")

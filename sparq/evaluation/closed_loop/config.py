@@ -5,34 +5,36 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from sparq.config import read_config, require, setting
+from sparq.config import (
+    NonNegative, NonNegativeInt, Positive, PositiveInt, Probability, read_config, require, setting,
+)
 from sparq.evaluation.baselines import BASELINES
 
 
 @dataclass(frozen=True)
 class EpisodeConfig:
     source: Literal["synthetic", "scenarionet"]
-    count: int = setting(ge=1)
-    seed: int = setting(ge=0)
-    duration: float = setting(gt=0.0)
-    replan_interval: float = setting(gt=0.0)
-    visible_lateral: float = setting(ge=0.0)
-    max_redraws: int = setting(ge=0)
+    count: PositiveInt
+    seed: NonNegativeInt
+    duration: Positive[float]
+    replan_interval: Positive[float]
+    visible_lateral: NonNegative[float]
+    max_redraws: NonNegativeInt
     scenarionet_paths: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
 class ReportConfig:
-    position_std: float = setting(ge=0.0)
-    heading_std: float = setting(ge=0.0)
-    speed_std: float = setting(ge=0.0)
-    miss_prob: float = setting(ge=0.0, le=1.0)
+    position_std: NonNegative[float]
+    heading_std: NonNegative[float]
+    speed_std: NonNegative[float]
+    miss_prob: Probability
 
 
 @dataclass(frozen=True)
 class FailureWindowConfig:
-    onset: float = setting(ge=0.0)
-    duration: tuple[float, float] = setting(ge=0.0)
+    onset: NonNegative[float]
+    duration: NonNegative[tuple[float, float]]
     matters_only: bool
     report: ReportConfig
 
@@ -60,19 +62,19 @@ class ArmsConfig:
 @dataclass(frozen=True)
 class MonitorConfig:
     backend: Literal["eager", "compile", "pt2", "onnx"]
-    threads: int = setting(ge=1)
+    threads: PositiveInt
 
 
 @dataclass(frozen=True)
 class MetricsConfig:
-    ttc_horizon: float = setting(gt=0.0)
-    ttc_bound: float = setting(ge=0.0)
-    jerk_bound: float = setting(gt=0.0)
-    making_progress: float = setting(ge=0.0, le=1.0)
-    score_weights: dict[str, float] = setting(ge=0.0)
-    replicates: int = setting(ge=1)
+    ttc_horizon: Positive[float]
+    ttc_bound: NonNegative[float]
+    jerk_bound: Positive[float]
+    making_progress: Probability
+    score_weights: NonNegative[dict[str, float]]
+    replicates: PositiveInt
     confidence: float = setting(gt=0.0, lt=1.0)
-    seed: int = setting(ge=0)
+    seed: NonNegativeInt
 
     def __post_init__(self) -> None:
         known = ("ttc", "progress", "speed_limit", "comfort")
@@ -84,8 +86,8 @@ class MetricsConfig:
 @dataclass(frozen=True)
 class FiguresConfig:
     filmstrip: bool
-    episode: int | None = setting(ge=0)
-    frames: int = setting(ge=1)
+    episode: NonNegativeInt | None
+    frames: PositiveInt
     out: str = ""
 
 
@@ -98,8 +100,8 @@ class SimulateConfig:
     arms: ArmsConfig
     monitor: MonitorConfig
     metrics: MetricsConfig
-    workers: int = setting(ge=1)
-    chunk: int = setting(ge=1)
+    workers: PositiveInt
+    chunk: PositiveInt
     figures: FiguresConfig
     ckpt: str | None = None
 

@@ -9,7 +9,9 @@ from typing import Any, Literal
 
 from omegaconf import DictConfig, OmegaConf
 
-from sparq.config import load_conf, read_config, require, setting
+from sparq.config import (
+    NonNegative, NonNegativeInt, Positive, PositiveInt, load_conf, read_config, require, setting,
+)
 
 CONFIG_PATH = "generator"  # where the entry points compose this config
 _PI = 3.1416  # rad, the largest heading tolerance (a little above pi, so that pi itself passes)
@@ -17,11 +19,11 @@ _PI = 3.1416  # rad, the largest heading tolerance (a little above pi, so that p
 
 @dataclass(frozen=True)
 class AgentSettings:
-    radius: float = setting(gt=0.0)
+    radius: Positive[float]
     max_speed: float = setting(gt=0.0, le=80.0)
     max_size: float = setting(gt=0.0, le=30.0)
-    repair_end_velocity: bool = setting()
-    swap_wide_vehicles: bool = setting()
+    repair_end_velocity: bool
+    swap_wide_vehicles: bool
     other_type: int = setting(ge=0, le=3)
     types: dict[str, int] = setting(ge=0, le=3)
 
@@ -29,28 +31,28 @@ class AgentSettings:
 @dataclass(frozen=True)
 class MapSettings:
     lane_spacing: float = setting(ge=0.05, le=1.0)
-    min_lane_length: float = setting(gt=0.0)
-    lane_types: tuple[str, ...] = setting()
-    connector_types: tuple[str, ...] = setting()
-    connector_if_interpolating: bool = setting()
-    connector_if_no_polygon: bool = setting()
+    min_lane_length: Positive[float]
+    lane_types: tuple[str, ...]
+    connector_types: tuple[str, ...]
+    connector_if_interpolating: bool
+    connector_if_no_polygon: bool
     default_lane_width: float = setting(gt=0.0, le=19.0)
-    min_lane_width: float = setting(gt=0.0)
+    min_lane_width: Positive[float]
     max_lane_width: float = setting(gt=0.0, le=19.0)
-    width_probe: float = setting(gt=0.0)
+    width_probe: Positive[float]
     default_speed_limit: float = setting(gt=0.0, le=80.0)
     max_speed_limit: float = setting(gt=0.0, le=80.0)
-    speed_limit_ignore_datasets: tuple[str, ...] = setting()
-    lane_polygons_as_areas: bool = setting()
-    area_types: tuple[str, ...] = setting()
-    road_edge_id_prefixes: tuple[str, ...] = setting()
-    connectivity: Literal["auto", "log", "infer"] = setting()
-    connect_distance: float = setting(gt=0.0)
+    speed_limit_ignore_datasets: tuple[str, ...]
+    lane_polygons_as_areas: bool
+    area_types: tuple[str, ...]
+    road_edge_id_prefixes: tuple[str, ...]
+    connectivity: Literal["auto", "log", "infer"]
+    connect_distance: Positive[float]
     connect_heading: float = setting(gt=0.0, le=_PI)
-    neighbours: Literal["auto", "log", "infer"] = setting()
+    neighbours: Literal["auto", "log", "infer"]
     neighbour_heading: float = setting(gt=0.0, le=_PI)
-    neighbour_min_offset: float = setting(ge=0.0)
-    neighbour_max_offset: float = setting(gt=0.0)
+    neighbour_min_offset: NonNegative[float]
+    neighbour_max_offset: Positive[float]
 
     def __post_init__(self) -> None:
         require(len(self.lane_types) > 0, "lane_types", "needs at least one lane type")
@@ -61,15 +63,15 @@ class MapSettings:
 
 @dataclass(frozen=True)
 class RouteSettings:
-    match_steps: int = setting(ge=1)
-    match_max_offset: float | None = setting(gt=0.0)
+    match_steps: PositiveInt
+    match_max_offset: Positive[float] | None
     match_max_heading_error: float = setting(gt=0.0, le=_PI)
-    fallback_max_offset: float = setting(gt=0.0)
-    max_gap_lanes: int = setting(ge=0)
-    max_search_nodes: int = setting(ge=1)
-    max_backfill_lanes: int = setting(ge=0)
-    max_extend_lanes: int = setting(ge=0)
-    max_ego_offset: float = setting(gt=0.0)
+    fallback_max_offset: Positive[float]
+    max_gap_lanes: NonNegativeInt
+    max_search_nodes: PositiveInt
+    max_backfill_lanes: NonNegativeInt
+    max_extend_lanes: NonNegativeInt
+    max_ego_offset: Positive[float]
 
 
 @dataclass(frozen=True)
@@ -85,19 +87,19 @@ class ScenarioNetConfig:
     file_pattern: str
     maps: tuple[str, ...]
     dt: float = setting(gt=0.0, le=1.0)
-    history: int = setting(ge=1)
-    horizon: int = setting(ge=1)
-    stride: int = setting(ge=1)
-    min_future: int = setting(ge=1)
-    min_route_length: float = setting(ge=0.0)
-    shuffle: bool = setting()
-    cache_logs: int = setting(ge=1)
-    resample_tolerance: float = setting(ge=0.0)
-    logged_min_speed: float = setting(gt=0.0)
-    agents: AgentSettings = setting()
-    map: MapSettings = setting()
-    lights: LightSettings = setting()
-    route: RouteSettings = setting()
+    history: PositiveInt
+    horizon: PositiveInt
+    stride: PositiveInt
+    min_future: PositiveInt
+    min_route_length: NonNegative[float]
+    shuffle: bool
+    cache_logs: PositiveInt
+    resample_tolerance: NonNegative[float]
+    logged_min_speed: Positive[float]
+    agents: AgentSettings
+    map: MapSettings
+    lights: LightSettings
+    route: RouteSettings
 
     def __post_init__(self) -> None:
         require(len(self.file_pattern) > 0, "file_pattern", "must be a non-empty glob pattern")

@@ -15,7 +15,10 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig
 
-from sparq.config import Bounds, probability, read_config, read_value, require, setting
+from sparq.config import (
+    Bounds, NonNegative, NonNegativeInt, Positive, PositiveInt, Probability, read_config,
+    read_value, require, setting,
+)
 
 FAMILIES = ("straight", "curved", "intersection4", "intersection_t", "merge")
 CONFIG_PATH = "generator"  # where the entry points compose this config
@@ -50,7 +53,7 @@ class Normal:
     """A clipped normal distribution ``{mean, std, min, max}`` (min and max > 0)."""
 
     mean: float
-    std: float = setting(ge=0.0)
+    std: NonNegative[float]
     lo: float = setting(gt=0.0, key="min")
     hi: float = setting(gt=0.0, key="max")
 
@@ -79,11 +82,11 @@ def pick(rng: np.random.Generator, weights: list[float]) -> int:
 @dataclass(frozen=True)
 class RoadConfig:
     lanes_per_direction: tuple[int, ...] = setting(ge=1, le=6)  # zero lanes is not a road
-    lanes_per_direction_weights: tuple[float, ...] = setting(ge=0.0)
+    lanes_per_direction_weights: NonNegative[tuple[float, ...]]
     lane_width: Range = setting(ge=2.0, le=6.0)
-    oncoming_prob: float = probability()
-    oncoming_same_lanes_prob: float = probability()
-    urban_speed_limit: float = setting(gt=0.0)
+    oncoming_prob: Probability
+    oncoming_same_lanes_prob: Probability
+    urban_speed_limit: Positive[float]
     sidewalk_offset: Range = setting(ge=0.5)
 
     def __post_init__(self) -> None:
@@ -98,10 +101,10 @@ class RoadConfig:
 class StraightConfig:
     speed_limit: Range = setting(gt=0.0, le=40.0)
     length: Range = setting(ge=100.0)
-    crosswalk_prob: float = probability()
+    crosswalk_prob: Probability
     crosswalk_position: Range = setting(ge=0.05, le=0.95)
     crosswalk_width: Range = setting(gt=0.5)
-    stop_line_gap: float = setting(ge=0.0)
+    stop_line_gap: NonNegative[float]
 
 
 @dataclass(frozen=True)
@@ -109,20 +112,20 @@ class CurvedConfig:
     speed_limit: Range = setting(gt=0.0, le=40.0)
     radius: Range = setting(ge=20.0)
     turn_angle_deg: Range = setting(ge=0.0, le=180.0)
-    left_prob: float = probability()
-    max_arc_length: float = setting(gt=0.0)
+    left_prob: Probability
+    max_arc_length: Positive[float]
     lead_in: Range = setting(ge=10.0)
     lead_out: float = setting(ge=100.0)
-    max_lateral_acc: float = setting(gt=0.0)
+    max_lateral_acc: Positive[float]
 
 
 @dataclass(frozen=True)
 class TurnWeights:
     """Relative weights of the movements through an intersection."""
 
-    straight: float = setting(ge=0.0)
-    left: float = setting(ge=0.0)
-    right: float = setting(ge=0.0)
+    straight: NonNegative[float]
+    left: NonNegative[float]
+    right: NonNegative[float]
 
     def __post_init__(self) -> None:
         require(self.straight + self.left + self.right > 0, "straight", "weights must not all be zero")
@@ -132,25 +135,25 @@ class TurnWeights:
 class IntersectionConfig:
     speed_limit: Range = setting(gt=0.0, le=40.0)
     arm_length: Range = setting(ge=80.0)
-    box_margin: Range = setting(ge=0.0)
-    crosswalk_prob: float = probability()
+    box_margin: NonNegative[Range]
+    crosswalk_prob: Probability
     crosswalk_width: Range = setting(gt=0.5)
-    crosswalk_gap: float = setting(ge=0.0)
-    stop_line_gap: float = setting(ge=0.0)
-    turn_weights: TurnWeights = setting()
+    crosswalk_gap: NonNegative[float]
+    stop_line_gap: NonNegative[float]
+    turn_weights: TurnWeights
 
 
 @dataclass(frozen=True)
 class MergeConfig:
     speed_limit: Range = setting(gt=0.0, le=40.0)
     length: Range = setting(ge=150.0)
-    merge_position: Range = setting(gt=0.0)
+    merge_position: Positive[Range]
     ramp_offset: Range = setting(ge=5.0)
     ramp_length: Range = setting(ge=20.0)
     ramp_lead_in: float = setting(ge=10.0)
-    ramp_ego_prob: float = probability()
-    ego_merge_clearance: float = setting(ge=0.0)
-    ego_ramp_end_clearance: float = setting(ge=0.0)
+    ramp_ego_prob: Probability
+    ego_merge_clearance: NonNegative[float]
+    ego_ramp_end_clearance: NonNegative[float]
 
     def __post_init__(self) -> None:
         require(self.merge_position.hi < self.length.lo - 100.0, "merge_position",
@@ -159,49 +162,49 @@ class MergeConfig:
 
 @dataclass(frozen=True)
 class SignalConfig:
-    green_s: Range = setting(gt=0.0)
-    yellow_s: float = setting(ge=0.0)
-    all_red_s: float = setting(ge=0.0)
-    pedestrian_phase_s: Range = setting(gt=0.0)
-    red_start_prob: float = probability()
+    green_s: Positive[Range]
+    yellow_s: NonNegative[float]
+    all_red_s: NonNegative[float]
+    pedestrian_phase_s: Positive[Range]
+    red_start_prob: Probability
 
 
 @dataclass(frozen=True)
 class VehicleClass:
-    weight: float = setting(ge=0.0)
-    length: Normal = setting()
-    width: Normal = setting()
-    max_accel: Range = setting(gt=0.0)
+    weight: NonNegative[float]
+    length: Normal
+    width: Normal
+    max_accel: Positive[Range]
 
 
 @dataclass(frozen=True)
 class VehicleConfig:
     classes: dict[str, VehicleClass]  # by name, in the YAML's order
-    density_per_100m: Range = setting(ge=0.0)
-    spawn_gap: Range = setting(gt=0.0)
-    spawn_end_margin: float = setting(ge=0.0)
-    speed_factor: Normal = setting()
-    slow_prob: float = probability()
+    density_per_100m: NonNegative[Range]
+    spawn_gap: Positive[Range]
+    spawn_end_margin: NonNegative[float]
+    speed_factor: Normal
+    slow_prob: Probability
     slow_factor: Range = setting(gt=0.0, le=1.0)
-    lane_change_prob: float = probability()
+    lane_change_prob: Probability
     lane_change_duration_s: Range = setting(ge=0.5)
-    lane_change_start: Range = setting(ge=0.0)
-    lane_change_min_speed: float = setting(ge=0.0)
+    lane_change_start: NonNegative[Range]
+    lane_change_min_speed: NonNegative[float]
     lane_change_min_distance: float = setting(ge=1.0)
-    lane_change_clearance: float = setting(ge=0.0)
-    double_parked_prob: float = probability()
-    double_parked_ego_lane_prob: float = probability()
-    double_parked_ahead: Range = setting(gt=0.0)
+    lane_change_clearance: NonNegative[float]
+    double_parked_prob: Probability
+    double_parked_ego_lane_prob: Probability
+    double_parked_ahead: Positive[Range]
     double_parked_position: Range = setting(ge=0.0, le=1.0)
-    double_parked_lateral: Range = setting(ge=0.0)
-    double_parked_end_clearance: float = setting(ge=0.0)
-    double_parked_gap: float = setting(ge=0.0)
-    curb_parked_per_100m: Range = setting(ge=0.0)
-    curb_gap: float = setting(ge=0.0)
-    curb_parked_max_length: float = setting(gt=0.0)
-    curb_parked_spacing: float = setting(ge=0.0)
-    kerb_clearance: Range = setting(ge=0.0)
-    crossing_clearance: float = setting(ge=0.0)
+    double_parked_lateral: NonNegative[Range]
+    double_parked_end_clearance: NonNegative[float]
+    double_parked_gap: NonNegative[float]
+    curb_parked_per_100m: NonNegative[Range]
+    curb_gap: NonNegative[float]
+    curb_parked_max_length: Positive[float]
+    curb_parked_spacing: NonNegative[float]
+    kerb_clearance: NonNegative[Range]
+    crossing_clearance: NonNegative[float]
 
     def __post_init__(self) -> None:
         require(len(self.classes) > 0, "classes", "expected a non-empty mapping")
@@ -210,16 +213,16 @@ class VehicleConfig:
 
 @dataclass(frozen=True)
 class IDMConfig:
-    comfort_decel: float = setting(gt=0.0)
-    max_decel: float = setting(gt=0.0)
-    min_gap: float = setting(gt=0.0)
-    time_headway: Range = setting(gt=0.0)
-    exponent: float = setting(gt=0.0)
-    yellow_decel: float = setting(gt=0.0)
-    curve_lateral_acc: float = setting(gt=0.0)
-    stop_buffer: float = setting(ge=0.0)
-    stop_overshoot: float = setting(ge=0.0)
-    initial_speed_passes: int = setting(ge=0)
+    comfort_decel: Positive[float]
+    max_decel: Positive[float]
+    min_gap: Positive[float]
+    time_headway: Positive[Range]
+    exponent: Positive[float]
+    yellow_decel: Positive[float]
+    curve_lateral_acc: Positive[float]
+    stop_buffer: NonNegative[float]
+    stop_overshoot: NonNegative[float]
+    initial_speed_passes: NonNegativeInt
 
     def __post_init__(self) -> None:
         require(self.max_decel >= self.comfort_decel, "max_decel", "must be >= idm.comfort_decel")
@@ -227,67 +230,67 @@ class IDMConfig:
 
 @dataclass(frozen=True)
 class CyclistConfig:
-    prob: float = probability()
-    count: Range = setting(ge=0.0)
-    speed: Range = setting(gt=0.0)
-    edge_clearance: float = setting(ge=0.0)
-    end_clearance: float = setting(ge=0.0)
-    spawn_gap: float = setting(ge=0.0)
-    max_accel: float = setting(gt=0.0)
-    time_headway: float = setting(gt=0.0)
-    length: Normal = setting()
-    width: Normal = setting()
+    prob: Probability
+    count: NonNegative[Range]
+    speed: Positive[Range]
+    edge_clearance: NonNegative[float]
+    end_clearance: NonNegative[float]
+    spawn_gap: NonNegative[float]
+    max_accel: Positive[float]
+    time_headway: Positive[float]
+    length: Normal
+    width: Normal
 
 
 @dataclass(frozen=True)
 class PedestrianConfig:
-    sidewalk_per_100m: Range = setting(ge=0.0)
-    speed: Range = setting(gt=0.0)
-    standing_prob: float = probability()
-    crossing_prob: float = probability()
+    sidewalk_per_100m: NonNegative[Range]
+    speed: Positive[Range]
+    standing_prob: Probability
+    crossing_prob: Probability
     crossing_count: Range = setting(ge=1.0)
-    waiting_prob: float = probability()
-    jaywalk_prob: float = probability()
-    crossing_progress: Range = setting()
-    yield_lateral: float = setting(ge=0.0)
-    yield_lookahead_s: float = setting(ge=0.0)
-    forward_prob: float = probability()
-    crossing_lateral: float = setting(ge=0.0, le=1.0)
-    waiting_position: Range = setting(ge=0.0)
+    waiting_prob: Probability
+    jaywalk_prob: Probability
+    crossing_progress: Range
+    yield_lateral: NonNegative[float]
+    yield_lookahead_s: NonNegative[float]
+    forward_prob: Probability
+    crossing_lateral: Probability
+    waiting_position: NonNegative[Range]
     jaywalk_position: Range = setting(ge=0.0, le=1.0)
-    jaywalk_half_width: float = setting(gt=0.0)
-    corner_radius: float = setting(ge=0.0)
-    length: Normal = setting()
-    width: Normal = setting()
+    jaywalk_half_width: Positive[float]
+    corner_radius: NonNegative[float]
+    length: Normal
+    width: Normal
 
 
 @dataclass(frozen=True)
 class StaticConfig:
-    prob: float = probability()
-    count: Range = setting(ge=0.0)
-    size: Range = setting(gt=0.0)
-    lane_intrusion: Range = setting(ge=0.0)
-    spacing: float = setting(ge=0.0)
-    clearance: Range = setting(ge=0.0)
+    prob: Probability
+    count: NonNegative[Range]
+    size: Positive[Range]
+    lane_intrusion: NonNegative[Range]
+    spacing: NonNegative[float]
+    clearance: NonNegative[Range]
 
 
 @dataclass(frozen=True)
 class EgoConfig:
     length: float = setting(ge=0.5, le=20.0)
     width: float = setting(ge=0.5, le=5.0)
-    speed_factor: Normal = setting()
-    leader_prob: float = probability()
-    leader_gap: Range = setting(ge=0.0)
-    leader_headway: Range = setting(ge=0.0)
-    follower_prob: float = probability()
-    follower_gap: Range = setting(ge=0.0)
-    start_s: Range = setting(ge=0.0)
-    intersection_distance: Range = setting(ge=0.0)
-    route_accel: float = setting(ge=0.0)
-    route_margin: float = setting(ge=0.0)
-    crawl_speed: float = setting(ge=0.0)
-    crawl_keep_prob: float = probability()
-    max_redraws: int = setting(ge=0)
+    speed_factor: Normal
+    leader_prob: Probability
+    leader_gap: NonNegative[Range]
+    leader_headway: NonNegative[Range]
+    follower_prob: Probability
+    follower_gap: NonNegative[Range]
+    start_s: NonNegative[Range]
+    intersection_distance: NonNegative[Range]
+    route_accel: NonNegative[float]
+    route_margin: NonNegative[float]
+    crawl_speed: NonNegative[float]
+    crawl_keep_prob: Probability
+    max_redraws: NonNegativeInt
 
 
 @dataclass(frozen=True)
@@ -296,32 +299,32 @@ class SyntheticConfig:
 
     dt: float = setting(gt=0.0, le=1.0)
     history: int = setting(ge=2)
-    horizon: int = setting(ge=1)
-    warmup_s: float = setting(ge=0.0)
+    horizon: PositiveInt
+    warmup_s: NonNegative[float]
     warmup_dt: float = setting(gt=0.0, le=0.5)
-    history_substeps: int = setting(ge=1)
-    agent_radius: float = setting(gt=0.0)
-    spawn_margin: float = setting(ge=0.0)
-    spawn_lookahead: float = setting(ge=0.0, le=1.0)
+    history_substeps: PositiveInt
+    agent_radius: Positive[float]
+    spawn_margin: NonNegative[float]
+    spawn_lookahead: Probability
     path_extension: float = setting(ge=1.0)
-    overlap_margin: float = setting(ge=0.0)
+    overlap_margin: NonNegative[float]
     world_offset: float = setting(ge=0.0, le=1e5)
     lane_spacing: float = setting(ge=0.05, le=1.0)
     connector_spacing: float = setting(ge=0.05, le=1.0)
     line_spacing: float = setting(ge=0.05)
-    families: dict[str, float] = setting(ge=0.0)  # map family -> weight
-    road: RoadConfig = setting()
-    straight: StraightConfig = setting()
-    curved: CurvedConfig = setting()
-    intersection: IntersectionConfig = setting()
-    merge: MergeConfig = setting()
-    signals: SignalConfig = setting()
-    vehicles: VehicleConfig = setting()
-    idm: IDMConfig = setting()
-    cyclists: CyclistConfig = setting()
-    pedestrians: PedestrianConfig = setting()
-    static: StaticConfig = setting()
-    ego: EgoConfig = setting()
+    families: NonNegative[dict[str, float]]  # map family -> weight
+    road: RoadConfig
+    straight: StraightConfig
+    curved: CurvedConfig
+    intersection: IntersectionConfig
+    merge: MergeConfig
+    signals: SignalConfig
+    vehicles: VehicleConfig
+    idm: IDMConfig
+    cyclists: CyclistConfig
+    pedestrians: PedestrianConfig
+    static: StaticConfig
+    ego: EgoConfig
 
     def __post_init__(self) -> None:
         require(len(self.families) > 0, "families", "needs at least one family with a weight")
