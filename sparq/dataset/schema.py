@@ -22,7 +22,6 @@ from __future__ import annotations
 import io
 import json
 import zipfile
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NAMES, FAILURE_DIM, perceived_scene
 from sparq.planning.plans import Plans
+from sparq.planning.reward import NUM_CLASSES
 from sparq.planning.rules import NUM_RULES
 from sparq.scene.model import Scene
 
@@ -109,7 +109,6 @@ def encode_group(key: str, scene: Scene, plans: Plans, labels: dict[str, np.ndar
     }
 
 
-NUM_CLASSES = 3  # Safe, Risky, Critical
 FINITE_LABELS = ("failure", "monitor_xy", "robustness", "reward", "reward_perceived")
 
 
@@ -183,9 +182,3 @@ def decode_group(sample: dict[str, Any]) -> SceneGroup:
         except json.JSONDecodeError as e:
             raise SampleError(f"{where} meta.json: {e}") from e
     return SceneGroup(key=key, scene=scene, plans=plans, labels=labels, meta=meta)
-
-
-def expand_group(group: SceneGroup) -> Iterator[tuple[SceneGroup, int]]:
-    """The training samples (one per failure) of a scene group."""
-    for k in range(group.num_failures):
-        yield group, k

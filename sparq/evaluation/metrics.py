@@ -26,13 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-NUM_CLASSES = 3
-CLASS_NAMES = ("safe", "risky", "critical")
-CRITICAL = 2
-
-# Table I columns, in order, and their printed names.
-METRIC_NAMES = ("f1_macro", "f1_critical", "balanced_accuracy", "accuracy", "precision_macro",
-                "precision_critical", "recall_macro", "recall_critical", "auroc_critical")
+from sparq.planning.reward import CLASS_NAMES, CRITICAL, NUM_CLASSES
 
 
 def _div(num: np.ndarray, den: np.ndarray) -> np.ndarray:

@@ -20,11 +20,11 @@ the space the ego drives into. Then exactly one of three branches applies:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from sparq.config import NonNegative, Positive, read_config, require
+from sparq.config import NonNegative, Positive, Probability, read_config, require
 from sparq.scene.geometry import LaneIndex, project_to_polyline, route_centerline
 from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
 
@@ -37,7 +37,6 @@ BRANCH_NAMES = {1: "no_agents", 2: "not_nearby", 3: "missed_agent"}
 FAILURE_FEATURES = ("x", "y", "heading", "speed", "length", "width", "type", "valid")
 FAILURE_DIM = len(FAILURE_FEATURES)
 F_X, F_Y, F_HEADING, F_SPEED, F_LENGTH, F_WIDTH, F_TYPE, F_VALID = range(FAILURE_DIM)
-MODES = ("paper", "phantom")
 
 
 @dataclass(frozen=True)
@@ -59,15 +58,15 @@ class PlausibleAgentConfig:
 class FailureConfig:
     """Settings of :func:`sample_failures` (defaults: ``conf/failure/paper.yaml``)."""
 
-    mode: str
-    p_near: float
-    sigma_near: float
-    sigma_far: float
-    r_near: float
-    anchor_time_scale: float | None
-    anchor_lateral_scale: float
-    anchor_min_speed: float
-    anchor_behind_weight: float
+    mode: Literal["paper", "phantom"]
+    p_near: Probability
+    sigma_near: Positive[float]
+    sigma_far: Positive[float]
+    r_near: Positive[float]
+    anchor_time_scale: Positive[float] | None
+    anchor_lateral_scale: Positive[float]
+    anchor_min_speed: Positive[float]
+    anchor_behind_weight: Probability
     plausible: PlausibleAgentConfig
     phantom_snap_distance: float
 
@@ -75,20 +74,6 @@ class FailureConfig:
     def from_conf(cls, cfg: Any) -> FailureConfig:
         """Build from the YAML (``load_conf("failure/paper")``); see :func:`read_config`."""
         return read_config(cls, cfg, "failure")
-
-    def __post_init__(self) -> None:
-        require(self.mode in MODES, "failure.mode", f"must be one of {MODES}, got {self.mode!r}")
-        require(0.0 <= self.p_near <= 1.0, "failure.p_near", f"must be in [0, 1], got {self.p_near}")
-        for k in ("sigma_near", "sigma_far", "r_near"):
-            require(getattr(self, k) > 0, f"failure.{k}", f"must be > 0, got {getattr(self, k)}")
-        require(0.0 <= self.anchor_behind_weight <= 1.0, "failure.anchor_behind_weight",
-                f"must be in [0, 1], got {self.anchor_behind_weight}")
-        require(self.anchor_time_scale is None or self.anchor_time_scale > 0,
-                "failure.anchor_time_scale", f"must be > 0 s or null, got {self.anchor_time_scale}")
-        require(self.anchor_lateral_scale > 0, "failure.anchor_lateral_scale",
-                f"must be > 0 m, got {self.anchor_lateral_scale}")
-        require(self.anchor_min_speed > 0, "failure.anchor_min_speed",
-                f"must be > 0 m/s, got {self.anchor_min_speed}")
 
 
 @dataclass(frozen=True)

@@ -672,9 +672,6 @@ def build_features(scene: Scene, failure: np.ndarray | Sequence[float] | None, p
 
 
 # ---- batching -----------------------------------------------------------------------------
-INPUT_KEYS = ("ego", "ego_mask", "agents", "agents_mask", "road", "road_mask", "monitor", "plans", "plans_mask")
-
-
 def collate(samples: Sequence[Mapping[str, Any]], trim: bool = True) -> dict[str, torch.Tensor]:
     """Stack samples into a batch of tensors.
 

@@ -23,36 +23,37 @@ import math
 from collections.abc import Mapping
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sparq.config import read_config, require
-
-BACKBONES = ("axial", "full")
+from sparq.config import NonNegativeInt, PositiveInt, read_config, require, setting
 
 
 @dataclass(frozen=True)
 class NetSettings:
     """The ``model.net`` keys (conf/model/default.yaml)."""
 
-    d_model: int
-    num_heads: int
-    mlp_ratio: int
-    dropout: float
-    fourier_bands: int
+    d_model: PositiveInt
+    num_heads: PositiveInt
+    mlp_ratio: PositiveInt
+    dropout: float = setting(ge=0.0, lt=1.0)
+    fourier_bands: PositiveInt
+
+    def __post_init__(self) -> None:
+        require(self.d_model % self.num_heads == 0, "num_heads", f"must divide d_model={self.d_model}, got {self.num_heads}")
 
 
 @dataclass(frozen=True)
 class BackboneSettings:
     """The ``model.backbone`` keys (conf/model/backbone/*.yaml)."""
 
-    name: str
-    scene_layers: int
-    plan_layers: int
-    decoder_layers: int
+    name: Literal["axial", "full"]
+    scene_layers: NonNegativeInt
+    plan_layers: NonNegativeInt
+    decoder_layers: NonNegativeInt
 
 
 @dataclass(frozen=True)
@@ -84,22 +85,10 @@ class NetConfig:
         n = read_config(NetSettings, net, "model.net")
         b = read_config(BackboneSettings, backbone, "model.backbone")
         dims = features.dims
-        c = cls(**dataclasses.asdict(n), backbone=b.name, scene_layers=b.scene_layers, plan_layers=b.plan_layers,
-                decoder_layers=b.decoder_layers, ego_dim=dims["ego"], agent_dim=dims["agents"],
-                road_dim=dims["road"], monitor_dim=dims["monitor"], plan_dim=dims["plans"],
-                history=features.history, plan_steps=features.plan_steps)
-        c.validate()
-        return c
-
-    def validate(self) -> None:
-        require(self.backbone in BACKBONES, "model.backbone.name", f"must be one of {BACKBONES}, got {self.backbone!r}")
-        require(self.d_model >= 1 and self.num_heads >= 1 and self.d_model % self.num_heads == 0,
-                "model.net.num_heads", f"must divide d_model={self.d_model}, got {self.num_heads}")
-        require(self.fourier_bands >= 1, "model.net.fourier_bands", f"must be >= 1, got {self.fourier_bands}")
-        require(0.0 <= self.dropout < 1.0, "model.net.dropout", f"must be in [0, 1), got {self.dropout}")
-        require(self.mlp_ratio >= 1, "model.net.mlp_ratio", f"must be >= 1, got {self.mlp_ratio}")
-        for k in ("scene_layers", "plan_layers", "decoder_layers"):
-            require(getattr(self, k) >= 0, f"model.backbone.{k}", f"must be >= 0, got {getattr(self, k)}")
+        return cls(**dataclasses.asdict(n), backbone=b.name, scene_layers=b.scene_layers, plan_layers=b.plan_layers,
+                   decoder_layers=b.decoder_layers, ego_dim=dims["ego"], agent_dim=dims["agents"],
+                   road_dim=dims["road"], monitor_dim=dims["monitor"], plan_dim=dims["plans"],
+                   history=features.history, plan_steps=features.plan_steps)
 
 
 # ---- building blocks ----------------------------------------------------------------------

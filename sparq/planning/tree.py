@@ -91,7 +91,7 @@ from functools import lru_cache
 import numpy as np
 from omegaconf import DictConfig
 
-from sparq.config import read_config, require
+from sparq.config import NonNegative, Positive, PositiveInt, read_config, require, setting
 from sparq.planning import _tree_kernels as _kernels
 from sparq.planning._tree_kernels import (
     KIND_COMFORT_STOP, KIND_CONSTANT_SPEED, KIND_LANE, KIND_PADDING, SLOT_CURRENT, SLOT_LEFT, SLOT_NONE,
@@ -114,66 +114,37 @@ _HEADING_WEIGHT = float(inspect.signature(LaneIndex.lookup).parameters["heading_
 class TreeConfig:
     """Settings of the trajectory tree; defaults in ``conf/planner/tree.yaml``."""
 
-    dt: float
-    stage_duration: float
-    num_stages: int
+    dt: Positive[float]
+    stage_duration: Positive[float]
+    num_stages: PositiveInt
     accelerations: tuple[float, ...]
     lateral_offsets: tuple[float, ...]
-    max_children: int
-    max_plans: int
-    v_max: float
-    comfortable_deceleration: float
-    min_speed: float
-    max_longitudinal_acceleration: float
-    max_lateral_acceleration: float
-    max_curvature: float
-    curvature_min_speed: float
-    heading_step_tolerance: float
-    lane_max_heading_error: float
-    lane_fallback_max_offset: float
-    chain_lookahead: float
-    chain_max_lanes: int
+    max_children: int = setting(ge=2)  # room for the two primitives
+    max_plans: PositiveInt
+    v_max: Positive[float]
+    comfortable_deceleration: Positive[float]
+    min_speed: float = setting(le=0.0)
+    max_longitudinal_acceleration: Positive[float]
+    max_lateral_acceleration: Positive[float]
+    max_curvature: Positive[float]
+    curvature_min_speed: NonNegative[float]
+    heading_step_tolerance: NonNegative[float]
+    lane_max_heading_error: float = setting(gt=0.0, le=np.pi)
+    lane_fallback_max_offset: NonNegative[float]
+    chain_lookahead: NonNegative[float]
+    chain_max_lanes: PositiveInt
     seed: int
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "accelerations", tuple(float(a) for a in self.accelerations))
-        object.__setattr__(self, "lateral_offsets", tuple(float(d) for d in self.lateral_offsets))
-        require(self.dt > 0, "dt", f"must be > 0 s, got {self.dt}")
-        require(self.stage_duration > 0, "stage_duration", f"must be > 0 s, got {self.stage_duration}")
         k = self.stage_duration / self.dt
         require(abs(k - round(k)) < 1e-9, "stage_duration",
                 f"must be a whole number of steps of dt={self.dt}, got {self.stage_duration}")
-        require(int(self.num_stages) == self.num_stages and self.num_stages >= 1, "num_stages",
-                f"must be a positive integer, got {self.num_stages}")
-        require(len(self.accelerations) >= 1, "accelerations", "needs at least one value")
-        require(len(set(self.accelerations)) == len(self.accelerations), "accelerations", "values must be distinct")
-        require(len(self.lateral_offsets) >= 1, "lateral_offsets", "needs at least one value")
-        require(len(set(self.lateral_offsets)) == len(self.lateral_offsets), "lateral_offsets",
-                "values must be distinct")
-        require(int(self.max_children) == self.max_children and self.max_children >= 2, "max_children",
-                f"must be an integer >= 2 (room for the two primitives), got {self.max_children}")
-        require(int(self.max_plans) == self.max_plans and self.max_plans >= 1, "max_plans",
-                f"must be a positive integer, got {self.max_plans}")
+        for key in ("accelerations", "lateral_offsets"):
+            values = getattr(self, key)
+            require(len(values) >= 1, key, "needs at least one value")
+            require(len(set(values)) == len(values), key, "values must be distinct")
         require(self.max_children ** self.num_stages <= self.max_plans, "max_plans",
                 f"must be >= max_children ** num_stages = {self.max_children ** self.num_stages}")
-        require(self.v_max > 0, "v_max", f"must be > 0 m/s, got {self.v_max}")
-        require(self.comfortable_deceleration > 0, "comfortable_deceleration",
-                f"must be > 0 m/s^2, got {self.comfortable_deceleration}")
-        require(self.min_speed <= 0, "min_speed", f"must be <= 0 m/s, got {self.min_speed}")
-        for key in ("max_longitudinal_acceleration", "max_lateral_acceleration", "max_curvature"):
-            require(getattr(self, key) > 0, key, f"must be > 0, got {getattr(self, key)}")
-        require(self.curvature_min_speed >= 0, "curvature_min_speed",
-                f"must be >= 0 m/s, got {self.curvature_min_speed}")
-        require(self.heading_step_tolerance >= 0, "heading_step_tolerance",
-                f"must be >= 0 rad, got {self.heading_step_tolerance}")
-        require(0 < self.lane_max_heading_error <= np.pi, "lane_max_heading_error",
-                f"must be in (0, pi] rad, got {self.lane_max_heading_error}")
-        require(self.lane_fallback_max_offset >= 0, "lane_fallback_max_offset",
-                f"must be >= 0 m, got {self.lane_fallback_max_offset}")
-        require(self.chain_lookahead >= 0, "chain_lookahead", f"must be >= 0 m, got {self.chain_lookahead}")
-        require(int(self.chain_max_lanes) == self.chain_max_lanes and self.chain_max_lanes >= 1,
-                "chain_max_lanes", f"must be a positive integer, got {self.chain_max_lanes}")
-        require(int(self.seed) == self.seed, "seed", f"must be an integer, got {self.seed}")
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> TreeConfig:

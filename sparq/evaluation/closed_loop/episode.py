@@ -37,11 +37,11 @@ from sparq.failures.injection import F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VAL
 from sparq.monitor.repair import choose_repair
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import PACCEL, PHEADING, PSPEED, PX, PY
+from sparq.planning.reward import SAFE
 from sparq.planning.tree import TreeConfig, build_tree
 from sparq.scene.model import (HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene, SceneValidationError, transform_states,
                                wrap_angle)
 
-SAFE = 0
 POLICIES = {"perfect": "planner", "no_monitor": "planner", "sparq": "sparq", "brake_on_report": "brake",
             "oracle": "oracle"}
 
