@@ -59,7 +59,7 @@ plans below one stage-1 node, :class:`EgoFootprints`) once per group of plans.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from omegaconf import DictConfig
@@ -82,27 +82,11 @@ MAP_RULE_NAMES = RULE_NAMES[1:]  # the rules that do not depend on the agents
 # ---------------------------------------------------------------------------------------------
 # configuration
 # ---------------------------------------------------------------------------------------------
-# (dataclass field, YAML section, YAML key)
-_RULE_KEYS = (
-    ("clip", None, "clip"),
-    ("ignore_rear_end", "collision", "ignore_rear_end"),
-    ("rear_end_max_heading_diff", "collision", "rear_end_max_heading_diff"),
-    ("rear_end_max_lateral_offset", "collision", "rear_end_max_lateral_offset"),
-    ("prune_slack", "collision", "prune_slack"),
-    ("raster_resolution", "offroad", "raster_resolution"),
-    ("raster_margin", "offroad", "raster_margin"),
-    ("raster_pad", "offroad", "raster_pad"),
-    ("yellow_is_red", "traffic_light", "yellow_is_red"),
-    ("speed_tolerance", "speed_limit", "tolerance"),
-    ("progression_factor", "progression", "factor"),
-    ("progression_clip", "progression", "clip"),
-    ("centerline_tolerance", "route", "centerline_tolerance"),
-    ("alignment_tolerance", "route", "alignment_tolerance"),
-    ("alignment_min_speed", "route", "alignment_min_speed"),
-    ("route_extension", "route", "extension"),
-    ("route_extension_spacing", "route", "extension_spacing"),
-    ("projection_cell", "route", "projection_cell"),
-)
+# RuleConfig fields named otherwise than their YAML key (section.key); the others are the key.
+_RENAMED = {"speed_limit.tolerance": "speed_tolerance", "progression.factor": "progression_factor",
+            "progression.clip": "progression_clip", "route.extension": "route_extension",
+            "route.extension_spacing": "route_extension_spacing"}
+_RULE_SECTIONS = ("collision", "offroad", "traffic_light", "speed_limit", "progression", "route")
 CONFIG_PATH = "planner.rules"  # where the entry points compose conf/planner/rules.yaml
 
 
@@ -227,7 +211,8 @@ class RuleConfig:
         """Build from ``load_conf("planner/rules")`` (see :func:`read_config`; the bounds are
         those of :class:`RulesFile`)."""
         f = RulesFile.read(conf)
-        return cls(**{name: getattr(getattr(f, s), k) if s else getattr(f, k) for name, s, k in _RULE_KEYS})
+        return cls(clip=f.clip, **{_RENAMED.get(f"{s}.{k.name}", k.name): getattr(getattr(f, s), k.name)
+                                   for s in _RULE_SECTIONS for k in fields(getattr(f, s))})
 
     def rule_clips(self) -> np.ndarray:
         """``[7]`` the clip bound of each rule (``RULE_NAMES`` order): ``clip``, except

@@ -114,12 +114,10 @@ class SimulateConfig:
         keys = ("episodes", "perception_failure", "arms", "monitor", "metrics", "workers", "chunk", "figures", "ckpt")
         data = {k: cfg[k] for k in keys if k in cfg}
         out = read_config(cls, data, "")
-        steps = out.episodes.replan_interval / dt
-        require(abs(steps - round(steps)) < 1e-6, "episodes.replan_interval",
-                f"must be a whole number of time steps ({dt} s), got {out.episodes.replan_interval}")
-        d = out.episodes.duration / dt
-        require(abs(d - round(d)) < 1e-6, "episodes.duration",
-                f"must be a whole number of time steps ({dt} s), got {out.episodes.duration}")
+        for key in ("replan_interval", "duration"):
+            steps = getattr(out.episodes, key) / dt
+            require(abs(steps - round(steps)) < 1e-6, f"episodes.{key}",
+                    f"must be a whole number of time steps ({dt} s), got {getattr(out.episodes, key)}")
         return out
 
     def arm_names(self) -> list[str]:

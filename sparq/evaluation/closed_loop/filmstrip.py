@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import matplotlib
@@ -13,7 +12,7 @@ import numpy as np  # noqa: E402
 
 from sparq.evaluation.closed_loop.episode import Episode  # noqa: E402
 from sparq.scene.model import HEADING, LENGTH, WIDTH, X, Y, Scene  # noqa: E402
-from sparq.viz.plot import box_corners, plot_scene  # noqa: E402
+from sparq.viz.plot import box_corners, plot_scene, save_figure  # noqa: E402
 
 
 def pick_episode(kept: dict[int, Episode], per_episode: list[dict]) -> Episode:
@@ -62,10 +61,4 @@ def render_filmstrip(ep: Episode, out: Path, frames: int = 5, extent: float = 45
     fig.suptitle(f"episode {ep.spec.index} ({ep.provenance.get('source', '')}); red dashed: the agent perception "
                  f"misses ({lo * ep.dt:.1f}-{hi * ep.dt:.1f} s); blue: the executed plan", fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, out)
-    return out
+    return save_figure(fig, out)

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from sparq.dataset.shards import atomic_write_text
 from sparq.evaluation.closed_loop.config import SimulateConfig
 from sparq.evaluation.closed_loop.episode import Context, Episode, EpisodeSpec, run_episode
 from sparq.evaluation.closed_loop.metrics import PER_EPISODE, aggregate, episode_metrics
@@ -153,12 +154,6 @@ def tables(agg: dict[str, Any]) -> tuple[str, str]:
     return "\n".join(md) + "\n", "\n".join(csv) + "\n"
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def simulate(cfg: DictConfig) -> dict[str, Any]:
     """The whole closed-loop run of ``conf/simulate.yaml``; returns the aggregate."""
     sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))  # refuse bad values before any work
@@ -175,10 +170,10 @@ def simulate(cfg: DictConfig) -> dict[str, Any]:
     agg["workers"] = sim.workers
     agg["load"] = os.getloadavg()
     md, csv = tables(agg)
-    _atomic_write(out_dir / "closed_loop.md", md)
-    _atomic_write(out_dir / "closed_loop.csv", csv)
-    _atomic_write(out_dir / "closed_loop.json", json.dumps(agg, indent=1))
-    _atomic_write(out_dir / "episodes.json", json.dumps(per_ep))
+    atomic_write_text(out_dir / "closed_loop.md", md)
+    atomic_write_text(out_dir / "closed_loop.csv", csv)
+    atomic_write_text(out_dir / "closed_loop.json", json.dumps(agg, indent=1))
+    atomic_write_text(out_dir / "episodes.json", json.dumps(per_ep))
     if sim.figures.filmstrip and kept:
         from sparq.evaluation.closed_loop.filmstrip import pick_episode, render_filmstrip
         ep = kept[sim.figures.episode] if sim.figures.episode in kept else pick_episode(kept, per_ep)
