@@ -68,7 +68,7 @@ def test_drivable_margin_on_two_lane_road():
     got = da.margin(pts)
     np.testing.assert_allclose(got[:4], [1.75, 3.5, 0.0, -1.25], atol=0.2)
     assert got[4] == -10.0 and got[5] == -10.0  # clipped / outside the raster
-    assert list(da.contains(pts[:4])) == [True, True, False, False]
+    assert list(got[:4] > 0) == [True, True, False, False]
 
 
 def test_drivable_area_includes_area_polygons():

@@ -83,12 +83,6 @@ def test_incremental_relabelling_equals_full_relabelling():
     full = label_plans(sc.add_agent(state, VEHICLE), plans)
     np.testing.assert_allclose(inc.robustness, full.robustness, atol=1e-12)
     np.testing.assert_allclose(inc.collision_per_agent, full.collision_per_agent, atol=1e-12)
-    # another agent set on the same map and plans reuses the map rules
-    other = lab.for_scene(sc.remove_agent(1))
-    assert other.map_rules is lab.map_rules
-    np.testing.assert_allclose(other.labels().robustness, lab.without_agent(1).robustness, atol=1e-12)
-    with pytest.raises(ValueError, match="more than its agents"):
-        lab.for_scene(make_scene(straight_road(2), (1.0, 0.0, 0.0, 12.0)))
     with pytest.raises(IndexError):
         lab.without_agent(sc.num_agents)
 

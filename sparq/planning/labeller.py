@@ -108,7 +108,7 @@ class Labeller:
     """
 
     def __init__(self, scene: Scene, plans: Plans | np.ndarray, cfg: LabellerConfig | None = None,
-                 *, futures: np.ndarray | None = None, _shared: tuple | None = None) -> None:
+                 *, futures: np.ndarray | None = None) -> None:
         self.cfg = default_config() if cfg is None else cfg
         self.scene = scene
         self.plans = _as_plans(plans)
@@ -119,12 +119,9 @@ class Labeller:
         if scene.light_state.shape[1] < T + 1:
             raise ValueError(f"scene.light_state: {scene.light_state.shape[1]} steps, the plans need {T + 1} "
                              "(t0 and every plan step)")
-        if _shared is not None:
-            self.ego, self.map_rules = _shared
-        else:
-            traj = _rows(self.plans.traj, self.valid)
-            self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
-            self.map_rules = MapRules.compute(scene, traj, self.cfg.rules)
+        traj = _rows(self.plans.traj, self.valid)
+        self.ego = EgoFootprints.from_traj(traj, scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
+        self.map_rules = MapRules.compute(scene, traj, self.cfg.rules)
         if int(self.cfg.predictor.horizon_steps) != T:
             raise ValueError(f"predictor.horizon_steps = {self.cfg.predictor.horizon_steps} but the "
                              f"plans have {T} steps after t0")
@@ -192,17 +189,6 @@ class Labeller:
         if col.shape != (len(self.valid),):
             raise ValueError(f"with_column: expected {len(self.valid)} values (the valid plans), got {col.shape}")
         return self._labels(np.concatenate([self.columns, col[:, None]], axis=1))
-
-    def for_scene(self, scene: Scene, futures: np.ndarray | None = None) -> Labeller:
-        """A labeller of the same plans on ``scene``, which must differ from this one only in its
-        agents (same map object, route, lights and ego): the map rules are reused."""
-        same = (scene.map is self.scene.map and np.array_equal(scene.route, self.scene.route)
-                and np.array_equal(scene.ego, self.scene.ego)
-                and np.array_equal(scene.light_lane, self.scene.light_lane)
-                and np.array_equal(scene.light_state, self.scene.light_state))
-        if not same:
-            raise ValueError("for_scene: the scene differs in more than its agents; build a new Labeller")
-        return Labeller(scene, self.plans, self.cfg, futures=futures, _shared=(self.ego, self.map_rules))
 
 
 def label_plans(scene: Scene, plans: Plans | np.ndarray, cfg: LabellerConfig | None = None) -> PlanLabels:

@@ -477,6 +477,3 @@ class DrivableArea:
         x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
         val = bilinear(self.raster, np.ascontiguousarray(x).ravel(), np.ascontiguousarray(y).ravel())
         return val.reshape(x.shape)
-
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        return self.margin(points) > 0
