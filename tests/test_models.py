@@ -112,6 +112,22 @@ def test_agent_gaps_of_plan_points(fcfg):
     assert (none[:, col["gap_monitor"]] == 1.0).all()  # no report: as far as can be
 
 
+
+def test_compiled_gaps_equal_the_plain_reference():
+    """The one-pass gap kernel gives the numpy reference's clearances bit for bit (0, 1 and many
+    agents, plan points on both sides of them)."""
+    from sparq.models.features import _nearest_gaps, gaps_reference
+
+    rng = np.random.default_rng(7)
+    xy = rng.normal(0.0, 30.0, (64, 10, 2))
+    t = np.arange(1, 11) * 0.5
+    for m in (0, 1, 5, 33):
+        pos, vel, radius = rng.normal(0, 30, (m, 2)), rng.normal(0, 8, (m, 2)), rng.uniform(0.3, 3, m)
+        got = _nearest_gaps(xy, t, pos, vel, radius, 1.2)
+        want = gaps_reference(xy, t, pos, vel, radius, 1.2)
+        assert got.shape == (64, 10) and np.array_equal(got, want), m
+        assert (got == np.inf).all() == (m == 0)
+
 def test_no_monitor_report_is_accepted(fcfg):
     s, plans = scene_with([]), fan_of_plans(8.0, 8)
     off = np.array([10.0, 2.0, 0.3, 5.0, 4.5, 1.8, 0.0, 0.0])  # valid = 0

@@ -1,9 +1,10 @@
 # @package _global_
 # The model recommended for the runtime monitor (docs/benchmarks.md, "Runtime monitor"): the
-# quickstart recipe with a narrower network (d_model 48, 3 heads: about half the forward time of
-# the quickstart model on a CPU) trained longer (8 epochs instead of 6), exported to a monitor
-# bundle when fitting ends (<run dir>/bundle: model.pt2, model.onnx, monitor.json, parity
-# checked on the test split).
+# quickstart recipe with a narrower network (d_model 32, 2 heads: 0.074 M parameters, about 40 %
+# of the quickstart model's forward time on a CPU) trained twice as long (12 epochs instead of
+# 6; the narrow model needs them: val macro F1 0.78 after 9 epochs, 0.82 after 12), exported to
+# a monitor bundle when fitting ends (<run dir>/bundle: model.pt2, model.onnx, monitor.json,
+# parity checked on the test split). 39 minutes on one thread of a busy 2-core machine.
 #   python train.py +experiment=runtime
 defaults:
   - quickstart
@@ -14,11 +15,11 @@ tags: [runtime]
 
 model:
   net:
-    d_model: 48
-    num_heads: 3
+    d_model: 32
+    num_heads: 2
 
 trainer:
-  max_epochs: 8
+  max_epochs: 12
 
 callbacks:
   export_bundle:

@@ -38,12 +38,14 @@ Positions are divided by ``position_scale`` and so on (the ``*_scale`` keys).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
+from numba import njit
 
 from sparq.config import Positive, PositiveInt, read_config, require, setting
 from sparq.failures import (
@@ -527,6 +529,31 @@ def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig,
     return out, mask
 
 
+@njit(cache=True)
+def _nearest_gaps(xy: np.ndarray, t: np.ndarray, pos: np.ndarray, vel: np.ndarray, radius: np.ndarray,
+                  ego_r: float) -> np.ndarray:
+    """``[N, T]`` smallest clearance ``|xy[n, j] - (pos[m] + vel[m] t[j])| - radius[m] - ego_r``
+    over the agents ``m`` (``+inf`` without agents): :func:`gaps_reference` in one pass."""
+    N, T, M = xy.shape[0], xy.shape[1], pos.shape[0]
+    out = np.full((N, T), np.inf)
+    for j in range(T):
+        for m in range(M):
+            fx, fy = pos[m, 0] + vel[m, 0] * t[j], pos[m, 1] + vel[m, 1] * t[j]
+            for n in range(N):
+                g = math.hypot(xy[n, j, 0] - fx, xy[n, j, 1] - fy) - radius[m] - ego_r
+                if g < out[n, j]:
+                    out[n, j] = g
+    return out
+
+
+def gaps_reference(xy: np.ndarray, t: np.ndarray, pos: np.ndarray, vel: np.ndarray, radius: np.ndarray,
+                   ego_r: float) -> np.ndarray:
+    """Plain numpy version of :func:`_nearest_gaps` (every plan point against every agent)."""
+    fut = pos[:, None, :] + vel[:, None, :] * t[None, :, None]  # [M, T, 2]
+    d = np.hypot(xy[:, None, :, 0] - fut[None, ..., 0], xy[:, None, :, 1] - fut[None, ..., 1])
+    return (d - radius[None, :, None] - ego_r).min(axis=1, initial=np.inf)  # [N, T]
+
+
 def _gap_features(scene: Scene, failure: np.ndarray | None, plans: np.ndarray, pose,
                   cfg: FeatureConfig) -> np.ndarray:
     """``[N, T_p, 2]`` clearance (m, circle approximation, clipped to +-gap_clip and divided by
@@ -538,23 +565,24 @@ def _gap_features(scene: Scene, failure: np.ndarray | None, plans: np.ndarray, p
         return np.zeros((N, T, 2))
     t = np.arange(1, T + 1) * cfg.plan_stride * scene.dt
     ego_r = 0.5 * np.hypot(scene.ego[-1, LENGTH], scene.ego[-1, WIDTH])
-    xy = plans[..., :2] * cfg.position_scale  # the plan features' positions, back in m
+    xy = np.ascontiguousarray(plans[..., :2] * cfg.position_scale)  # the plan features' positions, back in m
 
     def gap(pos: np.ndarray, vel: np.ndarray, radius: np.ndarray) -> np.ndarray:
-        fut = pos[:, None, :] + vel[:, None, :] * t[None, :, None]  # [M, T, 2]
-        d = np.hypot(xy[:, None, :, 0] - fut[None, ..., 0], xy[:, None, :, 1] - fut[None, ..., 1])
-        return (d - radius[None, :, None] - ego_r).min(axis=1)  # [N, T]
+        return _nearest_gaps(xy, t, np.ascontiguousarray(pos, dtype=np.float64),
+                             np.ascontiguousarray(vel, dtype=np.float64),
+                             np.ascontiguousarray(radius, dtype=np.float64), float(ego_r))
 
     seen = scene.agents_valid[:, -1] if scene.num_agents else np.zeros(0, bool)
     if seen.any():
         a = scene.agents[seen, -1]
         out[..., 0] = gap(_to_frame(a[:, :2], pose), _rotate(a[:, VX:VY + 1], pose),
                           0.5 * np.hypot(a[:, LENGTH], a[:, WIDTH])) / cfg.gap_clip
-    if failure is not None and float(np.asarray(failure).reshape(-1)[7]) >= 0.5:
+    if failure is not None and float(np.asarray(failure).reshape(-1)[F_VALID]) >= 0.5:
         f = np.asarray(failure, dtype=np.float64).reshape(-1)
-        h = f[2]
-        vel = _rotate(np.array([[f[3] * np.cos(h), f[3] * np.sin(h)]]), pose)
-        out[..., 1] = gap(_to_frame(f[None, :2], pose), vel, np.array([0.5 * np.hypot(f[4], f[5])])) / cfg.gap_clip
+        h = f[F_HEADING]
+        vel = _rotate(np.array([[f[F_SPEED] * np.cos(h), f[F_SPEED] * np.sin(h)]]), pose)
+        out[..., 1] = gap(_to_frame(f[None, [F_X, F_Y]], pose), vel,
+                          np.array([0.5 * np.hypot(f[F_LENGTH], f[F_WIDTH])])) / cfg.gap_clip
     return np.clip(out, -1.0, 1.0)
 
 
