@@ -272,3 +272,18 @@ def test_export_entry_point_config_composes():
     with initialize_config_dir(version_base="1.3", config_dir=str(REPO / "conf")):
         cfg = compose("export", overrides=["ckpt_path=a.ckpt", "out_dir=b"])
     assert cfg.export.parity_tolerance == pytest.approx(1e-4) and cfg.data_dir is None
+
+
+def test_a_mistyped_monitor_key_is_refused_with_its_full_path(monkeypatch):
+    """In conf/monitor/default.yaml or given to load: an unknown key is refused, named."""
+    from omegaconf import OmegaConf
+
+    import sparq.monitor.monitor as mm
+    from sparq.config import ConfigError, load_conf
+
+    with pytest.raises(ConfigError, match=r"^monitor.threadz: unknown key"):
+        mm.monitor_config(threadz=2)
+    shipped = load_conf("monitor/default")
+    monkeypatch.setattr(mm, "load_conf", lambda name: OmegaConf.merge(shipped, {"backendx": "onnx"}))
+    with pytest.raises(ConfigError, match=r"^monitor.backendx: unknown key"):
+        mm.monitor_config()

@@ -21,7 +21,7 @@ from omegaconf import DictConfig, open_dict
 from sklearn.metrics import f1_score
 
 from sparq.config import ConfigError
-from sparq.models.train import train
+from sparq.models.train import instantiate_group, train
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
@@ -155,6 +155,39 @@ def test_group_options_instantiate(group, options, dataset, tmp_path):
                 assert Path(o.dirpath) == tmp_path / "checkpoints"
             if type(o).__name__ == "CSVLogger":
                 assert Path(o.save_dir) == tmp_path
+
+
+@pytest.mark.parametrize("group,overrides", [
+    ("data", []), ("trainer", []), ("callbacks", ["callbacks=default"]), ("callbacks", ["callbacks=minimal"]),
+    ("logger", ["logger=csv"]), ("logger", ["logger=wandb"]), ("model.optimizer", []), ("model.scheduler", []),
+])
+def test_a_mistyped_key_in_an_instantiated_group_is_refused_naming_it(group, overrides, dataset, tmp_path):
+    """The groups Hydra instantiates (no library reader of their own) refuse an unknown key in
+    every object they build, naming the key and the node it sits in."""
+    from omegaconf import OmegaConf
+
+    cfg = make_cfg([*overrides, f"data.dir={dataset}"], tmp_path)
+    node = OmegaConf.select(cfg, group)
+    # the group's own node, or each object of a group of objects (callbacks, loggers)
+    paths = [group] if "_target_" in node else [f"{group}.{k}" for k, v in node.items() if v is not None]
+    assert paths, group
+    for path in paths:
+        cfg = make_cfg([*overrides, f"data.dir={dataset}"], tmp_path)
+        keys = sorted(k for k in OmegaConf.select(cfg, path) if not k.startswith("_"))
+        first = keys[0] if keys else "option"  # an object configured by its target alone
+        with open_dict(cfg):
+            OmegaConf.update(cfg, f"{path}.{first}x", 1, force_add=True)
+        target = OmegaConf.select(cfg, path)
+        partial = "model." in path  # optimizer and scheduler are partials, called with the model's parameters
+        with pytest.raises(Exception) as e:
+            made = instantiate_group({path.split(".")[1]: target}, group)[0] if group in ("callbacks", "logger") \
+                else hydra.utils.instantiate(target)
+            if partial:
+                made([torch.nn.Parameter(torch.zeros(1))]) if path.endswith("optimizer") else \
+                    made(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=0.1))
+        text = str(e.value)
+        assert f"{first}x" in text, (path, text[:300])
+        assert partial or f"full_key: {path}" in text or text.startswith(f"{path}.{first}x: "), (path, text[:300])
 
 
 @pytest.mark.parametrize("debug", sorted(p.stem for p in (CONF / "debug").glob("*.yaml")))

@@ -63,6 +63,25 @@ class ShardSpec:
         return out_dir / self.split / f"{self.name}.tar"
 
 
+#: the keys of the ``dataset`` section (conf/generate.yaml, conf/dataset/*.yaml), of one of its
+#: ``sets`` and of its ``splits``: anything else is a mistyped key and refused
+DATASET_KEYS = ("name", "seed", "num_scenes", "failures_per_scene", "set_name", "sets", "scenes_per_shard",
+                "splits", "job", "num_jobs", "progress")
+SET_KEYS = ("name", "num_scenes", "failures_per_scene")
+
+
+def check_dataset_keys(ds: DictConfig) -> None:
+    """Refuse a key of the ``dataset`` section that nothing reads, naming its full path."""
+    def unknown(node: Any, known: tuple[str, ...], path: str) -> None:
+        for k in node or {}:
+            require(k in known, f"{path}.{k}", f"unknown key (known: {', '.join(known)})")
+
+    unknown(ds, DATASET_KEYS, "dataset")
+    unknown(ds.get("splits"), SPLITS, "dataset.splits")
+    for i, s in enumerate(ds.get("sets") or []):
+        unknown(s, SET_KEYS, f"dataset.sets[{i}]")
+
+
 def set_specs(ds: DictConfig) -> list[SetSpec]:
     """The sets of the dataset config: ``dataset.sets`` or one set from the top-level keys."""
     sets = ds.get("sets")
@@ -251,6 +270,7 @@ def generate(cfg: DictConfig) -> dict[str, Any]:
 
     from sparq.dataset.manifest import PLAN, write_manifest
 
+    check_dataset_keys(cfg.dataset)
     source = instantiate(cfg.generator)
     cfg, groups = fit_to_source(cfg, source)
     ds = cfg.dataset

@@ -23,11 +23,34 @@ from sparq.planning.reward import CLASS_NAMES
 log = logging.getLogger(__name__)
 
 
-def _instantiate_all(group: DictConfig | None) -> list[Any]:
-    """Instantiate every entry of a ``{name: {_target_: ...}}`` group (null entries are skipped)."""
+def instantiate_group(group: DictConfig | None, path: str) -> list[Any]:
+    """Instantiate every entry of a ``{name: {_target_: ...}}`` group at config key ``path``
+    (``callbacks``, ``logger``; null entries are skipped)."""
     if not group:
         return []
-    return [hydra.utils.instantiate(c) for c in group.values() if isinstance(c, Mapping) and "_target_" in c]
+    made = []
+    for name, c in group.items():
+        if isinstance(c, Mapping) and "_target_" in c:
+            _refuse_unknown_wandb_keys(c, f"{path}.{name}")
+            made.append(hydra.utils.instantiate(c))
+    return made
+
+
+def _refuse_unknown_wandb_keys(node: Mapping[str, Any], path: str) -> None:
+    """``WandbLogger`` hands keyword arguments it does not know to ``wandb.init``, and only at the
+    first log, so a mistyped key would pass instantiation: check the keys against both."""
+    target = hydra.utils.get_class(node["_target_"])
+    if not (isinstance(target, type) and issubclass(target, WandbLogger)):
+        return
+    import inspect
+
+    import wandb
+
+    known = set(inspect.signature(target.__init__).parameters) | set(inspect.signature(wandb.init).parameters)
+    for key in node:
+        if not str(key).startswith("_") and key not in known:
+            raise ConfigError(f"{path}.{key}: unknown key of {target.__name__} and wandb.init "
+                              f"(known: {', '.join(sorted(known - {'self', 'kwargs'}))})")
 
 
 def _check(cfg: DictConfig) -> None:
@@ -113,8 +136,8 @@ def train(cfg: DictConfig) -> float | None:
     model: L.LightningModule = hydra.utils.instantiate(cfg.model)
     if cfg.get("ckpt_path"):
         check_checkpoint(cfg.ckpt_path, model)
-    callbacks = _instantiate_all(cfg.get("callbacks"))
-    loggers: list[Logger] = _instantiate_all(cfg.get("logger"))
+    callbacks = instantiate_group(cfg.get("callbacks"), "callbacks")
+    loggers: list[Logger] = instantiate_group(cfg.get("logger"), "logger")
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     try:
         hparams = {k: OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sparq.config import load_conf
+from sparq.config import ConfigError, load_conf
 from sparq.models.features import FAILURE_DIM, FeatureCache, FeatureConfig, build_features, collate
 from sparq.models.heads import CRITICAL, SAFE, build_head
 from sparq.monitor.backends import BACKENDS, OnnxBackend, Pt2Backend, TorchBackend
@@ -68,14 +68,18 @@ class PlanScores:
         return len(self.classes)
 
 
+#: the keys of conf/monitor/default.yaml (anything else there, or given to load, is refused)
+MONITOR_KEYS = ("backend", "threads", "onnx_graph_optimization", "verify_bundle", "scene_dt")
+
+
 def monitor_config(**overrides: Any) -> dict[str, Any]:
     """``conf/monitor/default.yaml`` with ``overrides`` applied (keys checked)."""
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.to_container(load_conf("monitor/default"), resolve=True)
-    unknown = sorted(set(overrides) - set(cfg))
-    if unknown:
-        raise ValueError(f"monitor config: unknown keys {unknown} (known: {sorted(cfg)})")
+    for k in [*cfg, *overrides]:
+        if k not in MONITOR_KEYS:
+            raise ConfigError(f"monitor.{k}: unknown key (known: {', '.join(MONITOR_KEYS)})")
     cfg.update({k: v for k, v in overrides.items() if v is not None})
     return cfg
 
