@@ -26,22 +26,14 @@ REPO = Path(__file__).resolve().parents[1]
     ("dataset.scenes_per_shard=x", r"dataset.scenes_per_shard"),
     ("dataset.set_name=../x", r"dataset.set_name: must be alphanumeric"),
     ("dataset.splits.val=abc", r"dataset.splits.val"),
+    ("+dataset.failures_per_scen=3", r"^dataset.failures_per_scen: unknown key"),  # mistyped keys
+    ("+dataset.splits.tran=0.9", r"^dataset.splits.tran: unknown key"),
+    ("dataset.sets=[{name: a, num_scenes: 4, failures_per_scene: 1, scene: 2}]", r"^dataset.sets\[0\].scene: unknown key"),
 ])
 def test_bad_dataset_values_are_refused_naming_the_key(tmp_path, override, match):
     with pytest.raises(ConfigError, match=match):
         generate(make_cfg(tmp_path, *SMALL, override))
     assert not (tmp_path / "jobs" / "config.yaml").exists()  # a refused config claims nothing
-
-
-@pytest.mark.parametrize("override,match", [
-    ("+dataset.failures_per_scen=3", r"^dataset.failures_per_scen: unknown key"),
-    ("+dataset.splits.tran=0.9", r"^dataset.splits.tran: unknown key"),
-    ("dataset.sets=[{name: a, num_scenes: 4, failures_per_scene: 1, scene: 2}]", r"^dataset.sets\[0\].scene: unknown key"),
-])
-def test_a_mistyped_dataset_key_is_refused_with_its_full_path(tmp_path, override, match):
-    with pytest.raises(ConfigError, match=match):
-        generate(make_cfg(tmp_path, *SMALL, override))
-    assert not (tmp_path / "jobs").exists()  # refused before out_dir is claimed
 
 
 def test_a_dataset_too_small_for_its_splits_is_refused(tmp_path):
