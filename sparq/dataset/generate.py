@@ -63,8 +63,7 @@ class ShardSpec:
         return out_dir / self.split / f"{self.name}.tar"
 
 
-#: the keys of the ``dataset`` section (conf/generate.yaml, conf/dataset/*.yaml), of one of its
-#: ``sets`` and of its ``splits``: anything else is a mistyped key and refused
+#: the keys of the ``dataset`` section and of one of its ``sets`` (anything else is refused)
 DATASET_KEYS = ("name", "seed", "num_scenes", "failures_per_scene", "set_name", "sets", "scenes_per_shard",
                 "splits", "job", "num_jobs", "progress")
 SET_KEYS = ("name", "num_scenes", "failures_per_scene")
@@ -72,14 +71,11 @@ SET_KEYS = ("name", "num_scenes", "failures_per_scene")
 
 def check_dataset_keys(ds: DictConfig) -> None:
     """Refuse a key of the ``dataset`` section that nothing reads, naming its full path."""
-    def unknown(node: Any, known: tuple[str, ...], path: str) -> None:
-        for k in node or {}:
+    nodes = [("dataset", ds, DATASET_KEYS), ("dataset.splits", ds.get("splits") or {}, SPLITS)]
+    nodes += [(f"dataset.sets[{i}]", s, SET_KEYS) for i, s in enumerate(ds.get("sets") or [])]
+    for path, node, known in nodes:
+        for k in node:
             require(k in known, f"{path}.{k}", f"unknown key (known: {', '.join(known)})")
-
-    unknown(ds, DATASET_KEYS, "dataset")
-    unknown(ds.get("splits"), SPLITS, "dataset.splits")
-    for i, s in enumerate(ds.get("sets") or []):
-        unknown(s, SET_KEYS, f"dataset.sets[{i}]")
 
 
 def set_specs(ds: DictConfig) -> list[SetSpec]:

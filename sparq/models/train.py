@@ -26,10 +26,8 @@ log = logging.getLogger(__name__)
 def instantiate_group(group: DictConfig | None, path: str) -> list[Any]:
     """Instantiate every entry of a ``{name: {_target_: ...}}`` group at config key ``path``
     (``callbacks``, ``logger``; null entries are skipped)."""
-    if not group:
-        return []
     made = []
-    for name, c in group.items():
+    for name, c in (group or {}).items():
         if isinstance(c, Mapping) and "_target_" in c:
             _refuse_unknown_wandb_keys(c, f"{path}.{name}")
             made.append(hydra.utils.instantiate(c))
@@ -40,17 +38,14 @@ def _refuse_unknown_wandb_keys(node: Mapping[str, Any], path: str) -> None:
     """``WandbLogger`` hands keyword arguments it does not know to ``wandb.init``, and only at the
     first log, so a mistyped key would pass instantiation: check the keys against both."""
     target = hydra.utils.get_class(node["_target_"])
-    if not (isinstance(target, type) and issubclass(target, WandbLogger)):
-        return
-    import inspect
+    if isinstance(target, type) and issubclass(target, WandbLogger):
+        import inspect
 
-    import wandb
+        import wandb
 
-    known = set(inspect.signature(target.__init__).parameters) | set(inspect.signature(wandb.init).parameters)
-    for key in node:
-        if not str(key).startswith("_") and key not in known:
-            raise ConfigError(f"{path}.{key}: unknown key of {target.__name__} and wandb.init "
-                              f"(known: {', '.join(sorted(known - {'self', 'kwargs'}))})")
+        known = {*inspect.signature(target.__init__).parameters, *inspect.signature(wandb.init).parameters}
+        for key in (k for k in node if not str(k).startswith("_") and k not in known):
+            raise ConfigError(f"{path}.{key}: unknown key of {target.__name__} and wandb.init")
 
 
 def _check(cfg: DictConfig) -> None:
