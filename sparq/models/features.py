@@ -391,10 +391,12 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
 
 @dataclass(frozen=True)
 class RouteIndex:
-    """The route's centerline (map frame) ready for projection, and the lane of each vertex."""
+    """The route's centerline (map frame) ready for projection, the lane of each vertex and its
+    speed limit."""
 
     index: PolylineIndex
     lane: np.ndarray  # [Q]
+    speed_limit: np.ndarray  # [Q] m/s
 
 
 def route_index(m: MapData, route: np.ndarray) -> RouteIndex | None:
@@ -405,7 +407,8 @@ def route_index(m: MapData, route: np.ndarray) -> RouteIndex | None:
     joined = route_polyline(m, route)
     if len(joined.points) < 2:
         return None
-    return RouteIndex(PolylineIndex(joined.points), route[joined.vertex_lanes])
+    lane = route[joined.vertex_lanes]
+    return RouteIndex(PolylineIndex(joined.points), lane, np.asarray(m.lane_speed_limit, np.float64)[lane])
 
 
 def _route_features(scene: Scene, xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, pose,
@@ -417,25 +420,34 @@ def _route_features(scene: Scene, xy: np.ndarray, heading: np.ndarray, speed: np
     out = np.zeros((*xy.shape[:-1], 6))
     if route is None:
         return out
+    shape = xy.shape[:-1]
     proj = route.index.project(xy.reshape(-1, 2))
     s0 = route.index.project(np.array([[pose[0], pose[1]]])).s[0]  # the ego at t0
-    limit = scene.map.lane_speed_limit[route.lane[proj.segment]].reshape(xy.shape[:-1])
-    err = heading - proj.heading.reshape(xy.shape[:-1])
-    out[..., 0] = (proj.s.reshape(xy.shape[:-1]) - s0) / cfg.position_scale
-    out[..., 1] = proj.d.reshape(xy.shape[:-1]) / cfg.lateral_scale
+    limit = route.speed_limit[proj.segment].reshape(shape)
+    err = heading - proj.heading.reshape(shape)
+    out[..., 0] = (proj.s.reshape(shape) - s0) / cfg.position_scale
+    out[..., 1] = proj.d.reshape(shape) / cfg.lateral_scale
     out[..., 2], out[..., 3] = np.cos(err), np.sin(err)
     out[..., 4] = limit / cfg.speed_scale
     out[..., 5] = (speed - limit) / cfg.speed_scale
     return out
 
 
-def _margin_raster(xy: np.ndarray, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The raster on which the margins of ego-frame points ``xy [..., 2]`` are defined: a square
-    around the ego of half size ``max |xy| + 2 margin_clip`` (at most ``2 map_radius``), cells of
-    ``margin_resolution``. Returns (origin, shape)."""
-    reach = float(np.abs(xy).max()) + 2 * cfg.margin_clip if xy.size else cfg.map_radius
-    half = np.full(2, min(reach, 2 * cfg.map_radius))
-    return -half, np.ceil(2 * half / cfg.margin_resolution).astype(np.int64)
+def _bounds(xy: np.ndarray) -> tuple[float, float, float, float]:
+    """``(x_min, y_min, x_max, y_max)`` of points ``[..., 2]`` (one reduction per coordinate: a
+    reduction over an axis of length 2 is several times slower)."""
+    x, y = xy[..., 0], xy[..., 1]
+    return float(x.min()), float(y.min()), float(x.max()), float(y.max())
+
+
+def _margin_raster(bounds: tuple[float, float, float, float] | None, cfg: FeatureConfig) -> tuple[float, int]:
+    """The raster on which the margins of ego-frame points (of :func:`_bounds` ``bounds``, None
+    for no points) are defined: a square around the ego of half size ``max |xy| + 2 margin_clip``
+    (at most ``2 map_radius``), cells of ``margin_resolution``. Returns (half size, cells per side);
+    the square's lower corner is ``(-half, -half)``."""
+    reach = cfg.map_radius if bounds is None else max(-bounds[0], -bounds[1], bounds[2], bounds[3]) + 2 * cfg.margin_clip
+    half = min(reach, 2 * cfg.map_radius)
+    return half, math.ceil(2 * half / cfg.margin_resolution)
 
 
 def _margin_features(scene: Scene, xy: np.ndarray, pose, cfg: FeatureConfig,
@@ -454,16 +466,19 @@ def _margin_features(scene: Scene, xy: np.ndarray, pose, cfg: FeatureConfig,
     if xy.size == 0:
         return np.zeros(xy.shape[:-1])
     res, clip = cfg.margin_resolution, cfg.margin_clip
-    origin, shape = _margin_raster(xy, cfg)
-    pts = xy.reshape(-1, 2)
-    cap = int(np.ceil(clip / res + 0.5)) + 1  # signed_margin's distance cap (cells) ...
+    bounds = _bounds(xy)
+    half, n = _margin_raster(bounds, cfg)
+    cap = math.ceil(clip / res + 0.5) + 1  # signed_margin's distance cap (cells) ...
     pad = cap + 3  # ... and the bilinear neighbours, with room to spare
-    lo = np.clip(np.floor((pts.min(axis=0) - origin) / res).astype(np.int64) - pad, 0, shape)
-    hi = np.clip(np.ceil((pts.max(axis=0) - origin) / res).astype(np.int64) + pad + 1, 0, shape)
-    if (hi <= lo).any():
+    # the sub-rectangle's cells [lo, hi) of the square's n x n, per axis
+    lo = [min(max(math.floor((bounds[k] + half) / res) - pad, 0), n) for k in (0, 1)]
+    hi = [min(max(math.ceil((bounds[k + 2] + half) / res) + pad + 1, 0), n) for k in (0, 1)]
+    if hi[0] <= lo[0] or hi[1] <= lo[1]:
         return np.full(xy.shape[:-1], -1.0)  # every point outside the square
-    area = DrivableArea.from_rings(_rings_near(rings, pose, origin + lo * res, origin + hi * res),
-                                   origin + lo * res, hi - lo, res, clip)
+    corner_lo = np.array([-half + lo[0] * res, -half + lo[1] * res])
+    corner_hi = np.array([-half + hi[0] * res, -half + hi[1] * res])
+    area = DrivableArea.from_rings(_rings_near(rings, pose, corner_lo, corner_hi), corner_lo,
+                                   np.array([hi[0] - lo[0], hi[1] - lo[1]]), res, clip)
     return area.margin(xy) / clip
 
 
@@ -509,22 +524,24 @@ def _rings_near(rings: Rings, pose, lo: np.ndarray, hi: np.ndarray) -> tuple[np.
 
 def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig,
                    maps: MapCache) -> tuple[np.ndarray, np.ndarray]:
-    traj = plans.traj
-    steps = np.arange(cfg.plan_stride, cfg.plan_horizon + 1, cfg.plan_stride)
-    if traj.shape[1] <= steps[-1]:
+    """``[N, T_p, 14]`` plan features without the gaps (the first 14 of PLAN_FEATURES) and the mask."""
+    traj, stride = plans.traj, cfg.plan_stride
+    if traj.shape[1] <= cfg.plan_horizon:
         raise ValueError(f"plans.traj: needs {cfg.plan_horizon + 1} steps (t0 + plan_horizon), "
                          f"got {traj.shape[1]}")
     mask = np.asarray(plans.mask, bool).copy()
-    t = traj[:, steps].astype(np.float64)
-    xy_m = _to_frame(t[..., [PX, PY]], pose)
-    h = t[..., PHEADING] - pose[2]
-    route = _route_features(scene, t[..., [PX, PY]], t[..., PHEADING], t[..., PSPEED], pose, cfg,
-                            maps.route(scene.route))
-    margin = _margin_features(scene, xy_m, pose, cfg, maps.rings())
-    out = np.concatenate([xy_m / cfg.position_scale, np.cos(h)[..., None], np.sin(h)[..., None],
-                          t[..., PSPEED, None] / cfg.speed_scale, t[..., PACCEL, None] / cfg.accel_scale,
-                          t[..., PCURVATURE, None] / cfg.curvature_scale, route, margin[..., None]],  # no gaps yet
-                         axis=-1).astype(np.float32)
+    t = traj[:, stride:cfg.plan_horizon + 1:stride].astype(np.float64)  # steps stride, 2 stride, ...
+    xy, heading = t[..., PX:PY + 1], t[..., PHEADING]
+    xy_m = _to_frame(xy, pose)
+    h = heading - pose[2]
+    out = np.empty((*t.shape[:2], len(PLAN_FEATURES) - 2), np.float32)
+    out[..., 0:2] = xy_m / cfg.position_scale
+    out[..., 2], out[..., 3] = np.cos(h), np.sin(h)
+    out[..., 4] = t[..., PSPEED] / cfg.speed_scale
+    out[..., 5] = t[..., PACCEL] / cfg.accel_scale
+    out[..., 6] = t[..., PCURVATURE] / cfg.curvature_scale
+    out[..., 7:13] = _route_features(scene, xy, heading, t[..., PSPEED], pose, cfg, maps.route(scene.route))
+    out[..., 13] = _margin_features(scene, xy_m, pose, cfg, maps.rings())
     out[~mask] = 0.0
     return out, mask
 
@@ -724,5 +741,6 @@ def collate(samples: Sequence[Mapping[str, Any]], trim: bool = True) -> dict[str
         if isinstance(vals[0], str):
             out[k] = vals  # type: ignore[assignment]
             continue
-        out[k] = torch.from_numpy(np.stack(vals))
+        # (one sample: a copy with a batch axis, what np.stack gives at a fraction of its cost)
+        out[k] = torch.from_numpy(np.array(vals[0])[None] if len(vals) == 1 else np.stack(vals))
     return out

@@ -109,6 +109,10 @@ class PolylineIndex:
             raise ValueError(f"cell must be > 0 m, got {cell}")
         self.cum = cumulative_length(self.poly)
         self.length = float(self.cum[-1])
+        # per segment, so that a projection gathers them instead of recomputing them per point
+        self.segment_length = self.cum[1:] - self.cum[:-1]
+        step = self.poly[1:] - self.poly[:-1]
+        self.segment_heading = np.arctan2(step[:, 1], step[:, 0])
         a = (np.ascontiguousarray(self.poly[:-1, 0]), np.ascontiguousarray(self.poly[:-1, 1]))
         b = (np.ascontiguousarray(self.poly[1:, 0]), np.ascontiguousarray(self.poly[1:, 1]))
         lo, hi = self.poly.min(axis=0), self.poly.max(axis=0)
@@ -121,9 +125,8 @@ class PolylineIndex:
     def project(self, points: np.ndarray) -> Projection:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         seg, t, d = self.foot(pts)
-        a, b = self.poly[seg], self.poly[seg + 1]
-        return Projection(s=self.cum[seg] + t * (self.cum[seg + 1] - self.cum[seg]), d=d,
-                          heading=np.arctan2(b[:, 1] - a[:, 1], b[:, 0] - a[:, 0]), segment=seg, t=t)
+        return Projection(s=self.cum[seg] + t * self.segment_length[seg], d=d, heading=self.segment_heading[seg],
+                          segment=seg, t=t)
 
     def foot(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Foot point of points ``[M, 2]``: segment index, position ``t`` on it in [0, 1] and the
