@@ -267,6 +267,41 @@ def test_collate_trims_padding(group, fcfg):
     assert collate(xs, trim=False)["agents"].shape[1] == fcfg.max_agents
 
 
+def test_collate_of_one_sample_equals_stacking_and_never_shares_a_cached_array(group, fcfg):
+    cache = FeatureCache()
+    x = build_features(group.perceived_scene(0), group.labels["failure"][0], group.plans, fcfg, cache)
+    b = collate([x], trim=False)
+    for k, v in x.items():
+        np.testing.assert_array_equal(b[k].numpy(), np.stack([v]))
+        if not v.flags.writeable:  # cached (road, plan mask): handed over as a copy
+            assert not np.shares_memory(b[k].numpy(), v)
+    b["road"][:] = 7.0  # writing into the batch leaves the cache as it was
+    again = build_features(group.perceived_scene(0), group.labels["failure"][0], group.plans, fcfg, cache)
+    assert not (again["road"] == 7.0).any()
+
+
+def test_route_features_of_shared_tree_steps_equal_those_computed_for_every_point(fcfg):
+    """Plans of a trajectory tree share their first steps; the plan features compute the route
+    features once per run of equal states and copy them: the same as computing every point."""
+    from sparq.models.features import MapCache, _ego_pose, _route_features, _shared_steps
+
+    scene = scene_with([])
+    plans = fan_of_plans(9.0, 12)
+    traj = plans.traj.astype(np.float64).copy()
+    traj[1::3] = traj[0::3][: len(traj[1::3])]  # runs of equal plans ...
+    traj[2::3, :20] = traj[1::3, :20][: len(traj[2::3])]  # ... and of equal first steps
+    t = traj[:, fcfg.plan_stride:fcfg.plan_horizon + 1:fcfg.plan_stride]
+    first, rep = _shared_steps(t)
+    assert 0 < first.sum() < first.size
+    np.testing.assert_array_equal(t[first][rep], t)
+    pose, route = _ego_pose(scene), MapCache(scene.map, fcfg).route(scene.route)
+    every = _route_features(scene, t[..., :2], t[..., 2], t[..., 3], pose, fcfg, route)
+    got = build_features(scene, None, Plans(traj=traj, mask=plans.mask), fcfg)["plans"]
+    cols = [PLAN_FEATURES.index(f) for f in ("route_progress", "route_offset", "route_cos_error",
+                                               "route_sin_error", "route_speed_limit", "route_over_limit")]
+    np.testing.assert_array_equal(got[..., cols], every.astype(np.float32) * plans.mask[:, None, None])
+
+
 def test_feature_config_errors_name_the_key(fcfg):
     d = dataclasses.asdict(fcfg)
     with pytest.raises(ConfigError, match="plan_stride"):

@@ -160,7 +160,7 @@ def _fit_history(a: np.ndarray, H: int, axis: int) -> tuple[np.ndarray, int]:
     """Keep the last ``H`` steps along ``axis``; returns (array, number of front pad steps)."""
     n = a.shape[axis]
     if n >= H:
-        return np.take(a, np.arange(n - H, n), axis=axis), 0
+        return a[(slice(None),) * axis + (slice(n - H, n),)], 0
     return a, H - n
 
 
@@ -522,6 +522,18 @@ def _rings_near(rings: Rings, pose, lo: np.ndarray, hi: np.ndarray) -> tuple[np.
     return _to_frame(rings.xy[idx], pose), off
 
 
+def _shared_steps(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Plans of a trajectory tree share their first steps: for plan states ``t [N, T, C]``, the
+    mask ``[N, T]`` of the states that differ from the previous plan's at the same step (the
+    first of each run), and for every state the index of its run's first state among those."""
+    N, T = t.shape[:2]
+    first = np.ones((N, T), bool)
+    first[1:] = (t[1:] != t[:-1]).any(axis=-1)
+    ids = (np.cumsum(first) - 1).reshape(N, T)
+    row = np.maximum.accumulate(np.where(first, np.arange(N)[:, None], 0), axis=0)
+    return first, ids[row, np.arange(T)]
+
+
 def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig,
                    maps: MapCache) -> tuple[np.ndarray, np.ndarray]:
     """``[N, T_p, 14]`` plan features without the gaps (the first 14 of PLAN_FEATURES) and the mask."""
@@ -540,7 +552,9 @@ def _plan_features(plans: Plans, scene: Scene, pose, cfg: FeatureConfig,
     out[..., 4] = t[..., PSPEED] / cfg.speed_scale
     out[..., 5] = t[..., PACCEL] / cfg.accel_scale
     out[..., 6] = t[..., PCURVATURE] / cfg.curvature_scale
-    out[..., 7:13] = _route_features(scene, xy, heading, t[..., PSPEED], pose, cfg, maps.route(scene.route))
+    first, rep = _shared_steps(t)  # the route features of a point shared with the plan before are copied
+    out[..., 7:13] = _route_features(scene, xy[first], heading[first], t[..., PSPEED][first], pose, cfg,
+                                     maps.route(scene.route))[rep]
     out[..., 13] = _margin_features(scene, xy_m, pose, cfg, maps.rings())
     out[~mask] = 0.0
     return out, mask
@@ -717,6 +731,16 @@ def build_features(scene: Scene, failure: np.ndarray | Sequence[float] | None, p
 
 
 # ---- batching -----------------------------------------------------------------------------
+def _with_batch_axis(a: Any) -> np.ndarray:
+    """``np.stack([a])`` at a fraction of its cost: a view with a leading axis of 1 where ``a``
+    is a writable contiguous array (it is then shared, as a fresh feature array may be), else a
+    copy (a read-only cached array must not be handed to torch)."""
+    a = np.asarray(a)
+    if a.flags.writeable and a.flags.c_contiguous:
+        return a[None]
+    return np.array(a)[None]
+
+
 def collate(samples: Sequence[Mapping[str, Any]], trim: bool = True) -> dict[str, torch.Tensor]:
     """Stack samples into a batch of tensors.
 
@@ -741,6 +765,5 @@ def collate(samples: Sequence[Mapping[str, Any]], trim: bool = True) -> dict[str
         if isinstance(vals[0], str):
             out[k] = vals  # type: ignore[assignment]
             continue
-        # (one sample: a copy with a batch axis, what np.stack gives at a fraction of its cost)
-        out[k] = torch.from_numpy(np.array(vals[0])[None] if len(vals) == 1 else np.stack(vals))
+        out[k] = torch.from_numpy(_with_batch_axis(vals[0]) if len(vals) == 1 else np.stack(vals))
     return out
