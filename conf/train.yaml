@@ -19,4 +19,5 @@ seed: 0
 train: true
 test: true                 # test the best checkpoint after fitting
 ckpt_path: null            # resume from a checkpoint (e.g. .../checkpoints/last.ckpt)
+compile: false             # torch.compile the model before fitting (GPU; on this CPU it compiles for minutes and is no faster)
 optimized_metric: val/f1_macro   # returned by train() for sweepers; also the checkpoint monitor

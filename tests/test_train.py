@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
 EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
 RECORD = "+callbacks.record._target_=model_data.RecordPredictions"
+ON_CPU = {"sparq_paper": ["trainer=cpu", "compile=false"]}  # what its GPU settings need to run here
 SMALL = ["data.batch_size=4", "data.eval_batch_size=8", "data.num_workers=0", "data.plans_per_sample=16",
          "model.net.d_model=32", "model.net.num_heads=4"]
 
@@ -50,7 +51,8 @@ def make_cfg(overrides: list[str], out: Path) -> DictConfig:
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 def test_every_experiment_runs_fast_dev_run(experiment, dataset, tmp_path):
-    cfg = make_cfg([f"+experiment={experiment}", "+debug=fdr", f"data.dir={dataset}", *SMALL, RECORD], tmp_path)
+    on_cpu = ON_CPU.get(experiment, [])
+    cfg = make_cfg([f"+experiment={experiment}", "+debug=fdr", f"data.dir={dataset}", *SMALL, *on_cpu, RECORD], tmp_path)
     value = train(cfg)
     # the returned value is the macro F1 of the validation plans, recomputed from the predictions
     pred, true = RecordPredictions.last.classes("val")
@@ -63,6 +65,10 @@ def test_experiments_set_what_they_promise(tmp_path):
     assert paper.model.optimizer._target_ == "torch.optim.Adam" and paper.model.optimizer.lr == 2e-5
     assert paper.model.scheduler._target_.endswith("LinearLR") and paper.model.scheduler.end_factor == 0.0
     assert paper.trainer.max_epochs == 25 and paper.data.batch_size == 256
+    assert paper.trainer.accelerator == "gpu" and paper.trainer.precision == "bf16-mixed" and paper.compile is True
+    assert paper.data.num_workers == 8 and paper.data.pin_memory is True and paper.data.dir.endswith("/paper")
+    on_cpu = make_cfg(["+experiment=sparq_paper", *ON_CPU["sparq_paper"]], tmp_path)
+    assert on_cpu.trainer.accelerator == "cpu" and on_cpu.compile is False
     att = make_cfg(["+experiment=ablation_attention"], tmp_path)
     assert att.hydra.mode.name == "MULTIRUN" and att.hydra.sweeper.params["model/backbone"] == "axial,full"
     head = make_cfg(["+experiment=ablation_head"], tmp_path)

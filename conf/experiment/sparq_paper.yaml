@@ -1,13 +1,24 @@
 # @package _global_
-# The paper's recipe: Adam, lr 2e-5 with linear decay, 25 epochs, batches of 256 scenes.
-#   python train.py +experiment=sparq_paper trainer=gpu data.dir=/path/to/dataset
+# The paper's recipe on one GPU: Adam, lr 2e-5 with linear decay, 25 epochs, batches of 256
+# scenes; bf16-mixed precision, torch.compile, 8 loader workers with pinned memory.
+#   python generate.py +dataset=paper out_dir=data/paper     # 1.56 M samples, ~1 h on 2 processes
+#   python train.py +experiment=sparq_paper
+# These GPU settings were not run here (no GPU was lent to the project); on a CPU add
+# trainer=cpu compile=false (bf16 autocast is 6x slower on a CPU without bf16 units).
+defaults:
+  - override /trainer: gpu
+  - _self_
+
 task_name: sparq_paper
 tags: [paper]
+compile: true
 
 data:
+  dir: ${paths.data_dir}/paper
   batch_size: 256
   eval_batch_size: 256
   num_workers: 8
+  prefetch_factor: 4
   pin_memory: true
 
 model:

@@ -14,6 +14,7 @@ from typing import Any
 
 import hydra
 import lightning as L
+import torch
 from lightning.pytorch.loggers import Logger, WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
@@ -76,8 +77,6 @@ def _flat(d: Any, prefix: str) -> dict[str, Any]:
 def check_checkpoint(path: str | Path, model: L.LightningModule) -> None:
     """Refuse, before training starts, a checkpoint that cannot be read (naming the file) or
     that does not fit ``model`` (naming the model config key, else the tensor, that differs)."""
-    import torch
-
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # noqa: BLE001 - any failure is an unusable checkpoint
@@ -141,7 +140,8 @@ def train(cfg: DictConfig) -> float | None:
             lg.log_hyperparams(hparams)
         metric_dict: dict[str, float] = {}
         if cfg.get("train", True):
-            trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+            fitted = torch.compile(model, dynamic=True) if cfg.get("compile") else model  # Lightning unwraps it
+            trainer.fit(fitted, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
             metric_dict.update({k: float(v) for k, v in trainer.callback_metrics.items()})
         if cfg.get("test", True):
             best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
