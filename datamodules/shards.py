@@ -182,7 +182,7 @@ class SparqDataModule(L.LightningDataModule):
                  resampled: bool = True, shardshuffle: int | bool = 100,
                  plans_per_sample: int | None = 64, eval_plans_per_sample: int | None = None,
                  trim: bool = True, pin_memory: bool = False, prefetch_factor: int | None = 2,
-                 seed: int = 0):
+                 seed: int = 0, train_shards: int | None = None):
         super().__init__()
         batch_size = require_int(batch_size, "data.batch_size", 1)
         eval_batch_size = require_int(eval_batch_size, "data.eval_batch_size", 1, allow_none=True)
@@ -193,6 +193,7 @@ class SparqDataModule(L.LightningDataModule):
         eval_plans_per_sample = require_int(eval_plans_per_sample, "data.eval_plans_per_sample", 1, allow_none=True)
         shuffle_buffer = require_int(shuffle_buffer, "data.shuffle_buffer", 1)
         seed = require_int(seed, "data.seed")
+        self.train_shards = require_int(train_shards, "data.train_shards", 1, allow_none=True)
         require(not isinstance(shardshuffle, bool) or shardshuffle is False, "data.shardshuffle",
                 "must be an int (shard buffer size) or false")
         if shardshuffle is not False:
@@ -217,6 +218,10 @@ class SparqDataModule(L.LightningDataModule):
             entries = shard_entries(self.dir, split)
             if not entries:
                 raise FileNotFoundError(f"{self.dir / MANIFEST}: no {split} shards listed")
+            if split == "train" and self.train_shards is not None:
+                require(self.train_shards <= len(entries), "data.train_shards",
+                        f"{self.train_shards} asked, but {self.dir / MANIFEST} lists {len(entries)} train shards")
+                entries = entries[:self.train_shards]
             for e in entries:
                 verify_shard(Path(e["path"]), e, full=False)
             self._entries[split] = entries

@@ -177,6 +177,17 @@ def test_reading_works_with_wds_secure(dataset):
     assert out.stdout.split() == [str(sum(all_keys(dataset, "val").values())), "2"]
 
 
+def test_train_shards_keeps_the_first_shards_and_refuses_more_than_there_are(dataset):
+    d = dm(dataset, train_batches_per_epoch=None, train_shards=2)
+    assert d.shards("train") == [str(p) for p in shard_paths(dataset, "train")[:2]]
+    assert d.num_samples("train") == 2 * 2 * 3  # 2 shards x 2 groups x 3 failures
+    seen = {k.split("/")[0] for b in d.train_dataloader() for k in b["key"]}
+    assert seen <= {g.key for g in iter_dataset(shard_paths(dataset, "train")[:2])}
+    assert d.num_samples("val") == dm(dataset).num_samples("val")  # validation untouched
+    with pytest.raises(ConfigError, match="data.train_shards.*lists 4 train shards"):
+        dm(dataset, train_shards=5).train_dataloader()
+
+
 def test_invalid_settings_name_the_key(dataset):
     with pytest.raises(ConfigError, match="data.batch_size"):
         dm(dataset, batch_size=0)
