@@ -107,7 +107,8 @@ def main() -> None:
                 Variant("bf16 autocast", T, B, P, autocast=True)]
     if P is not None:  # (None: every plan)
         variants[4:4] = [Variant(f"{P // 2} plans per sample", T, B, P // 2),
-                         Variant(f"{P * 2} plans per sample", T, B, P * 2)]
+                         Variant(f"{P * 2} plans per sample", T, B, P * 2),
+                         Variant(f"batch {B // 2} and {P // 2} plans per sample", T, B // 2, P // 2)]
     if args.compile:
         variants.append(Variant("torch.compile", T, B, P, compile=True))
     need = args.steps * args.rounds + 1
