@@ -13,9 +13,9 @@ over the rounds and the ratio to the first variant (the experiment as configured
 DataModule's own rate, features included, is timed once per batch size / plans setting, so the
 table also says whether loading keeps up (``data / train`` >= 3).
 
-``torch.compile`` is not among the variants: on this CPU its first call compiles for minutes and
-the compiled forward was no faster than eager (see docs/benchmarks.md, "torch.compile does not
-help"); ``--compile`` adds it anyway.
+``torch.compile`` is not among the default variants: on this CPU its first step compiles for
+minutes and the compiled steps were no faster than eager (docs/benchmarks.md, "Training speed");
+``--compile`` adds it.
 """
 
 from __future__ import annotations
@@ -123,7 +123,9 @@ def main() -> None:
         model = hydra.utils.instantiate(cfg.model)
         model.train()
         opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-        run = torch.compile(model) if v.compile else model
+        if v.compile:  # the forward that training_step calls through self(...), as Lightning compiles it
+            model.forward = torch.compile(model.forward, dynamic=True)
+        run = model
         torch.set_num_threads(v.threads)
         t = time.perf_counter()
         train_steps(run, opt, data[(v.batch_size, v.plans_per_sample)], 1, 0, v.autocast)  # warm-up (compiles)
