@@ -24,7 +24,6 @@ import argparse
 import contextlib
 import statistics
 import sys
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -32,10 +31,10 @@ from pathlib import Path
 
 import hydra
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
-REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_training import REPO, config  # noqa: E402  (the experiment's config, as bench_training composes it)
 
 
 @dataclass
@@ -47,16 +46,6 @@ class Variant:
     autocast: bool = False
     compile: bool = False
     rates: list[float] = field(default_factory=list)
-
-
-def config(data: Path, experiment: str | None, extra: list[str]):
-    overrides = ([f"+experiment={experiment}"] if experiment else []) + [f"data.dir={data}", *extra]
-    with initialize_config_dir(version_base="1.3", config_dir=str(REPO / "conf")):
-        cfg = compose("train", overrides=overrides)
-    with open_dict(cfg):
-        cfg.paths.root_dir = str(REPO)
-        cfg.paths.output_dir = tempfile.mkdtemp()
-    return cfg
 
 
 def read_batches(cfg, batch_size: int, plans: int | None, n: int) -> tuple[list, float]:

@@ -391,11 +391,10 @@ def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> n
 
 @dataclass(frozen=True)
 class RouteIndex:
-    """The route's centerline (map frame) ready for projection, the lane of each vertex and its
-    speed limit."""
+    """The route's centerline (map frame) ready for projection, and the speed limit of the lane
+    of each vertex."""
 
     index: PolylineIndex
-    lane: np.ndarray  # [Q]
     speed_limit: np.ndarray  # [Q] m/s
 
 
@@ -407,8 +406,8 @@ def route_index(m: MapData, route: np.ndarray) -> RouteIndex | None:
     joined = route_polyline(m, route)
     if len(joined.points) < 2:
         return None
-    lane = route[joined.vertex_lanes]
-    return RouteIndex(PolylineIndex(joined.points), lane, np.asarray(m.lane_speed_limit, np.float64)[lane])
+    return RouteIndex(PolylineIndex(joined.points),
+                      np.asarray(m.lane_speed_limit, np.float64)[route[joined.vertex_lanes]])
 
 
 def _route_features(scene: Scene, xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, pose,
@@ -440,12 +439,12 @@ def _bounds(xy: np.ndarray) -> tuple[float, float, float, float]:
     return float(x.min()), float(y.min()), float(x.max()), float(y.max())
 
 
-def _margin_raster(bounds: tuple[float, float, float, float] | None, cfg: FeatureConfig) -> tuple[float, int]:
-    """The raster on which the margins of ego-frame points (of :func:`_bounds` ``bounds``, None
-    for no points) are defined: a square around the ego of half size ``max |xy| + 2 margin_clip``
-    (at most ``2 map_radius``), cells of ``margin_resolution``. Returns (half size, cells per side);
-    the square's lower corner is ``(-half, -half)``."""
-    reach = cfg.map_radius if bounds is None else max(-bounds[0], -bounds[1], bounds[2], bounds[3]) + 2 * cfg.margin_clip
+def _margin_raster(bounds: tuple[float, float, float, float], cfg: FeatureConfig) -> tuple[float, int]:
+    """The raster on which the margins of ego-frame points (of :func:`_bounds` ``bounds``) are
+    defined: a square around the ego of half size ``max |xy| + 2 margin_clip`` (at most
+    ``2 map_radius``), cells of ``margin_resolution``. Returns (half size, cells per side); the
+    square's lower corner is ``(-half, -half)``."""
+    reach = max(-bounds[0], -bounds[1], bounds[2], bounds[3]) + 2 * cfg.margin_clip
     half = min(reach, 2 * cfg.map_radius)
     return half, math.ceil(2 * half / cfg.margin_resolution)
 
@@ -731,16 +730,6 @@ def build_features(scene: Scene, failure: np.ndarray | Sequence[float] | None, p
 
 
 # ---- batching -----------------------------------------------------------------------------
-def _with_batch_axis(a: Any) -> np.ndarray:
-    """``np.stack([a])`` at a fraction of its cost: a view with a leading axis of 1 where ``a``
-    is a writable contiguous array (it is then shared, as a fresh feature array may be), else a
-    copy (a read-only cached array must not be handed to torch)."""
-    a = np.asarray(a)
-    if a.flags.writeable and a.flags.c_contiguous:
-        return a[None]
-    return np.array(a)[None]
-
-
 def collate(samples: Sequence[Mapping[str, Any]], trim: bool = True) -> dict[str, torch.Tensor]:
     """Stack samples into a batch of tensors.
 
@@ -765,5 +754,6 @@ def collate(samples: Sequence[Mapping[str, Any]], trim: bool = True) -> dict[str
         if isinstance(vals[0], str):
             out[k] = vals  # type: ignore[assignment]
             continue
-        out[k] = torch.from_numpy(_with_batch_axis(vals[0]) if len(vals) == 1 else np.stack(vals))
+        # (one sample: a copy with a batch axis, what np.stack gives at a fraction of its cost)
+        out[k] = torch.from_numpy(np.array(vals[0])[None] if len(vals) == 1 else np.stack(vals))
     return out
