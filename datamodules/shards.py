@@ -62,8 +62,10 @@ class ExpandGroups:
     from the generator ``rng`` (seeded by the caller: a pure function of the stream's position).
     """
 
-    def __init__(self, features: FeatureConfig, plans_per_sample: int | None, seed: int | list[int]):
+    def __init__(self, features: FeatureConfig, plans_per_sample: int | None, seed: int | list[int],
+                 max_failures: int | None = None):
         self.features, self.plans_per_sample, self.seed = features, plans_per_sample, seed
+        self.max_failures = max_failures  # only the first K failures of each group (None: all)
 
     def __call__(self, src: Iterator[dict[str, Any]], rng: np.random.Generator | None = None,
                  ) -> Iterator[dict[str, np.ndarray]]:
@@ -74,7 +76,8 @@ class ExpandGroups:
             group = decode_group(raw)
             cache = FeatureCache()
             lab = group.labels
-            for k in range(group.num_failures):
+            for k in range(group.num_failures if self.max_failures is None
+                           else min(group.num_failures, self.max_failures)):
                 x = build_features(group.perceived_scene(k), lab["failure"][k], group.plans, self.features, cache)
                 cand = int(lab["candidate"][k])
                 cls, reward = lab["cls"][k].astype(np.int64), lab["reward"][k].astype(np.float32)
@@ -182,7 +185,8 @@ class SparqDataModule(L.LightningDataModule):
                  resampled: bool = True, shardshuffle: int | bool = 100,
                  plans_per_sample: int | None = 64, eval_plans_per_sample: int | None = None,
                  trim: bool = True, pin_memory: bool = False, prefetch_factor: int | None = 2,
-                 seed: int = 0, train_shards: int | None = None):
+                 seed: int = 0, train_shards: int | None = None, test_shards: int | None = None,
+                 test_failures_per_scene: int | None = None):
         super().__init__()
         batch_size = require_int(batch_size, "data.batch_size", 1)
         eval_batch_size = require_int(eval_batch_size, "data.eval_batch_size", 1, allow_none=True)
@@ -194,6 +198,9 @@ class SparqDataModule(L.LightningDataModule):
         shuffle_buffer = require_int(shuffle_buffer, "data.shuffle_buffer", 1)
         seed = require_int(seed, "data.seed")
         self.train_shards = require_int(train_shards, "data.train_shards", 1, allow_none=True)
+        self.test_shards = require_int(test_shards, "data.test_shards", 1, allow_none=True)
+        self.test_failures_per_scene = require_int(test_failures_per_scene, "data.test_failures_per_scene", 1,
+                                                   allow_none=True)
         require(not isinstance(shardshuffle, bool) or shardshuffle is False, "data.shardshuffle",
                 "must be an int (shard buffer size) or false")
         if shardshuffle is not False:
@@ -218,14 +225,24 @@ class SparqDataModule(L.LightningDataModule):
             entries = shard_entries(self.dir, split)
             if not entries:
                 raise FileNotFoundError(f"{self.dir / MANIFEST}: no {split} shards listed")
-            if split == "train" and self.train_shards is not None:
-                require(self.train_shards <= len(entries), "data.train_shards",
-                        f"{self.train_shards} asked, but {self.dir / MANIFEST} lists {len(entries)} train shards")
-                entries = entries[:self.train_shards]
+            limit = {"train": self.train_shards, "test": self.test_shards}.get(split)
+            if limit is not None:
+                entries = self._first_of_each_set(entries, limit, f"data.{split}_shards")
             for e in entries:
                 verify_shard(Path(e["path"]), e, full=False)
             self._entries[split] = entries
         return self._entries[split]
+
+    def _first_of_each_set(self, entries: list[dict[str, Any]], n: int, key: str) -> list[dict[str, Any]]:
+        """The first ``n`` shards of each set of a split (multi and single failure scenes keep
+        their mix), refused naming ``key`` when a set has fewer."""
+        sets: dict[str, list[dict[str, Any]]] = {}
+        for e in entries:
+            sets.setdefault(str(e.get("set", "")), []).append(e)
+        short = {name: len(v) for name, v in sets.items() if len(v) < n}
+        require(not short, key, f"{n} shards of each set asked, but {self.dir / MANIFEST} lists only "
+                f"{', '.join(f'{c} of set {name!r}' for name, c in short.items())} in this split")
+        return [e for v in sets.values() for e in v[:n]]
 
     def shards(self, split: str) -> list[str]:
         return [e["path"] for e in self.entries(split)]
@@ -267,7 +284,8 @@ class SparqDataModule(L.LightningDataModule):
         return wds.DataPipeline(
             wds.SimpleShardList([e["path"] for e in entries]), wds.split_by_node, wds.split_by_worker,
             ReadShards({e["path"]: e for e in entries}),
-            ExpandGroups(self.features, self.eval_plans_per_sample, self.seed),
+            ExpandGroups(self.features, self.eval_plans_per_sample, self.seed,
+                         self.test_failures_per_scene if split == "test" else None),
             wds.batched(self.eval_batch_size, collation_fn=self._collate, partial=True),
         )
 

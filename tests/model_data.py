@@ -135,6 +135,7 @@ class RecordPredictions(L.Callback):
     def __init__(self) -> None:
         self.seen: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"val": [], "test": []}
         self.probs: dict[str, list[np.ndarray]] = {"val": [], "test": []}
+        self.scenes: dict[str, list[np.ndarray]] = {"val": [], "test": []}  # the scene of each valid plan
         RecordPredictions.last = self
 
     def _record(self, stage: str, trainer: L.Trainer, pl_module: L.LightningModule, batch: dict) -> None:
@@ -144,10 +145,12 @@ class RecordPredictions(L.Callback):
         mask = batch["plans_mask"]
         self.seen[stage].append((cls[mask].cpu().numpy(), batch["cls"][mask].cpu().numpy()))
         self.probs[stage].append(probs[mask].cpu().numpy())
+        scene = np.array([k.rsplit("/", 1)[0] for k in batch["key"]], dtype=object)
+        self.scenes[stage].append(np.broadcast_to(scene[:, None], mask.shape)[mask.cpu().numpy()])
 
     def on_validation_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not trainer.sanity_checking:
-            self.seen["val"], self.probs["val"] = [], []
+            self.seen["val"], self.probs["val"], self.scenes["val"] = [], [], []
 
     def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         self._record("val", trainer, pl_module, batch)

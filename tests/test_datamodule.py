@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +18,7 @@ from sparq.dataset.manifest import iter_dataset
 from sparq.models.features import FeatureConfig
 from sparq.dataset.manifest import shard_paths
 
-REPO_ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -184,8 +186,44 @@ def test_train_shards_keeps_the_first_shards_and_refuses_more_than_there_are(dat
     seen = {k.split("/")[0] for b in d.train_dataloader() for k in b["key"]}
     assert seen <= {g.key for g in iter_dataset(shard_paths(dataset, "train")[:2])}
     assert d.num_samples("val") == dm(dataset).num_samples("val")  # validation untouched
-    with pytest.raises(ConfigError, match="data.train_shards.*lists 4 train shards"):
+    with pytest.raises(ConfigError, match="data.train_shards: 5 shards of each set asked.*only 4 of set 'toy'"):
         dm(dataset, train_shards=5).train_dataloader()
+
+
+@pytest.fixture(scope="module")
+def two_sets(tmp_path_factory):
+    """Test shards of two sets, interleaved in the manifest (as multi and single are not)."""
+    out = write_dataset(tmp_path_factory.mktemp("sets"), {"train": 4, "val": 2, "test": 8},
+                        groups_per_shard=2, failures=3, num_plans=24)
+    manifest = json.loads((out / "manifest.json").read_text())
+    tests = [e for e in manifest["shards"] if e["split"] == "test"]
+    for i, e in enumerate(tests):
+        e["set"] = "multi" if i % 2 == 0 else "single"
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    return out, [str(out / e["path"]) for e in tests]
+
+
+def test_test_shards_keep_the_first_shards_of_each_set(two_sets):
+    out, paths = two_sets
+    d = dm(out, test_shards=1)
+    assert d.shards("test") == [paths[0], paths[1]]  # the first multi and the first single shard
+    keys = Counter(k for b in d.test_dataloader() for k in b["key"])
+    first = {g.key for g in iter_dataset([Path(p) for p in paths[:2]])}
+    assert keys == Counter({k: 1 for k in all_keys(out, "test") if k.split("/")[0] in first})
+    assert len(first) == 4  # every group of the two shards, every failure once
+    assert len(dm(out, test_shards=2).shards("test")) == 4
+    with pytest.raises(ConfigError, match="data.test_shards: 3 shards of each set.*only 2 of set 'multi'"):
+        dm(out, test_shards=3).test_dataloader()
+
+
+def test_test_failures_per_scene_keeps_the_first_failures_of_every_scene(dataset):
+    keys = Counter(k for b in dm(dataset, test_failures_per_scene=2).test_dataloader() for k in b["key"])
+    assert keys == Counter({k: 1 for k in all_keys(dataset, "test") if int(k.rsplit("/", 1)[1]) < 2})
+    assert max(keys.values()) == 1 and len(keys) == 2 * 4  # 4 test scenes, exactly once each
+    val = Counter(k for b in dm(dataset, test_failures_per_scene=1).val_dataloader() for k in b["key"])
+    assert val == all_keys(dataset, "val")  # validation untouched
+    with pytest.raises(ConfigError, match="data.test_failures_per_scene"):
+        dm(dataset, test_failures_per_scene=0)
 
 
 def test_invalid_settings_name_the_key(dataset):

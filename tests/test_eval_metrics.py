@@ -7,7 +7,7 @@ import pytest
 from sklearn.metrics import (accuracy_score, balanced_accuracy_score, f1_score, precision_score,
                              recall_score, roc_auc_score)
 
-from sparq.evaluation.metrics import (auroc, bootstrap_counts, classification_report, confusion,
+from sparq.models.intervals import (auroc, bootstrap_counts, classification_report, confusion,
                                       ratio_estimate, scores_from_confusion)
 
 LABELS = [0, 1, 2]

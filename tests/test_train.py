@@ -21,6 +21,7 @@ from omegaconf import DictConfig, open_dict
 from sklearn.metrics import f1_score
 
 from sparq.config import ConfigError
+from sparq.models.intervals import classification_report
 from sparq.models.train import instantiate_group, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -380,3 +381,12 @@ def test_checkpoint_round_trip_best_checkpoint_tested_and_a_test_only_run(datase
     assert train(make_cfg([*common, "train=false", f"ckpt_path={best}"], tmp_path / "test_only")) is None
     np.testing.assert_array_equal(np.concatenate([c for c, _ in RecordPredictions.last.seen["test"]]), tested_cls)
     assert not (tmp_path / "test_only" / "checkpoints").exists()
+    # the test metrics carry 95 % intervals over the test scenes, as the evaluation computes them
+    pred, true = RecordPredictions.last.classes("test")
+    scenes = np.concatenate(RecordPredictions.last.scenes["test"])
+    ref = classification_report(true, pred, scenes, replicates=1000, confidence=0.95, seed=0)
+    saved = json.loads((tmp_path / "test_only" / "test_metrics.json").read_text())
+    assert saved["test/scenes"] == len(set(scenes)) == 2
+    for name, key in (("f1_macro", "f1_macro"), ("balanced_accuracy", "acc_balanced"), ("recall_critical", "recall_critical")):
+        assert saved[f"test/{key}"] == pytest.approx(ref[name].value, abs=1e-5)
+        assert (saved[f"test/ci/{key}_low"], saved[f"test/ci/{key}_high"]) == pytest.approx((ref[name].low, ref[name].high))

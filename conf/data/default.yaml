@@ -8,7 +8,9 @@ num_workers: 2                     # DataLoader worker processes (per rank)
 prefetch_factor: 2                 # batches each worker keeps ready
 pin_memory: false                  # true on GPU machines
 train_batches_per_epoch: null      # batches per rank and epoch; null: one pass over train / (batch x ranks)
-train_shards: null                 # train on the first N train shards only (data-size studies); null: all
+train_shards: null                 # train on the first N train shards of each set only (data-size studies); null: all
+test_shards: null                  # test on the first N test shards of each set only; null: all
+test_failures_per_scene: null      # test on the first K failures of each scene only (more scenes per second); null: all
 shuffle_buffer: 1000               # samples in each worker's shuffle buffer (K samples share one group)
 resampled: true                    # training draws shards with replacement (needed for equal DDP epochs)
 shardshuffle: 100                  # shard shuffle buffer when resampled is false (int, or false)

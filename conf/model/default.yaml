@@ -32,3 +32,6 @@ scheduler:               # linear decay over the whole run (total_iters: null = 
 
 metrics:
   auroc_thresholds: 200  # binned AUROC (constant memory); null = exact (stores every score)
+  interval_replicates: 1000   # test: bootstrap resamples of the test scenes for the 95 % intervals
+  interval_confidence: 0.95
+  interval_seed: 0

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from sparq.evaluation.methods import MethodOutput
-from sparq.evaluation.metrics import ratio_estimate
+from sparq.models.intervals import ratio_estimate
 from sparq.evaluation.samples import SampleRecord
 from sparq.monitor.repair import REASONS, choose_repair
 from sparq.planning.reward import CRITICAL, RISKY, SAFE

@@ -24,7 +24,7 @@ from sparq.evaluation import figures
 from sparq.evaluation.conformal import calibrate, reliability
 from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput,
                                      SparqMethod)
-from sparq.evaluation.metrics import classification_report, confusion, estimates_to_dict, ratio_estimate
+from sparq.models.intervals import classification_report, confusion, estimates_to_dict, ratio_estimate
 from sparq.evaluation.plan_repair import choose_repair, repair_report
 from sparq.evaluation.safety_filter import safety_filter_report
 from sparq.evaluation.samples import (EvalSample, SampleRecord, dataset_reward_config, read_groups,

@@ -9,6 +9,9 @@ safe, risky, critical, and the confusion matrix as counts ``cm/{true}_as_{pred}`
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torchmetrics import MetricCollection
@@ -17,6 +20,7 @@ from torchmetrics.classification import (
     MulticlassPrecision, MulticlassRecall,
 )
 
+from sparq.models.intervals import confusion_report
 from sparq.planning.reward import CLASS_NAMES, NUM_CLASSES
 
 
@@ -95,3 +99,47 @@ class SafetyMetrics(nn.Module):
         for m in (self.plans_hard, self.plans_soft, self.cand_hard, self.cand_soft):
             m.reset()
         self.count = 0
+
+
+# Lightning metric names of the interval report's metrics (sparq.models.intervals names them
+# as scikit-learn does).
+_INTERVAL_NAMES = {"balanced_accuracy": "acc_balanced", "accuracy": "acc"}
+
+
+class SceneConfusion:
+    """Per-scene confusion counts of every valid plan of a stage, for 95 % intervals over
+    scenes: the plans of one scene (and its K failures) are correlated, so a test split's
+    uncertainty comes from its scenes, not its plans. Single process (the counts stay on the
+    rank that saw them)."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, np.ndarray] = {}
+
+    def update(self, keys: Sequence[str], preds: Tensor, target: Tensor, mask: Tensor) -> None:
+        """``keys[b]``: ``"<scene>/<failure>"`` of sample b; ``preds``, ``target``, ``mask``: ``[B, N]``."""
+        B = mask.shape[0]
+        if len(keys) != B:
+            raise ValueError(f"{len(keys)} sample keys for a batch of {B}")
+        C2 = NUM_CLASSES * NUM_CLASSES
+        row = torch.arange(B, device=mask.device)[:, None].expand_as(mask)
+        idx = row[mask] * C2 + target[mask].long() * NUM_CLASSES + preds[mask].long()
+        per_sample = torch.bincount(idx, minlength=B * C2).view(B, C2).cpu().numpy()
+        for key, c in zip(keys, per_sample):
+            scene = str(key).rsplit("/", 1)[0]
+            if scene in self.counts:
+                self.counts[scene] += c
+            else:
+                self.counts[scene] = c.astype(np.int64)
+
+    @property
+    def num_scenes(self) -> int:
+        return len(self.counts)
+
+    def intervals(self, replicates: int, confidence: float, seed: int) -> dict[str, tuple[float, float]]:
+        """``{lightning metric name: (low, high)}`` from a bootstrap over the scenes seen."""
+        per_scene = np.stack(list(self.counts.values())) if self.counts else np.zeros((0, NUM_CLASSES**2))
+        report = confusion_report(per_scene, replicates=replicates, confidence=confidence, seed=seed)
+        return {_INTERVAL_NAMES.get(k, k): (e.low, e.high) for k, e in report.items()}
+
+    def reset(self) -> None:
+        self.counts = {}

@@ -19,7 +19,7 @@ from torchmetrics import MeanMetric
 
 from sparq.models.features import FeatureConfig
 from sparq.models.heads import build_head
-from sparq.models.metrics import SafetyMetrics
+from sparq.models.metrics import SafetyMetrics, SceneConfusion
 from sparq.models.network import NetConfig, SparqNet
 
 STAGES = ("train", "val", "test")
@@ -58,6 +58,7 @@ class SparqModule(L.LightningModule):
         for stage in STAGES:  # train_metrics, val_metrics, test_metrics (+ *_loss)
             setattr(self, f"{stage}_metrics", SafetyMetrics(thresholds))
             setattr(self, f"{stage}_loss", MeanMetric())
+        self.test_scenes = SceneConfusion()  # per-scene counts: the test metrics' intervals over scenes
 
     def stage_metrics(self, stage: str) -> SafetyMetrics:
         return getattr(self, f"{stage}_metrics")
@@ -87,6 +88,8 @@ class SparqModule(L.LightningModule):
             rows, cols = torch.nonzero(has, as_tuple=True)[0], cand[has]
             self.stage_metrics(stage).update(preds[mask], probs[mask], cls[mask],
                                        preds[rows, cols], probs[rows, cols], cls[rows, cols])
+            if stage == "test" and "key" in batch:
+                self.test_scenes.update(batch["key"], preds, cls, mask)
         getattr(self, f"{stage}_loss").update(loss.detach(), weight=int(mask.sum()))
         if stage == "train":
             self.log("train/loss", loss, on_step=True, on_epoch=False, prog_bar=True, batch_size=B)
@@ -112,8 +115,26 @@ class SparqModule(L.LightningModule):
             f1 = values.pop(f"{stage}/f1_macro")
             self.log_dict(values)
             self.log(f"{stage}/f1_macro", f1, prog_bar=stage != "train")
+            if stage == "test":
+                self._log_intervals()
         metrics.reset()
         loss.reset()
+
+    def _log_intervals(self) -> None:
+        """``test/ci/<metric>_low`` and ``_high``: 95 % bootstrap intervals over the test scenes,
+        and ``test/scenes``, the sample they rest on (one process only: the per-scene counts
+        are not gathered across ranks)."""
+        scenes = self.test_scenes
+        if scenes.num_scenes == 0 or (self.trainer is not None and self.trainer.world_size > 1):
+            scenes.reset()
+            return
+        cfg = self.hparams.metrics
+        ci = scenes.intervals(int(cfg.get("interval_replicates", 1000)), float(cfg.get("interval_confidence", 0.95)),
+                              int(cfg.get("interval_seed", 0)))
+        values = {f"test/ci/{k}_{end}": v for k, (lo, hi) in ci.items() for end, v in (("low", lo), ("high", hi))}
+        values["test/scenes"] = float(scenes.num_scenes)
+        self.log_dict(values)
+        scenes.reset()
 
     def on_train_epoch_end(self) -> None:
         self._log_epoch("train")

@@ -7,6 +7,7 @@ metrics table and returns the value of ``cfg.optimized_metric`` for hyper-parame
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Mapping
 from pathlib import Path
@@ -19,6 +20,7 @@ from lightning.pytorch.loggers import Logger, WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
 from sparq.config import ConfigError
+from sparq.dataset.shards import atomic_write_text
 from sparq.planning.reward import CLASS_NAMES
 
 log = logging.getLogger(__name__)
@@ -111,8 +113,14 @@ def metrics_table(metrics: Mapping[str, Any], stage: str = "test") -> str:
             ("recall (macro)", "recall_macro"), ("F1 (macro)", "f1_macro"), ("AUROC (macro)", "auroc_macro")]
     for c in CLASS_NAMES:
         rows += [(f"precision {c}", f"precision_{c}"), (f"recall {c}", f"recall_{c}"), (f"F1 {c}", f"f1_{c}")]
-    lines = [f"{stage} metrics        all plans   candidates", "-" * 42]
-    lines += [f"{name:<20} {val(f'{stage}/{k}'):>9}   {val(f'{stage}/cand/{k}'):>9}" for name, k in rows]
+    def interval(key: str) -> str:
+        lo, hi = metrics.get(f"{stage}/ci/{key}_low"), metrics.get(f"{stage}/ci/{key}_high")
+        return "" if lo is None or hi is None else f"   [{float(lo):.3f}, {float(hi):.3f}]"
+
+    scenes = metrics.get(f"{stage}/scenes")
+    head = f"   95 % interval ({int(float(scenes))} scenes)" if scenes is not None else ""
+    lines = [f"{stage} metrics        all plans   candidates{head}", "-" * (42 + len(head))]
+    lines += [f"{name:<20} {val(f'{stage}/{k}'):>9}   {val(f'{stage}/cand/{k}'):>9}{interval(k)}" for name, k in rows]
     cm = [[metrics.get(f"{stage}/cm/{t}_as_{p}") for p in CLASS_NAMES] for t in CLASS_NAMES]
     if all(v is not None for r in cm for v in r):
         lines += ["", "confusion (rows true, columns predicted): " + " / ".join(CLASS_NAMES)]
@@ -152,6 +160,11 @@ def train(cfg: DictConfig) -> float | None:
             metric_dict.update({k: float(v) for k, v in trainer.callback_metrics.items()})
             if trainer.is_global_zero:
                 print(metrics_table(metric_dict, "test"), flush=True)
+                tested = {k: v for k, v in metric_dict.items() if k.startswith("test/")}
+                out = Path(cfg.paths.output_dir) / "test_metrics.json"
+                out.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(out, json.dumps({"ckpt": str(ckpt or ""), **tested}, indent=1, sort_keys=True))
+                log.info("test metrics: %s", out)
         name = cfg.get("optimized_metric")
         if name is None:
             return None

@@ -25,7 +25,7 @@ import numpy as np
 
 from sparq.evaluation.closed_loop.config import MetricsConfig
 from sparq.evaluation.closed_loop.episode import Episode
-from sparq.evaluation.metrics import bootstrap_counts
+from sparq.models.intervals import bootstrap_counts
 from sparq.planning.labeller import LabellerConfig
 from sparq.planning.plans import PACCEL, PHEADING, PSPEED, PX, PY
 from sparq.planning.rules import (

@@ -1,4 +1,5 @@
-"""Classification metrics of the evaluation (Table I) with bootstrap intervals over scenes.
+"""Classification metrics (Table I) with bootstrap intervals over scenes: the evaluation's
+tables and the test stage of training (``SceneIntervals``) share them.
 
 Every metric is a function of a 3 x 3 confusion matrix (rows: true class, columns: predicted;
 0 Safe, 1 Risky, 2 Critical), with scikit-learn's conventions (the tests use scikit-learn as the
@@ -142,6 +143,17 @@ def _interval(values: np.ndarray, confidence: float) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def confusion_report(per_cluster: np.ndarray, *, replicates: int = 1000, confidence: float = 0.95,
+                     seed: int = 0) -> dict[str, Estimate]:
+    """Every hard-label metric of per-cluster confusion counts ``[S, 3, 3]`` (or ``[S, 9]``,
+    row-major: true class, then predicted) with intervals over the S clusters."""
+    per_cluster = np.asarray(per_cluster, np.float64).reshape(-1, NUM_CLASSES**2)
+    counts = bootstrap_counts(len(per_cluster), replicates, seed)
+    point = scores_from_confusion(per_cluster.sum(0).reshape(NUM_CLASSES, NUM_CLASSES))
+    reps = scores_from_confusion((counts @ per_cluster).reshape(-1, NUM_CLASSES, NUM_CLASSES))
+    return {k: Estimate(float(point[k]), *_interval(reps[k], confidence)) for k in point}
+
+
 def classification_report(y_true: np.ndarray, y_pred: np.ndarray, cluster: np.ndarray,
                           critical_score: np.ndarray | None = None, *, replicates: int = 1000,
                           auroc_replicates: int = 200, confidence: float = 0.95,
@@ -161,10 +173,7 @@ def classification_report(y_true: np.ndarray, y_pred: np.ndarray, cluster: np.nd
     if len(y_true):
         confusion(y_true, y_pred)  # validates shapes and class indices
         np.add.at(per_cluster, (codes, y_true * NUM_CLASSES + y_pred), 1.0)
-    counts = bootstrap_counts(S, replicates, seed)
-    point = scores_from_confusion(per_cluster.sum(0).reshape(NUM_CLASSES, NUM_CLASSES))
-    reps = scores_from_confusion((counts @ per_cluster).reshape(-1, NUM_CLASSES, NUM_CLASSES))
-    out = {k: Estimate(float(point[k]), *_interval(reps[k], confidence)) for k in point}
+    out = confusion_report(per_cluster, replicates=replicates, confidence=confidence, seed=seed)
     if critical_score is not None:
         ss = _sort_scores(critical_score, y_true == CRITICAL)
         value = _auroc_sorted(ss, None)

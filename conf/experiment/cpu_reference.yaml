@@ -1,0 +1,40 @@
+# @package _global_
+# The reference recipe for one 2-core CPU: the quickstart-sized network (281 K parameters) on the
+# paper-scale dataset, 8 000 steps of 16 scenes x 32 plans (1.6x the samples/s of 32 x 64 at the
+# same fidelity per hour, docs/benchmarks.md), the learning rate decayed linearly to the end.
+#   python generate.py +dataset=paper out_dir=data/paper     # 1.56 M samples, ~1 h on 2 processes
+#   python train.py +experiment=cpu_reference                # ~1.5 h on 2 threads, then the test
+# Resume an interrupted run with ckpt_path=<run>/checkpoints/last.ckpt (the data stream continues
+# exactly where it stopped). Measured figures: docs/benchmarks.md "The CPU reference recipe".
+task_name: cpu_reference
+tags: [cpu_reference]
+
+data:
+  dir: ${paths.data_dir}/paper
+  batch_size: 16
+  eval_batch_size: 32
+  num_workers: 0                  # on 2 cores a worker process only competes with training
+  plans_per_sample: 32
+  train_batches_per_epoch: 800
+
+model:
+  net:
+    d_model: 64
+    num_heads: 4
+    mlp_ratio: 2
+    dropout: 0.1
+  backbone:
+    scene_layers: 1
+    plan_layers: 1
+    decoder_layers: 1
+  head:
+    class_weights: [1.0, 1.5, 3.5]     # Safe, Risky, Critical
+  optimizer:
+    lr: 2.0e-3
+
+trainer:
+  max_epochs: 10
+  limit_val_batches: 12           # 384 validation scenes per epoch (every plan): the checkpoint choice
+
+callbacks:
+  early_stopping: null            # the linear decay runs to the end
