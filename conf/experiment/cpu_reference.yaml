@@ -16,6 +16,7 @@ data:
   num_workers: 0                  # on 2 cores a worker process only competes with training
   plans_per_sample: 32
   train_batches_per_epoch: 800
+  test_failures_per_scene: 2      # test: all 6 000 test scenes, their first 2 failures (9 000 samples, ~5 min)
 
 model:
   net:
