@@ -222,6 +222,16 @@ def test_inferred_connectivity_neighbours_widths(tmp_path):
     assert not m.lane_is_connector.any()
 
 
+def test_road_lines_resampled_to_line_spacing_or_kept_as_logged(tmp_path):
+    path = write(tmp_path, make_log())
+    for spacing, points in ((1.0, 201), (4.0, 51), (None, 2)):  # the 200 m lines are logged as 2 points
+        m = source([path], **{"map.line_spacing": spacing}).log(0).map.map
+        counts = np.diff(m.line_offsets)
+        assert counts.tolist() == [points, points], spacing
+        xy = m.line_xy[m.line_offsets[0]:m.line_offsets[1]]
+        assert xy[0, 0] == pytest.approx(0.0) and xy[-1, 0] == pytest.approx(200.0)  # ends kept
+
+
 def test_log_connectivity_speed_limits_and_lights(tmp_path):
     states = ["LANE_STATE_STOP"] * 40 + ["LANE_STATE_GO"] * 40
     src = source([write(tmp_path, make_log(links=True, lights={"a1": states}))])

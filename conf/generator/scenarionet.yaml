@@ -42,6 +42,8 @@ agents:
 
 map:
   lane_spacing: 1.0        # m, largest distance between resampled centerline points (<= 1)
+  line_spacing: 1.0        # m, road lines and edges resampled to this spacing (null: as logged, ~0.5 m):
+                           # the synthetic maps' density, so that a road chunk covers the same length
   min_lane_length: 0.1     # m; shorter lanes are dropped (their links are bridged)
   lane_types: [LANE_SURFACE_STREET, LANE_SURFACE_UNSTRUCTURE, LANE_FREEWAY]  # bike lanes left out
   connector_types: [LANE_SURFACE_UNSTRUCTURE]  # lane types that are intersection connectors

@@ -31,6 +31,7 @@ class AgentSettings:
 @dataclass(frozen=True)
 class MapSettings:
     lane_spacing: float = setting(ge=0.05, le=1.0)
+    line_spacing: float | None = setting(ge=0.05, le=5.0)
     min_lane_length: Positive[float]
     lane_types: tuple[str, ...]
     connector_types: tuple[str, ...]

@@ -28,7 +28,10 @@ What comes from where (every tolerance is a key of ``conf/generator/scenarionet.
   heading within ``neighbour_heading``.
 - **Road lines**: ``ROAD_LINE_*`` features are lane boundaries, ``ROAD_EDGE_*`` road edges, and so
   are the drivable-area outlines that the nuScenes/nuPlan converters store as white lines with
-  ids ``boundary_<n>`` (``road_edge_id_prefixes``).
+  ids ``boundary_<n>`` (``road_edge_id_prefixes``). Resampled to ``line_spacing`` (null: as
+  logged): the logs draw lines every ~0.5 m, the synthetic maps (and the features' densifying)
+  every 1 m, and a road chunk of the features holds a fixed number of points, so at the logged
+  density a chunk covers half the road and a dense map fills the chunk budget at half the range.
 - **Crosswalks**: ``CROSSWALK`` polygons. **Areas** (extra drivable surface): lane polygons
   (``lane_polygons_as_areas``) and polygon features of ``area_types`` (Waymo driveways).
 - **Stop lines**: SPARQ puts a stop line at the *end* of the lane it controls. ScenarioNet's lights
@@ -399,6 +402,8 @@ def convert_map(d: dict, dataset: str, cfg: MapSettings, light_lanes: list[str],
         t = str(f.get("type"))
         if t.startswith("ROAD_LINE") or t.startswith("ROAD_EDGE"):
             p = _xy(f.get("polyline", []))
+            if len(p) >= 2 and cfg.line_spacing is not None:
+                p = resample_polyline(p, cfg.line_spacing)
             if len(p) >= 2:
                 lines.append(p)
                 edge = t.startswith("ROAD_EDGE") or any(fid.startswith(x) for x in cfg.road_edge_id_prefixes)
