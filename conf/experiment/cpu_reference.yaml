@@ -39,3 +39,5 @@ trainer:
 
 callbacks:
   early_stopping: null            # the linear decay runs to the end
+  model_checkpoint:
+    monitor: null                 # the test scores the final model: 384 validation scenes pick an epoch by noise
