@@ -72,7 +72,7 @@ def test_experiments_set_what_they_promise(tmp_path):
     assert on_cpu.trainer.accelerator == "cpu" and on_cpu.compile is False
     ref = make_cfg(["+experiment=cpu_reference"], tmp_path)
     assert ref.data.dir.endswith("/paper") and ref.trainer.accelerator == "cpu" and ref.compile is False
-    assert ref.data.train_batches_per_epoch * ref.trainer.max_epochs == 8000 and ref.callbacks.early_stopping is None
+    assert ref.data.train_batches_per_epoch * ref.trainer.max_epochs == 4800 and ref.callbacks.early_stopping is None
     assert ref.data.test_failures_per_scene == 2 and ref.data.test_shards is None  # every test scene
     att = make_cfg(["+experiment=ablation_attention"], tmp_path)
     assert att.hydra.mode.name == "MULTIRUN" and att.hydra.sweeper.params["model/backbone"] == "axial,full"

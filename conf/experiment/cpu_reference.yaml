@@ -1,9 +1,9 @@
 # @package _global_
 # The reference recipe for one 2-core CPU: the quickstart-sized network (281 K parameters) on the
-# paper-scale dataset, 8 000 steps of 16 scenes x 32 plans (1.6x the samples/s of 32 x 64 at the
+# paper-scale dataset, 4 800 steps of 16 scenes x 32 plans (1.6x the samples/s of 32 x 64 at the
 # same fidelity per hour, docs/benchmarks.md), the learning rate decayed linearly to the end.
 #   python generate.py +dataset=paper out_dir=data/paper     # 1.56 M samples, ~1 h on 2 processes
-#   python train.py +experiment=cpu_reference                # ~1.5 h on 2 threads, then the test
+#   python train.py +experiment=cpu_reference                # ~45 min on 2 threads, then the test (~5 min)
 # Resume an interrupted run with ckpt_path=<run>/checkpoints/last.ckpt (the data stream continues
 # exactly where it stopped). Measured figures: docs/benchmarks.md "The CPU reference recipe".
 task_name: cpu_reference
@@ -34,7 +34,7 @@ model:
     lr: 2.0e-3
 
 trainer:
-  max_epochs: 10
+  max_epochs: 6                   # 4 800 steps, 76 800 samples
   limit_val_batches: 12           # 384 validation scenes per epoch (every plan): the checkpoint choice
 
 callbacks:
