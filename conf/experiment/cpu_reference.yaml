@@ -2,8 +2,8 @@
 # The reference recipe for one 2-core CPU: the quickstart-sized network (281 K parameters) on the
 # paper-scale dataset, 4 800 steps of 16 scenes x 32 plans (1.6x the samples/s of 32 x 64 at the
 # same fidelity per hour, docs/benchmarks.md), the learning rate decayed linearly to the end.
-#   python generate.py +dataset=paper out_dir=data/paper     # 1.56 M samples, ~1 h on 2 processes
-#   python train.py +experiment=cpu_reference                # ~45 min on 2 threads, then the test (~5 min)
+#   python generate.py +dataset=paper out_dir=data/paper     # 1.56 M samples, 65-95 min on 2 processes
+#   python train.py +experiment=cpu_reference                # 45-65 min on 2 threads, then the test (10-15 min)
 # Resume an interrupted run with ckpt_path=<run>/checkpoints/last.ckpt (the data stream continues
 # exactly where it stopped). Measured figures: docs/benchmarks.md "The CPU reference recipe".
 task_name: cpu_reference
@@ -16,7 +16,7 @@ data:
   num_workers: 0                  # on 2 cores a worker process only competes with training
   plans_per_sample: 32
   train_batches_per_epoch: 800
-  test_failures_per_scene: 2      # test: all 6 000 test scenes, their first 2 failures (9 000 samples, ~5 min)
+  test_failures_per_scene: 2      # test: all 6 000 test scenes, their first 2 failures (9 000 samples, 10-15 min)
 
 model:
   net:
