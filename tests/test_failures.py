@@ -129,6 +129,12 @@ def test_failure_labels_follow_the_perceived_and_monitored_scenes(cfg):
         np.testing.assert_array_equal(again, stored.reward)
         np.testing.assert_array_equal(classify(again.astype(np.float64), rcfg)[plans.mask], stored.cls[plans.mask])
         assert lab.stored(perceived).candidate == int(np.argmax(np.where(plans.mask, lab.stored(perceived).reward, -np.inf)))
+        # the generator's one-step path (labels(stored=True)) gives exactly the stored labels
+        for got, full in zip(f.labels(lab, stored=True), (perceived, monitored)):
+            want = lab.stored(full)
+            for k in ("robustness", "reward", "cls", "collision_per_agent"):
+                np.testing.assert_array_equal(getattr(got, k), getattr(want, k))
+                assert getattr(got, k).dtype == getattr(want, k).dtype
 
 def test_anchor_weights_are_exactly_the_documented_formula(cfg):
     """On a straight route along +x from the ego (arc length = x, lateral offset = y):

@@ -109,3 +109,18 @@ def test_map_from_lists_links_predecessors():
     assert np.all(np.linalg.norm(np.diff(m.lane(0), axis=0), axis=1) <= 1.0 + 1e-9)
     with pytest.raises(SceneValidationError, match="map.lane_offsets"):
         MapData.from_lists(lanes=[np.zeros((1, 2))], lane_width=[3.5], lane_speed_limit=[10.0])
+
+
+def test_ego_frame_is_a_valid_scene_equal_to_the_checked_construction(scene):
+    """to_ego_frame skips the re-validation of a rigid transform: its result equals the checked
+    construction from the same arrays, and its arrays are read-only."""
+    from sparq.scene.model import Scene
+
+    ego = scene.to_ego_frame()
+    checked = Scene.from_arrays(ego.to_arrays())
+    for k, v in checked.to_arrays().items():
+        got = ego.to_arrays()[k]
+        assert got.dtype == v.dtype and got.shape == v.shape, k
+        np.testing.assert_array_equal(got, v)
+        if isinstance(got, np.ndarray) and got.ndim:
+            assert not got.flags.writeable, k

@@ -229,3 +229,27 @@ def test_label_values_are_validated_on_decode_naming_shard_and_key(key, change, 
     with pytest.raises(SampleError, match=match) as e:
         decode_group(_with_labels(sample, **{key: change}))
     assert "main-000042.tar" in str(e.value) and "labels.npz" in str(e.value)
+
+
+def test_fast_npz_writer_reads_back_like_the_zipfile_one():
+    """The shards' .npz writer (hand-made zip, ISA-L deflate) gives files that np.load and
+    zipfile read, with the same arrays (values, dtypes, shapes, order) as the zipfile writer."""
+    import io
+    import zipfile
+
+    from sparq.dataset.npz import npz_bytes, npz_bytes_reference
+
+    sc = make_scene(straight_road(2), (0, 0, 0, 10), agents=[((20.0, 0.0, 0.0, 5.0), VEHICLE)])
+    arrays = {**sc.to_arrays(), "fortran": np.asfortranarray(np.arange(6.0).reshape(2, 3)),
+              "strided": np.arange(10, dtype=np.int16)[::3], "big_endian": np.ones((2, 2), ">f4"),
+              "empty": np.zeros((0, 51, 6), np.float32)}
+    fast, ref = npz_bytes(arrays), npz_bytes_reference(arrays)
+    assert zipfile.ZipFile(io.BytesIO(fast)).testzip() is None
+    with np.load(io.BytesIO(fast), allow_pickle=False) as a, np.load(io.BytesIO(ref), allow_pickle=False) as b:
+        assert a.files == b.files == list(arrays)
+        for k in arrays:
+            assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+            np.testing.assert_array_equal(a[k], b[k])
+    assert npz_bytes(arrays) == fast  # reproducible bytes
+    with pytest.raises(ValueError, match="object"):
+        npz_bytes({"bad": np.array([None])})

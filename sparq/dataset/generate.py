@@ -213,7 +213,7 @@ class Pipeline:
             "candidate": np.zeros(K, np.int16),
         }
         for k, f in enumerate(failures):
-            perceived, monitored = (lab.stored(x) for x in f.labels(lab))
+            perceived, monitored = f.labels(lab, stored=True)
             out["branch"][k] = f.branch
             out["failure"][k] = f.network_vector()
             out["failure_agent"][k] = f.agent_index

@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import io
 import json
-import zipfile
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from sparq.dataset.npz import npz_bytes
 from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NAMES, FAILURE_DIM, perceived_scene
 from sparq.planning.plans import Plans
 from sparq.planning.reward import NUM_CLASSES
@@ -52,19 +52,6 @@ LABEL_ARRAYS: dict[str, tuple[str, tuple]] = {
 
 class SampleError(ValueError):
     """A stored sample does not match the schema; the message names the member and key."""
-
-
-NPZ_COMPRESSLEVEL = 1  # zlib level of the .npz members: level 1 is ~4x faster than numpy's default, ~10 % larger
-
-
-def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    """A deflate-compressed ``.npz`` (what ``np.savez_compressed`` writes, at a faster level)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_COMPRESSLEVEL) as zf:
-        for name, arr in arrays.items():
-            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
-    return buf.getvalue()
 
 
 def _npz_load(data: Any, member: str) -> dict[str, np.ndarray]:
@@ -102,9 +89,9 @@ def encode_group(key: str, scene: Scene, plans: Plans, labels: dict[str, np.ndar
     check_labels(labels, plans.traj.shape[0], where=key, plan_mask=plans.mask, num_agents=scene.num_agents)
     return {
         "__key__": key,
-        "scene.npz": _npz_bytes(scene.to_arrays()),
-        "plans.npz": _npz_bytes({"traj": plans.traj.astype(np.float32), "mask": plans.mask}),
-        "labels.npz": _npz_bytes({k: np.asarray(labels[k], dtype=LABEL_ARRAYS[k][0]) for k in LABEL_ARRAYS}),
+        "scene.npz": npz_bytes(scene.to_arrays()),
+        "plans.npz": npz_bytes({"traj": plans.traj.astype(np.float32), "mask": plans.mask}),
+        "labels.npz": npz_bytes({k: np.asarray(labels[k], dtype=LABEL_ARRAYS[k][0]) for k in LABEL_ARRAYS}),
         "meta.json": json.dumps({"schema_version": SCHEMA_VERSION, **meta}, sort_keys=True).encode(),
     }
 

@@ -105,12 +105,13 @@ class Failure:
         hist = self.history if self.history is not None else self.state
         return scene.add_agent(hist, self.agent_type)
 
-    def labels(self, labeller: Labeller) -> tuple[PlanLabels, PlanLabels]:
+    def labels(self, labeller: Labeller, stored: bool = False) -> tuple[PlanLabels, PlanLabels]:
         """Labels of the labeller's plans on (perceived, monitored) scene, from the labeller's
-        cached parts (the reported agent enters with its state at t0)."""
+        cached parts (the reported agent enters with its state at t0); ``stored``: as a
+        dataset stores them (:meth:`Labeller.stored`)."""
         if self.missed:
-            return labeller.without_agent(self.agent_index), labeller.labels()
-        return labeller.labels(), labeller.with_agent(self.state, self.agent_type)
+            return labeller.without_agent(self.agent_index, stored), labeller.labels(stored)
+        return labeller.labels(stored), labeller.with_agent(self.state, self.agent_type, stored)
 
     def network_vector(self) -> np.ndarray:
         """``[FAILURE_DIM]`` in ``FAILURE_FEATURES`` order (valid = 1)."""

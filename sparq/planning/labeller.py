@@ -101,6 +101,19 @@ def _rows(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return a[rows]
 
 
+def _finish(rob: np.ndarray, col: np.ndarray, mask: np.ndarray, cfg: RewardConfig, stored: bool) -> PlanLabels:
+    """Reward and class of robustness ``rob`` (padded plans Critical); with ``stored``, from the
+    float32-rounded robustness, in float32 (what a dataset stores)."""
+    if stored:
+        rob = rob.astype(np.float32)
+        r = reward(rob.astype(np.float64), cfg).astype(np.float32)
+    else:
+        r = reward(rob, cfg)
+    cls = classify(r, cfg)
+    cls[~mask] = CRITICAL
+    return PlanLabels(robustness=rob, reward=r, cls=cls, collision_per_agent=col, mask=mask)
+
+
 class Labeller:
     """Labels of one set of plans on one scene, with the agent-independent parts cached.
 
@@ -129,9 +142,12 @@ class Labeller:
         sizes, active = agent_sizes(scene)
         self.columns = collision_per_agent(self.ego, self.futures, sizes, self.cfg.rules, active)  # [Nv, A]
         self._scene_labels: PlanLabels | None = None
+        self._stored_scene_labels: PlanLabels | None = None
 
     # ---- building labels ------------------------------------------------------------------
-    def _labels(self, columns: np.ndarray) -> PlanLabels:
+    def _labels(self, columns: np.ndarray, stored: bool = False) -> PlanLabels:
+        """Labels from the collision columns; with ``stored``, as :meth:`stored` gives them
+        (computed once, not in float64 and again from the rounded robustness)."""
         clip = self.cfg.rules.clip
         N = self.plans.traj.shape[0]
         rob = np.full((N, NUM_RULES), -clip)
@@ -139,36 +155,32 @@ class Labeller:
         rob[self.valid, 1:] = self.map_rules.robustness
         col = np.full((N, columns.shape[1]), -clip)
         col[self.valid] = columns
-        r = reward(rob, self.cfg.reward)
-        cls = classify(r, self.cfg.reward)
-        cls[~self.plans.mask] = CRITICAL
-        return PlanLabels(robustness=rob, reward=r, cls=cls, collision_per_agent=col, mask=self.plans.mask)
+        return _finish(rob, col, self.plans.mask, self.cfg.reward, stored)
 
-    def labels(self) -> PlanLabels:
-        """Labels of the plans on this labeller's scene (computed once)."""
-        if self._scene_labels is None:
-            self._scene_labels = self._labels(self.columns)
-            for a in (self._scene_labels.robustness, self._scene_labels.reward, self._scene_labels.cls,
-                      self._scene_labels.collision_per_agent):
+    def labels(self, stored: bool = False) -> PlanLabels:
+        """Labels of the plans on this labeller's scene (computed once; ``stored``: see :meth:`stored`)."""
+        cached = self._stored_scene_labels if stored else self._scene_labels
+        if cached is None:
+            cached = self._labels(self.columns, stored=stored)
+            for a in (cached.robustness, cached.reward, cached.cls, cached.collision_per_agent):
                 a.flags.writeable = False  # shared by every caller
-        return self._scene_labels
+            if stored:
+                self._stored_scene_labels = cached
+            else:
+                self._scene_labels = cached
+        return cached
 
     def stored(self, labels: PlanLabels) -> PlanLabels:
         """``labels`` as a dataset stores them: float32 robustness, and the float32 reward and
         int8 class computed from it (the candidate follows that reward)."""
-        rob = labels.robustness.astype(np.float32)
-        r = reward(rob.astype(np.float64), self.cfg.reward).astype(np.float32)
-        cls = classify(r.astype(np.float64), self.cfg.reward)
-        cls[~labels.mask] = CRITICAL
-        return PlanLabels(robustness=rob, reward=r, cls=cls, collision_per_agent=labels.collision_per_agent,
-                          mask=labels.mask)
+        return _finish(labels.robustness, labels.collision_per_agent, labels.mask, self.cfg.reward, stored=True)
 
-    def without_agent(self, i: int) -> PlanLabels:
+    def without_agent(self, i: int, stored: bool = False) -> PlanLabels:
         """Labels on the scene without agent ``i`` (``scene.remove_agent(i)``)."""
         A = self.columns.shape[1]
         if not -A <= i < A:
             raise IndexError(f"without_agent: index {i} out of range for {A} agents")
-        return self._labels(np.delete(self.columns, i, axis=1))
+        return self._labels(np.delete(self.columns, i, axis=1), stored=stored)
 
     def agent_column(self, state: np.ndarray, agent_type: int) -> np.ndarray:
         """Collision robustness ``[N_valid]`` of the valid plans against one extra agent."""
@@ -177,18 +189,18 @@ class Labeller:
         future = predict_agent_state(self.scene, state, int(agent_type), self.cfg.predictor)
         return collision_per_agent(self.ego, future[None], state[None, [LENGTH, WIDTH]], self.cfg.rules)[:, 0]
 
-    def with_agent(self, state: np.ndarray, agent_type: int) -> PlanLabels:
+    def with_agent(self, state: np.ndarray, agent_type: int, stored: bool = False) -> PlanLabels:
         """Labels on the scene with one more agent (``scene.add_agent(state, agent_type)``),
         predicting only that agent."""
-        return self.with_column(self.agent_column(state, agent_type))
+        return self.with_column(self.agent_column(state, agent_type), stored=stored)
 
-    def with_column(self, column: np.ndarray) -> PlanLabels:
+    def with_column(self, column: np.ndarray, stored: bool = False) -> PlanLabels:
         """Labels with one more collision column ``[N_valid]`` (clipped robustness of the valid
         plans against something that is not an agent of the scene, e.g. a reachable tube)."""
         col = np.asarray(column, dtype=np.float64).reshape(-1)
         if col.shape != (len(self.valid),):
             raise ValueError(f"with_column: expected {len(self.valid)} values (the valid plans), got {col.shape}")
-        return self._labels(np.concatenate([self.columns, col[:, None]], axis=1))
+        return self._labels(np.concatenate([self.columns, col[:, None]], axis=1), stored=stored)
 
 
 def label_plans(scene: Scene, plans: Plans | np.ndarray, cfg: LabellerConfig | None = None) -> PlanLabels:

@@ -14,6 +14,7 @@ which that margin does not hold (any base below about 1.996).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from omegaconf import DictConfig
@@ -63,10 +64,19 @@ class RewardConfig:
             base=f.reward.base, scales=tuple(scales[k] for k in RULE_NAMES),
             safe_above=f.classes.safe_above, critical_below=f.classes.critical_below))
 
-    @property
+    @cached_property
     def weights(self) -> np.ndarray:
-        """``[7]`` rule weights ``base^(8-i)``, i = 1..7 (128 ... 2 for base 2)."""
-        return self.base ** (NUM_RULES - np.arange(NUM_RULES, dtype=np.float64))
+        """``[7]`` rule weights ``base^(8-i)``, i = 1..7 (128 ... 2 for base 2; read-only)."""
+        w = self.base ** (NUM_RULES - np.arange(NUM_RULES, dtype=np.float64))
+        w.flags.writeable = False
+        return w
+
+    @cached_property
+    def scale_array(self) -> np.ndarray:
+        """``scales`` as a read-only ``[7]`` array."""
+        a = np.asarray(self.scales, dtype=np.float64)
+        a.flags.writeable = False
+        return a
 
     @property
     def rank_margin(self) -> float:
@@ -87,7 +97,9 @@ def reward(robustness: np.ndarray, cfg: RewardConfig) -> np.ndarray:
     if rho.shape[-1] != NUM_RULES:
         raise ValueError(f"robustness: expected last dimension {NUM_RULES}, got shape {rho.shape}")
     sat = (rho > 0.0) @ cfg.weights
-    return sat + np.tanh(rho * np.asarray(cfg.scales)).mean(axis=-1)
+    # sum / 7 is what ``mean`` computes, without its per-call overhead (the labeller calls this
+    # once per failure and plan set)
+    return sat + np.tanh(rho * cfg.scale_array).sum(axis=-1) / NUM_RULES
 
 
 def classify(r: np.ndarray, cfg: RewardConfig) -> np.ndarray:

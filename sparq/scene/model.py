@@ -82,6 +82,20 @@ def _as(arr: Any, name: str, dtype: Any, ndim: int, shape: tuple | None = None) 
     return a
 
 
+def _moved(obj: Any, **changes: Any) -> Any:
+    """``dataclasses.replace(obj, **changes)`` for a rigid transform of validated data: what
+    ``__post_init__`` checks (dtypes, shapes, ids, offsets, distances to the route, finiteness)
+    holds by construction, so it is not checked again (the scene frame change is done once per
+    generated scene); the new arrays are made read-only like checked ones."""
+    new = object.__new__(type(obj))
+    for f in fields(obj):
+        v = changes[f.name] if f.name in changes else getattr(obj, f.name)
+        if f.name in changes and isinstance(v, np.ndarray):
+            v.flags.writeable = False
+        object.__setattr__(new, f.name, v)
+    return new
+
+
 def _check_offsets(offsets: np.ndarray, total: int, name: str) -> None:
     _check(offsets.size >= 1 and offsets[0] == 0, name, "must start with 0")
     _check(bool(np.all(np.diff(offsets) >= 0)), name, "must be non-decreasing")
@@ -198,7 +212,7 @@ class MapData:
     def transformed(self, rot: np.ndarray, trans: np.ndarray) -> MapData:
         """The map under ``p -> rot @ p + trans`` (rot a 2x2 rotation)."""
         tf = lambda p: p @ rot.T + trans  # noqa: E731
-        return dataclasses.replace(
+        return _moved(
             self,
             lane_xy=tf(self.lane_xy), line_xy=tf(self.line_xy), crosswalk_xy=tf(self.crosswalk_xy),
             area_xy=tf(self.area_xy), stop_line_xy=tf(self.stop_line_xy.reshape(-1, 2)).reshape(-1, 2, 2),
@@ -381,8 +395,7 @@ class Scene:
         ox, oy, oh = self.frame_origin
         co, so = np.cos(oh), np.sin(oh)
         origin = np.array([ox + co * ex - so * ey, oy + so * ex + co * ey, float(wrap_angle(oh + eh))])
-        return self.replace(ego=ego, agents=agents, map=self.map.transformed(rot, trans),
-                            frame_origin=origin)
+        return _moved(self, ego=ego, agents=agents, map=self.map.transformed(rot, trans), frame_origin=origin)
 
     # ---- serialisation --------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
