@@ -3,7 +3,7 @@
 # paper-scale dataset, 4 800 steps of 16 scenes x 32 plans (1.6x the samples/s of 32 x 64 at the
 # same fidelity per hour, docs/benchmarks.md), the learning rate decayed linearly to the end.
 #   python generate.py +dataset=paper out_dir=data/paper     # 1.56 M samples, 65-95 min on 2 processes
-#   python train.py +experiment=cpu_reference                # ~1 h on 2 threads (from the measured 20 samples/s), then the test
+#   python train.py +experiment=cpu_reference                # ~100 min on 2 threads (0.8 steps/s measured, data loading included), then the test
 # Resume an interrupted run with ckpt_path=<run>/checkpoints/last.ckpt (the data stream continues
 # exactly where it stopped). Measured figures: docs/benchmarks.md "The CPU reference recipe".
 task_name: cpu_reference
