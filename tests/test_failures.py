@@ -7,7 +7,7 @@ from sparq.config import ConfigError, load_conf
 from sparq.failures import (
     BRANCH_MISSED_AGENT, BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, FailureConfig, sample_failures,
 )
-from sparq.scene import VEHICLE
+from sparq.scene import VEHICLE, SceneValidationError
 from sparq.scenes.handmade import make_scene, straight_road
 
 
@@ -135,6 +135,52 @@ def test_failure_labels_follow_the_perceived_and_monitored_scenes(cfg):
             for k in ("robustness", "reward", "cls", "collision_per_agent"):
                 np.testing.assert_array_equal(getattr(got, k), getattr(want, k))
                 assert getattr(got, k).dtype == getattr(want, k).dtype
+
+@pytest.mark.parametrize("stored", [False, True])
+def test_all_failures_at_once_equal_one_by_one(cfg, stored):
+    """``failure_labels`` (the generator's path: every failure of a scene in one step) gives
+    exactly what ``Failure.labels`` gives failure by failure, on synthetic scenes with many
+    agents and on one with none."""
+    from sparq.config import load_conf as conf
+    from sparq.failures import failure_labels
+    from sparq.planning.labeller import Labeller
+    from sparq.planning.tree import TreeConfig, build_tree
+    from sparq.scenes.synthetic import SyntheticSource
+
+    src = SyntheticSource.from_conf(conf("generator/synthetic"))
+    scenes = [src.scene(seed).to_ego_frame() for seed in (3, 11, 29)] + [road_scene([]).to_ego_frame()]
+    branches = set()
+    for sc in scenes:
+        plans = build_tree(sc, TreeConfig.from_conf(conf("planner/tree"))).as_plans()
+        lab = Labeller(sc, plans)
+        fs = sample_failures(sc, np.random.default_rng(7), cfg, num=25)
+        branches |= {f.branch for f in fs}
+        got = failure_labels(lab, fs, stored=stored)
+        for k, f in enumerate(fs):
+            perceived, monitored = f.labels(lab, stored=stored)
+            for name in ("robustness", "reward", "cls"):
+                np.testing.assert_array_equal(getattr(got, name)[k], getattr(monitored, name))
+                assert getattr(got, name).dtype == getattr(monitored, name).dtype
+            np.testing.assert_array_equal(got.reward_perceived[k], perceived.reward)
+            assert got.candidate[k] == perceived.candidate
+    assert branches == {BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT}
+
+
+def test_batched_edits_refuse_bad_input():
+    from sparq.config import load_conf as conf
+    from sparq.planning.labeller import Labeller
+    from sparq.planning.tree import TreeConfig, build_tree
+
+    sc = road_scene([((20, 0, 0, 5), VEHICLE)]).to_ego_frame()
+    lab = Labeller(sc, build_tree(sc, TreeConfig.from_conf(conf("planner/tree"))).as_plans())
+    with pytest.raises(IndexError, match="index 1 out of range for 1 agents"):
+        lab.without_agents([0, 1])
+    with pytest.raises(ValueError, match="with_columns: expected"):
+        lab.with_columns(np.zeros((3, 2)))
+    bad = np.array([[10.0, 0.0, 0.0, 1.0, 0.0, -4.0, 2.0]])  # negative length
+    with pytest.raises(SceneValidationError, match="with_agents"):
+        lab.with_agents(bad, np.array([VEHICLE]))
+
 
 def test_anchor_weights_are_exactly_the_documented_formula(cfg):
     """On a straight route along +x from the ego (arc length = x, lateral offset = y):

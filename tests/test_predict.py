@@ -188,6 +188,9 @@ def test_vectorised_prediction_equals_per_agent_prediction():
                          for i in range(scene.num_agents)])
         np.testing.assert_allclose(pred, loop, rtol=0, atol=1e-12)
         assert np.isfinite(pred).all()
+        # each_alone: exactly (to the bit) what predicting each agent alone gives
+        alone = predict_states(states, scene.agents_type, lane_graph(scene.map, idx), CFG, each_alone=True)
+        np.testing.assert_array_equal(alone, loop)
 
 
 def test_predict_agent_state_matches_the_agent_added_to_the_scene():

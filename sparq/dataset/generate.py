@@ -26,7 +26,7 @@ from sparq.dataset.provenance import without_job_keys
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import ShardError, atomic_write_text, shard_complete, verify_shard, write_shard
 from sparq.dataset.stats import GroupStats
-from sparq.failures import FAILURE_DIM, FailureConfig, sample_failures
+from sparq.failures import FAILURE_DIM, FailureConfig, failure_labels, sample_failures
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
 from sparq.planning.rules import NUM_RULES
@@ -213,17 +213,19 @@ class Pipeline:
             "candidate": np.zeros(K, np.int16),
         }
         for k, f in enumerate(failures):
-            perceived, monitored = f.labels(lab, stored=True)
             out["branch"][k] = f.branch
             out["failure"][k] = f.network_vector()
             out["failure_agent"][k] = f.agent_index
             out["monitor_xy"][k] = f.monitor_xy
-            out["robustness"][k] = monitored.robustness
-            out["reward"][k] = monitored.reward
-            out["cls"][k] = monitored.cls
-            out["reward_perceived"][k] = perceived.reward
-            # The candidate: what the ego would execute, chosen on the perceived scene.
-            out["candidate"][k] = perceived.candidate
+        if K:
+            # every failure's labels at once (the same values as Failure.labels one by one); the
+            # candidate is what the ego would execute, chosen on the perceived scene
+            fl = failure_labels(lab, failures, stored=True)
+            out["robustness"][:] = fl.robustness
+            out["reward"][:] = fl.reward
+            out["cls"][:] = fl.cls
+            out["reward_perceived"][:] = fl.reward_perceived
+            out["candidate"][:] = fl.candidate
         t3 = time.perf_counter()
         self.timings["scene"] += t1 - t0
         self.timings["tree"] += t2 - t1

@@ -29,7 +29,7 @@ from sparq.scene.geometry import LaneIndex, project_to_polyline, route_centerlin
 from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
 
 if TYPE_CHECKING:  # the labeller is only handed in
-    from sparq.planning.labeller import Labeller, PlanLabels
+    from sparq.planning.labeller import LabelBatch, Labeller, PlanLabels
 
 BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT = 1, 2, 3
 BRANCH_NAMES = {1: "no_agents", 2: "not_nearby", 3: "missed_agent"}
@@ -123,6 +123,45 @@ class Failure:
 
 
 NO_FAILURE_VECTOR = np.zeros(FAILURE_DIM)  # valid = 0: "no monitor report"
+
+
+@dataclass(frozen=True, eq=False)
+class FailureLabels:
+    """Rewards, monitored labels and candidates of ``K`` failures of one scene and plan set."""
+
+    robustness: np.ndarray  # [K, N, 7] on the monitored scene
+    reward: np.ndarray  # [K, N] on the monitored scene
+    cls: np.ndarray  # [K, N] int8 on the monitored scene
+    reward_perceived: np.ndarray  # [K, N] on the perceived scene
+    candidate: np.ndarray  # [K] the plan the ego executes: chosen on the perceived scene
+
+
+def failure_labels(labeller: Labeller, failures: list[Failure], stored: bool = False) -> FailureLabels:
+    """:meth:`Failure.labels` of every failure of ``failures`` at once (the same values): the
+    missed agents' columns dropped in one step, the reported agents predicted and evaluated in
+    one step, the scene's own labels shared."""
+    K = len(failures)
+    scene = labeller.labels(stored)
+    N = scene.reward.shape[0]
+    rob = np.empty((K, N) + scene.robustness.shape[1:], scene.robustness.dtype)
+    rew = np.empty((K, N), scene.reward.dtype)
+    cls = np.empty((K, N), scene.cls.dtype)
+    perceived = np.empty((K, N), scene.reward.dtype)
+    missed = np.array([f.missed for f in failures], bool)
+    rob[missed], rew[missed], cls[missed] = scene.robustness, scene.reward, scene.cls
+    perceived[~missed] = scene.reward
+    if missed.any():
+        dropped: LabelBatch = labeller.without_agents([f.agent_index for f in failures if f.missed], stored)
+        perceived[missed] = dropped.reward
+    if not missed.all():
+        reported = [f for f in failures if not f.missed]
+        added: LabelBatch = labeller.with_agents(np.stack([f.state for f in reported]),
+                                                 np.array([f.agent_type for f in reported]), stored)
+        rob[~missed], rew[~missed], cls[~missed] = added.robustness, added.reward, added.cls
+    if not scene.mask.any():
+        raise ValueError("no valid plan to choose from")
+    candidate = np.argmax(np.where(scene.mask, perceived, -np.inf), axis=-1)
+    return FailureLabels(robustness=rob, reward=rew, cls=cls, reward_perceived=perceived, candidate=candidate)
 
 
 def perceived_scene(scene: Scene, branch: int, agent_index: int) -> Scene:

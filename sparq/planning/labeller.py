@@ -32,7 +32,8 @@ from omegaconf import DictConfig
 
 from sparq.config import load_conf
 from sparq.planning.plans import Plans
-from sparq.planning.predict import PredictorConfig, predict_agent_state, predict_agents
+from sparq.planning.lanegraph import lane_graph
+from sparq.planning.predict import PredictorConfig, predict_agent_state, predict_agents, predict_states
 from sparq.planning.reward import CRITICAL, RewardConfig, classify, reward
 from sparq.planning.rules import (
     COLLISION, NUM_RULES, EgoFootprints, MapRules, RuleConfig, agent_sizes, collision_per_agent,
@@ -101,16 +102,44 @@ def _rows(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return a[rows]
 
 
-def _finish(rob: np.ndarray, col: np.ndarray, mask: np.ndarray, cfg: RewardConfig, stored: bool) -> PlanLabels:
-    """Reward and class of robustness ``rob`` (padded plans Critical); with ``stored``, from the
-    float32-rounded robustness, in float32 (what a dataset stores)."""
+@dataclass(frozen=True, eq=False)
+class LabelBatch:
+    """Labels of the same ``N`` plans under ``K`` edits of one scene (e.g. the failures of a
+    scene group), stacked; what :class:`PlanLabels` holds but the per-agent columns."""
+
+    robustness: np.ndarray  # [K, N, 7]
+    reward: np.ndarray  # [K, N]
+    cls: np.ndarray  # [K, N] int8
+    mask: np.ndarray  # [N] bool, the valid plans
+
+    def __len__(self) -> int:
+        return self.reward.shape[0]
+
+    @property
+    def candidates(self) -> np.ndarray:
+        """``[K]`` index of each edit's highest-reward valid plan (ties: lowest index)."""
+        if not self.mask.any():
+            raise ValueError("no valid plan to choose from")
+        return np.argmax(np.where(self.mask, self.reward, -np.inf), axis=-1)
+
+
+def _rewarded(rob: np.ndarray, mask: np.ndarray, cfg: RewardConfig,
+              stored: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(robustness, reward, class) of robustness ``rob [..., N, 7]`` (padded plans Critical); with
+    ``stored``, from the float32-rounded robustness, in float32 (what a dataset stores)."""
     if stored:
         rob = rob.astype(np.float32)
         r = reward(rob.astype(np.float64), cfg).astype(np.float32)
     else:
         r = reward(rob, cfg)
     cls = classify(r, cfg)
-    cls[~mask] = CRITICAL
+    cls[..., ~mask] = CRITICAL
+    return rob, r, cls
+
+
+def _finish(rob: np.ndarray, col: np.ndarray, mask: np.ndarray, cfg: RewardConfig, stored: bool) -> PlanLabels:
+    """:class:`PlanLabels` of robustness ``rob [N, 7]`` and collision columns ``col`` (see :func:`_rewarded`)."""
+    rob, r, cls = _rewarded(rob, mask, cfg, stored)
     return PlanLabels(robustness=rob, reward=r, cls=cls, collision_per_agent=col, mask=mask)
 
 
@@ -182,6 +211,60 @@ class Labeller:
             raise IndexError(f"without_agent: index {i} out of range for {A} agents")
         return self._labels(np.delete(self.columns, i, axis=1), stored=stored)
 
+    def _batch(self, collision: np.ndarray, stored: bool) -> LabelBatch:
+        """Labels of ``K`` edits given each one's collision robustness ``[N_valid, K]`` (the map
+        rules are the scene's)."""
+        clip = self.cfg.rules.clip
+        N, K = self.plans.traj.shape[0], collision.shape[1]
+        rob = np.full((K, N, NUM_RULES), -clip)
+        rob[:, self.valid, COLLISION] = collision.T
+        rob[:, self.valid, 1:] = self.map_rules.robustness
+        rob, r, cls = _rewarded(rob, self.plans.mask, self.cfg.reward, stored)
+        return LabelBatch(robustness=rob, reward=r, cls=cls, mask=self.plans.mask)
+
+    def without_agents(self, indices: np.ndarray, stored: bool = False) -> LabelBatch:
+        """:meth:`without_agent` of each of ``indices [K]`` at once: the collision rule of edit
+        ``k`` is the min over every agent but ``indices[k]`` (prefix and suffix minima)."""
+        A = self.columns.shape[1]
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        bad = (idx < -A) | (idx >= A)
+        if bad.any():
+            raise IndexError(f"without_agents: index {int(idx[bad][0])} out of range for {A} agents")
+        idx = idx % max(A, 1)
+        clip = self.cfg.rules.clip
+        edge = np.full((self.columns.shape[0], 1), clip)
+        before = np.minimum.accumulate(np.concatenate([edge, self.columns], axis=1), axis=1)  # [:, i]: agents < i
+        after = np.minimum.accumulate(np.concatenate([self.columns, edge], axis=1)[:, ::-1], axis=1)[:, ::-1]
+        return self._batch(np.minimum(before[:, idx], after[:, idx + 1]), stored)
+
+    def with_columns(self, columns: np.ndarray, stored: bool = False) -> LabelBatch:
+        """:meth:`with_column` of each column of ``columns [N_valid, K]`` at once (each edit adds
+        one column to the scene's agents)."""
+        cols = np.asarray(columns, dtype=np.float64)
+        if cols.ndim != 2 or cols.shape[0] != len(self.valid):
+            raise ValueError(f"with_columns: expected [{len(self.valid)}, K] values (the valid plans x edits), "
+                             f"got {cols.shape}")
+        scene_min = self.columns.min(axis=1, initial=self.cfg.rules.clip)
+        return self._batch(np.minimum(scene_min[:, None], cols), stored)
+
+    def agent_columns(self, states: np.ndarray, agent_types: np.ndarray) -> np.ndarray:
+        """Collision robustness ``[N_valid, K]`` of the valid plans against each of ``K`` extra
+        agents (``states [K, 7]``, ``agent_types [K]``), each alone; one collision evaluation for
+        all of them, the same values as :meth:`agent_column` (the agents are predicted together
+        but each on its own lane chain, ``predict_states(each_alone=True)``)."""
+        states = np.asarray(states, dtype=np.float64).reshape(-1, STATE_DIM)
+        agent_types = np.asarray(agent_types).reshape(-1)
+        if len(agent_types) != len(states):
+            raise ValueError(f"agent_columns: {len(states)} states but {len(agent_types)} agent types")
+        for state, agent_type in zip(states, agent_types):
+            validate_agent(state, agent_type, "with_agents")
+        futures = predict_states(states, agent_types, lane_graph(self.scene.map), self.cfg.predictor, each_alone=True)
+        return collision_per_agent(self.ego, futures, states[:, [LENGTH, WIDTH]], self.cfg.rules)
+
+    def with_agents(self, states: np.ndarray, agent_types: np.ndarray, stored: bool = False) -> LabelBatch:
+        """:meth:`with_agent` of each of ``K`` extra agents at once (each edit adds one of them)."""
+        return self.with_columns(self.agent_columns(states, agent_types), stored=stored)
+
     def agent_column(self, state: np.ndarray, agent_type: int) -> np.ndarray:
         """Collision robustness ``[N_valid]`` of the valid plans against one extra agent."""
         validate_agent(state, agent_type, "with_agent")
@@ -217,4 +300,4 @@ def choose_candidate(scene: Scene, plans: Plans | np.ndarray, labels: PlanLabels
     return labels.candidate
 
 
-__all__ = ["LabellerConfig", "PlanLabels", "Labeller", "label_plans", "choose_candidate", "default_config"]
+__all__ = ["LabellerConfig", "PlanLabels", "LabelBatch", "Labeller", "label_plans", "choose_candidate", "default_config"]

@@ -67,8 +67,12 @@ class PredictorConfig:
 
 
 def predict_states(states: np.ndarray, types: np.ndarray, graph: LaneGraph,
-                   cfg: PredictorConfig) -> np.ndarray:
-    """Futures ``[A, T, 3]`` (x, y, heading) of agents with t0 ``states [A, 7]`` and ``types [A]``."""
+                   cfg: PredictorConfig, each_alone: bool = False) -> np.ndarray:
+    """Futures ``[A, T, 3]`` (x, y, heading) of agents with t0 ``states [A, 7]`` and ``types [A]``.
+
+    The lane chains of all agents are laid end to end for one interpolation, which moves the
+    last bits of the arc lengths of every chain but the first; ``each_alone`` interpolates each
+    chain on its own instead, so that every agent gets exactly what predicting it alone gives."""
     states = np.asarray(states, dtype=np.float64).reshape(-1, STATE_DIM)
     types = np.asarray(types).reshape(-1)
     A = len(states)
@@ -96,11 +100,16 @@ def predict_states(states: np.ndarray, types: np.ndarray, graph: LaneGraph,
         return out
     idx = vehicle[on_lane]
     lanes, chain_of = np.unique(lane[on_lane], return_inverse=True)
-    batch = ChainBatch([graph.chain(int(ln), cfg.successor_lookahead, int(cfg.successor_max_lanes))
-                        for ln in lanes])
+    chains = [graph.chain(int(ln), cfg.successor_lookahead, int(cfg.successor_max_lanes)) for ln in lanes]
     s = s0[on_lane][:, None] + speed[idx][:, None] * t[None, :]  # [M, T]
     d = d0[on_lane][:, None] * np.exp(-t / cfg.offset_time_constant)[None, :]
-    centre, tangent = batch.interpolate(chain_of[:, None], s)
+    if each_alone and len(chains) > 1:
+        centre, tangent = np.empty(s.shape + (2,)), np.empty(s.shape)
+        for j, chain in enumerate(chains):
+            rows = chain_of == j
+            centre[rows], tangent[rows] = ChainBatch([chain]).interpolate(np.zeros((1, 1), np.int64), s[rows])
+    else:
+        centre, tangent = ChainBatch(chains).interpolate(chain_of[:, None], s)
     normal = np.stack([-np.sin(tangent), np.cos(tangent)], axis=-1)
     out[idx, :, :2] = centre + d[..., None] * normal
     out[idx, :, 2] = tangent
