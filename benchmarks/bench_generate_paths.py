@@ -6,8 +6,10 @@ For scenes of each paper set (25 failures and 1 failure per scene) it times, per
 
 - encoding: the three ``.npz`` members through :func:`sparq.dataset.npz.npz_bytes` (small zip
   writer, ISA-L deflate) and through the ``zipfile`` + zlib reference;
-- stored labels: :meth:`sparq.failures.Failure.labels` with ``stored=True`` (one step) and
-  :meth:`~sparq.planning.labeller.Labeller.stored` of the float64 labels (two steps);
+- stored labels: :func:`sparq.failures.failure_labels` (every failure of the group in one step,
+  ``labels``), :meth:`sparq.failures.Failure.labels` with ``stored=True`` failure by failure
+  (``labels1``), both against :meth:`~sparq.planning.labeller.Labeller.stored` of each
+  failure's float64 labels (two steps per failure, the reference);
 - the ego frame: :meth:`~sparq.scene.Scene.to_ego_frame` and the checked construction of the
   same scene (``dataclasses.replace``, every ``__post_init__`` check).
 
@@ -30,7 +32,7 @@ from hydra import compose, initialize_config_dir
 from sparq.dataset.generate import SetSpec, build_pipeline, scene_seed
 from sparq.dataset.npz import npz_bytes, npz_bytes_reference
 from sparq.dataset.schema import LABEL_ARRAYS
-from sparq.failures import sample_failures
+from sparq.failures import failure_labels, sample_failures
 from sparq.planning.labeller import Labeller
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,7 +56,7 @@ def _same_npz(a: bytes, b: bytes) -> bool:
 
 def run_set(pipe, ds, name: str, k: int, scenes: int) -> dict[str, list[float]]:
     rows: dict[str, list[float]] = {key: [] for key in ("encode_fast", "encode_ref", "labels_fast", "labels_ref",
-                                                        "frame_fast", "frame_ref")}
+                                                        "labels1_fast", "labels1_ref", "frame_fast", "frame_ref")}
     s = SetSpec(name, 60000, k)
     for i in range(scenes):
         seed = scene_seed(ds, s, i)
@@ -70,12 +72,16 @@ def run_set(pipe, ds, name: str, k: int, scenes: int) -> dict[str, list[float]]:
         lab = Labeller(scene, plans, pipe.labeller_cfg)
         fails = sample_failures(scene, np.random.default_rng(np.random.SeedSequence([seed, 1])), pipe.failure_cfg, num=k)
         lab.labels()  # the scene's own labels are cached by both paths
+        tb, batch = _timed(lambda: failure_labels(lab, fails, stored=True))
         tf, fast = _timed(lambda: [f.labels(lab, stored=True) for f in fails])
         tr, ref = _timed(lambda: [tuple(lab.stored(x) for x in f.labels(lab)) for f in fails])
-        for (a, b), (c, d) in zip(fast, ref):
+        for j, ((a, b), (c, d)) in enumerate(zip(fast, ref)):
             assert np.array_equal(a.reward, c.reward) and np.array_equal(b.robustness, d.robustness)
-        rows["labels_fast"].append(tf)
+            assert np.array_equal(batch.reward_perceived[j], c.reward) and np.array_equal(batch.robustness[j], d.robustness)
+        rows["labels_fast"].append(tb)
         rows["labels_ref"].append(tr)
+        rows["labels1_fast"].append(tf)
+        rows["labels1_ref"].append(tr)
         members = _members(scene, plans, labels)
         tf, fast = _timed(lambda: [npz_bytes(m) for m in members])
         tr, ref = _timed(lambda: [npz_bytes_reference(m) for m in members])
@@ -96,7 +102,7 @@ def main() -> None:
     print(f"{'set':8} {'path':8} {'fast ms':>8} {'reference ms':>13} {'saved ms':>9} {'ratio':>6}   (medians per scene group)")
     for name, k in (("multi", 25), ("single", 1)):
         rows = run_set(pipe, cfg.dataset, name, k, a.scenes)
-        for path in ("encode", "labels", "frame"):
+        for path in ("encode", "labels", "labels1", "frame"):
             f, r = np.median(rows[f"{path}_fast"]) * 1e3, np.median(rows[f"{path}_ref"]) * 1e3
             print(f"{name:8} {path:8} {f:8.2f} {r:13.2f} {r - f:9.2f} {r / f:6.2f}")
 

@@ -6,8 +6,8 @@ import shapely
 
 from sparq.scene import MapData
 from sparq.scene.geometry import (
-    DrivableArea, LaneIndex, PolylineIndex, lane_polygon, lane_polygons, project_to_polyline,
-    rasterize_rings, resample_polyline, route_centerline,
+    DrivableArea, LaneIndex, PolylineIndex, lane_polygon, lane_polygons, project_few_to_polyline,
+    project_to_polyline, rasterize_rings, resample_polyline, route_centerline,
 )
 from sparq.scenes.handmade import straight_road
 
@@ -162,6 +162,27 @@ def test_projection_is_exact_near_folds_and_uneven_spacing():
     fast, ref = PolylineIndex(poly).project(pts), project_to_polyline(pts, poly)
     np.testing.assert_allclose(fast.s, ref.s, atol=1e-9)
     np.testing.assert_allclose(fast.d, ref.d, atol=1e-9)
+
+
+def test_compiled_brute_force_projection_is_the_reference_to_the_bit():
+    """project_few_to_polyline (the failure injector's route projection) gives exactly what
+    project_to_polyline gives: hairpin ties, uneven spacing, points beyond the ends, a polyline
+    with a repeated vertex (a zero-length segment)."""
+    leg = np.concatenate([np.linspace(0.0, 30.0, 301)[:-1], np.linspace(30.0, 60.0, 31)])
+    turn = arc(1.5, np.pi, 0.3)
+    hairpin = np.concatenate([np.stack([leg, np.zeros_like(leg)], 1),
+                              np.stack([60.0 + turn[1:-1, 0], turn[1:-1, 1]], 1),
+                              np.stack([leg[::-1], np.full_like(leg, 3.0)], 1)])
+    repeated = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [20.0, 5.0]])
+    rng = np.random.default_rng(5)
+    for poly in (hairpin, arc(120.0, 1.2), repeated):
+        lo, hi = poly.min(axis=0) - 10.0, poly.max(axis=0) + 10.0
+        pts = np.concatenate([rng.uniform(lo, hi, (400, 2)), poly[:-1] + 0.5 * np.diff(poly, axis=0)])
+        got, want = project_few_to_polyline(pts, poly), project_to_polyline(pts, poly)
+        for name in ("s", "d", "heading", "segment", "t"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    with pytest.raises(ValueError, match="at least 2 points"):
+        project_few_to_polyline(np.zeros((1, 2)), np.zeros((1, 2)))
 
 
 def test_compiled_signed_margin_equals_scipy_distance_transforms():

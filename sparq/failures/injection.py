@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from sparq.config import NonNegative, Positive, Probability, read_config, require
-from sparq.scene.geometry import LaneIndex, project_to_polyline, route_centerline
+from sparq.scene.geometry import LaneIndex, project_few_to_polyline, route_centerline
 from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Scene
 
 if TYPE_CHECKING:  # the labeller is only handed in
@@ -214,7 +214,7 @@ def anchor_weights(scene: Scene, agents: np.ndarray, cfg: FailureConfig) -> np.n
         return None
     ego = scene.ego[-1]
     pts = np.vstack([ego[None, :2], scene.agents[agents, -1, :2]])
-    proj = project_to_polyline(pts, route_centerline(scene.map, scene.route))
+    proj = project_few_to_polyline(pts, route_centerline(scene.map, scene.route))
     ahead, lateral = proj.s[1:] - proj.s[0], proj.d[1:]
     w = np.ones(len(agents))
     if cfg.anchor_time_scale is not None:

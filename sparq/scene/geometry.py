@@ -23,8 +23,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sparq.scene.kernels import (
-    MarginRaster, SegmentGrid, bilinear, fill_rings, lane_rings, mark_near_edges, nearest_segments, segment_grid,
-    signed_margin,
+    MarginRaster, SegmentGrid, bilinear, fill_rings, lane_rings, mark_near_edges, nearest_segments,
+    nearest_segments_brute, segment_grid, signed_margin,
 )
 from sparq.scene.model import NO_LANE, MapData, wrap_angle
 
@@ -90,6 +90,19 @@ def project_to_polyline(points: np.ndarray, poly: np.ndarray) -> Projection:
     idx = np.arange(len(points))
     return _projection_from(poly, cumulative_length(poly), points, seg, t[idx, seg], dist2[idx, seg],
                             cross[idx, seg])
+
+
+def project_few_to_polyline(points: np.ndarray, poly: np.ndarray) -> Projection:
+    """:func:`project_to_polyline` compiled (the same values, to the bit): for a few points on a
+    long polyline, where the brute force's ``[M, P]`` temporaries cost more than the search and
+    a :class:`PolylineIndex` more to build than it saves."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    poly = np.ascontiguousarray(poly, dtype=np.float64)
+    if len(poly) < 2:
+        raise ValueError(f"polyline needs at least 2 points, got {len(poly)}")
+    seg, t, dist2, cross = nearest_segments_brute(np.ascontiguousarray(points[:, 0]),
+                                                  np.ascontiguousarray(points[:, 1]), poly)
+    return _projection_from(poly, cumulative_length(poly), points, seg, t, dist2, cross)
 
 
 class PolylineIndex:

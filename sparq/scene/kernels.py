@@ -11,6 +11,31 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True)
+def nearest_segments_brute(px: np.ndarray, py: np.ndarray, poly: np.ndarray):
+    """Every point ``(px[i], py[i])`` against every segment of ``poly [P, 2]``: the nearest
+    segment (lowest index among equally near ones), the foot point's position ``t`` on it, its
+    squared distance and the cross product of segment and point, each with the arithmetic of
+    :func:`sparq.scene.geometry.project_to_polyline` (so the same values, to the bit)."""
+    M, S = px.shape[0], poly.shape[0] - 1
+    seg = np.zeros(M, np.int64)
+    t_out, dist2, cross = np.zeros(M), np.zeros(M), np.zeros(M)
+    for i in range(M):
+        best = math.inf
+        for j in range(S):
+            ax, ay = poly[j, 0], poly[j, 1]
+            abx, aby = poly[j + 1, 0] - ax, poly[j + 1, 1] - ay
+            apx, apy = px[i] - ax, py[i] - ay
+            t = (apx * abx + apy * aby) / max(abx * abx + aby * aby, 1e-12)
+            t = min(max(t, 0.0), 1.0)
+            dx, dy = px[i] - (ax + t * abx), py[i] - (ay + t * aby)
+            d2 = dx * dx + dy * dy
+            if d2 < best or j == 0:
+                best = d2
+                seg[i], t_out[i], dist2[i], cross[i] = j, t, d2, abx * apy - aby * apx
+    return seg, t_out, dist2, cross
+
+
 class SegmentGrid(NamedTuple):
     """A polyline's segments ``a -> b`` bucketed by the grid cells (``cell`` m, ``nx x ny`` from
     ``(x0, y0)``) their bounding boxes touch: CSR ``(start [nx * ny + 1], items)``, cell
