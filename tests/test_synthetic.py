@@ -267,6 +267,43 @@ def _bodies(s, v, v_des, parked, events=None) -> IDMBodies:
                      event_s=ev_s, event_row=np.zeros((n, 1), np.int64))
 
 
+def test_compiled_idm_step_gives_the_reference_scenes(source: SyntheticSource, monkeypatch) -> None:
+    """The compiled IDM step and the numpy definition (step_reference) simulate the same scenes,
+    to the bit, over seeds with merges, traffic lights, curves and lane changes."""
+    seen = {"merge": 0, "events": 0, "curves": 0, "lane_change": 0}
+    init = IDMSimulation.__init__
+
+    def counting_init(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        seen["merge"] += len(self.merge) > 0
+        seen["events"] += self.has_events
+        seen["curves"] += self.has_curves
+        seen["lane_change"] += self.lane_change
+
+    monkeypatch.setattr(IDMSimulation, "__init__", counting_init)
+    seeds = range(12)
+    fast = [source.scene(seed).to_arrays() for seed in seeds]
+    assert all(seen.values()), seen
+    monkeypatch.setattr(IDMSimulation, "step", IDMSimulation.step_reference)
+    for seed, want in zip(seeds, fast):
+        got = source.scene(seed).to_arrays()
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=f"seed {seed}: {name}")
+    # and on the hand-built bodies of the tests below (a stop, a red light, a merge)
+    cfg = _idm_cfg()
+    merge = _bodies([0.0, 5.0, 30.0], [10.0, 10.0, 0.0], [10.0, 10.0, 0.0], [False, False, True], events=[[60.0]] * 3)
+    merge.lanes = np.array([[0, 2], [1, 2], [2, -1]])
+    merge.lane_start = np.array([[0.0, 50.0, np.inf], [0.0, 50.0, np.inf], [0.0, np.inf, np.inf]])
+    states = np.full((1, 200), LIGHT_RED, np.int8)
+    states[0, 120:] = LIGHT_GREEN
+    runs = []
+    for step in (IDMSimulation.step, IDMSimulation.step_reference):
+        monkeypatch.setattr(IDMSimulation, "step", step)
+        runs.append(IDMSimulation(merge, 3, np.array([np.inf, 8.0, np.inf]), cfg, 0.1).run(states, np.full(200, 0.1)))
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_idm_follower_stops_behind_a_stopped_vehicle() -> None:
     cfg = _idm_cfg()
     sim = IDMSimulation(_bodies([0.0, 80.0], [15.0, 0.0], [15.0, 0.0], [False, True]), 1,

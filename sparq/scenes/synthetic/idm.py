@@ -23,10 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sparq.scene.model import LIGHT_GREEN, LIGHT_RED, LIGHT_YELLOW
+from sparq.scene.model import LIGHT_GREEN, LIGHT_YELLOW
 from sparq.scenes.synthetic.config import IDMConfig
-
-BLOCKED = LIGHT_RED  # state-table value of an occupied crossing
+from sparq.scenes.synthetic.idm_kernel import BLOCKED, IDMArrays, IDMParams, idm_step
 
 
 @dataclass
@@ -114,6 +113,28 @@ class IDMSimulation:
         self.pair_inv_2sqrt_ab = 1.0 / (2 * self.sqrt_ab[self.pi])
         self.has_events = bool(np.isfinite(bodies.event_s).any())
         self.has_curves = bool(np.isfinite(self.curve_speed).any())
+        P = len(self.pi)
+        is_merge = np.zeros(P, bool)
+        is_merge[self.merge] = True
+        merge_offset, merge_start_j = np.zeros(P), np.zeros(P)
+        merge_offset[self.merge], merge_start_j[self.merge] = self.merge_offset, self.merge_start_j
+
+        def f64(a):
+            return np.ascontiguousarray(a, dtype=np.float64)
+
+        def i64(a):
+            return np.ascontiguousarray(a, dtype=np.int64)
+
+        self.arrays = IDMArrays(
+            np.ascontiguousarray(bodies.parked, dtype=bool), f64(bodies.v_des), f64(bodies.max_accel),
+            f64(bodies.headway), f64(bodies.half_length), i64(bodies.lanes), f64(bodies.lane_start),
+            i64(bodies.lane2), f64(bodies.lane2_until), f64(bodies.event_s), i64(bodies.event_row),
+            f64(start_tab), f64(self.curve_speed), f64(self.sqrt_ab), i64(self.pi), i64(self.pj), i64(self.seg),
+            is_merge, merge_offset, merge_start_j, i64(self.pair_lane2), np.ascontiguousarray(self.pair_live, dtype=bool),
+            f64(self.half_sum), f64(self.pair_headway), f64(self.pair_inv_2sqrt_ab))
+        self.params = IDMParams(float(cfg.min_gap), float(cfg.comfort_decel), float(cfg.max_decel), float(cfg.exponent),
+                                float(cfg.yellow_decel), float(cfg.stop_overshoot), self.has_events, self.has_curves,
+                                self.lane_change)
 
     def pair_gaps(self, s: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
         """Bumper gap of each pair ``(i, j)`` with ``j`` ahead of ``i`` (nan when ``j`` is not
@@ -193,7 +214,18 @@ class IDMSimulation:
         light/crossing state of each event row during the step. Returns the step's (constant)
         acceleration of each body. A caller may overwrite ``st.s`` and ``st.v`` of a body
         between steps (a body driven from outside, e.g. the ego in closed loop): the others
-        react to it as to any leader."""
+        react to it as to any leader. Compiled (:func:`~sparq.scenes.synthetic.idm_kernel.idm_step`):
+        the same values as :meth:`step_reference`, to the bit."""
+        a, st.s, st.v, committed = idm_step(self.arrays, self.params, np.ascontiguousarray(st.s, dtype=np.float64),
+                                            np.ascontiguousarray(st.v, dtype=np.float64), st.committed,
+                                            np.ascontiguousarray(states), float(dt))
+        if self.has_events:
+            st.committed = committed
+        return a
+
+    def step_reference(self, st: IDMState, states: np.ndarray, dt: float) -> np.ndarray:
+        """:meth:`step` vectorised over bodies and pairs in numpy: the definition the compiled
+        step is tested against."""
         b, c = self.b, self.cfg
         s, v = st.s, st.v
         moving = ~b.parked
