@@ -172,6 +172,9 @@ def run(bundles: dict[str, Path], data: Path, reps: int, threads_list: list[int]
                       f"{pct(tb['features_new_map'], 50):.2f} ms | {pct(tb['forward'], 50):.2f} / "
                       f"{pct(tb['forward'], 90):.2f} ms | {pct(tb['repair'], 50) * 1e3:.0f} us | "
                       f"{pct(tb['e2e'], 50):.2f} / {pct(tb['e2e'], 90):.2f} ms | {hz:.1f} | {f1} | {recall} |", flush=True)
+        if not mons:
+            raise SystemExit(f"{name}: no backend of {', '.join(backends)} could run this bundle "
+                             "(see the 'unavailable' lines above)")
         m = next(iter(mons.values()))
         t = time.perf_counter()
         for _ in range(5):

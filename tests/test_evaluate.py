@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -75,10 +76,14 @@ def ckpt(toy, tmp_path_factory) -> Path:
     return out / "checkpoints" / "last.ckpt"
 
 
-def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys):
+def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys, caplog):
     cfg = _compose("evaluate", [f"ckpt={ckpt}", f"data.dir={toy}", *FAST], tmp_path)
-    m = evaluate(cfg)
+    with caplog.at_level(logging.INFO, logger="sparq.evaluation.run"):
+        m = evaluate(cfg)
     printed = capsys.readouterr().out
+    # reading is logged (a redirected run has no progress bar): the start and the last scene
+    assert any("reading 6 scenes of split 'test'" in r.getMessage() for r in caplog.records)
+    assert any("6 / 6 scenes, 18 samples" in r.getMessage() for r in caplog.records)
     assert "Table I, all plans" in printed and "SPARQ" in printed and "Always Critical" in printed
     for f in ("table1.md", "table1.csv", "metrics.json", "confusion_matrices.png", "reward_histogram.png",
               "reliability.png"):

@@ -210,13 +210,20 @@ def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: i
     col = Collection(methods)
     n_groups = read_manifest(data_dir)["splits"][split]["groups"]
     total = n_groups if max_scenes is None else min(n_groups, int(max_scenes))
+    log.info("%s: reading %d scenes of split %r from %s (%d methods)", desc or "evaluation", total, split, data_dir,
+             len(methods))
+    # the bar draws on a terminal only; a log line every ~10 % keeps a redirected run from looking stalled
+    every, t0 = max(1, total // 10), time.perf_counter()
     with tqdm(total=total, desc=desc, unit="scene", disable=None) as bar:
-        for group in read_groups(data_dir, split, max_scenes):
+        for n, group in enumerate(read_groups(data_dir, split, max_scenes), start=1):
             for s in samples_of(group, max_failures):
                 got = col.add(s)
                 if keep is not None:
                     keep(s, got)
             bar.update(1)
+            if n % every == 0 or n == total:
+                log.info("%s: %d / %d scenes, %d samples, %.0f s", desc or "evaluation", n, total,
+                         len(col.records), time.perf_counter() - t0)
     require(len(col.records) > 0, "data.split", f"{data_dir}: split {split!r} holds no sample")
     return col
 
