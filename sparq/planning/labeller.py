@@ -115,13 +115,6 @@ class LabelBatch:
     def __len__(self) -> int:
         return self.reward.shape[0]
 
-    @property
-    def candidates(self) -> np.ndarray:
-        """``[K]`` index of each edit's highest-reward valid plan (ties: lowest index)."""
-        if not self.mask.any():
-            raise ValueError("no valid plan to choose from")
-        return np.argmax(np.where(self.mask, self.reward, -np.inf), axis=-1)
-
 
 def _rewarded(rob: np.ndarray, mask: np.ndarray, cfg: RewardConfig,
               stored: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
