@@ -253,3 +253,18 @@ def test_fast_npz_writer_reads_back_like_the_zipfile_one():
     assert npz_bytes(arrays) == fast  # reproducible bytes
     with pytest.raises(ValueError, match="object"):
         npz_bytes({"bad": np.array([None])})
+
+
+def test_threaded_shard_check_keeps_order_and_names_the_first_damaged(tmp_path):
+    from sparq.dataset.manifest import read_shard_infos
+
+    paths = [tmp_path / split / f"main-{i:06d}.tar" for split in ("train", "val") for i in range(3)]
+    for p in paths:
+        write(p, n=2)
+    one, many = read_shard_infos(tmp_path, workers=1), read_shard_infos(tmp_path, workers=4)
+    assert one == many and [i["path"] for i in many] == [str(p.relative_to(tmp_path)) for p in paths]
+    for victim in (paths[4], paths[1]):  # two damaged shards: the first in order is named
+        _damage(victim, "flipped payload byte")
+    for workers in (1, 4):
+        with pytest.raises(ShardError, match="train/main-000001.tar"):
+            read_shard_infos(tmp_path, workers=workers)

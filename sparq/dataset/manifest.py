@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from collections.abc import Iterable, Iterator, Mapping
 from typing import Any
@@ -52,15 +53,24 @@ def planned_shards(out_dir: Path) -> list[str] | None:
         raise ManifestError(f"{path}: unreadable shard plan ({type(e).__name__}: {e})") from e
 
 
-def read_shard_infos(out_dir: Path, verify: bool = True) -> list[dict[str, Any]]:
+def read_shard_infos(out_dir: Path, verify: bool = True, workers: int | None = None) -> list[dict[str, Any]]:
     """Records of every complete shard under ``out_dir``, in a fixed order; with ``verify``
-    each tar is checked against its record (size and sha256), raising :class:`ShardError`."""
-    infos = []
-    for tar in _on_disk(out_dir):
-        info = verify_shard(tar) if verify else read_record(tar)
+    each tar is checked against its record (size and sha256), raising :class:`ShardError` for
+    the first damaged shard in that order.
+
+    The shards are hashed by ``workers`` threads (default: one per CPU): reading and hashing
+    release the GIL, and a paper-scale merge re-reads ~20 GB."""
+    tars = _on_disk(out_dir)
+    check = verify_shard if verify else read_record
+    n = max(1, int(workers if workers is not None else (os.cpu_count() or 1)))
+    if n == 1 or len(tars) < 2:
+        records = [check(tar) for tar in tars]
+    else:
+        with ThreadPoolExecutor(max_workers=n) as pool:
+            records = list(pool.map(check, tars))  # in order; re-raises the first failure
+    for tar, info in zip(tars, records):
         info["path"] = str(tar.relative_to(out_dir))
-        infos.append(info)
-    return infos
+    return records
 
 
 def missing_shards(out_dir: Path) -> list[str]:
