@@ -268,3 +268,5 @@ def test_threaded_shard_check_keeps_order_and_names_the_first_damaged(tmp_path):
     for workers in (1, 4):
         with pytest.raises(ShardError, match="train/main-000001.tar"):
             read_shard_infos(tmp_path, workers=workers)
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        read_shard_infos(tmp_path, workers=0)

@@ -62,12 +62,17 @@ def read_shard_infos(out_dir: Path, verify: bool = True, workers: int | None = N
     release the GIL, and a paper-scale merge re-reads ~20 GB."""
     tars = _on_disk(out_dir)
     check = verify_shard if verify else read_record
-    n = max(1, int(workers if workers is not None else (os.cpu_count() or 1)))
+    n = int(workers) if workers is not None else (os.cpu_count() or 1)
+    if n < 1:
+        raise ValueError(f"read_shard_infos: workers must be >= 1, got {workers!r}")
     if n == 1 or len(tars) < 2:
         records = [check(tar) for tar in tars]
     else:
-        with ThreadPoolExecutor(max_workers=n) as pool:
+        pool = ThreadPoolExecutor(max_workers=n)
+        try:
             records = list(pool.map(check, tars))  # in order; re-raises the first failure
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)  # a damaged shard: hash no further
     for tar, info in zip(tars, records):
         info["path"] = str(tar.relative_to(out_dir))
     return records
