@@ -234,9 +234,15 @@ def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
         lane_index = LaneIndex(scene.map)
     out: list[Failure] = []
     weights = anchor_weights(scene, present, cfg)
+    # ``rng.choice(len(present), p=weights)`` draws one uniform and inverts this cdf; inverting it
+    # here gives the same index and random stream without re-checking ``weights`` every draw
+    cdf = None if weights is None else np.cumsum(weights)
+    if cdf is not None:
+        cdf /= cdf[-1]
     for _ in range(num):
         if len(present) and rng.random() < cfg.p_near:
-            anchor = pos[rng.choice(len(present), p=weights)]
+            pick = rng.choice(len(present)) if cdf is None else int(cdf.searchsorted(rng.random(), side="right"))
+            anchor = pos[pick]
             p_mon = anchor + rng.normal(0.0, cfg.sigma_near, 2)
         else:
             p_mon = ego_xy + rng.normal(0.0, cfg.sigma_far, 2)
@@ -244,7 +250,8 @@ def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
             state = _plausible_state(scene, rng, cfg)
             out.append(Failure(BRANCH_NO_AGENTS, p_mon, state, VEHICLE, -1))
             continue
-        nearby = present[np.linalg.norm(pos - p_mon, axis=1) <= cfg.r_near]
+        gap = pos - p_mon
+        nearby = present[np.sqrt((gap * gap).sum(axis=1)) <= cfg.r_near]  # np.linalg.norm, bit for bit
         if len(nearby) == 0:
             j = int(present[rng.integers(len(present))])
             hist = scene.agents[j]

@@ -34,7 +34,7 @@ from sparq.config import load_conf
 from sparq.planning.plans import Plans
 from sparq.planning.lanegraph import lane_graph
 from sparq.planning.predict import PredictorConfig, predict_agent_state, predict_agents, predict_states
-from sparq.planning.reward import CRITICAL, RewardConfig, classify, reward
+from sparq.planning.reward import CRITICAL, RewardConfig, classify, reward, reward_from_terms, tanh_terms
 from sparq.planning.rules import (
     COLLISION, NUM_RULES, EgoFootprints, MapRules, RuleConfig, agent_sizes, collision_per_agent,
 )
@@ -165,6 +165,7 @@ class Labeller:
         self.columns = collision_per_agent(self.ego, self.futures, sizes, self.cfg.rules, active)  # [Nv, A]
         self._scene_labels: PlanLabels | None = None
         self._stored_scene_labels: PlanLabels | None = None
+        self._map_terms_cache: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
 
     # ---- building labels ------------------------------------------------------------------
     def _labels(self, columns: np.ndarray, stored: bool = False) -> PlanLabels:
@@ -204,15 +205,38 @@ class Labeller:
             raise IndexError(f"without_agent: index {i} out of range for {A} agents")
         return self._labels(np.delete(self.columns, i, axis=1), stored=stored)
 
+    def _map_terms(self, stored: bool) -> np.ndarray:
+        """``[N, 7]`` robustness of every plan with the map rules filled in (padded plans
+        ``-clip``; the collision column is left ``-clip``), and its reward terms (as stored:
+        rounded to float32 first); computed once per labeller."""
+        cache = self._map_terms_cache
+        if stored not in cache:
+            rob = np.full((self.plans.traj.shape[0], NUM_RULES), -self.cfg.rules.clip)
+            rob[self.valid, 1:] = self.map_rules.robustness
+            if stored:
+                rob = rob.astype(np.float32).astype(np.float64)
+            cache[stored] = (rob, tanh_terms(rob, self.cfg.reward))
+        return cache[stored]
+
     def _batch(self, collision: np.ndarray, stored: bool) -> LabelBatch:
         """Labels of ``K`` edits given each one's collision robustness ``[N_valid, K]`` (the map
-        rules are the scene's)."""
-        clip = self.cfg.rules.clip
+        rules are the scene's). The same values as :func:`_rewarded` of the stacked robustness;
+        the map rules' reward terms, equal in every edit, are taken from :meth:`_map_terms`."""
+        clip, cfg = self.cfg.rules.clip, self.cfg.reward
         N, K = self.plans.traj.shape[0], collision.shape[1]
-        rob = np.full((K, N, NUM_RULES), -clip)
+        base, base_terms = self._map_terms(stored)
+        rob = np.empty((K, N, NUM_RULES), np.float32 if stored else np.float64)
+        rob[:] = base
         rob[:, self.valid, COLLISION] = collision.T
-        rob[:, self.valid, 1:] = self.map_rules.robustness
-        rob, r, cls = _rewarded(rob, self.plans.mask, self.cfg.reward, stored)
+        rho = rob.astype(np.float64) if stored else rob
+        terms = np.empty((K, N, NUM_RULES))
+        terms[:] = base_terms
+        terms[..., COLLISION] = np.tanh(rho[..., COLLISION] * cfg.scale_array[COLLISION])
+        r = reward_from_terms(rho, terms, cfg)
+        if stored:
+            r = r.astype(np.float32)
+        cls = classify(r, cfg)
+        cls[..., ~self.plans.mask] = CRITICAL
         return LabelBatch(robustness=rob, reward=r, cls=cls, mask=self.plans.mask)
 
     def without_agents(self, indices: np.ndarray, stored: bool = False) -> LabelBatch:

@@ -91,15 +91,34 @@ class RewardConfig:
         return -1.0, float(self.weights.sum()) + 1.0
 
 
-def reward(robustness: np.ndarray, cfg: RewardConfig) -> np.ndarray:
-    """Reward ``[...]`` of robustness vectors ``[..., 7]`` (``RULE_NAMES`` order)."""
+def _checked(robustness: np.ndarray, name: str = "robustness") -> np.ndarray:
     rho = np.asarray(robustness, dtype=np.float64)
     if rho.shape[-1] != NUM_RULES:
-        raise ValueError(f"robustness: expected last dimension {NUM_RULES}, got shape {rho.shape}")
+        raise ValueError(f"{name}: expected last dimension {NUM_RULES}, got shape {rho.shape}")
+    return rho
+
+
+def tanh_terms(robustness: np.ndarray, cfg: RewardConfig) -> np.ndarray:
+    """``tanh(s_i * rho_i)`` ``[..., 7]``: the bounded part of the reward, per rule (elementwise,
+    so the terms of rules shared by many robustness vectors can be computed once)."""
+    return np.tanh(_checked(robustness) * cfg.scale_array)
+
+
+def reward_from_terms(robustness: np.ndarray, terms: np.ndarray, cfg: RewardConfig) -> np.ndarray:
+    """:func:`reward` given its :func:`tanh_terms` ``[..., 7]`` (the same values, bit for bit)."""
+    rho = _checked(robustness)
+    terms = _checked(terms, "terms")
+    if terms.shape != rho.shape:
+        raise ValueError(f"terms: shape {terms.shape} != robustness shape {rho.shape}")
     sat = (rho > 0.0) @ cfg.weights
     # sum / 7 is what ``mean`` computes, without its per-call overhead (the labeller calls this
     # once per failure and plan set)
-    return sat + np.tanh(rho * cfg.scale_array).sum(axis=-1) / NUM_RULES
+    return sat + terms.sum(axis=-1) / NUM_RULES
+
+
+def reward(robustness: np.ndarray, cfg: RewardConfig) -> np.ndarray:
+    """Reward ``[...]`` of robustness vectors ``[..., 7]`` (``RULE_NAMES`` order)."""
+    return reward_from_terms(robustness, tanh_terms(robustness, cfg), cfg)
 
 
 def classify(r: np.ndarray, cfg: RewardConfig) -> np.ndarray:
@@ -112,4 +131,4 @@ def classify(r: np.ndarray, cfg: RewardConfig) -> np.ndarray:
     return out
 
 
-__all__ = ["RewardConfig", "reward", "classify", "SAFE", "RISKY", "CRITICAL", "CLASS_NAMES", "CLASS_TITLES", "NUM_CLASSES"]
+__all__ = ["RewardConfig", "reward", "reward_from_terms", "tanh_terms", "classify", "SAFE", "RISKY", "CRITICAL", "CLASS_NAMES", "CLASS_TITLES", "NUM_CLASSES"]
