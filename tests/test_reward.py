@@ -89,3 +89,19 @@ def test_config_errors_name_the_key():
         RewardConfig.from_conf(load_conf("planner/rules", **{"reward.shape": 1}))
     with pytest.raises(ValueError, match="last dimension"):
         reward(np.zeros((3, 6)), CFG)
+
+
+def test_reward_from_shared_terms_is_the_reward_bit_for_bit():
+    """The labeller computes the map rules' tanh terms once for all failures of a scene: the
+    reward from those terms must be the reward itself, and mismatched terms are refused."""
+    from sparq.planning.reward import reward_from_terms, tanh_terms
+
+    cfg = RewardConfig.from_conf(load_conf("planner/rules"))
+    rho = np.random.default_rng(3).normal(0.0, 2.0, (5, 64, 7))
+    terms = np.empty_like(rho)
+    terms[:] = tanh_terms(rho[:1], cfg)  # the first edit's terms everywhere ...
+    terms[..., 0] = np.tanh(rho[..., 0] * cfg.scale_array[0])  # ... but each edit's first rule
+    rho[:, :, 1:] = rho[:1, :, 1:]  # the edits share every rule but the first
+    np.testing.assert_array_equal(reward_from_terms(rho, terms, cfg), reward(rho, cfg))
+    with pytest.raises(ValueError, match="terms: shape"):
+        reward_from_terms(rho, terms[:1], cfg)
