@@ -11,8 +11,9 @@ The dataset generator and the runtime both call it:
   agents computed once -- the map rules, the ego footprints -- and the collision robustness kept
   per agent, so that the failure injector's edits are cheap: :meth:`Labeller.without_agent`
   drops one column, :meth:`Labeller.with_agent` predicts and evaluates only the new agent
-  (:meth:`Labeller.with_column` adds a collision column computed elsewhere), and
-  :meth:`Labeller.for_scene` relabels another agent set on the same map, route and plans.
+  (:meth:`Labeller.with_column` adds a collision column computed elsewhere); the batched
+  :meth:`Labeller.without_agents` / :meth:`Labeller.with_agents` do K such edits at once, with the
+  map rules' reward terms shared by all of them.
   :meth:`Labeller.stored` gives labels as a dataset stores them: robustness rounded to float32
   and reward, class (and so the candidate) computed from the rounded values, so that stored
   robustness reproduces the stored reward and class exactly. Which scene a failure makes the
