@@ -35,7 +35,7 @@ from sparq.config import load_conf
 from sparq.planning.plans import Plans
 from sparq.planning.lanegraph import lane_graph
 from sparq.planning.predict import PredictorConfig, predict_agent_state, predict_agents, predict_states
-from sparq.planning.reward import CRITICAL, RewardConfig, classify, reward, reward_from_terms, tanh_terms
+from sparq.planning.reward import CRITICAL, RewardConfig, classify, reward_from_terms, tanh_terms
 from sparq.planning.rules import (
     COLLISION, NUM_RULES, EgoFootprints, MapRules, RuleConfig, agent_sizes, collision_per_agent,
 )
@@ -117,15 +117,27 @@ class LabelBatch:
         return self.reward.shape[0]
 
 
-def _rewarded(rob: np.ndarray, mask: np.ndarray, cfg: RewardConfig,
-              stored: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _rewarded(rob: np.ndarray, mask: np.ndarray, cfg: RewardConfig, stored: bool,
+              shared_terms: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(robustness, reward, class) of robustness ``rob [..., N, 7]`` (padded plans Critical); with
-    ``stored``, from the float32-rounded robustness, in float32 (what a dataset stores)."""
+    ``stored``, from the float32-rounded robustness, in float32 (what a dataset stores).
+
+    ``shared_terms [N, 7]``: the reward terms (:func:`tanh_terms`, of the robustness as rounded)
+    of every rule but the collision rule, where those rules are the same in every edit of
+    ``rob`` (a scene's failures change only the collisions); only the collision term is then
+    computed per edit. The values are the same bit for bit."""
     if stored:
         rob = rob.astype(np.float32)
-        r = reward(rob.astype(np.float64), cfg).astype(np.float32)
+    rho = rob.astype(np.float64) if stored else rob
+    if shared_terms is None:
+        terms = tanh_terms(rho, cfg)
     else:
-        r = reward(rob, cfg)
+        terms = np.empty(rho.shape)
+        terms[:] = shared_terms
+        terms[..., COLLISION] = np.tanh(rho[..., COLLISION] * cfg.scale_array[COLLISION])
+    r = reward_from_terms(rho, terms, cfg)
+    if stored:
+        r = r.astype(np.float32)
     cls = classify(r, cfg)
     cls[..., ~mask] = CRITICAL
     return rob, r, cls
@@ -206,10 +218,10 @@ class Labeller:
             raise IndexError(f"without_agent: index {i} out of range for {A} agents")
         return self._labels(np.delete(self.columns, i, axis=1), stored=stored)
 
-    def _map_terms(self, stored: bool) -> np.ndarray:
-        """``[N, 7]`` robustness of every plan with the map rules filled in (padded plans
-        ``-clip``; the collision column is left ``-clip``), and its reward terms (as stored:
-        rounded to float32 first); computed once per labeller."""
+    def _map_terms(self, stored: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``([N, 7], [N, 7])``: the robustness of every plan with the map rules filled in (the
+        collision column and padded plans ``-clip``; with ``stored`` rounded to float32 and back)
+        and its reward terms; computed once per labeller, shared by every batch of edits."""
         cache = self._map_terms_cache
         if stored not in cache:
             rob = np.full((self.plans.traj.shape[0], NUM_RULES), -self.cfg.rules.clip)
@@ -221,23 +233,13 @@ class Labeller:
 
     def _batch(self, collision: np.ndarray, stored: bool) -> LabelBatch:
         """Labels of ``K`` edits given each one's collision robustness ``[N_valid, K]`` (the map
-        rules are the scene's). The same values as :func:`_rewarded` of the stacked robustness;
-        the map rules' reward terms, equal in every edit, are taken from :meth:`_map_terms`."""
-        clip, cfg = self.cfg.rules.clip, self.cfg.reward
+        rules are the scene's, their reward terms shared: :meth:`_map_terms`)."""
         N, K = self.plans.traj.shape[0], collision.shape[1]
         base, base_terms = self._map_terms(stored)
-        rob = np.empty((K, N, NUM_RULES), np.float32 if stored else np.float64)
+        rob = np.empty((K, N, NUM_RULES))
         rob[:] = base
         rob[:, self.valid, COLLISION] = collision.T
-        rho = rob.astype(np.float64) if stored else rob
-        terms = np.empty((K, N, NUM_RULES))
-        terms[:] = base_terms
-        terms[..., COLLISION] = np.tanh(rho[..., COLLISION] * cfg.scale_array[COLLISION])
-        r = reward_from_terms(rho, terms, cfg)
-        if stored:
-            r = r.astype(np.float32)
-        cls = classify(r, cfg)
-        cls[..., ~self.plans.mask] = CRITICAL
+        rob, r, cls = _rewarded(rob, self.plans.mask, self.cfg.reward, stored, shared_terms=base_terms)
         return LabelBatch(robustness=rob, reward=r, cls=cls, mask=self.plans.mask)
 
     def without_agents(self, indices: np.ndarray, stored: bool = False) -> LabelBatch:
