@@ -28,7 +28,7 @@ from sparq.dataset.manifest import iter_shard, shard_paths
 from sparq.models.features import build_features, collate
 from sparq.models.train import train
 from sparq.monitor import BundleError, SparqMonitor, choose_repair
-from sparq.monitor.bundle import MONITOR_JSON, ONNX_FILE, parity, parity_cases
+from sparq.monitor.bundle import MONITOR_JSON, ONNX_FILE, info_digest, parity, parity_cases
 from sparq.monitor.net import NET_INPUTS
 from sparq.scene.model import VEHICLE
 from sparq.scenes.handmade import make_scene, straight_road
@@ -226,7 +226,7 @@ def test_edge_inputs_work(monitors):
     np.testing.assert_array_equal(x[NET_INPUTS.index("road")], ref["road"].numpy())
     r = m.repair(crowd, REPORT, plans, candidate=0)
     assert 0 <= r.index < 36 and r.reason in ("candidate_safe", "safe_alternative", "risky_alternative", "least_critical")
-    with pytest.raises(ValueError, match="candidate 38"):
+    with pytest.raises(ValueError, match=r"candidate: plan 38 is padding"):
         m.repair(crowd, REPORT, plans, candidate=38)
 
 
@@ -235,6 +235,10 @@ def test_a_bundle_that_does_not_match_its_weights_is_refused(trained, tmp_path):
     shutil.copytree(trained["bundle"], bad)
     info = json.loads((bad / MONITOR_JSON).read_text())
     info["hparams"]["net"]["d_model"] = 24
+    (bad / MONITOR_JSON).write_text(json.dumps(info))
+    with pytest.raises(BundleError, match="does not match its digest"):
+        SparqMonitor.load(bad, backend="eager")
+    info["digest"] = info_digest(info)  # digest recomputed: the weights still refuse it
     (bad / MONITOR_JSON).write_text(json.dumps(info))
     with pytest.raises(BundleError, match="does not describe the weights"):
         SparqMonitor.load(bad, backend="eager")

@@ -621,19 +621,24 @@ class MapCache:
     """The pose-free features of one map, computed on first use and kept while scenes on that map
     arrive (a stream of scenes on one map, or a scene group): the road chunks
     (:func:`road_geometry`), the drivable-area rings and the route indices (the last
-    ``MAX_ROUTES`` routes), all in the map's own frame. Keyed by the map object's identity and the
-    feature config."""
+    ``MAX_ROUTES`` routes), all in the map's own frame. Keyed by the map's content and the
+    feature config: a copy of the map's arrays is kept, so a map edited in place after its first
+    use is a new map (the comparison is a memcmp of the arrays, microseconds for a real map)."""
 
     MAX_ROUTES = 16
 
     def __init__(self, m: MapData, cfg: FeatureConfig) -> None:
         self.map, self.cfg = m, cfg
+        self._content = tuple(np.array(getattr(m, k), copy=True) for k in m.array_names())
         self._road: tuple[RoadGeometry | None] | None = None
         self._rings: Rings | None = None
         self._routes: dict[bytes, RouteIndex | None] = {}
+        self.finite_checked = False  # set by the runtime monitor once it has checked the map for NaN/inf
 
     def matches(self, m: MapData, cfg: FeatureConfig) -> bool:
-        return m is self.map and cfg == self.cfg
+        if cfg != self.cfg or not isinstance(m, MapData):
+            return False
+        return all(_equal(c, getattr(m, k)) for c, k in zip(self._content, m.array_names()))
 
     def road(self) -> RoadGeometry | None:
         if self._road is None:
@@ -661,8 +666,10 @@ class FeatureCache:
 
     A scene group's K samples share the map, route, lights and plans (only the agents and the
     monitor report differ), so the DataModule computes those parts once per group; a stream of
-    scenes on one map (the runtime monitor) reuses the map's part. Entries are keyed by object
-    identity (the cache holds the objects, so identities cannot be recycled).
+    scenes on one map (the runtime monitor) reuses the map's part. Entries are keyed by content,
+    never by object identity: the key keeps copies of the arrays it was made from (plans,
+    route, lights) and the map's entry compares the map's arrays (:class:`MapCache`), so a
+    planner that reuses its buffers and edits them in place between calls gets fresh features.
     """
 
     def __init__(self) -> None:
@@ -682,22 +689,38 @@ class FeatureCache:
         return self._map
 
     def road(self, scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
-        key = (scene.map, scene.route, scene.light_lane, scene.light_state, pose, cfg)
+        mc = self.map(scene.map, cfg)
+        key = (mc, scene.route, scene.light_lane, scene.light_state, pose, cfg)
         if self._road_key is None or not _same(self._road_key, key):
-            self._road_key = key
-            self._road = _frozen(_road_features(scene, pose, cfg, self.map(scene.map, cfg).road()))
+            self._road = _frozen(_road_features(scene, pose, cfg, mc.road()))
+            self._road_key = _snapshot(key)
         return self._road
 
     def plans(self, plans: Plans, scene: Scene, pose, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
-        key = (plans.traj, plans.mask, scene.map, scene.route, pose, cfg)
+        mc = self.map(scene.map, cfg)
+        key = (mc, plans.traj, plans.mask, scene.route, pose, cfg)
         if self._plans_key is None or not _same(self._plans_key, key):
-            self._plans_key = key
-            self._plans = _frozen(_plan_features(plans, scene, pose, cfg, self.map(scene.map, cfg)))
+            self._plans = _frozen(_plan_features(plans, scene, pose, cfg, mc))
+            self._plans_key = _snapshot(key)
         return self._plans
 
 
+def _equal(a: np.ndarray, b: Any) -> bool:
+    """Same dtype, shape and bytes (NaN equal to NaN: what a cache key needs)."""
+    return (isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
+            and np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"))
+
+
+def _snapshot(key: tuple) -> tuple:
+    """The key with its arrays copied (the caller may edit its arrays in place later)."""
+    return tuple(np.array(x, copy=True) if isinstance(x, np.ndarray) else x for x in key)
+
+
 def _same(a: tuple, b: tuple) -> bool:
-    return all(x is y if isinstance(x, np.ndarray) or hasattr(x, "lane_xy") else x == y for x, y in zip(a, b))
+    """Key ``a`` (a :func:`_snapshot`) equals key ``b``: arrays by content, map caches by identity
+    (they compare the map's content themselves), anything else by ``==``."""
+    return all(_equal(x, y) if isinstance(x, np.ndarray) else (x is y if isinstance(x, MapCache) else x == y)
+               for x, y in zip(a, b))
 
 
 def _frozen(arrays: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:

@@ -5,14 +5,24 @@ A bundle directory holds
 - ``model.pt2``: the network and its head as a ``torch.export`` program, dynamic in the number of
   scenes, plans, agents and road polylines (exported with a batch of 2, see SPEC 10);
 - ``model.onnx``: the same graph from the dynamo ONNX exporter, for onnxruntime;
+- ``reference.npz``: a few fixed network inputs (the synthetic parity cases) and the eager
+  network's outputs on them at export: what any artifact of this bundle must compute;
 - ``monitor.json``: what the inputs mean and how they were made (feature config, network and head
   config, class thresholds, scene time step and history), the code version, the SHA-256 of the
-  checkpoint, of the dataset manifest and of both model files, the parameter count and the
-  parity of pt2 and ONNX against eager PyTorch measured at export.
+  checkpoint, of the dataset manifest and of every file above, the parameter count, the
+  parity of pt2 and ONNX against eager PyTorch measured at export, and ``digest``: the SHA-256 of
+  its own content (everything but ``digest``, canonical JSON).
 
-The eager backend of a bundle rebuilds the network from ``monitor.json`` and loads the weights of
-``model.pt2``, so a ``monitor.json`` that does not describe its weights is refused at load.
-A bundle is written under a temporary name and renamed into place when complete.
+Integrity at load (:func:`read_bundle_info`, :func:`check_reference`): the digest must match (an
+edited ``features.position_scale`` or ``scene.dt`` changes what the inputs mean), ``files`` must
+list exactly the bundle's files and each must match its hash, and the network that will run (and
+the eager network rebuilt from ``monitor.json`` with the weights of ``model.pt2``) must reproduce
+the recorded outputs on the recorded inputs, so weights copied in from another bundle are refused
+even when the hashes were rewritten to match.
+
+Export writes only into a folder that is absent, empty or an earlier bundle
+(:func:`check_export_target`), never into the project, a parent of it or a folder that holds the
+checkpoint. A bundle is written under a temporary name and renamed into place when complete.
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ import json
 import os
 import shutil
 import tempfile
+import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -31,7 +42,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sparq.config import code_version
+from sparq.config import CONF_DIR, code_version
 from sparq.models.features import FeatureConfig
 from sparq.planning.reward import CLASS_NAMES
 from sparq.monitor.backends import OnnxBackend, TorchBackend
@@ -40,9 +51,12 @@ from sparq.monitor.net import (
 )
 
 BUNDLE_FORMAT = "sparq-monitor-bundle"
-BUNDLE_VERSION = 1
-MONITOR_JSON, PT2_FILE, ONNX_FILE = "monitor.json", "model.pt2", "model.onnx"
+BUNDLE_VERSION = 2  # 2: monitor.json's own digest, reference.npz
+MONITOR_JSON, PT2_FILE, ONNX_FILE, REFERENCE_FILE = "monitor.json", "model.pt2", "model.onnx", "reference.npz"
+BUNDLE_FILES = (PT2_FILE, ONNX_FILE, REFERENCE_FILE)  # every file monitor.json must list and hash
 HPARAM_KEYS = ("net", "backbone", "head", "features")
+REFERENCE_CASES = ("one_plan", "no_agents", "batch_of_3")  # parity cases stored in reference.npz
+PROJECT_ROOT = CONF_DIR.parent
 
 
 class BundleError(ValueError):
@@ -151,6 +165,98 @@ def _head_thresholds(head_cfg: Mapping[str, Any]) -> dict[str, Any]:
     return {"rule": "argmax of the class probabilities"}
 
 
+def check_export_target(out_dir: str | Path, checkpoint: str | Path | None = None) -> None:
+    """Refuse, before anything is written, a bundle folder whose replacement would destroy data:
+    only an absent folder, an empty one or an earlier bundle (its ``monitor.json`` of this format,
+    nothing but bundle files beside it) may be replaced; never the project, a parent of it, the
+    checkpoint's folder or a parent of that."""
+    out = Path(os.path.abspath(out_dir))
+    if out.is_symlink():
+        raise BundleError(f"out_dir {out}: is a symbolic link; give the bundle folder itself")
+    real = out.resolve()
+    root = PROJECT_ROOT.resolve()
+    if real == root or real in root.parents:
+        raise BundleError(f"out_dir {out}: is the project folder {root} or a parent of it; "
+                          "a bundle replaces its folder, give a new folder (e.g. outputs/bundle)")
+    if checkpoint is not None:
+        ck = Path(checkpoint).resolve()
+        if real in ck.parents:
+            raise BundleError(f"out_dir {out}: holds the checkpoint being exported ({ck}); "
+                              "give a folder of its own for the bundle")
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise BundleError(f"out_dir {out}: exists and is not a folder")
+    entries = sorted(p.name for p in out.iterdir())
+    if not entries:
+        return
+    if MONITOR_JSON not in entries:
+        shown = ", ".join(entries[:5]) + (f" (and {len(entries) - 5} more)" if len(entries) > 5 else "")
+        raise BundleError(f"out_dir {out}: is not empty and is not a monitor bundle (no {MONITOR_JSON}; holds "
+                          f"{shown}); a bundle replaces its folder, give an empty or new one")
+    try:
+        fmt = json.loads((out / MONITOR_JSON).read_text()).get("format")
+    except (OSError, ValueError, AttributeError) as e:
+        raise BundleError(f"out_dir {out}: {MONITOR_JSON} is not a bundle's ({e}); not replaced") from e
+    if fmt != BUNDLE_FORMAT:
+        raise BundleError(f"out_dir {out}: {MONITOR_JSON} has format {fmt!r}, not {BUNDLE_FORMAT!r}; not replaced")
+    extra = [e for e in entries if e not in (MONITOR_JSON, *BUNDLE_FILES)]
+    if extra:
+        raise BundleError(f"out_dir {out}: a bundle, but it also holds {extra[:5]}, which replacing it would "
+                          "delete; move them out or give another folder")
+
+
+def info_digest(info: Mapping[str, Any]) -> str:
+    """SHA-256 of ``monitor.json``'s content without its ``digest`` (canonical JSON)."""
+    body = {k: v for k, v in info.items() if k != "digest"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _write_reference(path: Path, eager: Any, features: FeatureConfig) -> None:
+    """The parity cases of :data:`REFERENCE_CASES` and the eager network's outputs on them."""
+    arrays: dict[str, np.ndarray] = {}
+    for name, x in parity_cases(features):
+        if name not in REFERENCE_CASES:
+            continue
+        probs, out = eager(x)
+        for k, a in zip(NET_INPUTS, x):
+            arrays[f"{name}/{k}"] = a
+        arrays[f"{name}/probs"], arrays[f"{name}/out"] = probs, out
+    np.savez_compressed(path, **arrays)
+
+
+def read_reference(bundle: Path) -> list[tuple[str, tuple[np.ndarray, ...], np.ndarray]]:
+    """``(case, inputs, recorded probabilities)`` of ``reference.npz``; refuses a damaged file."""
+    path = Path(bundle) / REFERENCE_FILE
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            cases = []
+            for name in REFERENCE_CASES:
+                x = tuple(z[f"{name}/{k}"] for k in NET_INPUTS)
+                cases.append((name, x, z[f"{name}/probs"]))
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise BundleError(f"{path}: unreadable or incomplete reference outputs ({type(e).__name__}: {e}); "
+                          "export the bundle again") from e
+    return cases
+
+
+def check_reference(bundle: str | Path, runner: Any, what: str, tolerance: float) -> float:
+    """Refuse ``runner`` (a backend or ``inputs -> (probs, out)``) unless it reproduces the
+    outputs recorded at export within ``tolerance``; returns the max |probability difference|."""
+    worst = 0.0
+    for name, x, probs in read_reference(Path(bundle)):
+        p, _ = runner(x)
+        if np.shape(p) != probs.shape:
+            raise BundleError(f"{bundle}: {what} gives outputs of shape {np.shape(p)} on the reference case {name!r}, "
+                              f"recorded {probs.shape}")
+        worst = max(worst, float(np.abs(np.asarray(p, np.float64) - probs).max()))
+    if not worst <= tolerance:
+        raise BundleError(f"{bundle}: {what} does not compute what was exported (max |dprob| {worst:.2e} > "
+                          f"{tolerance:g} on the reference inputs of {REFERENCE_FILE}): its weights are another "
+                          "model's or the file was edited; export the bundle again")
+    return worst
+
+
 def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: float,
                   dataset_manifest: str | Path | None = None,
                   parity_batches: Iterable[tuple[Sequence[np.ndarray], np.ndarray]] = (),
@@ -165,6 +271,7 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
     ``parity_tolerance`` in probability or in any class.
     """
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
+    check_export_target(out_dir, checkpoint)
     model, features, hp = model_from_checkpoint(checkpoint)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -188,6 +295,7 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
                     raise BundleError(f"export {checkpoint}: {name} differs from eager on the {what} inputs "
                                       f"(max |dprob| {r['max_abs_dprob']:.2e} > {parity_tolerance:g} or "
                                       f"{r['class_mismatches']} class mismatches)")
+        _write_reference(tmp / REFERENCE_FILE, eager, features)
         head_cfg = dict(hp["head"])
         info = {
             "format": BUNDLE_FORMAT, "format_version": BUNDLE_VERSION,
@@ -203,11 +311,13 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
                       "plan_steps": features.plan_horizon + 1},
             "inputs": {k: {"dtype": "bool" if k.endswith("_mask") else "float32"} for k in NET_INPUTS},
             "outputs": list(NET_OUTPUTS), "parameters": count_parameters(model),
-            "files": {f: sha256(tmp / f) for f in (PT2_FILE, ONNX_FILE)},
+            "files": {f: sha256(tmp / f) for f in BUNDLE_FILES},
             "parity": report,
         }
+        info["digest"] = info_digest(info)
         (tmp / MONITOR_JSON).write_text(json.dumps(info, indent=1, sort_keys=False))
         os.chmod(tmp, 0o755)
+        check_export_target(out_dir, checkpoint)  # again: the folder may have changed during the export
         _replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -216,7 +326,8 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
 
 
 def _replace_dir(tmp: Path, out_dir: Path) -> None:
-    """Rename the finished ``tmp`` onto ``out_dir`` (an older bundle there is moved aside first)."""
+    """Rename the finished ``tmp`` onto ``out_dir`` (an older bundle there, checked by
+    :func:`check_export_target`, is moved aside first)."""
     old = None
     if out_dir.exists():
         old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
@@ -228,7 +339,8 @@ def _replace_dir(tmp: Path, out_dir: Path) -> None:
 
 # ---- reading ----------------------------------------------------------------------------------
 def read_bundle_info(bundle: str | Path, verify: bool = True) -> dict[str, Any]:
-    """``monitor.json`` of a bundle, checked: format, keys and (``verify``) the model files' hashes."""
+    """``monitor.json`` of a bundle, checked: format, keys and (``verify``) its own digest, a
+    ``files`` map of exactly the bundle's files, and each file's hash."""
     bundle = Path(bundle)
     path = bundle / MONITOR_JSON
     if not path.is_file():
@@ -240,11 +352,18 @@ def read_bundle_info(bundle: str | Path, verify: bool = True) -> dict[str, Any]:
     if info.get("format") != BUNDLE_FORMAT or info.get("format_version") != BUNDLE_VERSION:
         raise BundleError(f"{path}: format {info.get('format')!r} version {info.get('format_version')!r}, "
                           f"expected {BUNDLE_FORMAT!r} version {BUNDLE_VERSION}")
-    missing = [k for k in ("hparams", "features", "scene", "files") if k not in info]
+    missing = [k for k in ("hparams", "features", "scene", "files", "digest") if k not in info]
     if missing:
         raise BundleError(f"{path}: missing keys {missing}")
     if verify:
-        for name, digest in info["files"].items():
+        if info_digest(info) != info["digest"]:
+            raise BundleError(f"{path}: its content does not match its digest: it was edited after export "
+                              "(a changed feature scale or time step changes what the inputs mean); export again")
+        files = info["files"]
+        if not isinstance(files, Mapping) or sorted(files) != sorted(BUNDLE_FILES):
+            raise BundleError(f"{path}: 'files' must list exactly {list(BUNDLE_FILES)} with their SHA-256, got "
+                              f"{sorted(files) if isinstance(files, Mapping) else files!r}")
+        for name, digest in files.items():
             f = bundle / name
             if not f.is_file():
                 raise BundleError(f"{bundle}: {name} is missing")
