@@ -15,10 +15,14 @@ out_dir: ${paths.output_dir}
 data:
   dir: ${paths.data_dir}/quickstart   # a dataset written by generate.py (has manifest.json)
   split: test                         # the split every method is scored on
-  calibration_split: val              # the conformal threshold is calibrated here (null: skip)
-  max_scenes: null                    # only the first N scene groups of the split (null: all)
-  max_calibration_scenes: null
-  failures_per_scene: null            # only the first K failures of each scene (null: all)
+  calibration_split: val              # the conformal threshold is calibrated here (null: skip); must differ
+                                      # from split: a threshold measured on its own calibration scenes has no
+                                      # coverage guarantee
+  allow_calibration_on_evaluated_split: false  # true: calibrate on split anyway (logged, and stated in
+                                      # metrics.json and table1.md); for debugging only
+  max_scenes: null                    # only the first N >= 1 scene groups of the split (null: all)
+  max_calibration_scenes: null        # the same for the calibration split
+  failures_per_scene: null            # only the first K >= 1 failures of each scene (null: all)
 
 sparq:
   scorer: monitor          # monitor: through sparq.monitor.SparqMonitor (what is deployed); checkpoint: the

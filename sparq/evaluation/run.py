@@ -16,12 +16,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from sparq.config import require
+from sparq.config import ConfigError, require, require_int
 from sparq.evaluation import figures
-from sparq.evaluation.conformal import calibrate, reliability
+from sparq.evaluation.conformal import MODES, calibrate, reliability
 from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput,
                                      SparqMethod)
 from sparq.models.intervals import classification_report, confusion, estimates_to_dict, ratio_estimate
@@ -37,6 +37,66 @@ CLUSTERS = ("scene", "log")
 
 
 SCORERS = ("checkpoint", "monitor")
+OVERRIDE_KEY = "data.allow_calibration_on_evaluated_split"
+
+
+def _whole(cfg: DictConfig, key: str, minimum: int, null_means: str | None = None) -> int | None:
+    """The whole number at ``key`` (``>= minimum``; null allowed when ``null_means`` says what it
+    means), refused naming the key, the value and the bound."""
+    value = OmegaConf.select(cfg, key)
+    bound = f"a whole number >= {minimum}" + (f" or null ({null_means})" if null_means else "")
+    try:
+        return require_int(value, key, minimum, allow_none=null_means is not None)
+    except ConfigError:
+        raise ConfigError(f"must be {bound}, got {value!r}", key=key) from None
+
+
+def _open_unit(cfg: DictConfig, key: str) -> float:
+    """The number at ``key``, strictly between 0 and 1 (a confidence level, a miss rate)."""
+    value = OmegaConf.select(cfg, key)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 < float(value) < 1.0
+    require(ok, key, f"must be a number in the open interval (0, 1), got {value!r}")
+    return float(value)
+
+
+def validate_config(cfg: DictConfig) -> bool:
+    """Refuse every bad evaluation setting before a model or a scene is loaded, each with a
+    :class:`ConfigError` naming the key, the value and the allowed range; the splits must be
+    splits of the dataset's manifest. Returns whether the conformal threshold is calibrated on the
+    evaluated split (refused unless ``data.allow_calibration_on_evaluated_split``; logged)."""
+    require(cfg.metrics.cluster in CLUSTERS, "metrics.cluster", f"must be one of {CLUSTERS}, got {cfg.metrics.cluster!r}")
+    _whole(cfg, "data.max_scenes", 1, "every scene group")
+    _whole(cfg, "data.max_calibration_scenes", 1, "every scene group")
+    _whole(cfg, "data.failures_per_scene", 1, "every failure")
+    _whole(cfg, "metrics.replicates", 1)
+    _whole(cfg, "metrics.auroc_replicates", 1)
+    _whole(cfg, "metrics.seed", 0)
+    _open_unit(cfg, "metrics.confidence")
+    _whole(cfg, "runtime.threads", 1)
+    _whole(cfg, "runtime.warmup", 0)
+    _open_unit(cfg, "conformal.alpha")
+    require(cfg.conformal.mode in MODES, "conformal.mode", f"must be one of {MODES}, got {cfg.conformal.mode!r}")
+    _whole(cfg, "calibration.bins", 1)
+    allow = cfg.data.allow_calibration_on_evaluated_split
+    require(isinstance(allow, bool), OVERRIDE_KEY, f"must be true or false, got {allow!r}")
+    splits = read_manifest(str(cfg.data.dir)).get("splits") or {}
+    split, calib = cfg.data.split, cfg.data.calibration_split
+    for key, value in (("data.split", split), ("data.calibration_split", calib)):
+        if value is None and key == "data.calibration_split":
+            continue  # null: no conformal calibration
+        require(isinstance(value, str) and value in splits, key,
+                f"{value!r} is not a split of {cfg.data.dir} (its manifest lists: {', '.join(splits) or 'none'})"
+                + ("; null skips the conformal calibration" if key == "data.calibration_split" else ""))
+    # the threshold is calibrated only when SPARQ is evaluated (its P(Critical) is what is thresholded)
+    same = bool(cfg.methods.sparq) and calib is not None and calib == split
+    if same:
+        require(allow, "data.calibration_split",
+                f"{calib!r} is the evaluated split (data.split): a threshold calibrated on the scenes it is measured "
+                "on has no coverage guarantee; calibrate on another split (e.g. val), skip it with null, or set "
+                f"{OVERRIDE_KEY}=true to do it anyway")
+        log.warning("the conformal threshold is calibrated on the evaluated split %r (override %s=true): the "
+                    "coverage guarantee does not hold", calib, OVERRIDE_KEY)
+    return same
 
 
 def load_sparq_scorer(ckpt: str | Path, scorer: str = "checkpoint", threads: int | None = None) -> Any:
@@ -176,8 +236,10 @@ def _per_scene(records: Sequence[SampleRecord], outs: Sequence[MethodOutput]) ->
     return [np.concatenate(p) for p in ps], [np.concatenate(c) for c in cs], list(keys)
 
 
-def conformal_metrics(col: Collection, calib: Collection, name: str, cfg: DictConfig) -> dict[str, Any]:
-    """Calibrate the P(Critical) threshold on ``calib`` and measure it on ``col``."""
+def conformal_metrics(col: Collection, calib: Collection, name: str, cfg: DictConfig,
+                      on_evaluated_split: bool = False) -> dict[str, Any]:
+    """Calibrate the P(Critical) threshold on ``calib`` and measure it on ``col``;
+    ``on_evaluated_split`` records that both are the same split (no coverage guarantee then)."""
     c = cfg.conformal
     cal_p, cal_c, _ = _per_scene(calib.records, calib.outputs[name])
     th = calibrate(cal_p, cal_c, float(c.alpha), str(c.mode))
@@ -201,12 +263,13 @@ def conformal_metrics(col: Collection, calib: Collection, name: str, cfg: DictCo
     test["scenes_all_caught"] = ratio_estimate(caught[has].astype(float), np.ones(int(has.sum())),
                                                np.array(keys, dtype=object)[has], **kw).as_dict()
     return {"alpha": th.alpha, "mode": th.mode, "tau": th.tau, "calibration_split": str(cfg.data.calibration_split),
-            "calibration_scenes": th.calibration_scenes,
+            "calibrated_on_evaluated_split": bool(on_evaluated_split), "calibration_scenes": th.calibration_scenes,
             "calibration_scenes_with_critical": th.calibration_scenes_with_critical, "test": test}
 
 
 def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: int | None,
-             max_failures: int | None, keep: Any = None, desc: str = "") -> Collection:
+             max_failures: int | None, keep: Any = None, desc: str = "", key: str = "data.split") -> Collection:
+    """Every method's output on ``split``; ``key``: the setting that named the split (for errors)."""
     col = Collection(methods)
     n_groups = read_manifest(data_dir)["splits"][split]["groups"]
     total = n_groups if max_scenes is None else min(n_groups, int(max_scenes))
@@ -224,7 +287,7 @@ def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: i
             if n % every == 0 or n == total:
                 log.info("%s: %d / %d scenes, %d samples, %.0f s", desc or "evaluation", n, total,
                          len(col.records), time.perf_counter() - t0)
-    require(len(col.records) > 0, "data.split", f"{data_dir}: split {split!r} holds no sample")
+    require(len(col.records) > 0, key, f"{data_dir}: split {split!r} holds no sample")
     return col
 
 
@@ -287,7 +350,7 @@ def _figures(col: Collection, ex: _Examples, metrics: dict, scorer: Any, reward_
 
 def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
     """Run every experiment (module docstring); returns the metrics written to ``metrics.json``."""
-    require(cfg.metrics.cluster in CLUSTERS, "metrics.cluster", f"must be one of {CLUSTERS}, got {cfg.metrics.cluster!r}")
+    calibrate_on_evaluated = validate_config(cfg)
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(cfg.runtime.threads))
@@ -318,11 +381,15 @@ def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
         metrics["calibration"] = reliability(p, y, int(cfg.calibration.bins))
         if cfg.data.calibration_split:
             calib = _collect(data_dir, str(cfg.data.calibration_split), [methods[0]], cfg.data.max_calibration_scenes,
-                             cfg.data.failures_per_scene, desc=f"{cfg.data.calibration_split} (calibration)")
-            metrics["conformal"] = conformal_metrics(col, calib, sparq_name, cfg)
+                             cfg.data.failures_per_scene, desc=f"{cfg.data.calibration_split} (calibration)",
+                             key="data.calibration_split")
+            metrics["conformal"] = conformal_metrics(col, calib, sparq_name, cfg, calibrate_on_evaluated)
     if cfg.figures.enabled:
         metrics["figures"] = _figures(col, ex, metrics, scorer, reward_config, cfg, out_dir)
     metrics["files"] = {k: str(v) for k, v in write_tables(metrics, out_dir).items()}
     print(table1_text(metrics))
+    if (metrics.get("conformal") or {}).get("calibrated_on_evaluated_split"):
+        print(f"Conformal threshold calibrated on the evaluated split {cfg.data.split!r} (override "
+              f"{OVERRIDE_KEY}=true): the coverage guarantee does not hold")
     print(f"wrote {', '.join(metrics['files'].values())}")
     return metrics

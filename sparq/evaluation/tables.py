@@ -118,9 +118,12 @@ def experiments_markdown(metrics: Mapping[str, Any]) -> str:
                      f"{lat.get('median', float('nan')):.3f} |")
     c = metrics.get("conformal")
     if c:
+        # the override data.allow_calibration_on_evaluated_split: said in words next to the threshold
+        same = ([f"**Calibrated on the evaluated split {c['calibration_split']!r} (override): the coverage guarantee "
+                 "does not hold.**\n"] if c.get("calibrated_on_evaluated_split") else [])
         lines += ["", f"**Conformal Critical threshold** (alpha = {c['alpha']}, mode {c['mode']}, calibrated on "
                   f"{c['calibration_scenes']} scenes of the {c['calibration_split']} split): tau = {c['tau']:.4g}\n",
-                  "| population | Critical recall | Critical precision | flagged share |", "|---|---|---|---|"]
+                  *same, "| population | Critical recall | Critical precision | flagged share |", "|---|---|---|---|"]
         for pop, title in POPULATIONS:
             t = c["test"][pop]
             lines.append(f"| {title} | {_fmt(t['recall_critical'])} | {_fmt(t['precision_critical'])} | "
