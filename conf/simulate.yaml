@@ -17,6 +17,10 @@ defaults:
 
 task_name: simulate         # run directory: outputs/simulate/runs/<time>
 out_dir: ${paths.output_dir}
+resume: false               # out_dir already holds a simulate run (its simulate_config.yaml): false refuses it;
+                            # true redoes that run there, if its recorded config equals this one (out_dir,
+                            # workers and monitor.threads aside), replacing all of its outputs (no chunk-level
+                            # resume yet: every episode is run again)
 ckpt: null                  # SPARQ checkpoint (.ckpt) or exported bundle; needed by the sparq arm
 
 episodes:
@@ -71,6 +75,7 @@ chunk: 4                    # episodes handed to a worker at a time
 
 figures:
   filmstrip: true
-  episode: null             # episode drawn (null: the first where SPARQ and no_monitor differ most)
+  episode: null             # episode drawn, 0..episodes.count-1 (null: the first where SPARQ and no_monitor
+                            # differ most)
   frames: 5
   out: ${out_dir}/filmstrip.png

@@ -86,7 +86,7 @@ class MetricsConfig:
 @dataclass(frozen=True)
 class FiguresConfig:
     filmstrip: bool
-    episode: NonNegativeInt | None
+    episode: int | None  # checked against episodes.count by SimulateConfig
     frames: PositiveInt
     out: str = ""
 
@@ -103,15 +103,22 @@ class SimulateConfig:
     workers: PositiveInt
     chunk: PositiveInt
     figures: FiguresConfig
+    resume: bool
     ckpt: str | None = None
 
     def __post_init__(self) -> None:
         require(not self.arms.sparq or self.ckpt is not None, "ckpt",
                 "the sparq arm needs a checkpoint or bundle: pass ckpt=PATH (or arms.sparq=false)")
+        n, k = self.episodes.count, self.figures.episode
+        # a filmstrip of an episode that is not run would otherwise be skipped without a word
+        require(k is None or 0 <= k < n, "figures.episode",
+                f"episode {k} is not run: episodes.count={n} runs episodes 0..{n - 1} (or null: the run "
+                "picks one)")
 
     @classmethod
     def from_conf(cls, cfg: Any, dt: float) -> SimulateConfig:
-        keys = ("episodes", "perception_failure", "arms", "monitor", "metrics", "workers", "chunk", "figures", "ckpt")
+        keys = ("episodes", "perception_failure", "arms", "monitor", "metrics", "workers", "chunk", "figures",
+                "resume", "ckpt")
         data = {k: cfg[k] for k in keys if k in cfg}
         out = read_config(cls, data, "")
         for key in ("replan_interval", "duration"):

@@ -3,15 +3,21 @@ aggregate the metrics and write the tables (markdown, csv, json) and a filmstrip
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import signal
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from sparq.config import ConfigError, require
 from sparq.dataset.shards import atomic_write_text
 from sparq.evaluation.closed_loop.config import SimulateConfig
 from sparq.evaluation.closed_loop.episode import Context, Episode, EpisodeSpec, run_episode
@@ -103,9 +109,52 @@ def _worker_run(cfg_yaml: str, indices: list[int]) -> list[tuple[int, dict, floa
     return out
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM during a parallel run. joblib handles it as Ctrl-C: it kills its worker processes."""
+
+
+def _kill_loky_workers() -> None:
+    """Kill the workers of loky's reusable executor (the one joblib's loky backend runs on), in
+    case the signal came before joblib's own abort could (while it was starting them)."""
+    from joblib.externals.loky import reusable_executor
+
+    executor = getattr(reusable_executor, "_executor", None)  # None: never started; no public getter
+    if executor is not None:                                  # that does not start one
+        executor.shutdown(wait=True, kill_workers=True)
+
+
+@contextmanager
+def _workers_end_on_sigterm() -> Iterator[None]:
+    """While the block runs, SIGTERM stops the worker processes, as SIGINT does, before the
+    process ends. Without it SIGTERM kills this process alone and the loky workers and resource
+    trackers run on. Afterwards the previous handler is back; a SIGTERM that came is delivered
+    again to it (default: this process ends by SIGTERM). Nothing changes where SIGTERM is ignored,
+    its handler was not set from Python, or this is not the main thread (no handler can be set)."""
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous in (signal.SIG_IGN, None) or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the cleanup short
+        raise Terminated("SIGTERM: the closed-loop run is stopped, its worker processes too")
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield
+    except Terminated:
+        _kill_loky_workers()
+        signal.signal(signal.SIGTERM, previous)
+        os.kill(os.getpid(), signal.SIGTERM)  # end as SIGTERM would have, now that no worker is left
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_episodes(cfg: DictConfig, indices: list[int] | None = None) -> tuple[list[dict], list[float], dict[int, Episode]]:
     """Per-episode metrics (in episode order), (wall, CPU) seconds per episode, and the kept
-    episodes."""
+    episodes. With ``workers`` > 1 a SIGTERM ends the worker processes too (see
+    :func:`_workers_end_on_sigterm`)."""
     sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))
     idx = list(range(sim.episodes.count)) if indices is None else list(indices)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
@@ -114,8 +163,9 @@ def run_episodes(cfg: DictConfig, indices: list[int] | None = None) -> tuple[lis
         results = [r for c in chunks for r in _worker_run(cfg_yaml, c)]
     else:
         from joblib import Parallel, delayed
-        results = [r for part in Parallel(n_jobs=sim.workers, backend="loky")(
-            delayed(_worker_run)(cfg_yaml, c) for c in chunks) for r in part]
+        with _workers_end_on_sigterm():
+            results = [r for part in Parallel(n_jobs=sim.workers, backend="loky")(
+                delayed(_worker_run)(cfg_yaml, c) for c in chunks) for r in part]
     results.sort(key=lambda r: r[0])
     keep: dict[int, Episode] = {}
     for i, _, _, ep in results:
@@ -154,11 +204,92 @@ def tables(agg: dict[str, Any]) -> tuple[str, str]:
     return "\n".join(md) + "\n", "\n".join(csv) + "\n"
 
 
-def simulate(cfg: DictConfig) -> dict[str, Any]:
-    """The whole closed-loop run of ``conf/simulate.yaml``; returns the aggregate."""
-    sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))  # refuse bad values before any work
-    out_dir = Path(str(cfg.out_dir))
+CLAIM = "simulate_config.yaml"  # the config of the run that claimed the folder
+OUTPUTS = ("closed_loop.md", "closed_loop.csv", "closed_loop.json", "episodes.json", "filmstrip.png")
+# keys that say where and how fast, not what: an episode depends only on its index and the config
+RUN_KEYS = ("out_dir", "resume", "paths.output_dir", "workers", "monitor.threads")
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def _comparable(resolved: dict[str, Any]) -> dict[str, Any]:
+    """The flat config without :data:`RUN_KEYS`, paths inside its ``out_dir`` made relative to it
+    (``figures.out``), so the same folder spelt another way compares equal."""
+    flat = _flat(resolved)
+    root = os.path.normpath(str(flat.get("out_dir", "")))
+    out = {}
+    for k, v in flat.items():
+        if k in RUN_KEYS:
+            continue
+        if isinstance(v, str) and (os.path.normpath(v) + "/").startswith(root + "/"):
+            v = os.path.join("${out_dir}", os.path.relpath(os.path.normpath(v), root))
+        out[k] = v
+    return out
+
+
+class _dir_locked:
+    """An exclusive ``flock`` on the folder itself (no lock file left in it)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __enter__(self) -> None:
+        self.fd = os.open(self.path, os.O_RDONLY)
+        fcntl.flock(self.fd, fcntl.LOCK_EX)
+
+    def __exit__(self, *exc: Any) -> None:
+        fcntl.flock(self.fd, fcntl.LOCK_UN)
+        os.close(self.fd)
+
+
+def claim_out_dir(out_dir: Path, cfg: DictConfig, resume: bool) -> None:
+    """Record ``cfg`` (resolved) in ``out_dir/simulate_config.yaml`` before any work, refusing a
+    folder that already holds simulate output (:data:`OUTPUTS`, or a recorded config): a second
+    run there would leave its tables beside the first one's figure. ``resume`` lets the run go on
+    there if the recorded config equals ``cfg`` (:data:`RUN_KEYS` aside), replacing every output
+    (no chunk-level resume yet). Hydra's own files (``.hydra/``, ``*.log``) do not count."""
+    record = out_dir / CLAIM
+    current = OmegaConf.to_container(cfg, resolve=True)
     out_dir.mkdir(parents=True, exist_ok=True)
+    with _dir_locked(out_dir):  # check and write are one step for runs started together
+        used = [n for n in (*OUTPUTS, CLAIM) if (out_dir / n).exists()]
+        if used and not resume:
+            raise ConfigError(f"{out_dir} already holds a simulate run ({', '.join(used)}); use a new out_dir, "
+                              "or resume=true to redo that run there with the same config", key="out_dir")
+        if used and not record.is_file():
+            raise ConfigError(f"{out_dir} holds simulate output ({', '.join(used)}) but no {CLAIM}, so the config "
+                              "it was made with is unknown: use a new out_dir, or delete those files", key="resume")
+        if used:
+            try:
+                recorded = OmegaConf.to_container(OmegaConf.load(record), resolve=True)
+            except Exception as e:  # unreadable: refuse rather than guess what the outputs are
+                raise ConfigError(f"{record}: cannot read the recorded config ({e}); fix or delete it, "
+                                  "or use a new out_dir", key="resume") from e
+            old, new = _comparable(recorded), _comparable(current)
+            diff = sorted(k for k in old.keys() | new.keys() if old.get(k, "<absent>") != new.get(k, "<absent>"))
+            if diff:
+                shown = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff[:6])
+                more = f" (and {len(diff) - 6} more)" if len(diff) > 6 else ""
+                raise ConfigError(f"{record}: the run in {out_dir} was made with another config ({shown}{more}); "
+                                  "use a new out_dir, or the same config to redo it", key="resume")
+        atomic_write_text(record, OmegaConf.to_yaml(OmegaConf.create(current)))
+
+
+def simulate(cfg: DictConfig) -> dict[str, Any]:
+    """The whole closed-loop run of ``conf/simulate.yaml``; returns the aggregate. The config is
+    validated before ``out_dir`` is claimed (:func:`claim_out_dir`), so a refused one claims nothing."""
+    sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))  # refuse bad values before any work
+    make_context(cfg, with_methods=False)  # the planner, rules and failure settings too
+    require(not sim.arms.sparq or Path(str(sim.ckpt)).exists(), "ckpt", f"no such checkpoint or bundle: {sim.ckpt}")
+    out_dir = Path(str(cfg.out_dir))
+    claim_out_dir(out_dir, cfg, sim.resume)
     t = time.time()
     per_ep, secs, kept = run_episodes(cfg)
     wall = time.time() - t
@@ -176,7 +307,7 @@ def simulate(cfg: DictConfig) -> dict[str, Any]:
     atomic_write_text(out_dir / "episodes.json", json.dumps(per_ep))
     if sim.figures.filmstrip and kept:
         from sparq.evaluation.closed_loop.filmstrip import pick_episode, render_filmstrip
-        ep = kept[sim.figures.episode] if sim.figures.episode in kept else pick_episode(kept, per_ep)
+        ep = kept[sim.figures.episode] if sim.figures.episode is not None else pick_episode(kept, per_ep)
         render_filmstrip(ep, Path(sim.figures.out), sim.figures.frames)
     print(md)
     print(f"{len(per_ep)} episodes x {len(arms)} arms in {wall:.0f} s with {sim.workers} workers "
@@ -185,4 +316,5 @@ def simulate(cfg: DictConfig) -> dict[str, Any]:
     return agg
 
 
-__all__ = ["simulate", "run_episodes", "make_context", "episode_world", "episode_spec", "tables", "PER_EPISODE"]
+__all__ = ["simulate", "run_episodes", "claim_out_dir", "make_context", "episode_world", "episode_spec", "tables",
+           "PER_EPISODE"]
