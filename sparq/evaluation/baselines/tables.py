@@ -29,7 +29,10 @@ below outside the grid).
 Tables are built on first use (or all at once by ``python -m sparq.evaluation.baselines.build``)
 with a progress bar and cached as npz without pickle, named by a hash of everything that
 defines them (the table's settings, the file format, the hj_reachability version): a changed
-config gives a new name, hence a rebuild. Files are written atomically.
+config gives a new name, hence a rebuild. Files are written atomically. On load each file is
+checked against its spec (``validate_table``); a damaged one (unreadable, truncated, empty, or
+with arrays no such table could hold) is rebuilt with a warning naming it and the problem, or
+refused by a ``TableCacheError`` saying the same when tables must not be built.
 """
 
 from __future__ import annotations
@@ -41,8 +44,12 @@ import json
 import logging
 import math
 import os
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import NoReturn
+
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
@@ -383,31 +390,193 @@ def _work(spec: TableSpec) -> int:
 # ---------------------------------------------------------------------------------------------
 # cache
 # ---------------------------------------------------------------------------------------------
+class TableCacheError(ValueError):
+    """A cached table file is unreadable, or its arrays are not what its spec implies."""
+
+    def __init__(self, path: Path | str, problem: str):
+        super().__init__(path, problem)  # both in args: the error pickles (worker processes)
+        self.path, self.problem = Path(path), problem
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.problem}"
+
+
+def _layout(spec: TableSpec) -> dict[str, tuple[tuple[int, ...], type | None]]:
+    """Shape and dtype (None: any float) of every array a table of ``spec`` stores, as
+    ``_solve_frt`` / ``_solve_game`` make them."""
+    g = tuple(spec.params["grid"])
+    if spec.kind == "game":
+        S = len(spec.params["shares"])
+        return {"value": ((S, *g), np.float32), "lo": ((3,), None), "spacing": ((3,), None),
+                "shares": ((S,), None), "horizon": ((), None)}
+    K1 = spec.params["steps"] + 1
+    return {"sdf": ((K1, g[0], g[1]), np.float32), "lo": ((2,), None), "spacing": ((2,), None),
+            "bbox": ((K1, 4), None), "speed_interval": ((2,), None)}
+
+
+def _lattice(spec: TableSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Origin and spacing of the grid axes a table stores (x, y; and the periodic heading
+    difference for the game), as hj_reachability lays them out from the spec's extent."""
+    ext = [list(e) for e in spec.params["extent"]]
+    n = list(spec.params["grid"][:2])
+    lo = [e[0] for e in ext]
+    spacing = [(e[1] - e[0]) / (k - 1) for e, k in zip(ext, n)]
+    if spec.kind == "game":  # periodic: no node at +pi
+        lo.append(-math.pi)
+        spacing.append(2 * math.pi / spec.params["grid"][2])
+    return np.array(lo), np.array(spacing)
+
+
+def _first(mask: np.ndarray) -> tuple[int, ...]:
+    """Index of the first True of ``mask``."""
+    return tuple(int(i) for i in np.unravel_index(int(np.argmax(mask)), mask.shape))
+
+
+def validate_table(spec: TableSpec, arrays: dict, path: Path | str) -> None:
+    """Check that ``arrays`` (read from ``path``) are a table ``spec`` could have produced:
+    every array present with its dtype and exact shape, finite values, the grid of the spec, and
+    the bounds that hold by construction. Raises TableCacheError naming the file, the array and
+    the problem, so that a damaged file is rebuilt (or refused) instead of being queried."""
+    def fail(name: str, problem: str) -> NoReturn:
+        raise TableCacheError(path, f"array {name!r} {problem}")
+
+    along = (f"{len(spec.params['shares'])} speed shares" if spec.kind == "game"
+             else f"{spec.params['steps']} plan steps")
+    for name, (shape, dtype) in _layout(spec).items():
+        if name not in arrays:
+            raise TableCacheError(path, f"array {name!r} missing (the file holds {sorted(arrays)})")
+        a = arrays[name]
+        if (a.dtype != dtype) if dtype is not None else (a.dtype.kind != "f"):
+            fail(name, f"has dtype {a.dtype}, expected {np.dtype(dtype) if dtype else 'a float dtype'}")
+        if a.shape != shape:
+            fail(name, f"has shape {a.shape}, expected {shape} from the spec's grid {spec.params['grid']} "
+                       f"and its {along}")
+        bad = ~np.isfinite(a)
+        if spec.kind == "frt3d" and name == "speed_interval":
+            bad[1] = False  # [0, inf]: the unit-speed table scales to every speed
+        if bad.any():
+            at = _first(bad)
+            fail(name, f"has {int(bad.sum())} non-finite values ({a[at]} at index {at})")
+
+    lo, spacing = _lattice(spec)
+    cell = float(spacing[:2].max())
+    for name, want in (("lo", lo), ("spacing", spacing)):
+        if not np.allclose(arrays[name], want, rtol=1e-6, atol=1e-3 * cell):
+            fail(name, f"is {arrays[name].tolist()}, the spec's grid implies {want.tolist()}")
+
+    if spec.kind == "game":
+        p = spec.params
+        for name, want in (("shares", np.array(p["shares"], float)), ("horizon", np.float64(p["horizon"]))):
+            if not np.array_equal(arrays[name], want):
+                fail(name, f"is {np.asarray(arrays[name]).tolist()}, the spec says {want.tolist()}")
+        # The value is the closest approach within the horizon at unit total speed: between
+        # max(0, |p| - T) and |p| (the distance now); numerical dissipation moves it a little
+        # (under a cell in the tables built so far), border_cells cells are allowed.
+        v = arrays["value"]
+        xs, ys = (arrays["lo"][i] + arrays["spacing"][i] * np.arange(v.shape[i + 1]) for i in (0, 1))
+        dist = np.hypot(xs[:, None], ys[None, :])[None, :, :, None]
+        tol = p["solver"]["border_cells"] * cell
+        out = np.maximum(v - (dist + tol), np.maximum(dist - p["horizon"], 0.0) - tol - v)
+        if (out > 0).any():
+            at = _first(out == out.max())
+            fail("value", f"has {int((out > 0).sum())} values outside [max(0, |p| - T), |p|] +- {tol:.3g} m "
+                          f"(closest approach at unit speed, T = {p['horizon']}): {v[at]} at index {at}, "
+                          f"|p| = {float(dist[(0, *at[1:3], 0)]):.3g} m")
+        return
+
+    interval = [0.0, np.inf] if spec.kind == "frt3d" else spec.params["speed_interval"]
+    if not np.array_equal(arrays["speed_interval"], np.array(interval, float)):
+        fail("speed_interval", f"is {arrays['speed_interval'].tolist()}, the spec says {interval}")
+    sdf, bbox = arrays["sdf"], arrays["bbox"]
+    # a signed distance on the grid is at most the grid's diagonal
+    ext = np.array(spec.params["extent"], float)
+    diag = float(np.hypot(*(ext[:, 1] - ext[:, 0])))
+    if np.abs(sdf).max() > diag:
+        at = _first(np.abs(sdf) == np.abs(sdf).max())
+        fail("sdf", f"has {sdf[at]} at index {at}, beyond the grid's diagonal {diag:.4g} m")
+    # every step's set holds the reported position (the tube holds its start)
+    i, j = (int(np.clip(round(-arrays["lo"][d] / arrays["spacing"][d]), 0, sdf.shape[d + 1] - 1)) for d in (0, 1))
+    if (sdf[:, i, j] >= 0).any():
+        k = int(np.argmax(sdf[:, i, j] >= 0))
+        fail("sdf", f"at step {k} does not hold the reported position (sdf {sdf[k, i, j]} at node {(i, j)})")
+    unordered = (bbox[:, 0] > bbox[:, 1]) | (bbox[:, 2] > bbox[:, 3])
+    if unordered.any():
+        k = int(np.argmax(unordered))
+        fail("bbox", f"at step {k} is not ordered (xmin, xmax, ymin, ymax): {bbox[k].tolist()}")
+    # the box is that of the sdf's inside nodes, a cell wider on each side (as _bbox makes it)
+    inside = sdf < 0
+    xs, ys = (arrays["lo"][d] + arrays["spacing"][d] * np.arange(sdf.shape[d + 1]) for d in (0, 1))
+    want = np.empty_like(bbox)
+    for d, (coords, ax) in enumerate(((xs, 2), (ys, 1))):
+        occ = inside.any(axis=ax)  # [K+1, n]
+        first, last = np.argmax(occ, axis=1), occ.shape[1] - 1 - np.argmax(occ[:, ::-1], axis=1)
+        want[:, 2 * d] = coords[first] - arrays["spacing"][d]
+        want[:, 2 * d + 1] = coords[last] + arrays["spacing"][d]
+    off = np.abs(bbox - want).max(axis=1) > 1e-3 * cell
+    if off.any():
+        k = int(np.argmax(off))
+        fail("bbox", f"at step {k} is {bbox[k].tolist()}, the sdf's set spans {want[k].tolist()}")
+
+
 def _save(path: Path, arrays: dict, spec: TableSpec) -> None:
+    """Write atomically: a temporary file in the same folder, flushed to disk, then renamed over
+    ``path``, so that readers see the old file or the whole new one, never a part."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, spec=np.array(json.dumps(asdict(spec), sort_keys=True)), **arrays)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
 
 
-def _load(path: Path, spec: TableSpec) -> dict | None:
-    """The arrays of a cached table, or None when absent or unreadable (it is then rebuilt)."""
+_ZIP_MAGIC = b"PK\x03\x04"
+_READ_ERRORS = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
+def _read(path: Path, spec: TableSpec) -> dict:
+    """The validated arrays of the cached table at ``path``. FileNotFoundError when there is
+    none; TableCacheError (naming the file and the problem) when it is damaged."""
     if not path.is_file():
-        return None
+        raise FileNotFoundError(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_ZIP_MAGIC))
+    except FileNotFoundError:
+        raise
+    except OSError as e:
+        raise TableCacheError(path, f"unreadable ({e})") from e
+    if not head:
+        raise TableCacheError(path, "empty file (0 bytes)")
+    if head != _ZIP_MAGIC:
+        raise TableCacheError(path, f"not an npz archive (starts with {head!r})")
     try:
         with np.load(path, allow_pickle=False) as z:
-            if str(z["spec"]) != json.dumps(asdict(spec), sort_keys=True):
-                log.warning("%s: stored settings differ from its name's; rebuilding", path)
-                return None
-            return {k: z[k] for k in z.files if k != "spec"}
-    except (OSError, ValueError, KeyError) as e:
-        log.warning("%s: unreadable table (%s); rebuilding", path, e)
-        return None
+            stored = str(z["spec"]) if "spec" in z.files else None
+            arrays = {k: z[k] for k in z.files if k != "spec"}
+    except _READ_ERRORS as e:
+        raise TableCacheError(path, f"unreadable npz, truncated or corrupt ({type(e).__name__}: {e})") from e
+    if stored is None:
+        raise TableCacheError(path, "array 'spec' missing (the table's settings)")
+    if stored != json.dumps(asdict(spec), sort_keys=True):
+        raise TableCacheError(path, "stored settings differ from those its name's hash stands for")
+    validate_table(spec, arrays, path)
+    return arrays
+
+
+def _load(path: Path, spec: TableSpec) -> tuple[dict | None, TableCacheError | None]:
+    """``(arrays, None)`` of a sound cached table, ``(None, None)`` when absent,
+    ``(None, error)`` when damaged."""
+    try:
+        return _read(path, spec), None
+    except FileNotFoundError:
+        return None, None
+    except TableCacheError as e:
+        return None, e
 
 
 def _as_table(spec: TableSpec, a: dict, path: Path):
@@ -426,29 +595,51 @@ def _progress(total: int, desc: str, enabled: bool):
 def load_tables(specs: list[TableSpec], cache_dir: Path, build: bool = True,
                 progress: bool = True) -> list:
     """The tables of ``specs`` from ``cache_dir``, building (with a progress bar) and caching those
-    that are missing. ``build=False`` refuses a missing table instead."""
+    that are missing or damaged (with a warning naming the file and the problem).
+    ``build=False`` refuses a missing table (FileNotFoundError) or a damaged one
+    (TableCacheError) instead."""
     cache_dir = Path(cache_dir)
-    loaded = [_load(cache_dir / s.filename, s) for s in specs]
+    paths = [cache_dir / s.filename for s in specs]
+    loaded, damaged = [], {}
+    for i, (s, p) in enumerate(zip(specs, paths)):
+        arrays, err = _load(p, s)
+        loaded.append(arrays)
+        if err is not None:
+            damaged[i] = err
+    if damaged and not build:
+        first, *rest = damaged.values()
+        raise TableCacheError(first.path, "; ".join([first.problem, *map(str, rest)])
+                              + "; rebuild with python -m sparq.evaluation.baselines.build")
     todo = [i for i, a in enumerate(loaded) if a is None]
     if todo and not build:
         raise FileNotFoundError(f"baseline tables missing in {cache_dir}: {[specs[i].filename for i in todo]}; "
                                 "build them with python -m sparq.evaluation.baselines.build")
+    for e in damaged.values():
+        log.warning("%s; rebuilding it", e)
     if todo:
         cache_dir.mkdir(parents=True, exist_ok=True)
         # One builder per cache folder at a time; whoever waited finds the others' tables.
         with open(cache_dir / ".build.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
-            loaded = [a if a is not None else _load(cache_dir / s.filename, s) for s, a in zip(specs, loaded)]
+            for i in todo:
+                loaded[i], err = _load(paths[i], specs[i])
+                if err is not None and i not in damaged:  # damaged while we waited
+                    log.warning("%s; rebuilding it", err)
             todo = [i for i, a in enumerate(loaded) if a is None]
             with _progress(sum(_work(specs[i]) for i in todo), "reachability tables", progress and bool(todo)) as bar:
                 for i in todo:
                     s = specs[i]
                     bar.set_postfix_str(s.label)
                     arrays = _solve_game(s, bar, GAME_CHUNKS) if s.kind == "game" else _solve_frt(s, bar)
-                    _save(cache_dir / s.filename, arrays, s)
+                    try:  # what is saved must load: a table failing its own checks would be rebuilt at every use
+                        validate_table(s, arrays, paths[i])
+                    except TableCacheError as e:
+                        raise TableBuildError(f"{s.label}: the table just built fails the cache's checks "
+                                              f"({e.problem}); not saved") from e
+                    _save(paths[i], arrays, s)
                     loaded[i] = arrays
-    return [_as_table(s, a, cache_dir / s.filename) for s, a in zip(specs, loaded)]
+    return [_as_table(s, a, p) for s, a, p in zip(specs, loaded, paths)]
 
 
-__all__ = ["FrtTable", "GameTable", "TableSpec", "TableBuildError", "frt3d_spec", "frt4d_specs",
-           "game_spec", "all_specs", "load_tables", "KINDS"]
+__all__ = ["FrtTable", "GameTable", "TableSpec", "TableBuildError", "TableCacheError", "frt3d_spec", "frt4d_specs",
+           "game_spec", "all_specs", "load_tables", "validate_table", "KINDS"]
