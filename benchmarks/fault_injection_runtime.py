@@ -300,7 +300,8 @@ def run(work: Path, bundles: dict[str, Path] | None = None) -> list[tuple[str, s
             rows.append((case, str(e), False))
             continue
         except Exception as e:  # noqa: BLE001 - every refusal is reported
-            msg = str(e).replace(str(work) + "/", "").replace(str(REPO), "<repo>").replace("\n", " ")
+            msg = str(e).replace(str(work) + "/", "").replace(str(REPO), "<repo>").replace(str(REPO.parent), "<repo>/..")
+            msg = msg.replace("\n", " ")
             ok = name in msg
             rows.append((case, f"refused{'' if ok else f' WITHOUT NAMING {name!r}'}: {type(e).__name__}: {msg[:140]}", ok))
             continue

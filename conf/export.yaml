@@ -7,7 +7,8 @@ defaults:
 
 task_name: export
 ckpt_path: ???             # a SparqModule checkpoint (.ckpt)
-out_dir: ???               # the bundle directory (replaced atomically when it exists)
+out_dir: ???               # the bundle folder: absent, empty or an earlier bundle (replaced atomically);
+                           # any other folder, the project, its parents and the checkpoint's folder are refused
 data_dir: null             # the training dataset: hashes its manifest, parity on its test split, its dt
 
 export:
