@@ -28,7 +28,7 @@ from sparq.dataset.manifest import iter_shard, shard_paths
 from sparq.models.features import build_features, collate
 from sparq.models.train import train
 from sparq.monitor import BundleError, SparqMonitor, choose_repair
-from sparq.monitor.bundle import MONITOR_JSON, ONNX_FILE, info_digest, parity, parity_cases
+from sparq.monitor.bundle import MONITOR_JSON, ONNX_FILE, info_digest, parity, parity_cases, sha256
 from sparq.monitor.net import NET_INPUTS
 from sparq.scene.model import VEHICLE
 from sparq.scenes.handmade import make_scene, straight_road
@@ -93,13 +93,30 @@ def test_choose_repair_follows_the_rule_in_order():
 
 
 # ---- export parity ------------------------------------------------------------------------
-def test_bundle_records_parity_on_the_test_scenes(trained):
+def test_bundle_records_what_it_was_exported_from(trained):
     info = json.loads((trained["bundle"] / MONITOR_JSON).read_text())
-    assert info["parameters"] > 0 and info["dataset_manifest_sha256"] and info["scene"]["dt"] == pytest.approx(0.1)
-    for name in ("pt2", "onnx"):
-        r = info["parity"][name]["test_samples"]
-        assert r["samples"] >= TEST_SCENES and r["plans"] >= 30 * TEST_SCENES
-        assert r["max_abs_dprob"] <= 1e-4 and r["class_mismatches"] == 0
+    assert info["checkpoint"]["sha256"] == sha256(trained["ckpt"])
+    assert info["dataset_manifest_sha256"] == sha256(trained["data"] / "manifest.json")
+    assert info["scene"]["dt"] == pytest.approx(0.1) and info["parity"]["tolerance"] == pytest.approx(1e-4)
+    from sparq.monitor.net import count_parameters
+    assert info["parameters"] == count_parameters(SparqMonitor.load(trained["ckpt"]).model)
+
+
+def test_export_gate_refuses_a_backend_beyond_the_tolerance(trained, tmp_path, monkeypatch):
+    """An ONNX backend that is off by 2e-4 in probability: the export is refused naming the
+    tolerance, and nothing is written."""
+    import sparq.monitor.bundle as bundle
+
+    real = bundle.OnnxBackend.__call__
+
+    def off(self, inputs):
+        probs, out = real(self, inputs)
+        return probs + np.float32(2e-4), out
+    monkeypatch.setattr(bundle.OnnxBackend, "__call__", off)
+    out = tmp_path / "bundle"
+    with pytest.raises(BundleError, match=r"onnx differs from eager on the synthetic inputs \(max \|dprob\| 2\.0\de-04 > 0\.0001"):
+        bundle.export_bundle(trained["ckpt"], out, scene_dt=0.1)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
 @pytest.fixture(scope="module")
@@ -120,6 +137,13 @@ def test_exported_backends_match_eager_on_every_plan(trained, monitors):
             worst[b] = max(worst[b], float(np.abs(p0 - p1).max()))
             np.testing.assert_array_equal(eager.head.classes(torch.from_numpy(o0)), eager.head.classes(torch.from_numpy(o1)))
     assert max(worst.values()) <= 1e-4, worst
+    # the parity monitor.json records is the parity of these samples (every valid plan of them)
+    info = json.loads((trained["bundle"] / MONITOR_JSON).read_text())
+    plans_total = sum(int(pl.mask.sum()) for *_, pl, _ in samples)
+    for b in worst:
+        r = info["parity"][b]["test_samples"]
+        assert (r["samples"], r["plans"], r["class_mismatches"]) == (len(samples), plans_total, 0), (b, r)
+        assert abs(r["max_abs_dprob"] - worst[b]) <= 1e-6, (b, r["max_abs_dprob"], worst[b])
     _, scene, report, plans, _ = samples[0]
     one = type(plans)(traj=plans.traj[:1], mask=plans.mask[:1])
     empty = scene.replace(agents=scene.agents[:0], agents_valid=scene.agents_valid[:0],
@@ -135,7 +159,10 @@ def test_exported_backends_match_eager_on_every_plan(trained, monitors):
             assert np.abs(a.probs - c.probs).max() <= 1e-4 and (a.classes == c.classes).all()
 
 
-def test_score_gives_the_classes_of_the_lightning_test_loop(trained):
+def test_score_gives_the_probabilities_of_the_lightning_test_loop(trained):
+    """The monitor and the Lightning test loop give the same probabilities (<= 1e-5) on every
+    plan; every input group matters to this network (zeroing one moves the probabilities by at
+    least 10x the 1e-5 allowed), so a DataModule or monitor that dropped one would be seen."""
     import lightning as L
 
     from sparq.models.module import SparqModule
@@ -148,9 +175,9 @@ def test_score_gives_the_classes_of_the_lightning_test_loop(trained):
     class Capture(L.Callback):
         def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
             with torch.no_grad():
-                cls, _ = pl_module.predict_plans(batch)
+                _, probs = pl_module.predict_plans(batch)
             for i, key in enumerate(batch["key"]):
-                seen[key] = cls[i][batch["plans_mask"][i]].numpy()
+                seen[key] = probs[i][batch["plans_mask"][i]].numpy()
 
     trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, callbacks=[Capture()])
     trainer.test(module, datamodule=dm, verbose=False)
@@ -159,7 +186,20 @@ def test_score_gives_the_classes_of_the_lightning_test_loop(trained):
     assert len(seen) == len(samples) >= TEST_SCENES
     for key, scene, report, plans, _ in samples:
         s = monitor.score(scene, report, plans)
-        np.testing.assert_array_equal(s.classes[s.mask], seen[key], err_msg=key)
+        np.testing.assert_allclose(s.probs[s.mask], seen[key], atol=1e-5, rtol=0, err_msg=key)
+    moved = {}
+    for name in NET_INPUTS:
+        if name.endswith("_mask"):
+            continue
+        worst = 0.0
+        for key, scene, report, plans, _ in samples[:10]:
+            x = list(monitor.inputs(scene, report, plans)[0])
+            p0, _ = monitor.backend(x)
+            x[NET_INPUTS.index(name)] = np.zeros_like(x[NET_INPUTS.index(name)])
+            p1, _ = monitor.backend(x)
+            worst = max(worst, float(np.abs(p1 - p0).max()))
+        moved[name] = worst
+    assert min(moved.values()) > 1e-4, moved  # >= 10x the 1e-5 the comparison allows
 
 
 # ---- inputs -------------------------------------------------------------------------------
@@ -225,7 +265,9 @@ def test_edge_inputs_work(monitors):
     ref = collate([build_features(crowd, REPORT, plans, m.features)])  # what training sends
     np.testing.assert_array_equal(x[NET_INPUTS.index("road")], ref["road"].numpy())
     r = m.repair(crowd, REPORT, plans, candidate=0)
-    assert 0 <= r.index < 36 and r.reason in ("candidate_safe", "safe_alternative", "risky_alternative", "least_critical")
+    sc = m.score(crowd, REPORT, plans)
+    want = choose_repair(sc.classes, sc.p_critical, m.planner_reward(crowd, plans), 0, sc.mask)
+    assert (r.index, r.cls, r.reason) == (want.index, want.cls, want.reason) and r.index < 36
     with pytest.raises(ValueError, match=r"candidate: plan 38 is padding"):
         m.repair(crowd, REPORT, plans, candidate=38)
 
@@ -291,3 +333,28 @@ def test_a_mistyped_monitor_key_is_refused_with_its_full_path(monkeypatch):
     monkeypatch.setattr(mm, "load_conf", lambda name: OmegaConf.merge(shipped, {"backendx": "onnx"}))
     with pytest.raises(ConfigError, match=r"^monitor.backendx: unknown key"):
         mm.monitor_config()
+
+
+def test_repair_without_planner_reward_ranks_by_the_planners_labels(monitors):
+    """Two plans predicted Safe, the candidate not: without ``planner_reward`` the monitor must
+    take the planner's own ranking (the rule-hierarchy reward on the perceived scene), here
+    against the lower Critical probability, which would pick the other plan."""
+    from sparq.monitor.monitor import PlanScores
+    from sparq.planning.labeller import Labeller
+
+    m = monitors["eager"]
+    scene, plans = road_scene(), fan_of_plans(8.0, 40)
+    reward = Labeller(scene, plans).labels().reward
+    hi, lo = int(np.argmax(reward)), int(np.argmin(reward))
+    cand = next(i for i in range(40) if i not in (hi, lo))
+    assert reward[hi] > reward[lo] + 1e-6
+    classes = np.full(40, 2)
+    classes[[hi, lo]] = 0
+    pc = np.full(40, 0.9, np.float32)
+    pc[hi], pc[lo] = 0.4, 0.1  # the least Critical-looking Safe plan is the planner's worst
+    probs = np.stack([1 - pc, np.zeros_like(pc), pc], axis=1)
+    scores = PlanScores(probs=probs, classes=classes, mask=np.ones(40, bool))
+    r = m.repair(scene, REPORT, plans, cand, scores=scores)
+    assert (r.index, r.reason) == (hi, "safe_alternative")
+    r = m.repair(scene, REPORT, plans, cand, planner_reward=-reward, scores=scores)  # a caller's own ranking wins
+    assert r.index == lo
