@@ -68,9 +68,17 @@ def test_same_seed_gives_identical_metrics() -> None:
     for a in ARMS:
         np.testing.assert_array_equal(e1.arms[a].ego, e2.arms[a].ego)
         np.testing.assert_array_equal(e1.arms[a].agents, e2.arms[a].agents)
-    # and the reactive world really is driven by the ego: another episode index, another world
+    # and the identity is not that of a constant: another episode index, another world ...
     make3, seed3 = episode_world(source, ctx.sim, 1, 30)
-    assert seed3 != e1.spec.seed or not np.array_equal(make3().ego_history, e1.arms["perfect"].ego[:11])
+    assert not np.array_equal(make3().ego_history, e1.arms["perfect"].ego[:e1.history]), \
+        "episodes 0 and 1 start in the same world"
+    # ... whose reactive traffic is driven by each arm's own ego: arms that drove differently met
+    # different traffic
+    e3 = run_episode(make3, episode_spec(ctx.sim, 1, seed3, 0.1), ctx, ARMS)
+    diverged = [a for a in ARMS[1:] if not np.array_equal(e3.arms[a].ego, e3.arms["perfect"].ego)]
+    assert diverged, "every arm drove as with perfect perception"
+    assert any(not np.array_equal(e3.arms[a].agents, e3.arms["perfect"].agents) for a in diverged), \
+        f"{diverged} drove differently from perfect but met the same traffic"
 
 
 def test_synthetic_world_starts_at_the_scene_and_traffic_reacts_to_the_ego() -> None:
