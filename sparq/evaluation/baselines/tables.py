@@ -28,10 +28,11 @@ below outside the grid).
 
 Tables are built on first use (or all at once by ``python -m sparq.evaluation.baselines.build``)
 with a progress bar and cached as npz without pickle, named by a hash of everything that
-defines them (the table's settings, the file format, the hj_reachability version): a changed
-config gives a new name, hence a rebuild. Files are written atomically. On load each file is
-checked against its spec (``validate_table``); a damaged one (unreadable, truncated, empty, or
-with arrays no such table could hold) is rebuilt with a warning naming it and the problem, or
+defines them (the table's settings, the file format, the hj_reachability version, the source
+code of the solver: ``SOLVER_CODE``): a changed config or solver gives a new name, hence a
+rebuild. Files are written atomically. On load each file is checked against its spec
+(``validate_table``); a damaged one (unreadable, truncated, empty, or with arrays no such table
+could hold) is rebuilt with a warning naming it and the problem, or
 refused by a ``TableCacheError`` saying the same when tables must not be built.
 """
 
@@ -40,8 +41,10 @@ from __future__ import annotations
 import fcntl
 import functools
 import hashlib
+import inspect
 import json
 import logging
+import marshal
 import math
 import os
 import zipfile
@@ -111,6 +114,36 @@ class GameTable:
 
 
 # ---------------------------------------------------------------------------------------------
+# the solver's code is part of a table's identity
+# ---------------------------------------------------------------------------------------------
+# What computes a table's arrays from its spec: the functions (their source text) and the module
+# constants they use. Their hash is part of every table's cache key, so that a changed solver
+# gives new file names, hence a rebuild, instead of the tables an older solver cached.
+SOLVER_CODE = ("_dynamics", "_grid", "_settings", "_signed_distance", "_bbox", "_solve_frt", "_solve_game",
+               "GAME_CHUNKS")
+
+
+def _code_text(name: str) -> str:
+    """Source text of the module-level function ``name`` (its bytecode where the source is not
+    installed), or ``name = repr(value)`` for a constant."""
+    obj = globals()[name]
+    if not callable(obj):
+        return f"{name} = {obj!r}"
+    try:
+        return inspect.getsource(obj)  # unwraps functools.lru_cache
+    except (OSError, TypeError):
+        return marshal.dumps(inspect.unwrap(obj).__code__).hex()
+
+
+@functools.lru_cache(maxsize=None)
+def solver_hash() -> str:
+    """Hash of the code of ``SOLVER_CODE`` (computed once per process; tests that swap a
+    solver function call ``solver_hash.cache_clear()``)."""
+    text = "\n".join(f"# {name}\n{_code_text(name)}" for name in SOLVER_CODE)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------------------------
 # table specifications: every number that defines a table
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
@@ -124,7 +157,7 @@ class TableSpec:
     def key(self) -> str:
         from importlib.metadata import version
         blob = json.dumps({"format": FORMAT_VERSION, "hj_reachability": version("hj_reachability"),
-                           **asdict(self)}, sort_keys=True)
+                           "solver_code": solver_hash(), **asdict(self)}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
     @property
@@ -642,4 +675,4 @@ def load_tables(specs: list[TableSpec], cache_dir: Path, build: bool = True,
 
 
 __all__ = ["FrtTable", "GameTable", "TableSpec", "TableBuildError", "TableCacheError", "frt3d_spec", "frt4d_specs",
-           "game_spec", "all_specs", "load_tables", "validate_table", "KINDS"]
+           "game_spec", "all_specs", "load_tables", "validate_table", "solver_hash", "KINDS"]
