@@ -32,7 +32,7 @@ def main() -> None:
     a = ap.parse_args()
     base = [f"episodes.count={a.episodes}", "workers=1", "figures.filmstrip=false", "paths.output_dir=.",
             "paths.root_dir=.", *a.overrides]
-    planner_only = ["arms.sparq=false", "arms.baselines=[]", "arms.brake_on_report=false", "arms.oracle=false"]
+    planner_only = ["arms.sparq=false", "arms.baselines=[]", "arms.brake_on_report=false", "arms.rule_check=false"]
     print(f"load average at start: {os.getloadavg()}")
     results = {}
     for name, extra in (("planner arms (perfect, no_monitor)", planner_only), ("every arm", [])):

@@ -50,7 +50,8 @@ arms:                       # run in this order; perfect and no_monitor are need
   sparq: true               # failure + SPARQ's classes and the repair rule
   baselines: [frt3d, frt4d, game]   # failure + each reachability baseline, same repair rule
   brake_on_report: true     # failure + the comfortable-stop plan whenever a report arrives
-  oracle: true              # failure + the repair rule on the true labels of the monitored scene
+  rule_check: true          # failure + the repair rule on the rule check on the (noisy) report:
+                            # the perceived scene plus the reported agent, SPARQ's input
 
 monitor:
   backend: eager

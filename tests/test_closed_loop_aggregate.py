@@ -44,7 +44,7 @@ def _cfg(*overrides: str) -> DictConfig:
 # ---------------------------------------------------------------------------------------------
 # 1. aggregate() on hand-made records
 # ---------------------------------------------------------------------------------------------
-ARMS = ["perfect", "no_monitor", "oracle", "brake_on_report"]
+ARMS = ["perfect", "no_monitor", "rule_check", "brake_on_report"]
 E = 6
 # per arm, per episode (6 episodes); the metrics aggregate() treats specially are spelt out
 RECORDS = {
@@ -62,7 +62,7 @@ RECORDS = {
         "false_interventions": [0, 0, 0, 0, 0, 0],
         "score": [0.0, 0.0, 0.9, 0.0, 0.0, 0.8],
     },
-    "oracle": {
+    "rule_check": {
         "collision": [0, 1, 0, 1, 0, 0],
         "progress": [48.0, 40.0, 58.0, 30.0, 44.0, 54.0],
         "interventions": [2, 3, 0, 1, 2, 0],
@@ -108,7 +108,7 @@ HAND = {
                 "false_share": float("nan"), "false_interventions": 0.0, "interventions": 0.0, "score": 5 / 6},
     "no_monitor": {"collision": 4 / 6, "collision_reduction": 0.0, "progress_vs_perfect": 272 / 280,
                    "false_share": float("nan"), "false_interventions": 0.0, "interventions": 0.0, "score": 1.7 / 6},
-    "oracle": {"collision": 2 / 6, "collision_reduction": 1 - 2 / 4, "progress_vs_perfect": 274 / 280,
+    "rule_check": {"collision": 2 / 6, "collision_reduction": 1 - 2 / 4, "progress_vs_perfect": 274 / 280,
                "false_share": 2 / 8, "false_interventions": 2 / 6, "interventions": 8 / 6, "score": 3.4 / 6},
     "brake_on_report": {"collision": 4 / 6, "collision_reduction": 0.0, "progress_vs_perfect": 120 / 280,
                         "false_share": 13 / 16, "false_interventions": 13 / 6, "interventions": 16 / 6,
@@ -137,7 +137,7 @@ def test_collision_reduction_is_against_no_monitor_and_nan_without_its_collision
     # perfect collides once, no_monitor four times: the reduction of an arm colliding twice is 1/2
     # against no_monitor (it would be -1 against perfect)
     r = aggregate(per, ARMS, _mcfg())["arms"]
-    assert r["oracle"]["collision_reduction"]["value"] == pytest.approx(0.5)
+    assert r["rule_check"]["collision_reduction"]["value"] == pytest.approx(0.5)
     assert r["perfect"]["collision_reduction"]["value"] == pytest.approx(0.75)
     for ep in per:
         ep["no_monitor"]["collision"] = 0.0
@@ -206,11 +206,11 @@ def test_the_arms_of_one_episode_receive_identical_reports(monkeypatch: pytest.M
     cfg = _cfg("episodes.duration=3.0", "perception_failure.report.miss_prob=0.3")
     ctx = make_context(cfg, with_methods=False)
     scene = make_scene(straight_road(2), (0.0, 0.0, 0.0, 12.0), agents=[((35.0, 0.0, 0.0, 0.0), VEHICLE)])
-    arms = ["perfect", "no_monitor", "brake_on_report", "oracle"]
+    arms = ["perfect", "no_monitor", "brake_on_report", "rule_check"]
     ep = run_episode(lambda: replay_scene(scene, 30), EpisodeSpec(index=0, seed=5, onset_step=0, duration_steps=30),
                      ctx, arms)
     assert ep.missed_id == int(scene.agents_id[0])
-    monitored = ("brake_on_report", "oracle")
+    monitored = ("brake_on_report", "rule_check")
     assert {a for a, *_ in log} == set(monitored)  # the planner arms get no report
     by = {(a, n): (s, r) for a, n, s, r in log}
     assert len(by) == len(log)  # one report per arm and replan

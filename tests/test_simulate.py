@@ -22,7 +22,7 @@ from sparq.scenes.scenarionet import ScenarioNetSource
 from sparq.scenes.synthetic import SyntheticSource
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-ARMS = ["perfect", "no_monitor", "brake_on_report", "oracle"]
+ARMS = ["perfect", "no_monitor", "brake_on_report", "rule_check"]
 
 
 def _cfg(*overrides: str) -> DictConfig:
@@ -36,7 +36,7 @@ def _noiseless(*more: str) -> DictConfig:
                 "perception_failure.report.speed_std=0", "perception_failure.report.miss_prob=0", *more)
 
 
-def test_stopped_car_dropped_ahead_collides_without_monitor_not_with_oracle_labels() -> None:
+def test_stopped_car_dropped_ahead_collides_without_monitor_not_with_the_rule_check() -> None:
     cfg = _noiseless("episodes.duration=6.0")
     ctx = make_context(cfg, with_methods=False)
     road = straight_road(2)
@@ -47,10 +47,10 @@ def test_stopped_car_dropped_ahead_collides_without_monitor_not_with_oracle_labe
     m = episode_metrics(ep, ctx.labeller, ctx.sim.metrics)
     assert m["perfect"]["collision"] == 0.0  # perception saw the car: the planner stops or passes
     assert m["no_monitor"]["collision"] == 1.0  # drove into the car it did not see
-    assert m["oracle"]["collision"] == 0.0  # the repair rule on true labels avoids it
-    assert m["oracle"]["interventions"] >= 1 and m["oracle"]["false_interventions"] == 0
-    assert m["no_monitor"]["reports"] == 0 and m["oracle"]["reports"] == ep.arms["oracle"].replans
-    assert m["no_monitor"]["score"] == 0.0 and m["oracle"]["score"] > 0.0
+    assert m["rule_check"]["collision"] == 0.0  # the repair rule on the rule check avoids it
+    assert m["rule_check"]["interventions"] >= 1 and m["rule_check"]["false_interventions"] == 0
+    assert m["no_monitor"]["reports"] == 0 and m["rule_check"]["reports"] == ep.arms["rule_check"].replans
+    assert m["no_monitor"]["score"] == 0.0 and m["rule_check"]["score"] > 0.0
 
 
 def test_same_seed_gives_identical_metrics() -> None:

@@ -125,6 +125,25 @@ class Failure:
 NO_FAILURE_VECTOR = np.zeros(FAILURE_DIM)  # valid = 0: "no monitor report"
 
 
+def report_state(report: np.ndarray) -> np.ndarray:
+    """The agent state ``[7]`` (x, y, heading, vx, vy, length, width) a report ``[FAILURE_DIM]``
+    describes: the inverse of :meth:`Failure.network_vector` (speed along the heading)."""
+    r = np.asarray(report, dtype=np.float64).reshape(FAILURE_DIM)
+    h, v = r[F_HEADING], r[F_SPEED]
+    return np.array([r[F_X], r[F_Y], h, v * np.cos(h), v * np.sin(h), r[F_LENGTH], r[F_WIDTH]])
+
+
+def rule_check_labels(labeller: Labeller, report: np.ndarray | None) -> PlanLabels:
+    """The rule check on the report (SPEC 11): the labels of the labeller's plans on its
+    (perceived) scene plus the reported agent, taken as exact at t0 and predicted like any agent;
+    no report (None or valid = 0): the labels of the perceived scene. With exact reports and
+    predicted futures this is the dataset's label function."""
+    if report is None or float(np.asarray(report).reshape(-1)[F_VALID]) < 0.5:
+        return labeller.labels()
+    r = np.asarray(report, dtype=np.float64).reshape(FAILURE_DIM)
+    return labeller.with_agent(report_state(r), int(r[F_TYPE]))
+
+
 @dataclass(frozen=True, eq=False)
 class FailureLabels:
     """Rewards, monitored labels and candidates of ``K`` failures of one scene and plan set."""

@@ -50,7 +50,7 @@ class ArmsConfig:
     sparq: bool
     baselines: tuple[str, ...]
     brake_on_report: bool
-    oracle: bool
+    rule_check: bool
 
     def __post_init__(self) -> None:
         for b in self.baselines:
@@ -135,6 +135,6 @@ class SimulateConfig:
         names += list(a.baselines)
         if a.brake_on_report:
             names.append("brake_on_report")
-        if a.oracle:
-            names.append("oracle")
+        if a.rule_check:
+            names.append("rule_check")
         return names

@@ -11,8 +11,9 @@ step at a time (the synthetic traffic reacts to the ego). Policies:
   (:func:`sparq.monitor.repair.choose_repair`);
 - a reachability baseline (``frt3d``, ``frt4d``, ``game``): its classes, the same repair rule;
 - ``brake_on_report``: the comfortable-stop plan whenever a report arrives;
-- ``oracle``: the repair rule on the true labels of the monitored scene (the perceived scene
-  plus the reported agent), SPARQ's ideal.
+- ``rule_check``: the repair rule on the rule check on the report (the labels of the perceived
+  scene plus the reported agent, as reported: the same input SPARQ gets), the strongest simple
+  alternative.
 
 Monitor arms act only on replans that get a report; without one they drive like the planner.
 Arms whose states are equal share the planning work: the tree, labels and method outputs are
@@ -31,7 +32,7 @@ import numpy as np
 
 from sparq.evaluation.closed_loop.config import SimulateConfig
 from sparq.evaluation.closed_loop.worlds import World
-from sparq.failures import FAILURE_DIM, FailureConfig
+from sparq.failures import FAILURE_DIM, FailureConfig, rule_check_labels
 from sparq.failures.injection import anchor_weights
 from sparq.failures.injection import F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y
 from sparq.monitor.repair import choose_repair
@@ -43,7 +44,7 @@ from sparq.scene.model import (HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene, Scen
                                wrap_angle)
 
 POLICIES = {"perfect": "planner", "no_monitor": "planner", "sparq": "sparq", "brake_on_report": "brake",
-            "oracle": "oracle"}
+            "rule_check": "rule_check"}
 
 
 @dataclass
@@ -165,9 +166,8 @@ class _Planner:
             s = self.ctx.monitor.score(se, report, plans)
             probs = np.asarray(s.probs, np.float64)
             out = (np.asarray(s.classes, np.int64), probs[:, 2])
-        elif name == "oracle":
-            state = _report_state(report)
-            labels = lab.with_agent(state, int(report[F_TYPE]))
+        elif name == "rule_check":
+            labels = rule_check_labels(lab, report)
             out = (labels.cls.astype(np.int64), -labels.reward)
         else:
             _, reward, cls = self.ctx.baselines[name].classify(se, report, plans, labeller=lab)
@@ -183,11 +183,6 @@ class _Planner:
         if k not in p["methods"]:
             p["methods"][k] = p["labeller"].with_agent(missed_state, missed_type).cls
         return int(p["methods"][k][p["candidate"]])
-
-
-def _report_state(report: np.ndarray) -> np.ndarray:
-    h, v = report[F_HEADING], report[F_SPEED]
-    return np.array([report[F_X], report[F_Y], h, v * np.cos(h), v * np.sin(h), report[F_LENGTH], report[F_WIDTH]])
 
 
 def _report(state: np.ndarray, agent_type: int, rng: np.random.Generator, ctx: Context) -> np.ndarray | None:

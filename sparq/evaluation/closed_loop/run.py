@@ -176,7 +176,7 @@ def run_episodes(cfg: DictConfig, indices: list[int] | None = None) -> tuple[lis
 
 LABELS = {"perfect": "Perfect perception", "no_monitor": "Failure, no monitor", "sparq": "Failure + SPARQ",
           "frt3d": "Failure + FRT-3D", "frt4d": "Failure + FRT-4D", "game": "Failure + 2P-Game",
-          "brake_on_report": "Failure + brake on report", "oracle": "Failure + oracle labels"}
+          "brake_on_report": "Failure + brake on report", "rule_check": "Failure + rule check on the report"}
 COLUMNS = [("collision", "At-fault collisions", 100, "%"), ("collision_reduction", "Reduction vs no monitor", 100, "%"),
            ("offroad", "Off-road", 100, "%"), ("red_light", "Red light", 100, "%"),
            ("progress_vs_perfect", "Progress vs perfect", 100, "%"),
