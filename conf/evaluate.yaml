@@ -31,6 +31,7 @@ sparq:
 methods:                   # Table I rows, in this order
   sparq: true              # SPARQ through the runtime scorer
   baselines: [frt3d, frt4d, game]  # reachability baselines by name: frt3d, frt4d, game (sparq.evaluation.baselines)
+  rule_check: true         # the rule hierarchy on the perceived scene plus the reported agent (SPEC 11)
   ignore_monitor: true     # the labels of the perceived scene (no monitor)
   always_critical: true    # every plan Critical
 

@@ -58,7 +58,27 @@ def test_rule_refuses_an_invalid_candidate():
 
 
 # ---- repair evaluation ----------------------------------------------------------------------
-def test_repair_report_shares():
+class _Clock:
+    """``perf_counter`` for the plan-repair module: the k-th timing of the rule lasts
+    ``durations[k]`` seconds, a second passes between timings."""
+
+    def __init__(self, durations):
+        self.durations, self.calls, self.now = list(durations), 0, 500.0
+
+    def perf_counter(self):
+        self.now += self.durations[self.calls // 2] if self.calls % 2 else 1.0
+        self.calls += 1
+        return self.now
+
+
+def test_repair_report_shares(monkeypatch):
+    import types
+
+    from sparq.evaluation import plan_repair
+
+    # the rule runs once per sample that needs a repair (a, b, c, d): 1, 3, 2 and 10 ms
+    clock = _Clock([1e-3, 3e-3, 2e-3, 1e-2])
+    monkeypatch.setattr(plan_repair, "time", types.SimpleNamespace(perf_counter=clock.perf_counter))
     records = [
         rec("a", [C, S, C]),            # needs repair; method -> plan 1 (truly Safe)
         rec("b", [C, C, R]),            # needs repair; method -> plan 1 (truly Critical)
@@ -78,7 +98,8 @@ def test_repair_report_shares():
     assert rep["changed"] == 3
     # progress lost over the changed samples: a 0, b 0, d 50 - 30 = 20
     assert rep["progress_lost_m"]["value"] == pytest.approx(20 / 3)
-    assert rep["rule_latency_ms"]["median"] >= 0
+    # the rule's own time per sample, in ms: median of 1, 2, 3, 10 and its 90th percentile (3 + 0.7 * 7)
+    assert rep["rule_latency_ms"] == {"median": pytest.approx(2.5), "p90": pytest.approx(7.9)}
 
 
 def test_perfect_method_repairs_to_safe_whenever_a_safe_plan_exists():

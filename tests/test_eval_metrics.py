@@ -26,7 +26,7 @@ def test_hard_metrics_equal_sklearn(seed):
     p = (0.5, 0.2, 0.3) if seed % 3 else (0.7, 0.0, 0.3)  # a class absent from the truth
     y, pred = _random_labels(rng, n, p)
     m = scores_from_confusion(confusion(y, pred))
-    kw = dict(labels=LABELS, zero_division=0)
+    kw = dict(labels=sorted(set(y.tolist())), zero_division=0)  # macro over the classes present in the truth
     assert m["f1_macro"] == pytest.approx(f1_score(y, pred, average="macro", **kw))
     assert m["precision_macro"] == pytest.approx(precision_score(y, pred, average="macro", **kw))
     assert m["recall_macro"] == pytest.approx(recall_score(y, pred, average="macro", **kw))
@@ -125,3 +125,21 @@ def test_ratio_estimate():
     assert e.value == pytest.approx(4 / 6)
     assert 0 <= e.low <= e.value <= e.high <= 1
     assert np.isnan(ratio_estimate(np.zeros(2), np.zeros(2), np.array([0, 1])).value)
+
+
+def test_macro_metrics_average_the_classes_present_and_intervals_contain_the_point():
+    """A rare class (Risky in ~0.5 % of the plans, as among candidate plans) keeps every interval
+    around its point estimate; an absent class is not averaged in as a 0."""
+    rng = np.random.default_rng(7)
+    S, per = 300, 20
+    scene = np.repeat(np.arange(S), per)
+    y = rng.choice(3, size=S * per, p=(0.6, 0.005, 0.395))
+    pred = np.where(rng.random(len(y)) < 0.2, rng.integers(0, 3, len(y)), y)
+    r = classification_report(y, pred, scene, rng.random(len(y)) + (y == 2), replicates=300, auroc_replicates=50)
+    for k, e in r.items():
+        if np.isfinite(e.value):
+            assert e.low <= e.value <= e.high, (k, e)
+    no_risky = y != 1
+    m = scores_from_confusion(confusion(y[no_risky], pred[no_risky]))
+    assert m["f1_macro"] == pytest.approx((m["f1_safe"] + m["f1_critical"]) / 2)
+    assert m["recall_macro"] == pytest.approx(m["balanced_accuracy"])

@@ -89,7 +89,8 @@ def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys,
               "reliability.png"):
         assert (tmp_path / f).is_file(), f
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert list(saved["methods"]) == ["SPARQ", "Ignore monitor", "Always Critical"]
+    assert list(saved["methods"]) == ["SPARQ", "Rule check on the report", "Ignore monitor", "Always Critical"]
+    assert saved["methods"]["Rule check on the report"]["runtime"]["hz"] > 0
     assert saved["populations"]["all_plans"]["scenes"] == 6
     assert saved["populations"]["candidates"]["plans"] == 18  # 6 scenes x 3 failures
     sparq = saved["methods"]["SPARQ"]
@@ -106,7 +107,7 @@ def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys,
     c = saved["conformal"]
     assert c["calibration_scenes"] == 20 and 0.0 <= c["tau"] <= 1.0
     rows = list(csv.DictReader((tmp_path / "table1.csv").open()))
-    assert {r["method"] for r in rows} == {"SPARQ", "Ignore monitor", "Always Critical"}
+    assert {r["method"] for r in rows} == {"SPARQ", "Rule check on the report", "Ignore monitor", "Always Critical"}
     assert any(r["population"] == "runtime" and r["method"] == "SPARQ" for r in rows)
     md = (tmp_path / "table1.md").read_text()
     assert "Table I, candidate plans" in md and "General safety filter" in md and "Plan repair" in md
@@ -114,15 +115,45 @@ def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys,
 
 
 def test_evaluate_scores_every_reachability_baseline_like_sparq(toy, ckpt, tmp_path, tmp_path_factory):
+    """Each baseline's Table I rows are computed from that baseline's own verdicts: its classes
+    and its Critical score (the negated reward) on the perceived scene and report of every test
+    sample, recomputed here outside the evaluation and scored with scikit-learn against the true
+    classes of the monitored scene."""
+    from sklearn.metrics import confusion_matrix, f1_score, recall_score, roc_auc_score
+
+    from sparq.evaluation.baselines import DISPLAY_NAMES, BaselineConfig, make_baselines
+    from sparq.evaluation.samples import samples_of
+
     cache = tmp_path_factory.mktemp("baseline_tables")
     over = [f"ckpt={ckpt}", f"data.dir={toy}", *FAST, "methods.baselines=[frt3d,frt4d,game]", "figures.enabled=false",
             f"baseline.cache_dir={cache}", *SMALL_BASELINES]
-    m = evaluate(_compose("evaluate", over, tmp_path))
-    assert list(m["methods"]) == ["SPARQ", "FRT (3D)", "FRT (4D)", "2P-Game", "Ignore monitor", "Always Critical"]
-    for name in ("FRT (3D)", "FRT (4D)", "2P-Game"):
-        res = m["methods"][name]
-        assert 0.0 <= res["all_plans"]["f1_macro"]["value"] <= 1.0 and res["runtime"]["hz"] > 0
-        assert sum(map(sum, res["all_plans"]["confusion"])) == m["populations"]["all_plans"]["plans"]
+    cfg = _compose("evaluate", over, tmp_path)
+    m = evaluate(cfg)
+    assert list(m["methods"])[:4] == ["SPARQ", "FRT (3D)", "FRT (4D)", "2P-Game"]
+    samples = [s for g in read_groups(toy, "test") for s in samples_of(g)]
+    assert len(samples) == m["populations"]["candidates"]["plans"] == 18
+    truth = {"all_plans": np.concatenate([s.cls[s.plans.mask] for s in samples]),
+             "candidates": np.array([s.cls[s.candidate] for s in samples])}
+    assert 0 < (truth["all_plans"] == 2).sum() < len(truth["all_plans"])  # the all-plans AUROC is defined
+    baselines = make_baselines(BaselineConfig.from_conf(cfg.baseline), names=("frt3d", "frt4d", "game"))
+    for key, baseline in baselines.items():
+        res = m["methods"][DISPLAY_NAMES[key]]
+        verdicts = [baseline.classify(s.perceived_scene, s.report, s.plans) for s in samples]  # (rob, reward, cls)
+        pred = {"all_plans": np.concatenate([v[2][s.plans.mask] for v, s in zip(verdicts, samples)]),
+                "candidates": np.array([v[2][s.candidate] for v, s in zip(verdicts, samples)])}
+        neg = [-np.asarray(v[1], np.float64) for v in verdicts]  # (kept in float64: float32 would tie close rewards)
+        score = {"all_plans": np.concatenate([g[s.plans.mask] for g, s in zip(neg, samples)]),
+                 "candidates": np.array([g[s.candidate] for g, s in zip(neg, samples)])}
+        for pop, y in truth.items():
+            got, p, crit = res[pop], pred[pop], y == 2
+            where = f"{DISPLAY_NAMES[key]}, {pop}"
+            np.testing.assert_array_equal(got["confusion"], confusion_matrix(y, p, labels=[0, 1, 2]), err_msg=where)
+            assert got["f1_macro"]["value"] == pytest.approx(
+                f1_score(y, p, labels=sorted(set(y.tolist())), average="macro", zero_division=0)), where
+            assert got["recall_critical"]["value"] == pytest.approx(recall_score(crit, p == 2, zero_division=0)), where
+            if 0 < crit.sum() < len(crit):
+                assert got["auroc_critical"]["value"] == pytest.approx(roc_auc_score(crit, score[pop])), where
+        assert res["runtime"]["hz"] > 0
 
 
 def test_checkpoint_scorer_matches_the_lightning_module(toy, ckpt):
@@ -176,10 +207,11 @@ def test_command_line(toy, ckpt, tmp_path):
     assert (tmp_path / "table1.md").is_file()
 
 
-def _generate(args: list[str], timeout: int = 1800) -> None:
+def _generate(args: list[str], run_dir: Path, timeout: int = 1800) -> None:
+    """generate.py in a subprocess; its Hydra run folder under ``run_dir`` (never the checkout)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "generate.py", "dataset.progress=false", *args], cwd=REPO, env=env,
-                       capture_output=True, text=True, timeout=timeout)
+    r = subprocess.run([sys.executable, "generate.py", "dataset.progress=false", f"hydra.run.dir={run_dir}", *args],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
 
 
@@ -189,7 +221,8 @@ def test_conformal_threshold_reaches_critical_recall_on_200_test_scenes(ckpt, tm
     validation scenes gives test Critical recall >= 1 - alpha on 300 exchangeable test scenes."""
     data = tmp_path / "data"
     _generate(["dataset.name=conformal", "dataset.set_name=conformal", "dataset.seed=5", "dataset.num_scenes=500",
-               "dataset.failures_per_scene=2", "dataset.splits={train: 0.0, val: 0.4, test: 0.6}", f"out_dir={data}"])
+               "dataset.failures_per_scene=2", "dataset.splits={train: 0.0, val: 0.4, test: 0.6}", f"out_dir={data}"],
+              tmp_path / "generate")
     cfg = _compose("evaluate", [f"ckpt={ckpt}", f"data.dir={data}", "methods.ignore_monitor=false",
                                 "methods.always_critical=false", "figures.enabled=false", *FAST], tmp_path / "run")
     m = evaluate(cfg)
@@ -204,7 +237,7 @@ def test_real_logs_every_log_in_the_test_split(scenarionet_dir, ckpt, tmp_path):
     data = tmp_path / "real"
     _generate(["generator=scenarionet", f"generator.paths=[{scenarionet_dir}]", "dataset.num_scenes=null",
                "dataset.name=real", "dataset.set_name=real", "dataset.failures_per_scene=1",
-               "dataset.splits={train: 0.0, val: 0.0, test: 1.0}", f"out_dir={data}"])
+               "dataset.splits={train: 0.0, val: 0.0, test: 1.0}", f"out_dir={data}"], tmp_path / "generate")
     manifest = json.loads((data / "manifest.json").read_text())
     assert manifest["splits"]["train"]["groups"] == 0 and manifest["splits"]["test"]["groups"] > 100
     cfg = _compose("evaluate", [f"ckpt={ckpt}", f"data.dir={data}", "data.calibration_split=null",

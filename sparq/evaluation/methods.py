@@ -10,6 +10,9 @@ runtime means anything: the evaluation times ``classify`` of timed methods, feat
   and ``classes [N]`` (the runtime monitor's interface).
 - :class:`BaselineMethod`: anything with ``classify(perceived_scene, report, plans)`` returning
   ``(robustness [N, 7], reward [N], classes [N])`` (the reachability baselines' interface).
+- :class:`RuleCheck`: the rule hierarchy on the perceived scene plus the reported agent (the
+  report taken as exact at t0, predicted like any agent): what a user could write in an
+  afternoon, and the label function itself when reports are exact and futures predicted.
 - :class:`IgnoreMonitor`: the planner's own view, the labels of the perceived scene (what
   happens without a monitor).
 - :class:`AlwaysCritical`: flags every plan (the trivially safe, useless reference).
@@ -23,6 +26,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from sparq.evaluation.samples import EvalSample
+from sparq.failures import rule_check_labels
+from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.reward import CRITICAL, RewardConfig, classify
 
 
@@ -83,6 +88,25 @@ class BaselineMethod:
         _, reward, classes = self.baseline.classify(sample.perceived_scene, sample.report, sample.plans)
         out = MethodOutput(classes=_as_numpy(classes).astype(np.int64),
                            critical_score=-_as_numpy(reward).astype(np.float64))
+        return _check_output(self.name, out, len(sample.plans.mask))
+
+
+class RuleCheck:
+    """The rule check on the report (SPEC 11): ``Labeller(perceived scene, plans)`` plus the
+    reported agent (:func:`sparq.failures.rule_check_labels`), with the dataset's labeller
+    config. Timed whole (the labeller on the perceived scene included; the planner has that part
+    already, so a planner-side deployment pays only the reported agent's column)."""
+
+    name = "Rule check on the report"
+    timed = True
+
+    def __init__(self, labeller_config: LabellerConfig):
+        self.labeller_config = labeller_config
+
+    def classify(self, sample: EvalSample) -> MethodOutput:
+        labels = rule_check_labels(Labeller(sample.perceived_scene, sample.plans, self.labeller_config), sample.report)
+        out = MethodOutput(classes=np.asarray(labels.cls, np.int64),
+                           critical_score=-np.asarray(labels.reward, np.float64))
         return _check_output(self.name, out, len(sample.plans.mask))
 
 

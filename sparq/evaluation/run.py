@@ -23,12 +23,12 @@ from sparq.config import ConfigError, require, require_int
 from sparq.evaluation import figures
 from sparq.evaluation.conformal import MODES, calibrate, reliability
 from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput,
-                                     SparqMethod)
+                                     RuleCheck, SparqMethod)
 from sparq.models.intervals import classification_report, confusion, estimates_to_dict, ratio_estimate
 from sparq.evaluation.plan_repair import choose_repair, repair_report
 from sparq.evaluation.safety_filter import safety_filter_report
-from sparq.evaluation.samples import (EvalSample, SampleRecord, dataset_reward_config, read_groups,
-                                      read_manifest, samples_of)
+from sparq.evaluation.samples import (EvalSample, SampleRecord, dataset_labeller_config, dataset_reward_config,
+                                      read_groups, read_manifest, samples_of)
 from sparq.evaluation.tables import table1_text, write_tables
 from sparq.planning.reward import CRITICAL, SAFE, RewardConfig, classify
 
@@ -128,6 +128,8 @@ def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> 
         for name, baseline in make_baselines(BaselineConfig.from_conf(cfg.baseline) if "baseline" in cfg else None,
                                                 names=tuple(names)).items():
             out.append(BaselineMethod(baseline.prepare(), DISPLAY_NAMES[name]))
+    if m.get("rule_check"):
+        out.append(RuleCheck(dataset_labeller_config(cfg.data.dir)))
     if m.ignore_monitor:
         out.append(IgnoreMonitor(reward_config))
     if m.always_critical:
@@ -139,15 +141,16 @@ def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> 
 class Collection:
     """Records of every sample and every method's output and timing on it."""
 
-    def __init__(self, methods: Sequence[Method]):
+    def __init__(self, methods: Sequence[Method], reward_config: RewardConfig | None = None):
         self.methods = list(methods)
+        self.reward_config = reward_config  # the dataset's: gives each record its perceived class
         self.records: list[SampleRecord] = []
         self.rewards: list[np.ndarray] = []
         self.outputs: dict[str, list[MethodOutput]] = {m.name: [] for m in methods}
         self.seconds: dict[str, list[float]] = {m.name: [] for m in methods}
 
     def add(self, sample: EvalSample) -> dict[str, MethodOutput]:
-        self.records.append(SampleRecord.of(sample))
+        self.records.append(SampleRecord.of(sample, self.reward_config))
         self.rewards.append(np.asarray(sample.reward, np.float32))
         got = {}
         for m in self.methods:
@@ -155,7 +158,7 @@ class Collection:
             o = m.classify(sample)
             dt = time.perf_counter() - t0
             o = MethodOutput(classes=o.classes.astype(np.int8),
-                             critical_score=None if o.critical_score is None else o.critical_score.astype(np.float32),
+                             critical_score=None if o.critical_score is None else o.critical_score.astype(np.float64),
                              probs=None if o.probs is None else o.probs.astype(np.float32))
             self.outputs[m.name].append(o)
             self.seconds[m.name].append(dt)
@@ -168,14 +171,21 @@ def _cluster_of(r: SampleRecord, cluster: str) -> str:
 
 
 def populations(records: Sequence[SampleRecord], cluster: str) -> dict[str, dict[str, np.ndarray]]:
-    """Index arrays of the two populations over the concatenated plans of ``records``:
-    ``all_plans`` (every valid plan) and ``candidates`` (each sample's candidate)."""
+    """Index arrays of the populations over the concatenated plans of ``records``: ``all_plans``
+    (every valid plan), ``changed_plans`` (the valid plans whose true class differs from their
+    class on the perceived scene: the monitor's actual job; only when every record knows its
+    perceived class) and ``candidates`` (each sample's candidate)."""
     offs = np.cumsum([0] + [len(r.mask) for r in records])
     valid = np.concatenate([r.mask for r in records]) if records else np.zeros(0, bool)
-    clusters = np.concatenate([np.full(len(r.mask), _cluster_of(r, cluster), dtype=object) for r in records])
+    clusters = np.concatenate([np.full(len(r.mask), _cluster_of(r, cluster), dtype=object) for r in records]) \
+        if records else np.zeros(0, object)
     cand = np.array([offs[i] + r.candidate for i, r in enumerate(records)], np.int64)
-    return {"all_plans": {"index": np.flatnonzero(valid), "cluster": clusters},
-            "candidates": {"index": cand, "cluster": clusters}}
+    out = {"all_plans": {"index": np.flatnonzero(valid), "cluster": clusters}}
+    if records and all(r.cls_perceived is not None for r in records):
+        changed = np.concatenate([r.cls != r.cls_perceived for r in records]) & valid
+        out["changed_plans"] = {"index": np.flatnonzero(changed), "cluster": clusters}
+    out["candidates"] = {"index": cand, "cluster": clusters}
+    return out
 
 
 def _concat(arrays: Iterable[np.ndarray | None]) -> np.ndarray | None:
@@ -270,7 +280,7 @@ def conformal_metrics(col: Collection, calib: Collection, name: str, cfg: DictCo
 def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: int | None,
              max_failures: int | None, keep: Any = None, desc: str = "", key: str = "data.split") -> Collection:
     """Every method's output on ``split``; ``key``: the setting that named the split (for errors)."""
-    col = Collection(methods)
+    col = Collection(methods, dataset_reward_config(data_dir))
     n_groups = read_manifest(data_dir)["splits"][split]["groups"]
     total = n_groups if max_scenes is None else min(n_groups, int(max_scenes))
     log.info("%s: reading %d scenes of split %r from %s (%d methods)", desc or "evaluation", total, split, data_dir,

@@ -18,8 +18,9 @@ import numpy as np
 from sparq.dataset.manifest import MANIFEST, iter_shard
 from sparq.dataset.schema import SceneGroup
 from sparq.dataset.shards import ShardError
+from sparq.planning.labeller import LabellerConfig
 from sparq.planning.plans import Plans
-from sparq.planning.reward import RewardConfig
+from sparq.planning.reward import RewardConfig, classify
 from sparq.scene.model import Scene
 
 
@@ -101,6 +102,16 @@ def dataset_reward_config(data_dir: str | Path) -> RewardConfig:
     return RewardConfig.from_conf(rules)
 
 
+def dataset_labeller_config(data_dir: str | Path) -> LabellerConfig:
+    """The rules, reward and predictor the dataset was labelled with (from its manifest; a
+    manifest without a predictor config gets the shipped one)."""
+    cfg = read_manifest(data_dir).get("config") or {}
+    planner = cfg.get("planner") or {}
+    if planner.get("rules") is None:
+        raise ValueError(f"{Path(data_dir) / MANIFEST}: no planner.rules config recorded")
+    return LabellerConfig.from_conf(planner["rules"], planner.get("predictor"))
+
+
 def path_length(plans: Plans) -> np.ndarray:
     """``[N]`` distance (m) each plan drives over its horizon: its progress."""
     xy = np.asarray(plans.traj[..., :2], np.float64)
@@ -121,9 +132,13 @@ class SampleRecord:
     cls: np.ndarray               # [N] true class (monitored scene)
     reward_perceived: np.ndarray  # [N] the planner's ranking (perceived scene)
     progress: np.ndarray          # [N] path length (m)
+    cls_perceived: np.ndarray | None = None  # [N] class on the perceived scene (None: not known)
 
     @classmethod
-    def of(cls, s: EvalSample) -> SampleRecord:
+    def of(cls, s: EvalSample, reward_config: RewardConfig | None = None) -> SampleRecord:
+        """The record of ``s``; with ``reward_config`` (the dataset's) also the perceived class."""
+        rp = s.reward_perceived.astype(np.float64)
+        perceived = None if reward_config is None else classify(rp, reward_config).astype(np.int8)
         return cls(key=s.key, scene_key=s.scene_key, log_id=s.log_id, branch=s.branch, candidate=s.candidate,
                    mask=np.asarray(s.plans.mask, bool), cls=s.cls.astype(np.int8),
-                   reward_perceived=s.reward_perceived.astype(np.float64), progress=path_length(s.plans))
+                   reward_perceived=rp, progress=path_length(s.plans), cls_perceived=perceived)

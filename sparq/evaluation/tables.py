@@ -20,7 +20,8 @@ TABLE1_COLUMNS = (
     ("recall_macro", "Recall macro"), ("recall_critical", "Recall Critical"),
     ("auroc_critical", "AUROC Critical"),
 )
-POPULATIONS = (("all_plans", "all plans"), ("candidates", "candidate plans"))
+POPULATIONS = (("all_plans", "all plans"), ("changed_plans", "changed plans (true class != perceived class)"),
+               ("candidates", "candidate plans"))
 
 
 def _fmt(e: Mapping[str, float] | None, interval: bool = True) -> str:
@@ -39,6 +40,8 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
     """Table I per population: one row per method, value [95 % interval over scenes]."""
     lines = []
     for pop, title in POPULATIONS:
+        if pop not in metrics["populations"]:
+            continue
         info = metrics["populations"][pop]
         lines.append(f"**Table I, {title}** ({info['plans']} plans of {info['samples']} samples in "
                      f"{info['scenes']} scenes; 95 % intervals over {metrics['cluster']}s)\n")
@@ -55,6 +58,8 @@ def table1_text(metrics: Mapping[str, Any]) -> str:
     """A compact console version (point estimates, macro (Critical) as in the paper)."""
     out = []
     for pop, title in POPULATIONS:
+        if pop not in metrics["populations"]:
+            continue
         out.append(f"Table I, {title}: macro (Critical)")
         out.append(f"{'method':<18}{'F1':>16}{'bal. acc':>10}{'acc':>8}{'precision':>16}{'recall':>16}"
                    f"{'AUROC':>8}{'Hz':>8}")
@@ -79,6 +84,8 @@ def table1_csv(metrics: Mapping[str, Any]) -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["population", "method", "metric", "value", "low", "high"])
     for pop, _ in POPULATIONS:
+        if pop not in metrics["populations"]:
+            continue
         for name, m in metrics["methods"].items():
             for k, _ in TABLE1_COLUMNS:
                 e = m[pop].get(k)
@@ -125,6 +132,8 @@ def experiments_markdown(metrics: Mapping[str, Any]) -> str:
                   f"{c['calibration_scenes']} scenes of the {c['calibration_split']} split): tau = {c['tau']:.4g}\n",
                   *same, "| population | Critical recall | Critical precision | flagged share |", "|---|---|---|---|"]
         for pop, title in POPULATIONS:
+            if pop not in c["test"]:
+                continue
             t = c["test"][pop]
             lines.append(f"| {title} | {_fmt(t['recall_critical'])} | {_fmt(t['precision_critical'])} | "
                          f"{_fmt(t['flagged'])} |")

@@ -6,10 +6,15 @@ Every metric is a function of a 3 x 3 confusion matrix (rows: true class, column
 oracle):
 
 - ``precision_c = tp / (tp + fp)``, ``recall_c = tp / (tp + fn)``, ``f1_c = 2 tp / (2 tp + fp + fn)``,
-  0 where the denominator is 0 (``zero_division=0``); the macro versions average the three
-  classes (``labels=[0, 1, 2]``, ``average="macro"``).
+  0 where the denominator is 0 (``zero_division=0``); the macro versions average the classes
+  *present in the truth of the population* (``labels=`` those classes, ``average="macro"``): a
+  class that does not occur (no Risky candidate plan, say) is not averaged in as a 0. The
+  population's class set is fixed for its bootstrap replicates too; a replicate that draws no
+  plan of one of them has no macro value and is left out of the interval (otherwise a rare
+  class's absence from a replicate would pull its macro value far from the point estimate).
 - ``balanced_accuracy``: the mean recall over the classes that occur in the truth (what the paper
-  calls "accuracy"; ``sklearn.metrics.balanced_accuracy_score``); ``accuracy``: plain accuracy.
+  calls "accuracy"; ``sklearn.metrics.balanced_accuracy_score``), the macro recall above;
+  ``accuracy``: plain accuracy.
 - ``auroc_critical``: the area under the ROC curve of a Critical score (higher = more critical)
   against "truly Critical", ties counted one half (``roc_auc_score``).
 
@@ -49,21 +54,29 @@ def confusion(y_true: np.ndarray, y_pred: np.ndarray, weights: np.ndarray | None
     return flat.reshape(NUM_CLASSES, NUM_CLASSES).astype(np.float64)
 
 
-def scores_from_confusion(cm: np.ndarray) -> dict[str, np.ndarray]:
+def scores_from_confusion(cm: np.ndarray, classes: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Every hard-label metric of confusion matrices ``[..., 3, 3]`` (arrays of shape ``[...]``),
-    plus per-class ``precision_{c}``, ``recall_{c}``, ``f1_{c}``."""
+    plus per-class ``precision_{c}``, ``recall_{c}``, ``f1_{c}``. The macro averages run over
+    ``classes`` (a ``[3]`` bool mask; default: the classes present in each matrix's truth); a
+    matrix in which one of ``classes`` has no true plan gets NaN macro values."""
     cm = np.asarray(cm, np.float64)
     tp = np.diagonal(cm, axis1=-2, axis2=-1)
     support, predicted = cm.sum(-1), cm.sum(-2)
     fp, fn = predicted - tp, support - tp
     precision, recall, f1 = _div(tp, predicted), _div(tp, support), _div(2 * tp, 2 * tp + fp + fn)
     present = support > 0
-    n_present = present.sum(-1)
+    over = present if classes is None else np.broadcast_to(np.asarray(classes, bool), present.shape)
+    n_over = over.sum(-1)
+    undefined = (over & ~present).any(-1) | (n_over == 0)
+
+    def macro(x: np.ndarray) -> np.ndarray:
+        return np.where(undefined, np.nan, _div((x * over).sum(-1), n_over))
+
     out = {
-        "f1_macro": f1.mean(-1),
-        "precision_macro": precision.mean(-1),
-        "recall_macro": recall.mean(-1),
-        "balanced_accuracy": _div((recall * present).sum(-1), n_present),
+        "f1_macro": macro(f1),
+        "precision_macro": macro(precision),
+        "recall_macro": macro(recall),
+        "balanced_accuracy": macro(recall),
         "accuracy": _div(tp.sum(-1), cm.sum((-2, -1))),
     }
     for i, c in enumerate(CLASS_NAMES):
@@ -149,8 +162,10 @@ def confusion_report(per_cluster: np.ndarray, *, replicates: int = 1000, confide
     row-major: true class, then predicted) with intervals over the S clusters."""
     per_cluster = np.asarray(per_cluster, np.float64).reshape(-1, NUM_CLASSES**2)
     counts = bootstrap_counts(len(per_cluster), replicates, seed)
-    point = scores_from_confusion(per_cluster.sum(0).reshape(NUM_CLASSES, NUM_CLASSES))
-    reps = scores_from_confusion((counts @ per_cluster).reshape(-1, NUM_CLASSES, NUM_CLASSES))
+    total = per_cluster.sum(0).reshape(NUM_CLASSES, NUM_CLASSES)
+    classes = total.sum(-1) > 0  # the population's classes, the same for every replicate
+    point = scores_from_confusion(total, classes)
+    reps = scores_from_confusion((counts @ per_cluster).reshape(-1, NUM_CLASSES, NUM_CLASSES), classes)
     return {k: Estimate(float(point[k]), *_interval(reps[k], confidence)) for k in point}
 
 
