@@ -20,7 +20,7 @@ import lightning as L
 from datamodules.shards import monitor_inputs
 from sparq.dataset.manifest import MANIFEST
 from sparq.models.features import FeatureConfig
-from sparq.monitor.bundle import export_bundle, read_checkpoint
+from sparq.monitor.bundle import check_export_target, export_bundle, read_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,11 @@ class ExportMonitorBundle(L.Callback):
         self.cfg = {"parity_split": parity_split, "parity_samples": parity_samples,
                     "parity_tolerance": parity_tolerance, "scene_dt": scene_dt, "opset": opset}
         self.exported: Path | None = None
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Refuse a bundle folder that export would not write into now, not after the training."""
+        if self.enabled and trainer.is_global_zero:
+            check_export_target(self.out_dir)
 
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not self.enabled or not trainer.is_global_zero:

@@ -286,3 +286,18 @@ def test_fault_injection_leaves_no_silent_case(bundles, tmp_path):
     bad = [r for r in rows if not r[2]]
     assert not bad, "\n".join(f"{c}: {o}" for c, o, _ in bad)
     assert len(rows) == len(FI.CASES) >= 30
+
+
+def test_the_export_callback_refuses_its_folder_before_training(tmp_path):
+    """train.py with callbacks.export_bundle.enabled into a folder of other files: refused when
+    fitting starts, not after the training (and the folder is left as it was)."""
+    from types import SimpleNamespace
+
+    from callbacks.export import ExportMonitorBundle
+
+    (tmp_path / "mine.txt").write_text("keep")
+    cb = ExportMonitorBundle(str(tmp_path), enabled=True)
+    with pytest.raises(BundleError, match="is not empty and is not a monitor bundle"):
+        cb.on_fit_start(SimpleNamespace(is_global_zero=True), None)
+    assert (tmp_path / "mine.txt").read_text() == "keep"
+    ExportMonitorBundle(str(tmp_path), enabled=False).on_fit_start(SimpleNamespace(is_global_zero=True), None)

@@ -351,7 +351,8 @@ def read_bundle_info(bundle: str | Path, verify: bool = True) -> dict[str, Any]:
         raise BundleError(f"{path}: not valid JSON ({e})") from e
     if info.get("format") != BUNDLE_FORMAT or info.get("format_version") != BUNDLE_VERSION:
         raise BundleError(f"{path}: format {info.get('format')!r} version {info.get('format_version')!r}, "
-                          f"expected {BUNDLE_FORMAT!r} version {BUNDLE_VERSION}")
+                          f"expected {BUNDLE_FORMAT!r} version {BUNDLE_VERSION}; export the checkpoint again "
+                          "(python export.py ckpt_path=... out_dir=...)")
     missing = [k for k in ("hparams", "features", "scene", "files", "digest") if k not in info]
     if missing:
         raise BundleError(f"{path}: missing keys {missing}")
