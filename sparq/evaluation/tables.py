@@ -57,11 +57,12 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
 def table1_text(metrics: Mapping[str, Any]) -> str:
     """A compact console version (point estimates, macro (Critical) as in the paper)."""
     out = []
+    w = max([18, *(len(name) + 2 for name in metrics["methods"])])
     for pop, title in POPULATIONS:
         if pop not in metrics["populations"]:
             continue
         out.append(f"Table I, {title}: macro (Critical)")
-        out.append(f"{'method':<18}{'F1':>16}{'bal. acc':>10}{'acc':>8}{'precision':>16}{'recall':>16}"
+        out.append(f"{'method':<{w}}{'F1':>16}{'bal. acc':>10}{'acc':>8}{'precision':>16}{'recall':>16}"
                    f"{'AUROC':>8}{'Hz':>8}")
         for name, m in metrics["methods"].items():
             r = m[pop]
@@ -71,7 +72,7 @@ def table1_text(metrics: Mapping[str, Any]) -> str:
 
             au = r.get("auroc_critical")
             au_s = "-" if au is None or math.isnan(au["value"]) else f"{au['value']:.3f}"
-            out.append(f"{name:<18}{pair('f1_macro', 'f1_critical'):>16}{r['balanced_accuracy']['value']:>10.3f}"
+            out.append(f"{name:<{w}}{pair('f1_macro', 'f1_critical'):>16}{r['balanced_accuracy']['value']:>10.3f}"
                        f"{r['accuracy']['value']:>8.3f}{pair('precision_macro', 'precision_critical'):>16}"
                        f"{pair('recall_macro', 'recall_critical'):>16}{au_s:>8}{_hz(m.get('runtime')):>8}")
         out.append("")
