@@ -218,6 +218,23 @@ def read_value(tp: Any, v: Any, key: str, bounds: Bounds = Bounds()) -> Any:
     raise TypeError(f"{key}: read_config cannot read type {tp!r}")
 
 
+def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested mapping as ``{"a.b.c": value}`` (what two recorded configs are compared by)."""
+    if isinstance(d, Mapping):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def describe_differences(old: Mapping[str, Any], new: Mapping[str, Any], shown: int = 6) -> str:
+    """``"key: old -> new, ..."`` for the keys of two flat configs that differ ("" when none)."""
+    diff = sorted(k for k in old.keys() | new.keys() if old.get(k, "<absent>") != new.get(k, "<absent>"))
+    text = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff[:shown])
+    return text + (f" (and {len(diff) - shown} more)" if len(diff) > shown else "")
+
+
 def code_version() -> str:
     """The git commit of the code (``unknown`` outside a checkout)."""
     try:

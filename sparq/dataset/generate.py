@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from sparq.config import ConfigError, require, require_int
+from sparq.config import ConfigError, describe_differences, flatten, require, require_int
 from sparq.dataset.provenance import without_job_keys
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import ShardError, atomic_write_text, shard_complete, verify_shard, write_shard
@@ -352,15 +352,6 @@ def out_dir_lock(out_dir: Path) -> _locked:
     return _locked(Path(out_dir) / "jobs" / ".lock")
 
 
-def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(d, dict):
-        out = {}
-        for k, v in d.items():
-            out.update(_flat(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: d}
-
-
 def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
     """Record the dataset's config in ``out_dir/jobs/config.yaml``, or check that the dataset
     already there was generated with the same one (``out_dir`` and the job keys aside): resuming
@@ -374,15 +365,13 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
         except Exception as e:  # unreadable: refuse rather than guess what the shards hold
             raise ConfigError(f"{path}: cannot read the recorded dataset config ({e}); fix or delete it, "
                               "or use a new out_dir") from e
-        old = _flat(recorded)
-        new = _flat(OmegaConf.to_container(current, resolve=True))
+        old = flatten(recorded)
+        new = flatten(OmegaConf.to_container(current, resolve=True))
         old.pop("out_dir", None)
         new.pop("out_dir", None)
-        diff = sorted(k for k in old.keys() | new.keys() if old.get(k, "<absent>") != new.get(k, "<absent>"))
+        diff = describe_differences(old, new)
         if diff:
-            shown = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff[:6])
-            more = f" (and {len(diff) - 6} more)" if len(diff) > 6 else ""
-            raise ConfigError(f"{path}: the dataset in {out_dir} was generated with another config ({shown}{more}); "
+            raise ConfigError(f"{path}: the dataset in {out_dir} was generated with another config ({diff}); "
                               "use a new out_dir, or delete that one to regenerate it")
         return
     path.parent.mkdir(parents=True, exist_ok=True)

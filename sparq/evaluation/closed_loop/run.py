@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from sparq.config import ConfigError, require
+from sparq.config import ConfigError, describe_differences, flatten, require
 from sparq.dataset.shards import atomic_write_text
 from sparq.evaluation.closed_loop.config import SimulateConfig
 from sparq.evaluation.closed_loop.episode import Context, Episode, EpisodeSpec, run_episode
@@ -210,19 +210,10 @@ OUTPUTS = ("closed_loop.md", "closed_loop.csv", "closed_loop.json", "episodes.js
 RUN_KEYS = ("out_dir", "resume", "paths.output_dir", "workers", "monitor.threads")
 
 
-def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(d, dict):
-        out: dict[str, Any] = {}
-        for k, v in d.items():
-            out.update(_flat(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: d}
-
-
 def _comparable(resolved: dict[str, Any]) -> dict[str, Any]:
     """The flat config without :data:`RUN_KEYS`, paths inside its ``out_dir`` made relative to it
     (``figures.out``), so the same folder spelt another way compares equal."""
-    flat = _flat(resolved)
+    flat = flatten(resolved)
     root = os.path.normpath(str(flat.get("out_dir", "")))
     out = {}
     for k, v in flat.items():
@@ -273,11 +264,9 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig, resume: bool) -> None:
                 raise ConfigError(f"{record}: cannot read the recorded config ({e}); fix or delete it, "
                                   "or use a new out_dir", key="resume") from e
             old, new = _comparable(recorded), _comparable(current)
-            diff = sorted(k for k in old.keys() | new.keys() if old.get(k, "<absent>") != new.get(k, "<absent>"))
+            diff = describe_differences(old, new)
             if diff:
-                shown = ", ".join(f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in diff[:6])
-                more = f" (and {len(diff) - 6} more)" if len(diff) > 6 else ""
-                raise ConfigError(f"{record}: the run in {out_dir} was made with another config ({shown}{more}); "
+                raise ConfigError(f"{record}: the run in {out_dir} was made with another config ({diff}); "
                                   "use a new out_dir, or the same config to redo it", key="resume")
         atomic_write_text(record, OmegaConf.to_yaml(OmegaConf.create(current)))
 
