@@ -15,11 +15,15 @@ out_dir: ${paths.output_dir}
 data:
   dir: ${paths.data_dir}/quickstart   # a dataset written by generate.py (has manifest.json)
   split: test                         # the split every method is scored on
-  calibration_split: val              # the conformal threshold is calibrated here (null: skip); must differ
-                                      # from split: a threshold measured on its own calibration scenes has no
-                                      # coverage guarantee
+  calibration_split: calib            # the conformal threshold is calibrated here (null: skip): scenes used
+                                      # neither for training nor for choosing the checkpoint (generate.py
+                                      # dataset.splits.calib); must differ from split and from selection_split:
+                                      # the guarantee needs calibration scenes exchangeable with the test scenes
+  selection_split: val                # the split of this dataset that chose the checkpoint (train.py keeps the
+                                      # best epoch on val); null when the checkpoint was trained on another dataset
   allow_calibration_on_evaluated_split: false  # true: calibrate on split anyway (logged, and stated in
                                       # metrics.json and table1.md); for debugging only
+  allow_calibration_on_selection_split: false  # true: calibrate on selection_split anyway (the same way stated)
   max_scenes: null                    # only the first N >= 1 scene groups of the split (null: all)
   max_calibration_scenes: null        # the same for the calibration split
   failures_per_scene: null            # only the first K >= 1 failures of each scene (null: all)
@@ -49,6 +53,8 @@ metrics:
 conformal:
   alpha: 0.05              # target: Critical plans missed in at most alpha of the scenes
   mode: all_critical       # all_critical (every Critical plan of a scene) or scene_recall (mean per-scene miss rate)
+  draws: 1                 # > 1: also split the calibration scenes into this many disjoint draws, calibrate on
+                           # each and report the test coverage's mean, spread and range over the draws
 
 calibration:
   bins: 10                 # reliability-diagram bins of P(Critical)

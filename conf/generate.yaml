@@ -18,7 +18,8 @@ dataset:
   set_name: main
   sets: null                # a list of {name, num_scenes, failures_per_scene} replaces the two keys above
   scenes_per_shard: 20
-  splits: {train: 0.9, val: 0.05, test: 0.05}
+  splits: {train: 0.9, val: 0.05, calib: 0.0, test: 0.05}   # calib: scenes for the conformal threshold only
+                            # (never trained on, never used to choose a checkpoint; evaluate.py calibrates there)
   job: 0                    # this job's number ...
   num_jobs: 1               # ... out of this many (shards are dealt round robin)
   progress: true

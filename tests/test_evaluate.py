@@ -59,7 +59,7 @@ def _with_rules(data_dir: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory) -> Path:
-    d = write_dataset(tmp_path_factory.mktemp("evaltoy"), {"train": 4, "val": 20, "test": 6},
+    d = write_dataset(tmp_path_factory.mktemp("evaltoy"), {"train": 4, "val": 20, "calib": 20, "test": 6},
                       groups_per_shard=4, failures=3, num_plans=24)
     return _with_rules(d)
 
@@ -218,10 +218,11 @@ def _generate(args: list[str], run_dir: Path, timeout: int = 1800) -> None:
 @pytest.mark.slow
 def test_conformal_threshold_reaches_critical_recall_on_200_test_scenes(ckpt, tmp_path):
     """The guarantee is distribution-free: whatever the model, the threshold calibrated on 200
-    validation scenes gives test Critical recall >= 1 - alpha on 300 exchangeable test scenes."""
+    calib scenes gives test Critical recall >= 1 - alpha on 300 exchangeable test scenes."""
     data = tmp_path / "data"
     _generate(["dataset.name=conformal", "dataset.set_name=conformal", "dataset.seed=5", "dataset.num_scenes=500",
-               "dataset.failures_per_scene=2", "dataset.splits={train: 0.0, val: 0.4, test: 0.6}", f"out_dir={data}"],
+               "dataset.failures_per_scene=2", "dataset.splits={train: 0.0, val: 0.0, calib: 0.4, test: 0.6}",
+               f"out_dir={data}"],
               tmp_path / "generate")
     cfg = _compose("evaluate", [f"ckpt={ckpt}", f"data.dir={data}", "methods.ignore_monitor=false",
                                 "methods.always_critical=false", "figures.enabled=false", *FAST], tmp_path / "run")

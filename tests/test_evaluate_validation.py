@@ -120,3 +120,60 @@ def test_the_override_is_stated_in_metrics_and_tables(toy, tmp_path, capsys, cap
     assert said in md and consequence in md
     printed = capsys.readouterr().out.lower()
     assert said in printed and consequence in printed
+
+
+def test_the_default_calibration_split_is_calib_and_a_dataset_without_one_is_refused(toy, tmp_path):
+    """The toy dataset has no calib split: the default calibration is refused with the ways out."""
+    cfg = _compose([f"data.dir={toy}", *CHEAP, *WITH_STUB], tmp_path / "out")
+    assert cfg.data.calibration_split == "calib"
+    with pytest.raises(ConfigError, match=r"data.calibration_split: 'calib' is not a split of .*train, val, test"):
+        evaluate(cfg, scorer=StubScorer())
+    assert not (tmp_path / "out").exists()
+
+
+def test_calibrating_on_the_split_that_chose_the_checkpoint_is_refused_unless_told(toy, tmp_path, capsys):
+    cfg = _compose([f"data.dir={toy}", *CHEAP, *WITH_STUB, "data.calibration_split=val"], tmp_path / "a")
+    with pytest.raises(ConfigError, match=r"'val' is the split that chose the checkpoint \(data.selection_split\)"):
+        evaluate(cfg, scorer=StubScorer())
+    # trained on another dataset: its val is clean
+    cfg = _compose([f"data.dir={toy}", *CHEAP, *WITH_STUB, "data.calibration_split=val", "data.selection_split=null"],
+                   tmp_path / "b")
+    assert evaluate(cfg, scorer=StubScorer())["conformal"]["calibrated_on_selection_split"] is False
+    cfg = _compose([f"data.dir={toy}", *CHEAP, *WITH_STUB, "data.calibration_split=val",
+                    "data.allow_calibration_on_selection_split=true"], tmp_path / "c")
+    m = evaluate(cfg, scorer=StubScorer())
+    assert m["conformal"]["calibrated_on_selection_split"] is True
+    assert "split that chose the checkpoint 'val' (override)" in (tmp_path / "c" / "table1.md").read_text()
+    assert "calibrated on the split that chose the checkpoint 'val'" in capsys.readouterr().out
+
+
+def test_an_empty_calib_split_is_refused_with_the_ways_out(tmp_path):
+    d = write_dataset(tmp_path / "ds", {"train": 2, "val": 2, "calib": 0, "test": 2}, groups_per_shard=2,
+                      failures=1, num_plans=8)
+    m = json.loads((d / "manifest.json").read_text())
+    m["config"] = {"planner": {"rules": OmegaConf.to_container(load_conf("planner/rules"))}}
+    m["splits"]["calib"] = {"groups": 0, "samples": 0}
+    (d / "manifest.json").write_text(json.dumps(m))
+    cfg = _compose([f"data.dir={d}", *CHEAP, *WITH_STUB], tmp_path / "out")
+    with pytest.raises(ConfigError, match=r"split 'calib' of .* holds no scene: generate the dataset with a calib split"):
+        evaluate(cfg, scorer=StubScorer())
+
+
+def test_calibration_draws_report_the_spread_of_the_coverage(tmp_path):
+    """conformal.draws splits the calib scenes into disjoint draws, each with its own threshold;
+    every draw's coverage is a share of the test scenes, the summary their mean and range."""
+    from sparq.evaluation.run import calibration_draws
+
+    rng = np.random.default_rng(0)
+    def scenes(n):
+        p = [rng.random(10) for _ in range(n)]
+        return p, [pp > 0.3 for pp in p]
+    cal_p, cal_c = scenes(200)
+    te_p, te_c = scenes(100)
+    d = calibration_draws(cal_p, cal_c, te_p, te_c, 10, 0.05, "all_critical", 0)
+    assert d["count"] == 10 and [r["scenes"] for r in d["per_draw"]] == [20] * 10
+    v = [r["scenes_all_caught"] for r in d["per_draw"]]
+    assert all(0.0 <= x <= 1.0 for x in v) and d["scenes_all_caught"]["min"] == min(v)
+    assert d["scenes_all_caught"]["mean"] == pytest.approx(np.mean(v))
+    with pytest.raises(ConfigError, match="conformal.draws: 300 draws need as many calibration scenes"):
+        calibration_draws(cal_p, cal_c, te_p, te_c, 300, 0.05, "all_critical", 0)

@@ -422,3 +422,54 @@ def test_dataset_report_command_recounts_the_shards(small_dataset, tmp_path):
             assert im.size[0] >= size[0] and im.size[1] >= size[1], (name, im.size)
             assert len(set(im.convert("L").getdata())) > 20  # something was drawn
     assert f"json: {tmp_path / 'report.json'}" in r.stdout
+
+
+def test_a_calib_split_is_carved_out_without_moving_the_other_splits(tmp_path):
+    """``dataset.splits.calib`` (scenes used neither for training nor for choosing the
+    checkpoint): disjoint from the others; left out or 0, the splits are those of a config
+    without it; a dataset with one lists it in its manifest."""
+    from sparq.dataset.generate import SetSpec, split_scenes
+
+    base = make_cfg(tmp_path, "dataset.num_scenes=200")
+    s = SetSpec(name="main", num_scenes=200, failures_per_scene=1)
+    plain = split_scenes(base.dataset, s)
+    old = make_cfg(tmp_path, "dataset.num_scenes=200").dataset  # a config from before the calib split
+    from omegaconf import open_dict
+    with open_dict(old):
+        del old.splits["calib"]
+    zero = split_scenes(old, s)
+    assert all(np.array_equal(plain[k], zero[k]) for k in plain) and len(plain["calib"]) == 0
+    cal = split_scenes(make_cfg(tmp_path, "dataset.num_scenes=200",
+                                "dataset.splits={train: 0.6, val: 0.1, calib: 0.2, test: 0.1}").dataset, s)
+    assert {k: len(v) for k, v in cal.items()} == {"train": 120, "val": 20, "calib": 40, "test": 20}
+    every = np.concatenate(list(cal.values()))
+    assert len(np.unique(every)) == 200
+    out = tmp_path / "ds"
+    generate(make_cfg(out, "dataset.num_scenes=10", "dataset.failures_per_scene=1", "dataset.scenes_per_shard=2",
+                      "dataset.splits={train: 0.4, val: 0.2, calib: 0.2, test: 0.2}"))
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["splits"]["calib"]["groups"] == 2 and len(_groups_of(out, "calib")) == 2
+
+
+def _groups_of(out: Path, split: str) -> list:
+    return [g for p in shard_paths(out, split) for g in iter_shard(p)]
+
+
+def test_a_dataset_recorded_before_the_calib_split_still_resumes(tmp_path):
+    """A recorded config without ``dataset.splits.calib`` (datasets made before it existed) is
+    the same dataset as one with ``calib: 0``; any other calib fraction is refused."""
+    from omegaconf import OmegaConf, open_dict
+
+    from sparq.dataset.generate import claim_out_dir
+    from sparq.dataset.provenance import without_job_keys
+
+    cfg = make_cfg(tmp_path, "dataset.num_scenes=10")
+    old = without_job_keys(cfg)
+    with open_dict(old):
+        del old.dataset.splits["calib"]
+    (tmp_path / "jobs").mkdir()
+    (tmp_path / "jobs" / "config.yaml").write_text(OmegaConf.to_yaml(old))
+    claim_out_dir(tmp_path, cfg)  # the same dataset
+    with pytest.raises(ConfigError, match=r"dataset\.splits\.calib: 0\.0 -> 0\.2"):
+        claim_out_dir(tmp_path, make_cfg(tmp_path, "dataset.num_scenes=10", "dataset.splits.train=0.7",
+                                         "dataset.splits.calib=0.2"))

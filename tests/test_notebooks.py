@@ -31,7 +31,7 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     import test_evaluate as te
 
     if path.stem.startswith("02") or path.stem.startswith("03"):
-        toy = te._with_rules(te.write_dataset(tmp_path / "toy", {"train": 4, "val": 20, "test": 4}, groups_per_shard=4,
+        toy = te._with_rules(te.write_dataset(tmp_path / "toy", {"train": 4, "val": 20, "calib": 20, "test": 4}, groups_per_shard=4,
                                               failures=2, num_plans=16))
         from sparq.models.train import train
 

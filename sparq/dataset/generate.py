@@ -26,6 +26,7 @@ from sparq.dataset.provenance import without_job_keys
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import ShardError, atomic_write_text, shard_complete, verify_shard, write_shard
 from sparq.dataset.stats import GroupStats
+from sparq.dataset.manifest import SPLITS
 from sparq.failures import FAILURE_DIM, FailureConfig, failure_labels, sample_failures
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
@@ -33,8 +34,6 @@ from sparq.planning.rules import NUM_RULES
 from sparq.planning.tree import TreeConfig, build_tree
 from sparq.scene.model import Scene
 from sparq.scenes import FiniteSceneSource, SceneSource
-
-SPLITS = ("train", "val", "test")
 
 log = logging.getLogger(__name__)
 
@@ -106,10 +105,12 @@ def _set_id(name: str) -> int:
 def split_scenes(ds: DictConfig, s: SetSpec, groups: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Scene indices of each split, in exact proportions of ``dataset.splits``. Splits are by
     scene (no scene is in two splits); with ``groups`` (a group id per scene, e.g. the log a
-    real scene was cut from) whole groups are assigned, so overlapping scenes never leak."""
+    real scene was cut from) whole groups are assigned, so overlapping scenes never leak.
+    ``calib`` may be left out (0): the other splits are then exactly those of a config without
+    it (a permutation cut in the order train, val, calib, test)."""
     fr = {}
     for k in SPLITS:
-        v = ds.splits.get(k)
+        v = ds.splits.get(k, 0.0 if k == "calib" else None)
         require(isinstance(v, (int, float)) and not isinstance(v, bool), f"dataset.splits.{k}", f"must be a number, got {v!r}")
         fr[k] = float(v)
     require(all(v >= 0 for v in fr.values()) and abs(sum(fr.values()) - 1.0) < 1e-6, "dataset.splits",
@@ -117,9 +118,12 @@ def split_scenes(ds: DictConfig, s: SetSpec, groups: np.ndarray | None = None) -
     ids = np.arange(s.num_scenes) if groups is None else np.unique(groups[:s.num_scenes])
     perm = ids[np.random.default_rng([int(ds.seed), _set_id(s.name), 7]).permutation(len(ids))]
     n_val = int(round(fr["val"] * len(ids)))
+    n_calib = int(round(fr["calib"] * len(ids)))
     n_test = int(round(fr["test"] * len(ids)))
-    n_train = len(ids) - n_val - n_test
-    parts = {"train": perm[:n_train], "val": perm[n_train:n_train + n_val], "test": perm[n_train + n_val:]}
+    n_train = len(ids) - n_val - n_calib - n_test
+    require(n_train >= 0, "dataset.splits", f"{fr} rounds to more than the {len(ids)} scenes")
+    a, b = n_train + n_val, n_train + n_val + n_calib
+    parts = {"train": perm[:n_train], "val": perm[n_train:a], "calib": perm[a:b], "test": perm[b:]}
     empty = [k for k in SPLITS if fr[k] > 0 and len(parts[k]) == 0]
     if empty:
         unit = "scenes" if groups is None else "logs (split groups)"
@@ -369,6 +373,7 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
         new = flatten(OmegaConf.to_container(current, resolve=True))
         old.pop("out_dir", None)
         new.pop("out_dir", None)
+        old.setdefault("dataset.splits.calib", 0.0)  # recorded before the calib split existed: none
         diff = describe_differences(old, new)
         if diff:
             raise ConfigError(f"{path}: the dataset in {out_dir} was generated with another config ({diff}); "

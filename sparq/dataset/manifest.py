@@ -26,7 +26,9 @@ from sparq.planning.reward import CLASS_TITLES
 
 MANIFEST = "manifest.json"
 PLAN = "plan.json"  # under jobs/: every shard the dataset's config plans (written by generate)
-SPLITS = ("train", "val", "test")
+#: the splits of a dataset: ``calib`` holds scenes used neither for training nor for choosing the
+#: checkpoint (the conformal threshold is calibrated there); a dataset may leave it empty
+SPLITS = ("train", "val", "calib", "test")
 ENTRY_KEYS = ("path", "split", "num_groups", "num_samples", "bytes", "sha256")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 

@@ -38,6 +38,7 @@ CLUSTERS = ("scene", "log")
 
 SCORERS = ("checkpoint", "monitor")
 OVERRIDE_KEY = "data.allow_calibration_on_evaluated_split"
+SELECTION_OVERRIDE_KEY = "data.allow_calibration_on_selection_split"
 
 
 def _whole(cfg: DictConfig, key: str, minimum: int, null_means: str | None = None) -> int | None:
@@ -59,11 +60,13 @@ def _open_unit(cfg: DictConfig, key: str) -> float:
     return float(value)
 
 
-def validate_config(cfg: DictConfig) -> bool:
+def validate_config(cfg: DictConfig) -> dict[str, bool]:
     """Refuse every bad evaluation setting before a model or a scene is loaded, each with a
     :class:`ConfigError` naming the key, the value and the allowed range; the splits must be
-    splits of the dataset's manifest. Returns whether the conformal threshold is calibrated on the
-    evaluated split (refused unless ``data.allow_calibration_on_evaluated_split``; logged)."""
+    splits of the dataset's manifest, and the calibration split must hold scenes. Calibrating the
+    conformal threshold on the evaluated split or on the split that chose the checkpoint
+    (``data.selection_split``) is refused unless its override is set; returns
+    ``{"on_evaluated_split": ..., "on_selection_split": ...}`` (what was overridden, logged)."""
     require(cfg.metrics.cluster in CLUSTERS, "metrics.cluster", f"must be one of {CLUSTERS}, got {cfg.metrics.cluster!r}")
     _whole(cfg, "data.max_scenes", 1, "every scene group")
     _whole(cfg, "data.max_calibration_scenes", 1, "every scene group")
@@ -77,26 +80,45 @@ def validate_config(cfg: DictConfig) -> bool:
     _open_unit(cfg, "conformal.alpha")
     require(cfg.conformal.mode in MODES, "conformal.mode", f"must be one of {MODES}, got {cfg.conformal.mode!r}")
     _whole(cfg, "calibration.bins", 1)
+    _whole(cfg, "conformal.draws", 1)
     allow = cfg.data.allow_calibration_on_evaluated_split
     require(isinstance(allow, bool), OVERRIDE_KEY, f"must be true or false, got {allow!r}")
+    allow_sel = cfg.data.get("allow_calibration_on_selection_split", False)
+    require(isinstance(allow_sel, bool), SELECTION_OVERRIDE_KEY, f"must be true or false, got {allow_sel!r}")
     splits = read_manifest(str(cfg.data.dir)).get("splits") or {}
-    split, calib = cfg.data.split, cfg.data.calibration_split
+    split, calib, selection = cfg.data.split, cfg.data.calibration_split, cfg.data.get("selection_split")
     for key, value in (("data.split", split), ("data.calibration_split", calib)):
         if value is None and key == "data.calibration_split":
             continue  # null: no conformal calibration
         require(isinstance(value, str) and value in splits, key,
                 f"{value!r} is not a split of {cfg.data.dir} (its manifest lists: {', '.join(splits) or 'none'})"
                 + ("; null skips the conformal calibration" if key == "data.calibration_split" else ""))
+    notes = {"on_evaluated_split": False, "on_selection_split": False}
     # the threshold is calibrated only when SPARQ is evaluated (its P(Critical) is what is thresholded)
-    same = bool(cfg.methods.sparq) and calib is not None and calib == split
-    if same:
+    if not cfg.methods.sparq or calib is None:
+        return notes
+    require(int((splits.get(calib) or {}).get("groups") or 0) > 0, "data.calibration_split",
+            f"split {calib!r} of {cfg.data.dir} holds no scene: generate the dataset with a calib split "
+            "(dataset.splits.calib > 0: scenes used neither for training nor for choosing the checkpoint), skip "
+            f"the threshold with data.calibration_split=null, or calibrate on val with {SELECTION_OVERRIDE_KEY}=true")
+    if calib == split:
         require(allow, "data.calibration_split",
                 f"{calib!r} is the evaluated split (data.split): a threshold calibrated on the scenes it is measured "
-                "on has no coverage guarantee; calibrate on another split (e.g. val), skip it with null, or set "
+                "on has no coverage guarantee; calibrate on another split (calib), skip it with null, or set "
                 f"{OVERRIDE_KEY}=true to do it anyway")
         log.warning("the conformal threshold is calibrated on the evaluated split %r (override %s=true): the "
                     "coverage guarantee does not hold", calib, OVERRIDE_KEY)
-    return same
+        notes["on_evaluated_split"] = True
+    if calib == selection:
+        require(allow_sel, "data.calibration_split",
+                f"{calib!r} is the split that chose the checkpoint (data.selection_split): its scenes are not "
+                "exchangeable with the test scenes, which the guarantee assumes; calibrate on a calib split, skip it "
+                f"with null, set data.selection_split=null if the checkpoint was trained on another dataset, or set "
+                f"{SELECTION_OVERRIDE_KEY}=true to do it anyway")
+        log.warning("the conformal threshold is calibrated on the split that chose the checkpoint %r (override "
+                    "%s=true): the coverage guarantee does not strictly hold", calib, SELECTION_OVERRIDE_KEY)
+        notes["on_selection_split"] = True
+    return notes
 
 
 def load_sparq_scorer(ckpt: str | Path, scorer: str = "checkpoint", threads: int | None = None) -> Any:
@@ -247,9 +269,10 @@ def _per_scene(records: Sequence[SampleRecord], outs: Sequence[MethodOutput]) ->
 
 
 def conformal_metrics(col: Collection, calib: Collection, name: str, cfg: DictConfig,
-                      on_evaluated_split: bool = False) -> dict[str, Any]:
+                      on_evaluated_split: bool = False, on_selection_split: bool = False) -> dict[str, Any]:
     """Calibrate the P(Critical) threshold on ``calib`` and measure it on ``col``;
-    ``on_evaluated_split`` records that both are the same split (no coverage guarantee then)."""
+    ``on_evaluated_split`` / ``on_selection_split`` record an override (the calibration split is
+    the evaluated one, or the one that chose the checkpoint: no strict guarantee then)."""
     c = cfg.conformal
     cal_p, cal_c, _ = _per_scene(calib.records, calib.outputs[name])
     th = calibrate(cal_p, cal_c, float(c.alpha), str(c.mode))
@@ -272,9 +295,34 @@ def conformal_metrics(col: Collection, calib: Collection, name: str, cfg: DictCo
     test["scenes_with_critical"] = int(has.sum())
     test["scenes_all_caught"] = ratio_estimate(caught[has].astype(float), np.ones(int(has.sum())),
                                                np.array(keys, dtype=object)[has], **kw).as_dict()
+    draws = int(c.get("draws", 1))
+    if draws > 1:
+        test["draws"] = calibration_draws(cal_p, cal_c, te_p, te_c, draws, float(c.alpha), str(c.mode), int(mc.seed))
     return {"alpha": th.alpha, "mode": th.mode, "tau": th.tau, "calibration_split": str(cfg.data.calibration_split),
-            "calibrated_on_evaluated_split": bool(on_evaluated_split), "calibration_scenes": th.calibration_scenes,
+            "calibrated_on_evaluated_split": bool(on_evaluated_split),
+            "calibrated_on_selection_split": bool(on_selection_split), "calibration_scenes": th.calibration_scenes,
             "calibration_scenes_with_critical": th.calibration_scenes_with_critical, "test": test}
+
+
+def calibration_draws(cal_p: list, cal_c: list, te_p: list, te_c: list, draws: int, alpha: float, mode: str,
+                      seed: int) -> dict[str, Any]:
+    """The calibration scenes split at random into ``draws`` disjoint draws; each calibrates its
+    own threshold, measured on the same test scenes: the share of test scenes (with a Critical
+    plan) whose every Critical plan is flagged, per draw and its mean, spread and range. The
+    spread is that of the guarantee over calibration sets, which one calibration cannot show."""
+    require(len(cal_p) >= draws, "conformal.draws", f"{draws} draws need as many calibration scenes, got {len(cal_p)}")
+    order = np.random.default_rng([seed, 17]).permutation(len(cal_p))
+    has = [bool(cc.any()) for cc in te_c]
+    rows = []
+    for part in np.array_split(order, draws):
+        th = calibrate([cal_p[i] for i in part], [cal_c[i] for i in part], alpha, mode)
+        caught = [bool(np.all(pp[cc] >= th.tau)) for pp, cc, h in zip(te_p, te_c, has) if h]
+        rows.append({"scenes": int(len(part)), "tau": float(th.tau),
+                     "scenes_all_caught": float(np.mean(caught)) if caught else float("nan")})
+    v = np.array([r["scenes_all_caught"] for r in rows])
+    return {"count": draws, "per_draw": rows,
+            "scenes_all_caught": {"mean": float(np.nanmean(v)), "std": float(np.nanstd(v, ddof=1)),
+                                  "min": float(np.nanmin(v)), "max": float(np.nanmax(v))}}
 
 
 def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: int | None,
@@ -360,7 +408,7 @@ def _figures(col: Collection, ex: _Examples, metrics: dict, scorer: Any, reward_
 
 def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
     """Run every experiment (module docstring); returns the metrics written to ``metrics.json``."""
-    calibrate_on_evaluated = validate_config(cfg)
+    overrides = validate_config(cfg)
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(cfg.runtime.threads))
@@ -393,7 +441,8 @@ def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
             calib = _collect(data_dir, str(cfg.data.calibration_split), [methods[0]], cfg.data.max_calibration_scenes,
                              cfg.data.failures_per_scene, desc=f"{cfg.data.calibration_split} (calibration)",
                              key="data.calibration_split")
-            metrics["conformal"] = conformal_metrics(col, calib, sparq_name, cfg, calibrate_on_evaluated)
+            metrics["conformal"] = conformal_metrics(col, calib, sparq_name, cfg, overrides["on_evaluated_split"],
+                                                     overrides["on_selection_split"])
     if cfg.figures.enabled:
         metrics["figures"] = _figures(col, ex, metrics, scorer, reward_config, cfg, out_dir)
     metrics["files"] = {k: str(v) for k, v in write_tables(metrics, out_dir).items()}
@@ -401,5 +450,8 @@ def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
     if (metrics.get("conformal") or {}).get("calibrated_on_evaluated_split"):
         print(f"Conformal threshold calibrated on the evaluated split {cfg.data.split!r} (override "
               f"{OVERRIDE_KEY}=true): the coverage guarantee does not hold")
+    if (metrics.get("conformal") or {}).get("calibrated_on_selection_split"):
+        print(f"Conformal threshold calibrated on the split that chose the checkpoint {cfg.data.selection_split!r} "
+              f"(override {SELECTION_OVERRIDE_KEY}=true): the coverage guarantee does not strictly hold")
     print(f"wrote {', '.join(metrics['files'].values())}")
     return metrics

@@ -129,6 +129,8 @@ def experiments_markdown(metrics: Mapping[str, Any]) -> str:
         # the override data.allow_calibration_on_evaluated_split: said in words next to the threshold
         same = ([f"**Calibrated on the evaluated split {c['calibration_split']!r} (override): the coverage guarantee "
                  "does not hold.**\n"] if c.get("calibrated_on_evaluated_split") else [])
+        same += ([f"**Calibrated on the split that chose the checkpoint {c['calibration_split']!r} (override): the "
+                  "coverage guarantee does not strictly hold.**\n"] if c.get("calibrated_on_selection_split") else [])
         lines += ["", f"**Conformal Critical threshold** (alpha = {c['alpha']}, mode {c['mode']}, calibrated on "
                   f"{c['calibration_scenes']} scenes of the {c['calibration_split']} split): tau = {c['tau']:.4g}\n",
                   *same, "| population | Critical recall | Critical precision | flagged share |", "|---|---|---|---|"]
@@ -140,6 +142,13 @@ def experiments_markdown(metrics: Mapping[str, Any]) -> str:
                          f"{_fmt(t['flagged'])} |")
         lines.append(f"\nTest scenes with every Critical plan flagged: {_fmt(c['test']['scenes_all_caught'])} "
                      f"({c['test']['scenes_with_critical']} scenes with a Critical plan)")
+        d = c["test"].get("draws")
+        if d:
+            a = d["scenes_all_caught"]
+            sizes = sorted({r["scenes"] for r in d["per_draw"]})
+            lines.append(f"\nOver {d['count']} disjoint calibration draws of {'-'.join(map(str, sizes))} scenes each: "
+                         f"{a['mean']:.3f} +- {a['std']:.3f} (range {a['min']:.3f} to {a['max']:.3f}), "
+                         f"target >= {1 - c['alpha']:.2f}")
     return "\n".join(lines) + "\n"
 
 
