@@ -67,7 +67,7 @@ class PlotValidationScenes(L.Callback):
 
         from sparq.viz import plot_scene, save_figure
 
-        feats = [build_features(g.perceived_scene(k), g.labels["failure"][k], g.plans, pl_module.feature_config)
+        feats = [build_features(g.perceived_scene(k), g.labels["report"][k], g.plans, pl_module.feature_config)
                  for g, k in self._samples]
         batch = {k: v.to(pl_module.device) for k, v in collate(feats).items()}
         was_training = pl_module.training

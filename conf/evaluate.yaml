@@ -36,6 +36,10 @@ methods:                   # Table I rows, in this order
   sparq: true              # SPARQ through the runtime scorer
   baselines: [frt3d, frt4d, game]  # reachability baselines by name: frt3d, frt4d, game (sparq.evaluation.baselines)
   rule_check: true         # the rule hierarchy on the perceived scene plus the reported agent (SPEC 11)
+  monte_carlo:             # the rule check on K agents drawn from the dataset's report model given the report
+    draws: [4, 16]         # one row per K ([]: none); benchmarks/bench_rule_check.py times K = 1, 4, 16, 64
+    quantile: null         # null: a plan's class is the worst over the draws; q in [0, 1]: that quantile
+    seed: 0                # draws seeded per sample key: a rerun gives the same classes
   ignore_monitor: true     # the labels of the perceived scene (no monitor)
   always_critical: true    # every plan Critical
 

@@ -10,6 +10,13 @@ defaults:
 
 out_dir: data/synthetic   # relative paths are relative to where you start the command
 
+labels:                     # what the labels see (SPEC 7.2); the planner's own view is always predicted
+  futures: predicted        # predicted: every agent's future from the predictors (the paper's Evaluate);
+                            # actual: what the agents really did (the synthetic world rolled on with the
+                            # ego on the true scene's candidate; real logs: the logged tracks)
+  visible_lateral: 2.0      # m; actual, synthetic: an ego farther than this beside an IDM body's path is
+                            # not its leader (as the closed loop's episodes.visible_lateral)
+
 dataset:
   name: synthetic
   seed: 0

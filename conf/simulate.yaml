@@ -38,11 +38,8 @@ perception_failure:         # the missed agent: when, how long, and what the mon
   duration: [1.0, 5.0]      # s it stays missed, drawn uniformly per episode
   matters_only: true        # draw (anchor weights) only among agents whose absence makes the planner's
                             # candidate truly not Safe (none such: among all); false: among all
-  report:                   # the perception monitor's report of the missed agent, each replan
-    position_std: 0.5       # m, isotropic Gaussian error of the reported position
-    heading_std: 0.1        # rad
-    speed_std: 0.5          # m/s
-    miss_prob: 0.1          # probability that a replan gets no report at all
+                            # what the monitor reports: failure.report (failure/report=exact|noisy|position,
+                            # the report models of the datasets; false reports are not simulated)
 
 arms:                       # run in this order; perfect and no_monitor are needed by the metrics
   perfect: true             # perfect perception (the reference for progress and false interventions)

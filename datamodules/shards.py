@@ -78,7 +78,7 @@ class ExpandGroups:
             lab = group.labels
             for k in range(group.num_failures if self.max_failures is None
                            else min(group.num_failures, self.max_failures)):
-                x = build_features(group.perceived_scene(k), lab["failure"][k], group.plans, self.features, cache)
+                x = build_features(group.perceived_scene(k), lab["report"][k], group.plans, self.features, cache)
                 cand = int(lab["candidate"][k])
                 cls, reward = lab["cls"][k].astype(np.int64), lab["reward"][k].astype(np.float32)
                 if self.plans_per_sample is not None:
@@ -323,6 +323,6 @@ def monitor_inputs(data_dir: str | Path, features: FeatureConfig, split: str = "
     groups = [g for e in entries for g in iter_shard(e["path"], record=e)]  # each shard checked against its entry
     order = [(g, k) for k in range(max((g.num_failures for g in groups), default=0)) for g in groups if k < g.num_failures]
     for g, k in order[:limit]:
-        x = build_features(g.perceived_scene(k), g.labels["failure"][k], g.plans, features)
+        x = build_features(g.perceived_scene(k), g.labels["report"][k], g.plans, features)
         batch = collate([x], trim=True)
         yield tuple(batch[n].numpy() for n in NET_INPUTS), batch["plans_mask"].numpy()

@@ -35,15 +35,40 @@ def load_conf(name: str, **overrides: Any) -> DictConfig:
 
     References to the shared configs (``${time.horizon}``) are replaced by their shipped values,
     as Hydra's composition would; other interpolations are left as they are."""
-    path = CONF_DIR / f"{name}.yaml"
-    if not path.is_file():
-        raise FileNotFoundError(f"no config {name!r}: {path} does not exist")
-    cfg = OmegaConf.load(path)
-    cfg.pop("defaults", None)
-    cfg = OmegaConf.create(_with_shared_values(OmegaConf.to_container(cfg, resolve=False)))
+    cfg = OmegaConf.create(_with_shared_values(OmegaConf.to_container(_compose_group_config(name), resolve=False)))
     for key, value in overrides.items():
         OmegaConf.update(cfg, key, value, merge=False)
     return cfg
+
+
+def _compose_group_config(name: str) -> DictConfig:
+    """``conf/<name>.yaml`` with its own defaults list applied as Hydra would for a config of a
+    group: ``- other`` (a config of the same group) and ``- sub: option`` (the config group
+    ``<group>/sub`` at key ``sub``), merged in list order around ``_self_``."""
+    path = CONF_DIR / f"{name}.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"no config {name!r}: {path} does not exist")
+    own = OmegaConf.load(path)
+    defaults = own.pop("defaults", None) or []
+    group = name.rpartition("/")[0]
+    if not group:  # a primary config: its defaults are composed by Hydra (the entry points), not here
+        return own
+    parts, self_seen = [], False
+    for entry in defaults:
+        if entry == "_self_":
+            parts.append(own)
+            self_seen = True
+        elif isinstance(entry, str):
+            parts.append(_compose_group_config(f"{group}/{entry}" if group else entry))
+        else:
+            (sub, option), = dict(entry).items()
+            if "@" in str(sub):  # a package override: only Hydra composes those
+                continue
+            parts.append(OmegaConf.create({sub: _compose_group_config(f"{group}/{sub}/{option}" if group else
+                                                                      f"{sub}/{option}")}))
+    if not self_seen:
+        parts.append(own)
+    return OmegaConf.merge(*parts) if parts else own
 
 
 def _with_shared_values(node: Any) -> Any:

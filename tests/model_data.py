@@ -17,7 +17,7 @@ import numpy as np
 
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import write_shard
-from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY
+from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, as_report
 from sparq.planning.plans import Plans
 from sparq.scene.model import VEHICLE
 from sparq.scenes.handmade import make_scene, straight_road
@@ -72,7 +72,7 @@ def make_group(rng: np.random.Generator, index: int, failures: int, num_plans: i
     scene = make_scene(m, (0.0, 0.0, 0.0, speed), agents=agents, red_lanes=red)
     plans = fan_of_plans(speed, num_plans, num_valid=num_plans - int(rng.integers(0, 4)))
     K = failures
-    lab = {k: [] for k in ("branch", "failure", "failure_agent", "monitor_xy", "robustness", "reward",
+    lab = {k: [] for k in ("branch", "failure", "report", "failure_agent", "monitor_xy", "robustness", "reward",
                            "cls", "reward_perceived", "candidate")}
     for _ in range(K):
         if scene.num_agents == 0:
@@ -89,6 +89,7 @@ def make_group(rng: np.random.Generator, index: int, failures: int, num_plans: i
         valid = np.flatnonzero(plans.mask)
         lab["branch"].append(branch)
         lab["failure"].append(failure)
+        lab["report"].append(as_report(failure).astype(np.float32))  # exact reports
         lab["failure_agent"].append(j)
         lab["monitor_xy"].append(failure[:2])
         lab["robustness"].append(np.zeros((num_plans, 7), np.float32))
@@ -97,7 +98,8 @@ def make_group(rng: np.random.Generator, index: int, failures: int, num_plans: i
         lab["reward_perceived"].append(reward)
         lab["candidate"].append(int(rng.choice(valid)))
     labels = {k: np.asarray(v) for k, v in lab.items()}
-    meta = {"scene_index": index, "set": "toy", "source": "handmade", "split": split}
+    meta = {"scene_index": index, "set": "toy", "source": "handmade", "split": split,
+            "report_model": {"model": "exact"}}
     return encode_group(f"toy-{index:06d}", scene, plans, labels, meta)
 
 

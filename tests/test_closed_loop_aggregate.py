@@ -203,7 +203,7 @@ def test_the_arms_of_one_episode_receive_identical_reports(monkeypatch: pytest.M
 
     monkeypatch.setattr(episode_mod, "_report", logged)
     # noisy reports that sometimes do not come (the default noise; more misses than the default)
-    cfg = _cfg("episodes.duration=3.0", "perception_failure.report.miss_prob=0.3")
+    cfg = _cfg("episodes.duration=3.0", "failure.report.miss_prob=0.3")
     ctx = make_context(cfg, with_methods=False)
     scene = make_scene(straight_road(2), (0.0, 0.0, 0.0, 12.0), agents=[((35.0, 0.0, 0.0, 0.0), VEHICLE)])
     arms = ["perfect", "no_monitor", "brake_on_report", "rule_check"]
@@ -283,7 +283,7 @@ def test_a_collision_with_a_moving_body_is_flagged_at_the_step_the_boxes_first_o
     """An oncoming car in the ego's lane, missed the whole episode: no_monitor drives into it.
     Its track is known (constant velocity), the ego's is that of its plans; they first overlap at
     step K (shallowly: one step earlier, or with either body one step behind, they do not)."""
-    cfg = _cfg("episodes.duration=3.0", "perception_failure.report.miss_prob=0")
+    cfg = _cfg("episodes.duration=3.0", "failure/report=exact")
     ctx = make_context(cfg, with_methods=False)
     dt, T, K, depth = 0.1, 30, 15, 0.3
     ego_size, car = (4.6, 1.9), (15.0, 4.0, 1.8)  # ego length, width; oncoming speed, length, width

@@ -53,7 +53,7 @@ def test_composed_configs_share_the_time_base_and_thresholds(name, overrides):
 
 
 def _readers():
-    from sparq.failures import FailureConfig
+    from sparq.failures import FailureConfig, ReportConfig
     from sparq.models.features import FeatureConfig
     from sparq.models.heads import build_head
     from sparq.models.network import NetConfig
@@ -73,7 +73,9 @@ def _readers():
         "planner/tree": (TreeConfig.from_conf, "planner.tree"),
         "planner/predictor": (PredictorConfig.from_conf, "planner.predictor"),
         "planner/rules": (lambda c: LabellerConfig.from_conf(c, load_conf("planner/predictor")), "planner.rules"),
-        "failure/paper": (FailureConfig.from_conf, "failure"),
+        "failure/paper": (_failure_and_report, "failure"),
+        "failure/report/noisy": (ReportConfig.from_conf, "failure.report"),
+        "failure/report/position": (ReportConfig.from_conf, "failure.report"),
         "model/features/default": (FeatureConfig.from_conf, "model.features"),
         "model/backbone/axial": (lambda c: NetConfig.from_conf(model.net, c, features), "model.backbone"),
         "model/backbone/full": (lambda c: NetConfig.from_conf(model.net, c, features), "model.backbone"),
@@ -81,6 +83,14 @@ def _readers():
         "model/head/regression": (build_head, "model.head"),
         "baseline/default": (BaselineConfig.from_conf, "baseline"),
     }
+
+
+def _failure_and_report(cfg):
+    """``failure/paper`` as generate.py reads it: Algorithm 1's settings and the report model."""
+    from sparq.failures import FailureConfig, ReportConfig
+
+    ReportConfig.from_conf(cfg.report)
+    return FailureConfig.from_conf(cfg)
 
 
 def _sections(cfg, path=""):

@@ -32,7 +32,7 @@ CONF = REPO / "conf"
 SMALL = ["data.batch_size=4", "data.eval_batch_size=8", "data.num_workers=0", "data.plans_per_sample=16",
          "model.net.d_model=32", "model.net.num_heads=4"]
 FAST = ["metrics.replicates=50", "metrics.auroc_replicates=10", "figures.heatmap.half_width=10",
-        "figures.heatmap.step=5", "runtime.warmup=1", "methods.baselines=[]"]
+        "figures.heatmap.step=5", "runtime.warmup=1", "methods.baselines=[]", "methods.monte_carlo.draws=[2]"]
 # the reachability baselines on small grids (tables built once per module, in a temporary cache)
 SMALL_BASELINES = ["baseline.frt3d.grid=[51,51,24]", "baseline.frt4d.grid=[31,31,12,9]", "baseline.game.grid=[31,31,16]",
                    "baseline.frt4d.speed_edges.vehicle=[0.0,8.0,25.0]", "baseline.game.speed_shares=[0.0,0.5,1.0]"]
@@ -89,7 +89,8 @@ def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys,
               "reliability.png"):
         assert (tmp_path / f).is_file(), f
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert list(saved["methods"]) == ["SPARQ", "Rule check on the report", "Ignore monitor", "Always Critical"]
+    assert list(saved["methods"]) == ["SPARQ", "Rule check on the report", "MC rule check (K=2, worst)",
+                                      "Ignore monitor", "Always Critical"]
     assert saved["methods"]["Rule check on the report"]["runtime"]["hz"] > 0
     assert saved["populations"]["all_plans"]["scenes"] == 6
     assert saved["populations"]["candidates"]["plans"] == 18  # 6 scenes x 3 failures
@@ -107,7 +108,8 @@ def test_evaluate_writes_table1_metrics_and_figures(toy, ckpt, tmp_path, capsys,
     c = saved["conformal"]
     assert c["calibration_scenes"] == 20 and 0.0 <= c["tau"] <= 1.0
     rows = list(csv.DictReader((tmp_path / "table1.csv").open()))
-    assert {r["method"] for r in rows} == {"SPARQ", "Rule check on the report", "Ignore monitor", "Always Critical"}
+    assert {r["method"] for r in rows} == {"SPARQ", "Rule check on the report", "MC rule check (K=2, worst)",
+                                           "Ignore monitor", "Always Critical"}
     assert any(r["population"] == "runtime" and r["method"] == "SPARQ" for r in rows)
     md = (tmp_path / "table1.md").read_text()
     assert "Table I, candidate plans" in md and "General safety filter" in md and "Plan repair" in md

@@ -239,7 +239,7 @@ def check_label_signal(out: Path, min_missed_not_safe: float) -> dict:
     assert not_safe["missed_agent"] > not_safe["not_nearby"], not_safe
     # branch shares: p_near of samples anchor on an agent; branch 3 needs an agent within r_near
     n = st["branch_samples"]
-    assert n["missed_agent"] + n["not_nearby"] + n["no_agents"] == st["samples"]
+    assert n["missed_agent"] + n["not_nearby"] + n["no_agents"] + n.get("false_report", 0) == st["samples"]
     return {"class_shares": shares.tolist(), "candidate_not_safe": not_safe}
 
 

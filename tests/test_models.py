@@ -137,7 +137,7 @@ def test_no_monitor_report_is_accepted(fcfg):
     on = build_features(s, np.array([10.0, 2.0, 0.3, 5.0, 4.5, 1.8, float(PEDESTRIAN), 1.0]), plans, fcfg)["monitor"]
     assert on[-1] == 1.0 and on[7 + PEDESTRIAN] == 1.0
     np.testing.assert_allclose(on[:2] * fcfg.position_scale, [10.0, 2.0], atol=1e-5)
-    with pytest.raises(ValueError, match="8 values"):
+    with pytest.raises(ValueError, match="expected 10 values"):
         build_features(s, np.zeros(7), plans, fcfg)
 
 

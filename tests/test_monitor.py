@@ -225,7 +225,7 @@ def test_bad_input_is_refused_naming_the_field(monitors):
         bad[i] = np.nan if i % 2 else np.inf
         with pytest.raises(ValueError, match=f"report: non-finite value in field.*'{field}'"):
             m.score(scene, bad, plans)
-    with pytest.raises(ValueError, match="report: expected 8 values"):
+    with pytest.raises(ValueError, match="report: expected 10 numbers"):
         m.score(scene, REPORT[:7], plans)
     traj = plans.traj.copy()
     traj[5, 10, 1] = np.nan

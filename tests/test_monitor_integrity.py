@@ -232,9 +232,9 @@ BAD_REPORTS = [
     ("valid 0.7", with_field(7, 0.7), r"report.valid: must be exactly 0"),
     ("type 2.5", with_field(6, 2.5), r"report.type: must be an integer agent type"),
     ("type 9", with_field(6, 9.0), r"report.type: must be an integer agent type"),
-    ("complex", REPORT + 1j, r"report: expected 8 real numbers .* \(complex\)"),
-    ("string", with_field(0, "abc"), r"report: expected 8 real numbers .*not numeric"),
-    ("ragged", [1.0, [2.0, 3.0]], r"report: expected 8 numbers"),
+    ("complex", REPORT + 1j, r"report: expected 10 numbers .* as real numbers, .* \(complex\)"),
+    ("string", with_field(0, "abc"), r"report: expected 10 numbers .* as real numbers, .*not numeric"),
+    ("ragged", [1.0, [2.0, 3.0]], r"report: expected 10 numbers"),
 ]
 
 

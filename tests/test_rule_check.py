@@ -1,6 +1,7 @@
 """The rule check on the report (SPEC 11) is the dataset's label function when reports are exact
-and futures predicted: on every plan of a generated dataset of 200 scenes it gives the stored
-classes, and it runs as a method of the evaluation like every other."""
+(``failure/report=exact``) and futures predicted: on every plan of a generated dataset of 200
+scenes it gives the stored classes, and it runs as a method of the evaluation like every other
+(its Monte-Carlo form too, which on exact reports draws the reported agent K times)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ SCENES = 200
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("rule_check")
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("generate", overrides=[f"out_dir={out}", "dataset.progress=false", f"dataset.num_scenes={SCENES}",
+        cfg = compose("generate", overrides=[f"out_dir={out}", "failure/report=exact", "dataset.progress=false", f"dataset.num_scenes={SCENES}",
                                              "dataset.failures_per_scene=2", "dataset.scenes_per_shard=50",
                                              "dataset.splits.train=0.0", "dataset.splits.val=0.0",
                                              "dataset.splits.test=1.0"])
@@ -72,14 +73,16 @@ def test_rule_check_is_a_timed_row_of_table_one(dataset, tmp_path):
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         cfg = compose("evaluate", overrides=[f"data.dir={dataset}", "methods.sparq=false", "methods.baselines=[]",
                                              "data.calibration_split=null", "figures.enabled=false",
-                                             "metrics.replicates=50", "metrics.auroc_replicates=10", "data.max_scenes=40"],
+                                             "metrics.replicates=50", "metrics.auroc_replicates=10", "data.max_scenes=40",
+                                             "methods.monte_carlo.draws=[2]"],
                       return_hydra_config=True)
     HydraConfig.instance().set_config(cfg)
     with open_dict(cfg):
         cfg.out_dir = str(tmp_path)
     metrics = evaluate(cfg)
     m = metrics["methods"]
-    assert list(m) == ["Rule check on the report", "Ignore monitor", "Always Critical"]
+    mc = "MC rule check (K=2, worst)"
+    assert list(m) == ["Rule check on the report", mc, "Ignore monitor", "Always Critical"]
     # changed plans: the valid plans whose true class differs from their class on the perceived scene
     from sparq.evaluation.samples import dataset_reward_config
     from sparq.planning.reward import classify
@@ -89,10 +92,11 @@ def test_rule_check_is_a_timed_row_of_table_one(dataset, tmp_path):
     assert metrics["populations"]["changed_plans"]["plans"] == changed > 0
     ig = m["Ignore monitor"]["changed_plans"]["confusion"]
     assert np.trace(np.asarray(ig)) == 0  # the planner's own view gets every changed plan wrong, by definition
-    rc = m["Rule check on the report"]
-    for pop in ("all_plans", "changed_plans", "candidates"):
-        assert rc[pop]["balanced_accuracy"]["value"] == 1.0, pop
-        assert np.trace(np.asarray(rc[pop]["confusion"])) == np.asarray(rc[pop]["confusion"]).sum()
-    assert rc["runtime"]["hz"] > 0 and rc["runtime"]["calls"] > 0
+    for name in ("Rule check on the report", mc):
+        rc = m[name]
+        for pop in ("all_plans", "changed_plans", "candidates"):
+            assert rc[pop]["balanced_accuracy"]["value"] == 1.0, (name, pop)
+            assert np.trace(np.asarray(rc[pop]["confusion"])) == np.asarray(rc[pop]["confusion"]).sum()
+        assert rc["runtime"]["hz"] > 0 and rc["runtime"]["calls"] > 0
     assert m["Ignore monitor"]["all_plans"]["balanced_accuracy"]["value"] < 1.0  # the missed agents matter
     assert (tmp_path / "table1.md").read_text().count("Rule check on the report") >= 2

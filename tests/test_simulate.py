@@ -32,8 +32,7 @@ def _cfg(*overrides: str) -> DictConfig:
 
 
 def _noiseless(*more: str) -> DictConfig:
-    return _cfg("perception_failure.report.position_std=0", "perception_failure.report.heading_std=0",
-                "perception_failure.report.speed_std=0", "perception_failure.report.miss_prob=0", *more)
+    return _cfg("failure/report=exact", *more)
 
 
 def test_stopped_car_dropped_ahead_collides_without_monitor_not_with_the_rule_check() -> None:
@@ -125,7 +124,6 @@ def test_replay_reproduces_the_logged_tracks(scenarionet_dir: Path) -> None:
 @pytest.mark.parametrize("override, key", [
     ("episodes.replan_interval=0.25", "episodes.replan_interval"),
     ("episodes.duration=-1", "episodes.duration"),
-    ("perception_failure.report.miss_prob=1.5", "perception_failure.report.miss_prob"),
     ("perception_failure.duration=[5.0,1.0]", "perception_failure.duration"),
     ("arms.baselines=[frt9d]", "arms.baselines"),
     ("workers=0", "workers"),

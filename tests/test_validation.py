@@ -72,8 +72,8 @@ def test_plans_beyond_physical_bounds_are_refused(col, value, match):
         Plans(traj=traj, mask=np.ones(2, bool))
 
 
-@pytest.mark.parametrize("index,value,match", [(6, 7.0, "failure.type"), (0, np.nan, "failure: non-finite"),
-                                               (7, 0.5, "failure.valid"), (4, 0.0, "failure.length/width")])
+@pytest.mark.parametrize("index,value,match", [(6, 7.0, "report.type"), (0, np.nan, "report: non-finite"),
+                                               (7, 0.5, "report.valid"), (4, 0.0, "report.length/width")])
 def test_build_features_validates_the_failure_vector(index, value, match):
     cfg = FeatureConfig.from_conf(load_conf("model/features/default"))
     f = np.array([20.0, 0.0, 0.0, 5.0, 4.6, 1.9, 0.0, 1.0])

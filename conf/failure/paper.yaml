@@ -1,4 +1,9 @@
-# Perception-failure injection, paper Algorithm 1 (SPEC section 7).
+# Perception-failure injection, paper Algorithm 1 (SPEC section 7), and the monitor's report of it
+# (failure/report=exact|noisy|position, SPEC 7.1).
+defaults:
+  - report: noisy
+  - _self_
+
 mode: paper            # paper | phantom (phantom: a borrowed state placed at the monitor position)
 p_near: 0.7            # probability of sampling the monitor position near an existing agent
 sigma_near: 1.0        # m, std of the offset from that agent

@@ -21,19 +21,23 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from sparq.config import ConfigError, describe_differences, flatten, require, require_int
+from sparq.config import ConfigError, describe_differences, flatten, load_conf, require, require_int
 from sparq.dataset.provenance import without_job_keys
 from sparq.dataset.schema import encode_group
 from sparq.dataset.shards import ShardError, atomic_write_text, shard_complete, verify_shard, write_shard
 from sparq.dataset.stats import GroupStats
 from sparq.dataset.manifest import SPLITS
-from sparq.failures import FAILURE_DIM, FailureConfig, failure_labels, sample_failures
+from sparq.failures import (
+    FAILURE_DIM, REPORT_DIM, FailureConfig, ReportConfig, draw_reports, failure_labels, sample_failures,
+)
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
 from sparq.planning.rules import NUM_RULES
 from sparq.planning.tree import TreeConfig, build_tree
-from sparq.scene.model import Scene
+from sparq.planning.plans import PHEADING, PSPEED, PX, PY
+from sparq.scene.model import HEADING, LENGTH, WIDTH, X, Y, Scene, transform_states
 from sparq.scenes import FiniteSceneSource, SceneSource
+from sparq.scenes.source import Rollout, RolloutSource
 
 log = logging.getLogger(__name__)
 
@@ -195,22 +199,36 @@ class Pipeline:
     tree_cfg: TreeConfig
     labeller_cfg: LabellerConfig
     failure_cfg: FailureConfig
+    report_cfg: ReportConfig
+    label_futures: str = "predicted"  # labels.futures (SPEC 7.2): predicted | actual
+    visible_lateral: float = 2.0  # labels.visible_lateral: the synthetic world's IDM leader test (m)
     timings: dict[str, float] = field(default_factory=lambda: {"scene": 0.0, "tree": 0.0, "label": 0.0})
 
     def group(self, seed: int, num_failures: int) -> tuple[Scene, Plans, dict[str, np.ndarray]]:
         """The ego-frame scene, its tree and the labels of all plans under ``num_failures``
         failures drawn for it (Algorithm 1)."""
         t0 = time.perf_counter()
-        scene = self.source.scene(seed).to_ego_frame()
+        rollout = None
+        if self.label_futures == "actual":
+            rollout = self.source.rollout(seed, int(self.labeller_cfg.predictor.horizon_steps), self.visible_lateral)
+            source_scene = rollout.scene
+        else:
+            source_scene = self.source.scene(seed)
+        scene = source_scene.to_ego_frame()
         t1 = time.perf_counter()
         plans = build_tree(scene, self.tree_cfg).as_plans()
         t2 = time.perf_counter()
         lab = Labeller(scene, plans, self.labeller_cfg)
+        truth, held = (None, 0) if rollout is None else actual_labeller(lab, source_scene, rollout)
         rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
         failures = sample_failures(scene, rng, self.failure_cfg, num=num_failures)
+        # the monitor's reports from a stream of their own: every report model sees the same
+        # scenes and failures (an exact report is the data of before, bit for bit)
+        failures, reports = draw_reports(failures, self.report_cfg, np.random.default_rng(np.random.SeedSequence([seed, 2])))
         K, N = num_failures, plans.traj.shape[0]
         out = {
             "branch": np.zeros(K, np.int8), "failure": np.zeros((K, FAILURE_DIM), np.float32),
+            "report": reports.astype(np.float32).reshape(K, REPORT_DIM),
             "failure_agent": np.full(K, -1, np.int16), "monitor_xy": np.zeros((K, 2), np.float32),
             "robustness": np.zeros((K, N, NUM_RULES), np.float32), "reward": np.zeros((K, N), np.float32),
             "cls": np.zeros((K, N), np.int8), "reward_perceived": np.zeros((K, N), np.float32),
@@ -224,7 +242,7 @@ class Pipeline:
         if K:
             # every failure's labels at once (the same values as Failure.labels one by one); the
             # candidate is what the ego would execute, chosen on the perceived scene
-            fl = failure_labels(lab, failures, stored=True)
+            fl = failure_labels(lab, failures, stored=True, truth=truth)
             out["robustness"][:] = fl.robustness
             out["reward"][:] = fl.reward
             out["cls"][:] = fl.cls
@@ -234,6 +252,7 @@ class Pipeline:
         self.timings["scene"] += t1 - t0
         self.timings["tree"] += t2 - t1
         self.timings["label"] += t3 - t2
+        out["_futures_held"] = held  # popped by the caller: not a label array
         return scene, plans, out
 
 
@@ -243,21 +262,73 @@ def shard_samples(pipe: Pipeline, ds: DictConfig, sh: ShardSpec, stats: GroupSta
     for i in sh.scenes:
         seed = scene_seed(ds, sh.set, i, finite)
         scene, plans, labels = pipe.group(seed, sh.set.failures_per_scene)
+        held = labels.pop("_futures_held")
         stats.add(plans.mask, labels)
         meta = {"set": sh.set.name, "split": sh.split, "scene_index": i, "seed": seed,
                 "source": scene.source, "log_id": scene.log_id, "num_failures": sh.set.failures_per_scene,
-                "num_plans": int(plans.mask.sum())}
+                "num_plans": int(plans.mask.sum()), "report_model": pipe.report_cfg.describe(),
+                "label_futures": pipe.label_futures}
+        if pipe.label_futures == "actual":
+            meta["futures_held_agents"] = held  # agents whose logged track ends within the horizon
         yield encode_group(f"{sh.set.name}-{i:07d}", scene, plans, labels, meta)
         if progress is not None:
             progress.update(sh.set.failures_per_scene)
 
 
+def actual_labeller(lab: Labeller, source_scene: Scene, rollout: Rollout) -> tuple[Labeller, int]:
+    """The labeller of ``lab``'s (ego-frame) scene and plans whose agents follow what they really
+    did (SPEC 7.2): ``rollout`` driven by the ego on the candidate plan of the true scene (one
+    rollout per scene, shared by its failures and plans). A track that ends early holds its last
+    state; an agent with no state after t0 keeps its predicted future. Returns the labeller and
+    the number of agents whose track was held."""
+    scene = lab.scene
+    traj = lab.plans.traj[lab.labels().candidate]  # [T + 1, 6], ego frame
+    T = lab.futures.shape[1]
+    ex, ey, eh = (float(v) for v in source_scene.ego[-1, [X, Y, HEADING]])
+    c, s = np.cos(eh), np.sin(eh)
+    h = traj[:T, PHEADING] + eh
+    v = traj[:T, PSPEED]
+    ego = np.stack([ex + c * traj[:T, PX] - s * traj[:T, PY], ey + s * traj[:T, PX] + c * traj[:T, PY], h,
+                    v * np.cos(h), v * np.sin(h), np.full(T, source_scene.ego[-1, LENGTH]),
+                    np.full(T, source_scene.ego[-1, WIDTH])], axis=1)
+    states, valid = rollout.drive(ego)  # [A, T, 7] at steps 1..T, the source's frame
+    cr, sr = np.cos(-eh), np.sin(-eh)
+    rot = np.array([[cr, -sr], [sr, cr]])
+    states = transform_states(states, rot, -rot @ np.array([ex, ey]), -eh)  # as Scene.to_ego_frame
+    futures = np.array(lab.futures, dtype=np.float64)
+    held = 0
+    for i in range(scene.num_agents):
+        ok = np.flatnonzero(valid[i])
+        if len(ok) == 0:
+            continue  # nothing known after t0: the prediction stands
+        last = ok[-1]
+        futures[i, :last + 1] = states[i, :last + 1][:, [X, Y, HEADING]]
+        if last < T - 1:
+            futures[i, last + 1:] = states[i, last, [X, Y, HEADING]]
+            held += 1
+        gaps = ~valid[i, :last + 1]
+        if gaps.any():  # an unobserved step inside the track: the last observed state before it
+            idx = np.maximum.accumulate(np.where(valid[i, :last + 1], np.arange(last + 1), -1))
+            fill = np.where(idx >= 0, idx, ok[0])
+            futures[i, :last + 1] = states[i, fill][:, [X, Y, HEADING]]
+    return lab.with_futures(futures), held
+
+
 def build_pipeline(cfg: DictConfig, source: SceneSource | None = None) -> Pipeline:
     from hydra.utils import instantiate
 
-    return Pipeline(source=instantiate(cfg.generator) if source is None else source, tree_cfg=TreeConfig.from_conf(cfg.planner.tree),
+    source = instantiate(cfg.generator) if source is None else source
+    labels = cfg.get("labels") or {}
+    futures = labels.get("futures", "predicted")
+    require(futures in ("predicted", "actual"), "labels.futures", f"must be predicted or actual, got {futures!r}")
+    require(futures == "predicted" or isinstance(source, RolloutSource), "labels.futures",
+            f"actual futures need a source that can say what its agents did (a synthetic world or real logs); "
+            f"{type(source).__name__} cannot")
+    return Pipeline(source=source, tree_cfg=TreeConfig.from_conf(cfg.planner.tree),
                     labeller_cfg=LabellerConfig.from_conf(cfg.planner.rules, cfg.planner.predictor),
-                    failure_cfg=FailureConfig.from_conf(cfg.failure))
+                    failure_cfg=FailureConfig.from_conf(cfg.failure),
+                    report_cfg=ReportConfig.from_conf(cfg.failure.report), label_futures=futures,
+                    visible_lateral=float(labels.get("visible_lateral", 2.0)))
 
 
 def generate(cfg: DictConfig) -> dict[str, Any]:
@@ -374,6 +445,12 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig) -> None:
         old.pop("out_dir", None)
         new.pop("out_dir", None)
         old.setdefault("dataset.splits.calib", 0.0)  # recorded before the calib split existed: none
+        if not any(k.startswith("failure.report.") for k in old):  # recorded before reports were estimates
+            old.update(flatten({"failure": {"report": OmegaConf.to_container(load_conf("failure/report/exact"))}}))
+        if "labels.futures" not in old:  # recorded before label futures were a choice: predicted ones,
+            old["labels.futures"] = "predicted"  # for which the synthetic world's settings mean nothing
+            if "labels.visible_lateral" in new:
+                old["labels.visible_lateral"] = new["labels.visible_lateral"]
         diff = describe_differences(old, new)
         if diff:
             raise ConfigError(f"{path}: the dataset in {out_dir} was generated with another config ({diff}); "

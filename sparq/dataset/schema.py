@@ -10,11 +10,17 @@ Members (no pickle, no ``.pth``; every member decodes with ``WDS_SECURE=1``):
 
 - ``scene.npz``: :meth:`sparq.scene.Scene.to_arrays` of the ground-truth scene, compressed.
 - ``plans.npz``: ``traj [N, 51, 6] float32`` and ``mask [N] bool``.
-- ``labels.npz``: per failure k (``[K, ...]``): ``branch int8``, ``failure float32 [K, 8]``,
+- ``labels.npz``: per failure k (``[K, ...]``): ``branch int8``, ``failure float32 [K, 8]`` (the true
+  failure: what the labels see), ``report float32 [K, 10]`` (what the monitor says: what every
+  method reads; ``sparq.failures.REPORT_FEATURES``),
   ``failure_agent int16``, ``monitor_xy float32 [K, 2]``, ``robustness float32 [K, N, 7]``,
   ``reward float32 [K, N]``, ``cls int8 [K, N]``, ``reward_perceived float32 [K, N]``,
   ``candidate int16 [K]``.
-- ``meta.json``: provenance (set, split, scene index, seed, source, log id, counts).
+- ``meta.json``: provenance (set, split, scene index, seed, source, log id, counts) and the
+  report model (``report_model``, ``failure.report``).
+
+Schema 1 (before reports were estimates) had no ``report``: such a sample is read with the
+exact report of its failure and ``report_model = {"model": "exact"}``.
 """
 
 from __future__ import annotations
@@ -27,19 +33,24 @@ from typing import Any
 import numpy as np
 
 from sparq.dataset.npz import npz_bytes
-from sparq.failures import BRANCH_MISSED_AGENT, BRANCH_NAMES, FAILURE_DIM, perceived_scene
+from sparq.failures import (
+    BRANCH_MISSED_AGENT, BRANCH_NAMES, F_VALID, FAILURE_DIM, R_SIZE_VALID, R_VELOCITY_VALID, REPORT_DIM, as_report,
+    perceived_scene,
+)
 from sparq.planning.plans import Plans
 from sparq.planning.reward import NUM_CLASSES
 from sparq.planning.rules import NUM_RULES
 from sparq.scene.model import Scene
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+EXACT_REPORT_MODEL = {"model": "exact"}  # what a schema-1 sample was made with
 MEMBERS = ("scene.npz", "plans.npz", "labels.npz", "meta.json")
 
 # Label arrays: name -> (dtype, shape suffix after [K]); "N" is the plan count.
 LABEL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "branch": ("int8", ()),
     "failure": ("float32", (FAILURE_DIM,)),
+    "report": ("float32", (REPORT_DIM,)),
     "failure_agent": ("int16", ()),
     "monitor_xy": ("float32", (2,)),
     "robustness": ("float32", ("N", NUM_RULES)),
@@ -78,6 +89,11 @@ class SceneGroup:
     def num_failures(self) -> int:
         return int(self.labels["branch"].shape[0])
 
+    @property
+    def report_model(self) -> dict:
+        """The report model the sample's reports were drawn with (``failure.report``)."""
+        return self.meta.get("report_model", EXACT_REPORT_MODEL)
+
     def perceived_scene(self, k: int) -> Scene:
         """The scene the planner saw under failure ``k`` (missed agent removed in branch 3)."""
         return perceived_scene(self.scene, int(self.labels["branch"][k]), int(self.labels["failure_agent"][k]))
@@ -96,7 +112,7 @@ def encode_group(key: str, scene: Scene, plans: Plans, labels: dict[str, np.ndar
     }
 
 
-FINITE_LABELS = ("failure", "monitor_xy", "robustness", "reward", "reward_perceived")
+FINITE_LABELS = ("failure", "report", "monitor_xy", "robustness", "reward", "reward_perceived")
 
 
 def check_labels(labels: dict[str, np.ndarray], num_plans: int, where: str = "",
@@ -129,6 +145,11 @@ def check_labels(labels: dict[str, np.ndarray], num_plans: int, where: str = "",
     unknown = sorted(set(np.unique(branch).tolist()) - set(BRANCH_NAMES))
     if unknown:
         raise SampleError(f"{where} labels.npz: branch must be one of {sorted(BRANCH_NAMES)}, got {unknown}")
+    report = np.asarray(labels["report"])
+    flags = report[:, [F_VALID, R_VELOCITY_VALID, R_SIZE_VALID]] if report.size else np.zeros((0, 3))
+    if not np.isin(flags, (0.0, 1.0)).all():
+        raise SampleError(f"{where} labels.npz: report validity flags (valid, velocity_valid, size_valid) must be 0 "
+                          f"or 1, got {sorted(set(np.unique(flags).tolist()) - {0.0, 1.0})[:4]}")
     cand = np.asarray(labels["candidate"])
     if cand.size and (cand.min() < 0 or cand.max() >= num_plans):
         raise SampleError(f"{where} labels.npz: candidate must index one of the {num_plans} plans, got {int(cand.max() if cand.max() >= num_plans else cand.min())}")
@@ -161,11 +182,15 @@ def decode_group(sample: dict[str, Any]) -> SceneGroup:
         raise SampleError(f"{where} plans.npz: expected keys traj and mask, got {sorted(p)}")
     plans = Plans(traj=p["traj"], mask=p["mask"].astype(bool))
     labels = _npz_load(sample["labels.npz"], f"{where} labels.npz")
-    check_labels(labels, plans.traj.shape[0], where=where, plan_mask=plans.mask, num_agents=scene.num_agents)
     meta = sample["meta.json"]
     if isinstance(meta, (bytes, bytearray)):
         try:
             meta = json.loads(meta)
         except json.JSONDecodeError as e:
             raise SampleError(f"{where} meta.json: {e}") from e
+    if meta.get("schema_version") == 1 and "report" not in labels and "failure" in labels:
+        labels = {**labels, "report": np.stack([as_report(f) for f in np.asarray(labels["failure"])]).astype(np.float32)
+                  if len(labels["failure"]) else np.zeros((0, REPORT_DIM), np.float32)}
+        meta = {**meta, "report_model": EXACT_REPORT_MODEL}
+    check_labels(labels, plans.traj.shape[0], where=where, plan_mask=plans.mask, num_agents=scene.num_agents)
     return SceneGroup(key=key, scene=scene, plans=plans, labels=labels, meta=meta)

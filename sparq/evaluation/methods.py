@@ -13,6 +13,9 @@ runtime means anything: the evaluation times ``classify`` of timed methods, feat
 - :class:`RuleCheck`: the rule hierarchy on the perceived scene plus the reported agent (the
   report taken as exact at t0, predicted like any agent): what a user could write in an
   afternoon, and the label function itself when reports are exact and futures predicted.
+- :class:`MonteCarloRuleCheck`: the rule check on ``K`` agents drawn from the report model given
+  the report (its errors and the fields it leaves out), a plan flagged by the worst class of the
+  draws or a quantile of them.
 - :class:`IgnoreMonitor`: the planner's own view, the labels of the perceived scene (what
   happens without a monitor).
 - :class:`AlwaysCritical`: flags every plan (the trivially safe, useless reference).
@@ -26,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from sparq.evaluation.samples import EvalSample
-from sparq.failures import rule_check_labels
+from sparq.failures import MonteCarloConfig, ReportConfig, complete_report, monte_carlo_rule_check, rule_check_labels
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.reward import CRITICAL, RewardConfig, classify
 
@@ -81,11 +84,15 @@ class BaselineMethod:
 
     timed = True
 
-    def __init__(self, baseline: Any, name: str):
+    def __init__(self, baseline: Any, name: str, report_config: ReportConfig | None = None):
         self.baseline, self.name = baseline, name
+        self.unknown = None if report_config is None else report_config.unknown
 
     def classify(self, sample: EvalSample) -> MethodOutput:
-        _, reward, classes = self.baseline.classify(sample.perceived_scene, sample.report, sample.plans)
+        report = sample.report
+        if self.unknown is not None:  # a tube starts from a full state: unknown fields as the rule check assumes
+            report = complete_report(report, sample.perceived_scene, self.unknown)
+        _, reward, classes = self.baseline.classify(sample.perceived_scene, report, sample.plans)
         out = MethodOutput(classes=_as_numpy(classes).astype(np.int64),
                            critical_score=-_as_numpy(reward).astype(np.float64))
         return _check_output(self.name, out, len(sample.plans.mask))
@@ -100,13 +107,39 @@ class RuleCheck:
     name = "Rule check on the report"
     timed = True
 
-    def __init__(self, labeller_config: LabellerConfig):
+    def __init__(self, labeller_config: LabellerConfig, report_config: ReportConfig | None = None):
         self.labeller_config = labeller_config
+        self.unknown = None if report_config is None else report_config.unknown
 
     def classify(self, sample: EvalSample) -> MethodOutput:
-        labels = rule_check_labels(Labeller(sample.perceived_scene, sample.plans, self.labeller_config), sample.report)
+        labels = rule_check_labels(Labeller(sample.perceived_scene, sample.plans, self.labeller_config), sample.report,
+                                   self.unknown)
         out = MethodOutput(classes=np.asarray(labels.cls, np.int64),
                            critical_score=-np.asarray(labels.reward, np.float64))
+        return _check_output(self.name, out, len(sample.plans.mask))
+
+
+class MonteCarloRuleCheck:
+    """The Monte-Carlo rule check (:func:`sparq.failures.monte_carlo_rule_check`) with the
+    dataset's labeller and report model; the Critical score is the share of draws that make a
+    plan Critical plus, to break ties, its negated mean reward (scaled to less than one draw).
+    Draws come from a generator seeded per sample key, so a rerun gives the same classes."""
+
+    timed = True
+
+    def __init__(self, labeller_config: LabellerConfig, report_config: ReportConfig, mc: MonteCarloConfig,
+                 seed: int = 0):
+        self.labeller_config, self.report_config, self.mc, self.seed = labeller_config, report_config, mc, int(seed)
+        q = "worst" if mc.quantile is None else f"q{mc.quantile:g}"
+        self.name = f"MC rule check (K={mc.draws}, {q})"
+
+    def classify(self, sample: EvalSample) -> MethodOutput:
+        key = np.frombuffer(sample.key.encode(), np.uint8).astype(np.uint32)
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, *key.tolist()]))
+        lab = Labeller(sample.perceived_scene, sample.plans, self.labeller_config)
+        cls, reward, critical_share = monte_carlo_rule_check(lab, sample.report, self.report_config, self.mc, rng)
+        score = critical_share - np.tanh(reward) / (2.0 * self.mc.draws)
+        out = MethodOutput(classes=cls, critical_score=score.astype(np.float64))
         return _check_output(self.name, out, len(sample.plans.mask))
 
 

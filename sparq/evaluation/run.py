@@ -23,12 +23,13 @@ from sparq.config import ConfigError, require, require_int
 from sparq.evaluation import figures
 from sparq.evaluation.conformal import MODES, calibrate, reliability
 from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput,
-                                     RuleCheck, SparqMethod)
+                                     MonteCarloRuleCheck, RuleCheck, SparqMethod)
 from sparq.models.intervals import classification_report, confusion, estimates_to_dict, ratio_estimate
 from sparq.evaluation.plan_repair import choose_repair, repair_report
 from sparq.evaluation.safety_filter import safety_filter_report
-from sparq.evaluation.samples import (EvalSample, SampleRecord, dataset_labeller_config, dataset_reward_config,
-                                      read_groups, read_manifest, samples_of)
+from sparq.evaluation.samples import (EvalSample, SampleRecord, dataset_labeller_config, dataset_report_config,
+                                      dataset_reward_config, read_groups, read_manifest, samples_of)
+from sparq.failures import MonteCarloConfig
 from sparq.evaluation.tables import table1_text, write_tables
 from sparq.planning.reward import CRITICAL, SAFE, RewardConfig, classify
 
@@ -147,11 +148,18 @@ def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> 
 
         unknown = [n for n in names if n not in DISPLAY_NAMES]
         require(not unknown, "methods.baselines", f"unknown baselines {unknown}; known: {sorted(DISPLAY_NAMES)}")
+        report_config = dataset_report_config(cfg.data.dir)
         for name, baseline in make_baselines(BaselineConfig.from_conf(cfg.baseline) if "baseline" in cfg else None,
                                                 names=tuple(names)).items():
-            out.append(BaselineMethod(baseline.prepare(), DISPLAY_NAMES[name]))
-    if m.get("rule_check"):
-        out.append(RuleCheck(dataset_labeller_config(cfg.data.dir)))
+            out.append(BaselineMethod(baseline.prepare(), DISPLAY_NAMES[name], report_config))
+    if m.get("rule_check") or m.get("monte_carlo"):
+        labeller_config, report_config = dataset_labeller_config(cfg.data.dir), dataset_report_config(cfg.data.dir)
+        if m.get("rule_check"):
+            out.append(RuleCheck(labeller_config, report_config))
+        mc = m.get("monte_carlo") or {}
+        for draws in mc.get("draws") or ():
+            cfg_k = MonteCarloConfig.from_conf({"draws": draws, "quantile": mc.get("quantile")})
+            out.append(MonteCarloRuleCheck(labeller_config, report_config, cfg_k, seed=int(mc.get("seed", 0))))
     if m.ignore_monitor:
         out.append(IgnoreMonitor(reward_config))
     if m.always_critical:

@@ -17,7 +17,9 @@ import numpy as np
 
 from sparq.dataset.manifest import MANIFEST, iter_shard
 from sparq.dataset.schema import SceneGroup
+from sparq.config import load_conf
 from sparq.dataset.shards import ShardError
+from sparq.failures import ReportConfig
 from sparq.planning.labeller import LabellerConfig
 from sparq.planning.plans import Plans
 from sparq.planning.reward import RewardConfig, classify
@@ -31,13 +33,14 @@ class EvalSample:
     group: SceneGroup
     k: int                      # failure index within the group
     perceived_scene: Scene      # what the planner saw
-    report: np.ndarray          # [8] the monitor report (SPEC 7)
+    report: np.ndarray          # [10] the monitor report (SPEC 7.1): what every method reads
+    failure: np.ndarray         # [8] the true failure (valid 0: nothing was missed): what the labels saw
     plans: Plans                # the planner's plans (traj [N, 51, 6], mask [N])
     cls: np.ndarray             # [N] true class on the monitored scene
     reward: np.ndarray          # [N] true reward on the monitored scene
     reward_perceived: np.ndarray  # [N] reward on the perceived scene (the planner's ranking)
     candidate: int              # the plan the planner would execute
-    branch: int                 # Algorithm 1 branch (1 no agents, 2 not nearby, 3 missed agent)
+    branch: int                 # Algorithm 1 branch (1 no agents, 2 not nearby, 3 missed agent; 4 false report)
 
     @property
     def key(self) -> str:
@@ -59,7 +62,8 @@ def samples_of(group: SceneGroup, max_failures: int | None = None) -> Iterator[E
     n = group.num_failures if max_failures is None else min(group.num_failures, int(max_failures))
     for k in range(n):
         yield EvalSample(group=group, k=k, perceived_scene=group.perceived_scene(k),
-                         report=np.asarray(lab["failure"][k], np.float64), plans=group.plans,
+                         report=np.asarray(lab["report"][k], np.float64),
+                         failure=np.asarray(lab["failure"][k], np.float64), plans=group.plans,
                          cls=np.asarray(lab["cls"][k], np.int64), reward=np.asarray(lab["reward"][k]),
                          reward_perceived=np.asarray(lab["reward_perceived"][k]),
                          candidate=int(lab["candidate"][k]), branch=int(lab["branch"][k]))
@@ -110,6 +114,14 @@ def dataset_labeller_config(data_dir: str | Path) -> LabellerConfig:
     if planner.get("rules") is None:
         raise ValueError(f"{Path(data_dir) / MANIFEST}: no planner.rules config recorded")
     return LabellerConfig.from_conf(planner["rules"], planner.get("predictor"))
+
+
+def dataset_report_config(data_dir: str | Path) -> ReportConfig:
+    """The report model the dataset's reports were drawn with (from its manifest); a dataset
+    recorded before reports were estimates has exact reports (``failure/report/exact``)."""
+    cfg = read_manifest(data_dir).get("config") or {}
+    recorded = (cfg.get("failure") or {}).get("report")
+    return ReportConfig.from_conf(recorded if recorded is not None else load_conf("failure/report/exact"))
 
 
 def path_length(plans: Plans) -> np.ndarray:

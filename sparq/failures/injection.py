@@ -15,6 +15,9 @@ the space the ego drives into. Then exactly one of three branches applies:
    ``p_mon`` instead (heading snapped to a lane there), creating a missed agent anywhere;
 3. an agent is within ``r_near``: one of them, at random, is the missed agent;
    perceived = scene without it, monitored = scene.
+
+A fourth kind, ``BRANCH_FALSE_REPORT``, is made by the report model (:mod:`sparq.failures.report`),
+not by Algorithm 1: the monitor reports an agent that is not there; perceived = monitored = scene.
 """
 
 from __future__ import annotations
@@ -31,9 +34,10 @@ from sparq.scene.model import HEADING, LENGTH, VEHICLE, VX, VY, WIDTH, X, Y, Sce
 if TYPE_CHECKING:  # the labeller is only handed in
     from sparq.planning.labeller import LabelBatch, Labeller, PlanLabels
 
-BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT = 1, 2, 3
-BRANCH_NAMES = {1: "no_agents", 2: "not_nearby", 3: "missed_agent"}
-# The monitor report (SPEC 7), the failure vector the network reads, and the index of each entry.
+BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT, BRANCH_FALSE_REPORT = 1, 2, 3, 4
+BRANCH_NAMES = {1: "no_agents", 2: "not_nearby", 3: "missed_agent", 4: "false_report"}
+# The true failure as a vector (SPEC 7; valid = 0: nothing was missed) and the index of each
+# entry; the report the methods read extends it (sparq.failures.report.REPORT_FEATURES).
 FAILURE_FEATURES = ("x", "y", "heading", "speed", "length", "width", "type", "valid")
 FAILURE_DIM = len(FAILURE_FEATURES)
 F_X, F_Y, F_HEADING, F_SPEED, F_LENGTH, F_WIDTH, F_TYPE, F_VALID = range(FAILURE_DIM)
@@ -72,20 +76,22 @@ class FailureConfig:
 
     @classmethod
     def from_conf(cls, cfg: Any) -> FailureConfig:
-        """Build from the YAML (``load_conf("failure/paper")``); see :func:`read_config`."""
-        return read_config(cls, cfg, "failure")
+        """Build from the YAML (``load_conf("failure/paper")``; its ``report`` is read by
+        :class:`sparq.failures.report.ReportConfig`); see :func:`read_config`."""
+        return read_config(cls, cfg, "failure", ignore=("_target_", "report"))
 
 
 @dataclass(frozen=True)
 class Failure:
     """One injected perception failure: the monitor's report and how it edits the scene."""
 
-    branch: int  # BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY or BRANCH_MISSED_AGENT
+    branch: int  # BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY, BRANCH_MISSED_AGENT or BRANCH_FALSE_REPORT
     monitor_xy: np.ndarray  # [2] sampled monitor position (scene frame)
-    state: np.ndarray  # [7] reported agent state at t0 (scene frame)
+    state: np.ndarray  # [7] the flagged agent's true state at t0 (scene frame; a false report: the ghost's)
     agent_type: int
     agent_index: int  # agent of the scene whose state was used, -1 for none
     history: np.ndarray | None = None  # [H, 7] history of the reported agent when known
+    phantom: bool = False  # a borrowed state moved to the monitor position (mode: phantom): no body of the world
 
     @property
     def missed(self) -> bool:
@@ -94,13 +100,18 @@ class Failure:
         monitored one adds the reported agent."""
         return self.branch == BRANCH_MISSED_AGENT
 
+    @property
+    def adds_agent(self) -> bool:
+        """The monitored scene is the scene plus the flagged agent (branches 1 and 2)."""
+        return self.branch in (BRANCH_NO_AGENTS, BRANCH_NOT_NEARBY)
+
     def perceived(self, scene: Scene) -> Scene:
         """What the ego's perception saw (the planner's input)."""
         return perceived_scene(scene, self.branch, self.agent_index)
 
     def monitored(self, scene: Scene) -> Scene:
         """The scene as the monitor says it is (the labels' ground truth)."""
-        if self.missed:
+        if not self.adds_agent:
             return scene
         hist = self.history if self.history is not None else self.state
         return scene.add_agent(hist, self.agent_type)
@@ -111,10 +122,15 @@ class Failure:
         dataset stores them (:meth:`Labeller.stored`)."""
         if self.missed:
             return labeller.without_agent(self.agent_index, stored), labeller.labels(stored)
+        if not self.adds_agent:
+            return labeller.labels(stored), labeller.labels(stored)
         return labeller.labels(stored), labeller.with_agent(self.state, self.agent_type, stored)
 
     def network_vector(self) -> np.ndarray:
-        """``[FAILURE_DIM]`` in ``FAILURE_FEATURES`` order (valid = 1)."""
+        """The true failure ``[FAILURE_DIM]`` in ``FAILURE_FEATURES`` order (valid = 1; a false
+        report: ``NO_FAILURE_VECTOR``, nothing was missed)."""
+        if self.branch == BRANCH_FALSE_REPORT:
+            return NO_FAILURE_VECTOR.copy()
         s = self.state
         v = np.empty(FAILURE_DIM)
         v[[F_X, F_Y, F_HEADING, F_LENGTH, F_WIDTH]] = s[[X, Y, HEADING, LENGTH, WIDTH]]
@@ -122,26 +138,7 @@ class Failure:
         return v
 
 
-NO_FAILURE_VECTOR = np.zeros(FAILURE_DIM)  # valid = 0: "no monitor report"
-
-
-def report_state(report: np.ndarray) -> np.ndarray:
-    """The agent state ``[7]`` (x, y, heading, vx, vy, length, width) a report ``[FAILURE_DIM]``
-    describes: the inverse of :meth:`Failure.network_vector` (speed along the heading)."""
-    r = np.asarray(report, dtype=np.float64).reshape(FAILURE_DIM)
-    h, v = r[F_HEADING], r[F_SPEED]
-    return np.array([r[F_X], r[F_Y], h, v * np.cos(h), v * np.sin(h), r[F_LENGTH], r[F_WIDTH]])
-
-
-def rule_check_labels(labeller: Labeller, report: np.ndarray | None) -> PlanLabels:
-    """The rule check on the report (SPEC 11): the labels of the labeller's plans on its
-    (perceived) scene plus the reported agent, taken as exact at t0 and predicted like any agent;
-    no report (None or valid = 0): the labels of the perceived scene. With exact reports and
-    predicted futures this is the dataset's label function."""
-    if report is None or float(np.asarray(report).reshape(-1)[F_VALID]) < 0.5:
-        return labeller.labels()
-    r = np.asarray(report, dtype=np.float64).reshape(FAILURE_DIM)
-    return labeller.with_agent(report_state(r), int(r[F_TYPE]))
+NO_FAILURE_VECTOR = np.zeros(FAILURE_DIM)  # valid = 0: nothing was missed
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,28 +152,48 @@ class FailureLabels:
     candidate: np.ndarray  # [K] the plan the ego executes: chosen on the perceived scene
 
 
-def failure_labels(labeller: Labeller, failures: list[Failure], stored: bool = False) -> FailureLabels:
+def failure_labels(labeller: Labeller, failures: list[Failure], stored: bool = False,
+                   truth: Labeller | None = None) -> FailureLabels:
     """:meth:`Failure.labels` of every failure of ``failures`` at once (the same values): the
     missed agents' columns dropped in one step, the reported agents predicted and evaluated in
-    one step, the scene's own labels shared."""
+    one step, the scene's own labels shared.
+
+    ``truth``: the labeller of the same plans whose agents follow their actual futures
+    (:meth:`Labeller.with_futures`, ``labels.futures: actual``); the monitored labels come from it
+    (a flagged agent of the scene, branch 2, follows that agent's actual future; an agent that is
+    no body of the world, branch 1 or a phantom, its predicted one), the perceived labels and the
+    candidate stay the planner's (predicted)."""
     K = len(failures)
     scene = labeller.labels(stored)
+    truth_scene = scene if truth is None else truth.labels(stored)
     N = scene.reward.shape[0]
     rob = np.empty((K, N) + scene.robustness.shape[1:], scene.robustness.dtype)
     rew = np.empty((K, N), scene.reward.dtype)
     cls = np.empty((K, N), scene.cls.dtype)
     perceived = np.empty((K, N), scene.reward.dtype)
     missed = np.array([f.missed for f in failures], bool)
-    rob[missed], rew[missed], cls[missed] = scene.robustness, scene.reward, scene.cls
+    adds = np.array([f.adds_agent for f in failures], bool)
+    rob[~adds], rew[~adds], cls[~adds] = truth_scene.robustness, truth_scene.reward, truth_scene.cls
     perceived[~missed] = scene.reward
     if missed.any():
         dropped: LabelBatch = labeller.without_agents([f.agent_index for f in failures if f.missed], stored)
         perceived[missed] = dropped.reward
-    if not missed.all():
-        reported = [f for f in failures if not f.missed]
-        added: LabelBatch = labeller.with_agents(np.stack([f.state for f in reported]),
-                                                 np.array([f.agent_type for f in reported]), stored)
-        rob[~missed], rew[~missed], cls[~missed] = added.robustness, added.reward, added.cls
+    if adds.any():
+        reported = [f for f in failures if f.adds_agent]
+        if truth is None:
+            added: LabelBatch = labeller.with_agents(np.stack([f.state for f in reported]),
+                                                     np.array([f.agent_type for f in reported]), stored)
+        else:
+            body = np.array([f.branch == BRANCH_NOT_NEARBY and not f.phantom for f in reported])
+            cols = np.empty((truth.columns.shape[0], len(reported)))
+            if body.any():
+                cols[:, body] = truth.columns[:, [f.agent_index for f, b in zip(reported, body) if b]]
+            if not body.all():
+                rest = [f for f, b in zip(reported, body) if not b]
+                cols[:, ~body] = truth.agent_columns(np.stack([f.state for f in rest]),
+                                                     np.array([f.agent_type for f in rest]))
+            added = truth.with_columns(cols, stored)
+        rob[adds], rew[adds], cls[adds] = added.robustness, added.reward, added.cls
     if not scene.mask.any():
         raise ValueError("no valid plan to choose from")
     candidate = np.argmax(np.where(scene.mask, perceived, -np.inf), axis=-1)
@@ -275,11 +292,12 @@ def sample_failures(scene: Scene, rng: np.random.Generator, cfg: FailureConfig,
             j = int(present[rng.integers(len(present))])
             hist = scene.agents[j]
             state = hist[-1].copy()
-            if cfg.mode == "phantom":
+            phantom = cfg.mode == "phantom"
+            if phantom:
                 state = _phantom_state(scene, state, p_mon, cfg, lane_index)
                 hist = None
             out.append(Failure(BRANCH_NOT_NEARBY, p_mon, state, int(scene.agents_type[j]), j,
-                               None if hist is None else np.array(hist)))
+                               None if hist is None else np.array(hist), phantom))
         else:
             j = int(nearby[rng.integers(len(nearby))])
             out.append(Failure(BRANCH_MISSED_AGENT, p_mon, scene.agents[j, -1].copy(),

@@ -3,7 +3,7 @@
 :func:`build_features` is the one function that turns a scene into network inputs; training
 (the DataModule) and the runtime monitor both call it, so the two can never disagree. Every
 array is in the ego frame at t0 (ego at the origin, heading along +x): a scene that is not is
-transformed first, together with the failure and the plans. Output (float32 features, bool
+transformed first, together with the report and the plans. Output (float32 features, bool
 masks; sizes from ``conf/model/features/default.yaml``):
 
 ==================  ===================  ======================================================
@@ -18,8 +18,10 @@ key                 shape                features
                                          on-route, speed limit, light one-hot at t0
                                          (unknown, green, yellow, red)
 ``road_mask``       ``[R, P]``           point exists (padding polylines all False)
-``monitor``         ``[12]``             x, y, cos h, sin h, speed, length, width, type one-hot,
-                                         valid; all zero when the monitor reports nothing
+``monitor``         ``[14]``             x, y, cos h, sin h, speed, length, width, type one-hot,
+                                         velocity_valid, size_valid, valid; all zero when the
+                                         monitor reports nothing, a field group zero when the
+                                         report leaves it out (a position-only report)
 ``plans``           ``[N, T_p, 16]``     x, y, cos h, sin h, speed, acceleration, curvature at
                                          every ``plan_stride``-th step after t0; relative to the
                                          route centerline: progress s - s_ego, lateral offset d,
@@ -49,7 +51,8 @@ from numba import njit
 
 from sparq.config import Positive, PositiveInt, read_config, require, setting
 from sparq.failures import (
-    F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y, FAILURE_DIM, FAILURE_FEATURES,
+    F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y, R_SIZE_VALID, R_VELOCITY_VALID, REPORT_DIM,
+    REPORT_FEATURES, as_report,
 )
 from sparq.scene.geometry import DrivableArea, PolylineIndex, drivable_rings, route_polyline
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PSPEED, PX, PY, Plans
@@ -64,7 +67,7 @@ ROAD_KINDS = ("lane", "road_edge", "lane_boundary", "crosswalk", "stop_line", "a
 ROAD_FEATURES = (("x", "y", "dir_cos", "dir_sin") + tuple(f"kind_{k}" for k in ROAD_KINDS)
                  + ("connector", "on_route", "speed_limit") + tuple(f"light_{s}" for s in LIGHT_STATES))
 MONITOR_FEATURES = (("x", "y", "cos_heading", "sin_heading", "speed", "length", "width")
-                    + tuple(f"type_{t}" for t in AGENT_TYPES) + ("valid",))
+                    + tuple(f"type_{t}" for t in AGENT_TYPES) + ("velocity_valid", "size_valid", "valid"))
 PLAN_FEATURES = ("x", "y", "cos_heading", "sin_heading", "speed", "acceleration", "curvature",
                  "route_progress", "route_offset", "route_cos_error", "route_sin_error", "route_speed_limit",
                  "route_over_limit", "drivable_margin", "gap_agents", "gap_monitor")
@@ -361,31 +364,40 @@ def _road_features(scene: Scene, pose, cfg: FeatureConfig,
 
 
 # ---- monitor and plans --------------------------------------------------------------------
-def _monitor_features(failure: np.ndarray | None, pose, cfg: FeatureConfig) -> np.ndarray:
-    out = np.zeros(len(MONITOR_FEATURES), np.float32)
-    if failure is None:
-        return out
-    f = np.asarray(failure, dtype=np.float64).reshape(-1)
-    if f.shape != (FAILURE_DIM,):
-        raise ValueError(f"failure: expected {FAILURE_DIM} values ({', '.join(FAILURE_FEATURES)}), "
-                         f"got shape {np.shape(failure)}")
+def _check_report(report: np.ndarray | Sequence[float] | None) -> np.ndarray | None:
+    """The report as ``[REPORT_DIM]`` floats (a bare ``[8]`` failure vector is a full report),
+    None for "no report"; refuses what a report cannot be, naming the field."""
+    if report is None:
+        return None
+    f = as_report(report)
     if not np.isfinite(f).all():
-        raise ValueError(f"failure: non-finite values {f.tolist()} (fields {', '.join(FAILURE_FEATURES)})")
-    if f[F_VALID] not in (0.0, 1.0):
-        raise ValueError(f"failure.valid (index {F_VALID}): must be 0 or 1, got {f[F_VALID]}")
+        raise ValueError(f"report: non-finite values {f.tolist()} (fields {', '.join(REPORT_FEATURES)})")
+    for i in (F_VALID, R_VELOCITY_VALID, R_SIZE_VALID):
+        if f[i] not in (0.0, 1.0):
+            raise ValueError(f"report.{REPORT_FEATURES[i]} (index {i}): must be 0 or 1, got {f[i]}")
     if f[F_VALID] < 0.5:  # valid = 0: no monitor report
-        return out
+        return None
     if not (float(f[F_TYPE]).is_integer() and 0 <= f[F_TYPE] < len(AGENT_TYPES)):
-        raise ValueError(f"failure.type (index {F_TYPE}): must be an integer in 0..{len(AGENT_TYPES) - 1}, got {f[F_TYPE]}")
-    if not (f[F_LENGTH] > 0 and f[F_WIDTH] > 0):
-        raise ValueError(f"failure.length/width (indices {F_LENGTH}, {F_WIDTH}): must be > 0 m, got {f[F_LENGTH]}, {f[F_WIDTH]}")
+        raise ValueError(f"report.type (index {F_TYPE}): must be an integer in 0..{len(AGENT_TYPES) - 1}, got {f[F_TYPE]}")
+    if f[R_SIZE_VALID] >= 0.5 and not (f[F_LENGTH] > 0 and f[F_WIDTH] > 0):
+        raise ValueError(f"report.length/width (indices {F_LENGTH}, {F_WIDTH}): must be > 0 m, got {f[F_LENGTH]}, {f[F_WIDTH]}")
+    return f
+
+
+def _monitor_features(f: np.ndarray | None, pose, cfg: FeatureConfig) -> np.ndarray:
+    """``MONITOR_FEATURES`` of a checked report: fields of a group that is not valid are 0."""
+    out = np.zeros(len(MONITOR_FEATURES), np.float32)
+    if f is None:
+        return out
     xy = _to_frame(f[None, [F_X, F_Y]], pose)[0] / cfg.position_scale
-    h = f[F_HEADING] - pose[2]
-    t = int(f[F_TYPE])
-    out[:7] = [xy[0], xy[1], np.cos(h), np.sin(h), f[F_SPEED] / cfg.speed_scale, f[F_LENGTH] / cfg.size_scale,
-               f[F_WIDTH] / cfg.size_scale]
-    out[7 + t] = 1.0
-    out[-1] = 1.0
+    out[:2] = xy
+    if f[R_VELOCITY_VALID] >= 0.5:
+        h = f[F_HEADING] - pose[2]
+        out[2:5] = [np.cos(h), np.sin(h), f[F_SPEED] / cfg.speed_scale]
+    if f[R_SIZE_VALID] >= 0.5:
+        out[5:7] = [f[F_LENGTH] / cfg.size_scale, f[F_WIDTH] / cfg.size_scale]
+    out[7 + int(f[F_TYPE])] = 1.0
+    out[-3:] = [f[R_VELOCITY_VALID], f[R_SIZE_VALID], 1.0]
     return out
 
 
@@ -584,7 +596,7 @@ def gaps_reference(xy: np.ndarray, t: np.ndarray, pos: np.ndarray, vel: np.ndarr
     return (d - radius[None, :, None] - ego_r).min(axis=1, initial=np.inf)  # [N, T]
 
 
-def _gap_features(scene: Scene, failure: np.ndarray | None, plans: np.ndarray, pose,
+def _gap_features(scene: Scene, f: np.ndarray | None, plans: np.ndarray, pose,
                   cfg: FeatureConfig) -> np.ndarray:
     """``[N, T_p, 2]`` clearance (m, circle approximation, clipped to +-gap_clip and divided by
     it) between each plan point and the nearest perceived agent / the reported agent, the agents
@@ -607,12 +619,11 @@ def _gap_features(scene: Scene, failure: np.ndarray | None, plans: np.ndarray, p
         a = scene.agents[seen, -1]
         out[..., 0] = gap(_to_frame(a[:, :2], pose), _rotate(a[:, VX:VY + 1], pose),
                           0.5 * np.hypot(a[:, LENGTH], a[:, WIDTH])) / cfg.gap_clip
-    if failure is not None and float(np.asarray(failure).reshape(-1)[F_VALID]) >= 0.5:
-        f = np.asarray(failure, dtype=np.float64).reshape(-1)
-        h = f[F_HEADING]
-        vel = _rotate(np.array([[f[F_SPEED] * np.cos(h), f[F_SPEED] * np.sin(h)]]), pose)
+    if f is not None:  # unknown velocity: taken as standing; unknown size: a point
+        h, v = f[F_HEADING], f[F_SPEED] * f[R_VELOCITY_VALID]
+        vel = _rotate(np.array([[v * np.cos(h), v * np.sin(h)]]), pose)
         out[..., 1] = gap(_to_frame(f[None, [F_X, F_Y]], pose), vel,
-                          np.array([0.5 * np.hypot(f[F_LENGTH], f[F_WIDTH])])) / cfg.gap_clip
+                          np.array([0.5 * np.hypot(f[F_LENGTH], f[F_WIDTH]) * f[R_SIZE_VALID]])) / cfg.gap_clip
     return np.clip(out, -1.0, 1.0)
 
 
@@ -736,12 +747,13 @@ def _frozen(arrays: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
     return arrays
 
 
-def build_features(scene: Scene, failure: np.ndarray | Sequence[float] | None, plans: Plans,
+def build_features(scene: Scene, report: np.ndarray | Sequence[float] | None, plans: Plans,
                    cfg: FeatureConfig, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
     """Network inputs for one monitored scene (see the module docstring for the layout).
 
-    ``scene``: the perceived scene; ``failure``: the ``[8]`` monitor report (x, y, heading, speed,
-    length, width, type, valid) in the scene's frame, or None / valid = 0 for "no report";
+    ``scene``: the perceived scene; ``report``: the ``[10]`` monitor report
+    (``sparq.failures.REPORT_FEATURES``; a bare ``[8]`` failure vector is a full report) in the
+    scene's frame, or None / valid = 0 for "no report";
     ``plans``: the candidate plans (``traj [N, >= plan_horizon + 1, 6]``) in the scene's frame.
     ``cache`` lets calls on the same scene and plans share their road and plan arrays.
     """
@@ -751,8 +763,9 @@ def build_features(scene: Scene, failure: np.ndarray | Sequence[float] | None, p
     agents, agents_mask = _agent_features(scene, pose, cfg)
     road, road_mask = cache.road(scene, pose, cfg)
     plan, plan_mask = cache.plans(plans, scene, pose, cfg)
-    monitor = _monitor_features(failure, pose, cfg)  # validates the report first
-    gaps = _gap_features(scene, failure, plan, pose, cfg) * plan_mask[:, None, None]
+    report = _check_report(report)  # validates the report first
+    monitor = _monitor_features(report, pose, cfg)
+    gaps = _gap_features(scene, report, plan, pose, cfg) * plan_mask[:, None, None]
     plan = np.concatenate([plan, gaps.astype(np.float32)], axis=-1)
     return {"ego": ego, "ego_mask": ego_mask, "agents": agents, "agents_mask": agents_mask,
             "road": road, "road_mask": road_mask, "monitor": monitor,

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from sparq.config import CONF_DIR, code_version
+from sparq.failures import FAILURE_DIM, REPORT_FEATURES, REPORT_GROUPS
 from sparq.models.features import FeatureConfig
 from sparq.planning.reward import CLASS_NAMES
 from sparq.monitor.backends import OnnxBackend, TorchBackend
@@ -310,6 +311,7 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
             "scene": {"dt": float(scene_dt), "history": features.history,
                       "plan_steps": features.plan_horizon + 1},
             "inputs": {k: {"dtype": "bool" if k.endswith("_mask") else "float32"} for k in NET_INPUTS},
+            "report": _report_description(dataset_manifest),
             "outputs": list(NET_OUTPUTS), "parameters": count_parameters(model),
             "files": {f: sha256(tmp / f) for f in BUNDLE_FILES},
             "parity": report,
@@ -323,6 +325,17 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+def _report_description(dataset_manifest: str | Path | None) -> dict[str, Any]:
+    """What ``score`` takes as a report: its fields, which flag makes which fields mean something,
+    and the report model of the training data (null when the export was given no manifest)."""
+    model = None
+    if dataset_manifest:
+        recorded = ((json.loads(Path(dataset_manifest).read_text()).get("config") or {}).get("failure") or {})
+        model = recorded.get("report", {"model": "exact"})  # recorded before reports were estimates
+    return {"fields": list(REPORT_FEATURES), "groups": {k: list(v) for k, v in REPORT_GROUPS.items()},
+            "full_report_without_flags": list(REPORT_FEATURES[:FAILURE_DIM]), "trained_on": model}
 
 
 def _replace_dir(tmp: Path, out_dir: Path) -> None:

@@ -41,7 +41,8 @@ import torch
 
 from sparq.config import ConfigError, load_conf
 from sparq.failures import F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y
-from sparq.models.features import FAILURE_DIM, FeatureCache, FeatureConfig, build_features, collate
+from sparq.failures import FAILURE_DIM, R_SIZE_VALID, R_VELOCITY_VALID, REPORT_DIM, REPORT_FEATURES, as_report
+from sparq.models.features import FeatureCache, FeatureConfig, build_features, collate
 from sparq.models.heads import CRITICAL, SAFE, build_head
 from sparq.monitor.backends import BACKENDS, OnnxBackend, Pt2Backend, TorchBackend
 from sparq.monitor.bundle import (
@@ -53,7 +54,7 @@ from sparq.planning.labeller import Labeller
 from sparq.planning.plans import Plans
 from sparq.scene.model import AGENT_TYPES, X, Y, Scene
 
-REPORT_FIELDS = ("x", "y", "heading", "speed", "length", "width", "type", "valid")
+REPORT_FIELDS = REPORT_FEATURES
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,29 +127,34 @@ def monitor_config(**overrides: Any) -> dict[str, Any]:
 
 
 def check_report(report: Any, scene: Scene, bounds: ReportBounds) -> np.ndarray | None:
-    """The report as 8 floats, or None for "no report" (None or valid = 0). Refuses, naming the
-    field and the bound, anything a monitor cannot mean: not 8 real numbers, NaN/inf, valid not
-    exactly 0 or 1, an unknown type, a position beyond ``max_distance`` from the ego at t0, a
-    speed outside [0, max_speed], a length or width outside [min_size, max_size]."""
+    """The report as ``REPORT_DIM`` floats (``REPORT_FEATURES``; a bare ``FAILURE_DIM`` vector is
+    a full report, every field group valid), or None for "no report" (None or valid = 0).
+    Refuses, naming the field and the bound, anything a monitor cannot mean: not 8 or 10 real
+    numbers, NaN/inf, a validity flag not exactly 0 or 1, an unknown type, a position beyond
+    ``max_distance`` from the ego at t0, a speed outside [0, max_speed], a length or width
+    outside [min_size, max_size] (speed and size only where their group is valid)."""
     if report is None:
         return None
+    sizes = f"{REPORT_DIM} numbers {REPORT_FIELDS} (or {FAILURE_DIM}: a full report, without the two group flags)"
     try:
         a = np.asarray(report)
     except (ValueError, TypeError) as e:
-        raise ValueError(f"report: expected {FAILURE_DIM} numbers {REPORT_FIELDS}, got {report!r} ({e})") from e
+        raise ValueError(f"report: expected {sizes}, got {report!r} ({e})") from e
     if a.dtype.kind not in "iuf":
-        raise ValueError(f"report: expected {FAILURE_DIM} real numbers {REPORT_FIELDS}, got values of dtype {a.dtype} "
+        raise ValueError(f"report: expected {sizes} as real numbers, got values of dtype {a.dtype} "
                          f"({'complex' if a.dtype.kind == 'c' else 'not numeric'})")
     r = a.astype(np.float64).reshape(-1)
-    if r.shape != (FAILURE_DIM,):
-        raise ValueError(f"report: expected {FAILURE_DIM} values {REPORT_FIELDS}, got shape {np.shape(report)}")
+    if r.shape not in ((FAILURE_DIM,), (REPORT_DIM,)):
+        raise ValueError(f"report: expected {sizes}, got shape {np.shape(report)}")
+    r = as_report(r)
     bad = ~np.isfinite(r)
     if bad.any():
         raise ValueError(f"report: non-finite value in field(s) {[REPORT_FIELDS[i] for i in np.flatnonzero(bad)]}")
-    valid = r[F_VALID]
-    if valid not in (0.0, 1.0):
-        raise ValueError(f"report.valid: must be exactly 0 (no report) or 1, got {valid:g}")
-    if valid == 0.0:
+    for i in (F_VALID, R_VELOCITY_VALID, R_SIZE_VALID):
+        if r[i] not in (0.0, 1.0):
+            what = " (no report) or 1" if i == F_VALID else " (unknown) or 1"
+            raise ValueError(f"report.{REPORT_FIELDS[i]}: must be exactly 0{what}, got {r[i]:g}")
+    if r[F_VALID] == 0.0:
         return None
     t = r[F_TYPE]
     if not (float(t).is_integer() and 0 <= t < len(AGENT_TYPES)):
@@ -159,13 +165,14 @@ def check_report(report: Any, scene: Scene, bounds: ReportBounds) -> np.ndarray 
     if dist > bounds.max_distance:
         raise ValueError(f"report.x/y: ({r[F_X]:g}, {r[F_Y]:g}) is {dist:.4g} m from the ego at t0, beyond "
                          f"monitor.report.max_distance = {bounds.max_distance:g} m")
-    if not 0.0 <= r[F_SPEED] <= bounds.max_speed:
+    if r[R_VELOCITY_VALID] == 1.0 and not 0.0 <= r[F_SPEED] <= bounds.max_speed:
         raise ValueError(f"report.speed: must be in [0, {bounds.max_speed:g}] m/s (monitor.report.max_speed), "
                          f"got {r[F_SPEED]:g}")
-    for i, name in ((F_LENGTH, "length"), (F_WIDTH, "width")):
-        if not bounds.min_size <= r[i] <= bounds.max_size:
-            raise ValueError(f"report.{name}: must be in [{bounds.min_size:g}, {bounds.max_size:g}] m "
-                             f"(monitor.report.min_size / max_size), got {r[i]:g}")
+    if r[R_SIZE_VALID] == 1.0:
+        for i, name in ((F_LENGTH, "length"), (F_WIDTH, "width")):
+            if not bounds.min_size <= r[i] <= bounds.max_size:
+                raise ValueError(f"report.{name}: must be in [{bounds.min_size:g}, {bounds.max_size:g}] m "
+                                 f"(monitor.report.min_size / max_size), got {r[i]:g}")
     return r
 
 

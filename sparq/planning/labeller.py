@@ -26,6 +26,7 @@ Critical, so that they can never look safe or be chosen.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -179,6 +180,22 @@ class Labeller:
         self._scene_labels: PlanLabels | None = None
         self._stored_scene_labels: PlanLabels | None = None
         self._map_terms_cache: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
+
+    def with_futures(self, futures: np.ndarray) -> Labeller:
+        """A labeller of the same scene and plans whose agents follow ``futures [A, T, 3]``
+        instead (their actual futures, ``labels.futures: actual``): the map rules and ego
+        footprints are shared, only the collision columns are computed again."""
+        futures = np.asarray(futures, dtype=np.float64)
+        if futures.shape != self.futures.shape:
+            raise ValueError(f"with_futures: expected futures of shape {self.futures.shape} (agents, plan steps, "
+                             f"x/y/heading), got {futures.shape}")
+        other = copy.copy(self)
+        other.futures = futures
+        sizes, active = agent_sizes(self.scene)
+        other.columns = collision_per_agent(self.ego, futures, sizes, self.cfg.rules, active)
+        other._scene_labels = other._stored_scene_labels = None
+        other._map_terms_cache = self._map_terms_cache  # map rules only: shared
+        return other
 
     # ---- building labels ------------------------------------------------------------------
     def _labels(self, columns: np.ndarray, stored: bool = False) -> PlanLabels:

@@ -41,4 +41,28 @@ class FiniteSceneSource(SceneSource, Protocol):
         ...
 
 
-__all__ = ["SceneSource", "FiniteSceneSource"]
+@runtime_checkable
+class Rollout(Protocol):
+    """What the agents of one scene really did after t0 (``labels.futures: actual``, SPEC 7.2).
+
+    ``scene`` is the source's scene of the seed (its own frame, as ``scene(seed)`` gives it);
+    :meth:`drive` runs the world on with the ego at ``ego[j]`` (``[T, 7]``, the scene's frame) at
+    step ``j`` and returns the states ``[A, T, 7]`` of the scene's agents (rows as
+    ``scene.agents``) at steps ``1 .. T`` and their validity ``[A, T]`` (False past the end of a
+    log; a synthetic world is valid throughout)."""
+
+    scene: Scene
+
+    def drive(self, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ...
+
+
+@runtime_checkable
+class RolloutSource(Protocol):
+    """A source that can say what its agents really did: ``rollout(seed, steps)``."""
+
+    def rollout(self, seed: int, steps: int) -> Rollout:
+        ...
+
+
+__all__ = ["SceneSource", "FiniteSceneSource", "Rollout", "RolloutSource"]

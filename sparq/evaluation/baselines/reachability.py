@@ -19,6 +19,7 @@ from sparq.evaluation.baselines.query import frt_margins, game_margins
 from sparq.evaluation.baselines.tables import (
     FrtTable, GameTable, TableSpec, frt3d_spec, frt4d_specs, game_spec, load_tables,
 )
+from sparq.failures import F_VALID, FAILURE_DIM, R_SIZE_VALID, R_VELOCITY_VALID, REPORT_DIM, REPORT_FEATURES
 from sparq.planning.labeller import Labeller, LabellerConfig, PlanLabels, default_config
 from sparq.planning.plans import PHEADING, PSPEED, PX, PY, Plans
 from sparq.planning.predict import predict_agent_state
@@ -46,8 +47,9 @@ class Report:
     @classmethod
     def from_any(cls, report) -> Report:
         """From a :class:`Report`, a :class:`~sparq.failures.injection.Failure`, ``None`` (no
-        report) or the network's failure vector ``[8]`` (x, y, heading, speed, length, width,
-        type, valid; ``sparq.failures.FAILURE_FEATURES``)."""
+        report), a full report ``[10]`` (``sparq.failures.REPORT_FEATURES``; one with unknown
+        fields is refused: :func:`sparq.failures.complete_report` fills them) or the failure
+        vector ``[8]`` (x, y, heading, speed, length, width, type, valid)."""
         if isinstance(report, Report):
             return report
         if report is None:
@@ -55,8 +57,14 @@ class Report:
         if hasattr(report, "state") and hasattr(report, "agent_type"):
             return cls(np.asarray(report.state, dtype=np.float64).reshape(STATE_DIM), int(report.agent_type))
         v = np.asarray(report, dtype=np.float64).reshape(-1)
-        if v.shape != (8,):
-            raise ValueError(f"report: expected a Failure, a Report or the 8 failure features "
+        if v.shape == (REPORT_DIM,):
+            if v[F_VALID] != 0 and not (v[R_VELOCITY_VALID] == 1 and v[R_SIZE_VALID] == 1):
+                raise ValueError("report: velocity or size unknown (velocity_valid/size_valid = 0): a reachable tube "
+                                 "needs a full state; fill the unknown fields first (sparq.failures.report_state)")
+            v = v[:FAILURE_DIM]
+        if v.shape != (FAILURE_DIM,):
+            raise ValueError(f"report: expected a Failure, a Report, the {REPORT_DIM} report features "
+                             f"({', '.join(REPORT_FEATURES)}) or the 8 failure features "
                              f"(x, y, heading, speed, length, width, type, valid), got shape {v.shape}")
         if v[7] == 0:
             return cls(np.zeros(STATE_DIM), 0, False)

@@ -24,19 +24,10 @@ class EpisodeConfig:
 
 
 @dataclass(frozen=True)
-class ReportConfig:
-    position_std: NonNegative[float]
-    heading_std: NonNegative[float]
-    speed_std: NonNegative[float]
-    miss_prob: Probability
-
-
-@dataclass(frozen=True)
 class FailureWindowConfig:
     onset: NonNegative[float]
     duration: NonNegative[tuple[float, float]]
     matters_only: bool
-    report: ReportConfig
 
     def __post_init__(self) -> None:
         lo, hi = self.duration

@@ -32,9 +32,8 @@ import numpy as np
 
 from sparq.evaluation.closed_loop.config import SimulateConfig
 from sparq.evaluation.closed_loop.worlds import World
-from sparq.failures import FAILURE_DIM, FailureConfig, rule_check_labels
+from sparq.failures import F_VALID, FailureConfig, ReportConfig, complete_report, draw_report, rule_check_labels
 from sparq.failures.injection import anchor_weights
-from sparq.failures.injection import F_HEADING, F_LENGTH, F_SPEED, F_TYPE, F_VALID, F_WIDTH, F_X, F_Y
 from sparq.monitor.repair import choose_repair
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import PACCEL, PHEADING, PSPEED, PX, PY
@@ -55,6 +54,7 @@ class Context:
     tree: TreeConfig
     labeller: LabellerConfig
     failure: FailureConfig
+    report: ReportConfig
     agent_radius: float
     monitor: Any = None  # SparqMonitor
     baselines: dict[str, Any] = field(default_factory=dict)
@@ -167,10 +167,11 @@ class _Planner:
             probs = np.asarray(s.probs, np.float64)
             out = (np.asarray(s.classes, np.int64), probs[:, 2])
         elif name == "rule_check":
-            labels = rule_check_labels(lab, report)
+            labels = rule_check_labels(lab, report, self.ctx.report.unknown)
             out = (labels.cls.astype(np.int64), -labels.reward)
         else:
-            _, reward, cls = self.ctx.baselines[name].classify(se, report, plans, labeller=lab)
+            full = complete_report(report, se, self.ctx.report.unknown)  # a tube starts from a full state
+            _, reward, cls = self.ctx.baselines[name].classify(se, full, plans, labeller=lab)
             out = (np.asarray(cls, np.int64), -np.asarray(reward, np.float64))
         p["methods"][k] = out
         return out
@@ -186,19 +187,10 @@ class _Planner:
 
 
 def _report(state: np.ndarray, agent_type: int, rng: np.random.Generator, ctx: Context) -> np.ndarray | None:
-    """The monitor's noisy report ``[FAILURE_DIM]`` of the missed agent (scene frame), or None."""
-    rc = ctx.sim.failure.report
-    u = rng.random(5)  # always draw the same numbers, whatever is used
-    noise = rng.normal(0.0, 1.0, 4)
-    if u[0] < rc.miss_prob:
-        return None
-    v = np.zeros(FAILURE_DIM)
-    v[F_X] = state[X] + rc.position_std * noise[0]
-    v[F_Y] = state[Y] + rc.position_std * noise[1]
-    v[F_HEADING] = wrap_angle(state[HEADING] + rc.heading_std * noise[2])
-    v[F_SPEED] = max(0.0, float(np.hypot(state[VX], state[VY])) + rc.speed_std * noise[3])
-    v[F_LENGTH], v[F_WIDTH], v[F_TYPE], v[F_VALID] = state[LENGTH], state[WIDTH], float(agent_type), 1.0
-    return v
+    """The monitor's report ``[REPORT_DIM]`` of the missed agent (scene frame) under the report
+    model ``failure.report`` (the one the dataset uses), or None when the monitor misses it."""
+    r = draw_report(state, agent_type, ctx.report, rng)
+    return r if r[F_VALID] >= 0.5 else None
 
 
 class _ArmState:

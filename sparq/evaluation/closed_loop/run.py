@@ -23,7 +23,7 @@ from sparq.evaluation.closed_loop.config import SimulateConfig
 from sparq.evaluation.closed_loop.episode import Context, Episode, EpisodeSpec, run_episode
 from sparq.evaluation.closed_loop.metrics import PER_EPISODE, aggregate, episode_metrics
 from sparq.evaluation.closed_loop.worlds import World, replay_log
-from sparq.failures import FailureConfig
+from sparq.failures import FailureConfig, ReportConfig
 from sparq.planning.labeller import LabellerConfig
 from sparq.planning.tree import TreeConfig
 from sparq.scenes.synthetic import SyntheticSource, derive_seed
@@ -37,7 +37,7 @@ def make_context(cfg: DictConfig | dict, with_methods: bool = True) -> Context:
     sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))
     ctx = Context(sim=sim, tree=TreeConfig.from_conf(cfg.planner.tree),
                   labeller=LabellerConfig.from_conf(cfg.planner.rules, cfg.planner.predictor),
-                  failure=FailureConfig.from_conf(cfg.failure),
+                  failure=FailureConfig.from_conf(cfg.failure), report=ReportConfig.from_conf(cfg.failure.report),
                   agent_radius=float(cfg.generator.get("agent_radius", 100.0)) if "generator" in cfg else 100.0)
     if with_methods:
         if sim.arms.sparq:

@@ -293,6 +293,23 @@ class ScenarioNetSource:
             light_lane=light_lane, light_state=light_state, dt=c.dt,
             source=f"scenarionet/{log.dataset}", log_id=log.scenario_id, time_index=e.t0, seed=seed)
 
+    def rollout(self, seed: int, steps: int, visible_lateral: float = 2.0) -> LoggedRollout:
+        """Scene ``seed`` and its agents' logged tracks over ``steps`` steps after t0 (a log
+        replay: the agents do what they did, whatever the ego does; ``visible_lateral`` is
+        unused, a replay does not react)."""
+        e = self.entry(seed)
+        tr = self.log(e.file).tracks
+        scene = self._make_scene(e, seed)
+        row = {int(i): r for r, i in enumerate(tr.ids)}
+        rows = np.array([row[int(a)] for a in scene.agents_id], np.int64)
+        t = np.arange(e.t0 + 1, e.t0 + 1 + int(steps))
+        inside = t < tr.states.shape[1]
+        states = np.zeros((len(rows), int(steps), 7))
+        valid = np.zeros((len(rows), int(steps)), bool)
+        states[:, inside] = tr.states[rows][:, t[inside]]
+        valid[:, inside] = tr.valid[rows][:, t[inside]]
+        return LoggedRollout(scene, states, valid)
+
     def light_series(self, index: int, count: int) -> tuple[np.ndarray, np.ndarray]:
         """Light lanes of scene ``index`` and their states ``[L, count]`` from its t0 on (the
         last logged state held past the end of the log): what a replay of the log needs."""
@@ -320,3 +337,16 @@ class ScenarioNetSource:
         lanes = np.array(sorted(best), np.int64)
         states = np.array([best[int(a)][1] for a in lanes], np.int8).reshape(len(lanes), len(steps))
         return lanes, states
+
+
+class LoggedRollout:
+    """A real log's :class:`sparq.scenes.Rollout`: the agents' logged tracks, whatever the ego does."""
+
+    def __init__(self, scene: Scene, states: np.ndarray, valid: np.ndarray) -> None:
+        self.scene, self._states, self._valid = scene, states, valid
+
+    def drive(self, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        T = len(ego)
+        if T > self._states.shape[1]:
+            raise ValueError(f"LoggedRollout.drive: {T} steps asked, {self._states.shape[1]} recorded")
+        return self._states[:, :T].copy(), self._valid[:, :T].copy()

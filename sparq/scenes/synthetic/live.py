@@ -96,3 +96,22 @@ class SyntheticWorld:
     def provenance(self) -> dict:
         s = self.scene0
         return {"source": s.source, "log_id": s.log_id, "seed": int(s.seed)}
+
+
+class SyntheticRollout:
+    """What the agents of a synthetic scene really do after t0 (:class:`sparq.scenes.Rollout`):
+    its world driven on, the IDM bodies reacting to each other, to the lights and to the ego."""
+
+    def __init__(self, world: SyntheticWorld) -> None:
+        self.world, self.scene = world, world.scene0
+
+    def drive(self, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ego = np.asarray(ego, dtype=np.float64)
+        A, T = self.scene.num_agents, len(ego)
+        pos = {int(b): i for i, b in enumerate(self.world.body_ids)}
+        rows = np.array([pos.get(int(a), -1) for a in self.scene.agents_id], np.int64)
+        out = np.zeros((A, T, 7))
+        for j in range(T):
+            st, _ = self.world.step(ego[j])
+            out[rows >= 0, j] = st[rows[rows >= 0]]
+        return out, np.repeat((rows >= 0)[:, None], T, axis=1)

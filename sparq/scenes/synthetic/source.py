@@ -19,7 +19,7 @@ from sparq.scene.model import MapData, Scene
 from sparq.scenes.synthetic.config import SyntheticConfig, pick
 from sparq.scenes.synthetic.maps import World, build_world
 from sparq.scenes.synthetic.overlap import box_overlaps, keep_non_overlapping
-from sparq.scenes.synthetic.live import SyntheticWorld, frame_states
+from sparq.scenes.synthetic.live import SyntheticRollout, SyntheticWorld, frame_states
 from sparq.scenes.synthetic.traffic import LiveTraffic, SimResult, Scenario, populate, simulate
 
 SOURCE_NAME = "synthetic"
@@ -67,6 +67,11 @@ class SyntheticSource:
         rot, shift, yaw = self._frame(frame_rng)
         traffic = LiveTraffic(scenario, self.config, num_steps)
         return SyntheticWorld(scene, traffic, result, rot, shift, yaw, scenario.world, visible_lateral)
+
+    def rollout(self, seed: int, steps: int, visible_lateral: float = 2.0) -> SyntheticRollout:
+        """The scene of ``seed`` and what its agents really do over ``steps`` steps after t0
+        (``labels.futures: actual``): :meth:`world` driven on by the caller's ego."""
+        return SyntheticRollout(self.world(seed, steps, visible_lateral=visible_lateral))
 
     def _draw(self, seed: int, family: str | None) -> tuple[Scenario, SimResult, np.random.Generator]:
         cfg = self.config

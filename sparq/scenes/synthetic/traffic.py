@@ -617,7 +617,9 @@ class LiveTraffic:
         run, _ = _warmup(sc, cfg)
         self.b, self.idm, self.sim = run.bodies, run.idm, run.sim
         H, m, W = cfg.history, cfg.history_substeps, cfg.warmup_steps
-        macro, tau = W + (H - 1) // m, ((H - 1) % m) * cfg.dt  # history index H - 1 is t0
+        # t0 is history index H - 1, which :func:`simulate` samples at fine index j = H (its
+        # window starts one step before the history): the IDM bodies start from there
+        macro, tau = W + H // m, (H % m) * cfg.dt
         self.t0 = cfg.t0
         self.time = self.t0
         self.step_index = 0
