@@ -39,6 +39,15 @@ def test_the_synthetic_world_steps_on_from_t0(source):
         assert np.abs(st[rows, :2] - expected).max() < 0.1, seed
 
 
+def test_driving_the_world_in_one_pass_equals_stepping_it(source):
+    """``SyntheticWorld.drive`` (poses of every step in one pass) is ``step`` called T times."""
+    a_world, b_world = source.world(7, 30), source.world(7, 30)
+    ego = np.repeat(a_world.scene0.ego[-1:], 30, axis=0)
+    ego[:, 0] += np.arange(30) * 0.9  # the ego drives on: followers react to it
+    stepped = np.stack([a_world.step(e)[0] for e in ego], axis=1)
+    np.testing.assert_array_equal(b_world.drive(ego), stepped)
+
+
 def test_a_rollout_starts_from_the_scene_of_its_seed(source):
     r = source.rollout(3, 50)
     a, b = source.scene(3).to_arrays(), r.scene.to_arrays()

@@ -109,7 +109,7 @@ def render_samples(out_dir: Path, out: Path, count: int = 4, split: str = "val")
     for ax, (g, k) in zip(axes.flat, picked):
         lab = g.labels
         fail = lab["failure"][k]
-        state = [fail[0], fail[1], fail[2], 0, 0, fail[4], fail[5]]
+        state = [fail[0], fail[1], fail[2], 0, 0, fail[4], fail[5]] if fail[7] >= 0.5 else None  # a false report: none
         plot_scene(g.perceived_scene(k), plans=g.plans, plan_classes=lab["cls"][k], failure=state,
                    candidate=int(lab["candidate"][k]), ax=ax, extent=50,
                    title=f"{g.key} failure {k} ({BRANCH_NAMES[int(lab['branch'][k])]})")

@@ -64,8 +64,14 @@ def load_state(model: InferenceNet, state: Mapping[str, Tensor], where: str) -> 
     shapes = [f"{k}: {tuple(keep[k].shape)} vs {tuple(own[k].shape)}" for k in own
               if k in keep and tuple(keep[k].shape) != tuple(own[k].shape)]
     if missing or unexpected or shapes:
+        hint = ""
+        w = "net.monitor_mlp.0.weight"
+        if w in keep and w in own and keep[w].shape[-1] != own[w].shape[-1]:
+            hint = (f"; its monitor input has {keep[w].shape[-1]} features, this code's {own[w].shape[-1]} "
+                    f"(sparq.models.features.MONITOR_FEATURES: reports now carry velocity_valid and size_valid): "
+                    f"retrain on a dataset of this code")
         raise ValueError(f"{where}: the weights do not match the network of its config: missing {missing[:5]}, "
-                         f"unexpected {unexpected[:5]}, shape mismatches {shapes[:5]}")
+                         f"unexpected {unexpected[:5]}, shape mismatches {shapes[:5]}{hint}")
     model.load_state_dict(keep, strict=True)
 
 

@@ -84,6 +84,19 @@ class SyntheticWorld:
         st = frame_states(self.traffic.states(self.body_rows), self.rot, self.shift, self.yaw)
         return st, np.ones(len(st), bool)
 
+    def drive(self, ego: np.ndarray) -> np.ndarray:
+        """:meth:`step` for each ego state of ``ego [T, 7]`` in turn: the bodies' states
+        ``[M, T, 7]`` at the T steps after now (the poses computed once for all steps)."""
+        ego = np.asarray(ego, np.float64)
+        T, rows = len(ego), self.body_rows
+        s, v = np.empty((len(rows), T)), np.empty((len(rows), T))
+        for j in range(T):
+            xy = (ego[j, :2] - self.shift) @ self.rot
+            self.traffic.set_ego(xy, float(np.hypot(ego[j, 3], ego[j, 4])), self.visible_lateral)
+            self.traffic.step()
+            s[:, j], v[:, j] = self.traffic.arc_lengths()[rows], self.traffic.speeds()[rows]
+        return frame_states(self.traffic.states_at(s, v, rows), self.rot, self.shift, self.yaw)
+
     def lights(self, count: int) -> tuple[np.ndarray, np.ndarray]:
         """Light lanes and their states over ``count`` steps from now (``[L, count]``)."""
         lanes = self.scene0.light_lane
@@ -111,7 +124,5 @@ class SyntheticRollout:
         pos = {int(b): i for i, b in enumerate(self.world.body_ids)}
         rows = np.array([pos.get(int(a), -1) for a in self.scene.agents_id], np.int64)
         out = np.zeros((A, T, 7))
-        for j in range(T):
-            st, _ = self.world.step(ego[j])
-            out[rows >= 0, j] = st[rows[rows >= 0]]
+        out[rows >= 0] = self.world.drive(ego)[rows[rows >= 0]]
         return out, np.repeat((rows >= 0)[:, None], T, axis=1)

@@ -65,7 +65,7 @@ class SyntheticSource:
         frame_rng = copy.deepcopy(rng)
         scene = self._assemble(scenario, result, rng, int(seed))
         rot, shift, yaw = self._frame(frame_rng)
-        traffic = LiveTraffic(scenario, self.config, num_steps)
+        traffic = LiveTraffic(scenario, self.config, num_steps, run=result.warmup)
         return SyntheticWorld(scene, traffic, result, rot, shift, yaw, scenario.world, visible_lateral)
 
     def rollout(self, seed: int, steps: int, visible_lateral: float = 2.0) -> SyntheticRollout:

@@ -499,6 +499,7 @@ class SimResult:
     priority: np.ndarray  # [N]
     ego_s_t0: float
     times: np.ndarray  # simulation time of each history step
+    warmup: Any = field(default=None, repr=False, compare=False)  # the run, for LiveTraffic to go on from
 
 
 def _event_table(sc: Scenario, cfg: SyntheticConfig, times: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -597,7 +598,7 @@ def simulate(sc: Scenario, cfg: SyntheticConfig) -> SimResult:
     states[..., 3], states[..., 4] = vx, vy
     states[..., 5] = b["length"][:, None]
     states[..., 6] = b["width"][:, None]
-    return SimResult(states, b["kind"], b["priority"], float(s_win[0, -2]), t_fine[1:-1])
+    return SimResult(states, b["kind"], b["priority"], float(s_win[0, -2]), t_fine[1:-1], run)
 
 
 class LiveTraffic:
@@ -612,9 +613,11 @@ class LiveTraffic:
     not a leader of anyone (IDM bodies follow paths, not free space).
     """
 
-    def __init__(self, sc: Scenario, cfg: SyntheticConfig, num_steps: int) -> None:
+    def __init__(self, sc: Scenario, cfg: SyntheticConfig, num_steps: int, run: _Warmup | None = None) -> None:
+        """``run``: the warm-up :func:`simulate` made of ``sc`` (``SimResult.warmup``), else run again."""
         self.sc, self.cfg, self.dt = sc, cfg, cfg.dt
-        run, _ = _warmup(sc, cfg)
+        if run is None:
+            run, _ = _warmup(sc, cfg)
         self.b, self.idm, self.sim = run.bodies, run.idm, run.sim
         H, m, W = cfg.history, cfg.history_substeps, cfg.warmup_steps
         # t0 is history index H - 1, which :func:`simulate` samples at fine index j = H (its
@@ -662,17 +665,23 @@ class LiveTraffic:
     def states(self, rows: np.ndarray | None = None) -> np.ndarray:
         """``[N, 7]`` the state of every body (or of ``rows``) now (the ego row is the traffic
         model's own ego, not the driven one); velocity along the heading of the pose."""
-        b = self.b
         s, v = self.arc_lengths(), self.speeds()
         if rows is not None:
-            b = {k: a[rows] for k, a in b.items()}
             s, v = s[rows], v[rows]
-        x, y, h = _body_states(self.sc, b, s[:, None])
-        out = np.empty((len(s), 7))
-        out[:, 0], out[:, 1] = x[:, 0], y[:, 0]
-        out[:, 2] = np.mod(h[:, 0] + np.pi, 2 * np.pi) - np.pi
-        out[:, 3], out[:, 4] = v * np.cos(h[:, 0]), v * np.sin(h[:, 0])
-        out[:, 5], out[:, 6] = b["length"], b["width"]
+        return self.states_at(s[:, None], v[:, None], rows)[:, 0]
+
+    def states_at(self, s: np.ndarray, v: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """``[N, T, 7]`` states of the bodies (or of ``rows``) at arc lengths ``s [N, T]`` and
+        speeds ``v [N, T]`` (several steps at once: :meth:`states` of each step, in one pass)."""
+        b = self.b
+        if rows is not None:
+            b = {k: a[rows] for k, a in b.items()}
+        x, y, h = _body_states(self.sc, b, s)
+        out = np.empty(s.shape + (7,))
+        out[..., 0], out[..., 1] = x, y
+        out[..., 2] = np.mod(h + np.pi, 2 * np.pi) - np.pi
+        out[..., 3], out[..., 4] = v * np.cos(h), v * np.sin(h)
+        out[..., 5], out[..., 6] = b["length"][:, None], b["width"][:, None]
         return out
 
     def set_ego(self, xy: np.ndarray, speed: float, visible_lateral: float) -> None:
