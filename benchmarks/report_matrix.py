@@ -92,7 +92,7 @@ def summary(work: Path) -> str:
         lines.append("scenes / plans: " + ", ".join(
             f"{p.replace('_', ' ')} {pops.get(p, {}).get('scenes', '?')} / {pops.get(p, {}).get('plans', '?')}"
             for p in POPULATIONS))
-        cov = m.get("conformal", {}).get("draws")
+        cov = ((m.get("conformal") or {}).get("test") or {}).get("draws")
         if cov:
             s = cov["scenes_all_caught"]
             lines.append(f"\nconformal (alpha {m['conformal'].get('alpha')}, {cov['count']} calibration draws): test "
