@@ -56,6 +56,26 @@ def test_a_rollout_starts_from_the_scene_of_its_seed(source):
     assert states.shape == (r.scene.num_agents, 50, 7) and valid.all()
 
 
+def test_a_real_log_rollout_gives_the_logged_tracks(scenarionet_dir):
+    """Real logs: the agents' logged states after t0, one step on from the scene's t0, marked
+    invalid past the end of the log."""
+    from sparq.scenes.scenarionet import ScenarioNetSource
+
+    files = sorted(p for p in Path(scenarionet_dir).rglob("*.pkl") if not p.name.startswith("dataset"))
+    src = ScenarioNetSource.from_conf(load_conf("generator/scenarionet", paths=[str(p) for p in files]))
+    r = src.rollout(0, 50)
+    a, b = src.scene(0).to_arrays(), r.scene.to_arrays()
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    states, valid = r.drive(np.zeros((50, 7)))
+    seen = valid[:, 0] & r.scene.agents_valid[:, -1]
+    assert seen.any()
+    step = np.hypot(*(states[seen, 0, :2] - r.scene.agents[seen, -1, :2]).T)
+    speed = np.hypot(*r.scene.agents[seen, -1, 3:5].T)
+    assert np.all(step <= speed * r.scene.dt + 0.5)  # one step on, not a jump
+    last = src.rollout(len(src) - 1, 50)
+    assert last.drive(np.zeros((50, 7)))[1].shape == (last.scene.num_agents, 50)
+
+
 class FixedRollout:
     """Tracks given in advance (a log replay); ``until``: the last step each track is logged."""
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import fcntl
 import json
 import logging
+import math
 import os
 import time
 import zlib
@@ -200,8 +201,8 @@ class Pipeline:
     labeller_cfg: LabellerConfig
     failure_cfg: FailureConfig
     report_cfg: ReportConfig
-    label_futures: str = "predicted"  # labels.futures (SPEC 7.2): predicted | actual
-    visible_lateral: float = 2.0  # labels.visible_lateral: the synthetic world's IDM leader test (m)
+    label_futures: str  # labels.futures (SPEC 7.2): predicted | actual
+    visible_lateral: float  # labels.visible_lateral: the synthetic world's IDM leader test (m)
     timings: dict[str, float] = field(default_factory=lambda: {"scene": 0.0, "tree": 0.0, "label": 0.0})
 
     def group(self, seed: int, num_failures: int) -> tuple[Scene, Plans, dict[str, np.ndarray]]:
@@ -297,20 +298,16 @@ def actual_labeller(lab: Labeller, source_scene: Scene, rollout: Rollout) -> tup
     states = transform_states(states, rot, -rot @ np.array([ex, ey]), -eh)  # as Scene.to_ego_frame
     futures = np.array(lab.futures, dtype=np.float64)
     held = 0
+    steps = np.arange(T)
     for i in range(scene.num_agents):
         ok = np.flatnonzero(valid[i])
         if len(ok) == 0:
             continue  # nothing known after t0: the prediction stands
-        last = ok[-1]
-        futures[i, :last + 1] = states[i, :last + 1][:, [X, Y, HEADING]]
-        if last < T - 1:
-            futures[i, last + 1:] = states[i, last, [X, Y, HEADING]]
-            held += 1
-        gaps = ~valid[i, :last + 1]
-        if gaps.any():  # an unobserved step inside the track: the last observed state before it
-            idx = np.maximum.accumulate(np.where(valid[i, :last + 1], np.arange(last + 1), -1))
-            fill = np.where(idx >= 0, idx, ok[0])
-            futures[i, :last + 1] = states[i, fill][:, [X, Y, HEADING]]
+        # every step takes the last observed state up to it (before the first: the first), so a
+        # gap inside the track and the steps after its end hold the state last seen
+        last_seen = np.maximum.accumulate(np.where(valid[i], steps, -1))
+        futures[i] = states[i, np.where(last_seen >= 0, last_seen, ok[0])][:, [X, Y, HEADING]]
+        held += int(ok[-1] < T - 1)
     return lab.with_futures(futures), held
 
 
@@ -319,8 +316,13 @@ def build_pipeline(cfg: DictConfig, source: SceneSource | None = None) -> Pipeli
 
     source = instantiate(cfg.generator) if source is None else source
     labels = cfg.get("labels") or {}
-    futures = labels.get("futures", "predicted")
+    unknown = sorted(set(labels) - {"futures", "visible_lateral"})
+    require(not unknown, f"labels.{unknown[0]}" if unknown else "labels", "unknown key (known: futures, visible_lateral)")
+    futures = labels.get("futures", "predicted")  # a config from before label futures: predicted
     require(futures in ("predicted", "actual"), "labels.futures", f"must be predicted or actual, got {futures!r}")
+    lateral = labels.get("visible_lateral", 2.0)
+    require(isinstance(lateral, (int, float)) and not isinstance(lateral, bool) and math.isfinite(lateral)
+            and lateral > 0, "labels.visible_lateral", f"must be a finite number > 0 (m), got {lateral!r}")
     require(futures == "predicted" or isinstance(source, RolloutSource), "labels.futures",
             f"actual futures need a source that can say what its agents did (a synthetic world or real logs); "
             f"{type(source).__name__} cannot")
@@ -328,7 +330,7 @@ def build_pipeline(cfg: DictConfig, source: SceneSource | None = None) -> Pipeli
                     labeller_cfg=LabellerConfig.from_conf(cfg.planner.rules, cfg.planner.predictor),
                     failure_cfg=FailureConfig.from_conf(cfg.failure),
                     report_cfg=ReportConfig.from_conf(cfg.failure.report), label_futures=futures,
-                    visible_lateral=float(labels.get("visible_lateral", 2.0)))
+                    visible_lateral=float(lateral))
 
 
 def generate(cfg: DictConfig) -> dict[str, Any]:

@@ -19,7 +19,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from sparq.config import ConfigError, require, require_int
+from sparq.config import ConfigError, read_config, require, require_int
 from sparq.evaluation import figures
 from sparq.evaluation.conformal import MODES, calibrate, reliability
 from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput,
@@ -136,6 +136,19 @@ def load_sparq_scorer(ckpt: str | Path, scorer: str = "checkpoint", threads: int
     return CheckpointScorer.load(ckpt)
 
 
+def monte_carlo_configs(mc: Any) -> list[tuple[MonteCarloConfig, int]]:
+    """``methods.monte_carlo`` (draws: a list of K, quantile, seed) as one config per K, refusing
+    unknown keys and bad values with their key."""
+    mc = {} if mc is None else (OmegaConf.to_container(mc, resolve=True) if OmegaConf.is_config(mc) else dict(mc))
+    unknown = sorted(set(mc) - {"draws", "quantile", "seed"})
+    require(not unknown, f"methods.monte_carlo.{unknown[0]}" if unknown else "", "unknown key (known: draws, quantile, seed)")
+    draws = mc.get("draws") or []
+    require(isinstance(draws, list), "methods.monte_carlo.draws", f"must be a list of K (draws per row), got {draws!r}")
+    seed = require_int(mc.get("seed", 0), "methods.monte_carlo.seed", minimum=0)
+    return [(read_config(MonteCarloConfig, {"draws": k, "quantile": mc.get("quantile")}, "methods.monte_carlo"), seed)
+            for k in draws]
+
+
 def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> list[Method]:
     """The methods of ``cfg.methods`` in Table I order."""
     m = cfg.methods
@@ -156,10 +169,8 @@ def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> 
         labeller_config, report_config = dataset_labeller_config(cfg.data.dir), dataset_report_config(cfg.data.dir)
         if m.get("rule_check"):
             out.append(RuleCheck(labeller_config, report_config))
-        mc = m.get("monte_carlo") or {}
-        for draws in mc.get("draws") or ():
-            cfg_k = MonteCarloConfig.from_conf({"draws": draws, "quantile": mc.get("quantile")})
-            out.append(MonteCarloRuleCheck(labeller_config, report_config, cfg_k, seed=int(mc.get("seed", 0))))
+        for cfg_k, seed in monte_carlo_configs(m.get("monte_carlo")):
+            out.append(MonteCarloRuleCheck(labeller_config, report_config, cfg_k, seed=seed))
     if m.ignore_monitor:
         out.append(IgnoreMonitor(reward_config))
     if m.always_critical:

@@ -256,10 +256,6 @@ class MonteCarloConfig:
     draws: Positive[int]
     quantile: Probability | None = None
 
-    @classmethod
-    def from_conf(cls, cfg: Any) -> MonteCarloConfig:
-        return read_config(cls, cfg, "monte_carlo")
-
 
 def monte_carlo_rule_check(labeller: Labeller, report: np.ndarray | None, noise: ReportConfig,
                            mc: MonteCarloConfig,
