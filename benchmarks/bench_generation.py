@@ -34,7 +34,11 @@ def main() -> None:
     for r in range(a.rounds):
         for report, futures in VARIANTS:
             out = a.work / f"{report}_{futures}"
-            shutil.rmtree(out, ignore_errors=True)
+            if out.exists():  # a fresh folder each round: only ever remove a dataset this script wrote
+                if not (out / "jobs" / "config.yaml").is_file():
+                    raise SystemExit(f"{out} exists and is not a dataset written by generate.py; "
+                                     "choose another --work")
+                shutil.rmtree(out)
             subprocess.run([sys.executable, "generate.py", f"out_dir={out}", f"failure/report={report}",
                             f"labels.futures={futures}", "dataset.progress=false", f"dataset.num_scenes={a.scenes}",
                             f"dataset.failures_per_scene={a.failures}", "dataset.scenes_per_shard=20",
