@@ -44,12 +44,14 @@ def best_checkpoint(run_dir: Path) -> Path:
     return found[-1]
 
 
-def setting(work: Path, name: str, sparq: bool, a: argparse.Namespace) -> None:
+def datasets(work: Path, name: str, train: bool, a: argparse.Namespace) -> Path:
+    """The folder of setting ``name`` (report/futures) with its test set and, with ``train``, its
+    quickstart training set (each generated unless complete)."""
     report, futures = name.split("/")
     d = work / f"{report}_{futures}"
     py = sys.executable
     common = [f"failure/report={report}", f"labels.futures={futures}", "dataset.progress=false"]
-    if sparq:
+    if train:
         run([py, "generate.py", "+dataset=quickstart", f"out_dir={d / 'train'}", *common,
              f"hydra.run.dir={d / 'logs' / 'gen_train'}"], d / "logs" / "generate_train.log")
     calib = 1000 / a.test_scenes
@@ -57,16 +59,27 @@ def setting(work: Path, name: str, sparq: bool, a: argparse.Namespace) -> None:
          "dataset.failures_per_scene=2", "dataset.scenes_per_shard=50",
          f"dataset.splits={{train: 0.0, val: 0.0, calib: {calib:.10f}, test: {1 - calib:.10f}}}",
          f"hydra.run.dir={d / 'logs' / 'gen_test'}"], d / "logs" / "generate_test.log")
+    return d
+
+
+def train(d: Path, run_dir: Path, marker: Path, overrides: list[str], log: Path) -> Path:
+    """SPARQ trained on ``d/train`` with the quickstart recipe (plus ``overrides``) into
+    ``run_dir``, resumed from its last checkpoint; the best checkpoint, recorded in ``marker``."""
+    if not marker.is_file():
+        last = run_dir / "checkpoints" / "last.ckpt"
+        run([sys.executable, "train.py", "+experiment=quickstart", *overrides, f"data.dir={d / 'train'}", "logger=csv",
+             f"hydra.run.dir={run_dir}", *([f"ckpt_path={last}"] if last.is_file() else [])], log)
+        marker.write_text(json.dumps({"ckpt": str(best_checkpoint(run_dir))}))
+    return Path(json.loads(marker.read_text())["ckpt"])
+
+
+def setting(work: Path, name: str, sparq: bool, a: argparse.Namespace) -> None:
+    d = datasets(work, name, sparq, a)
+    py = sys.executable
     over = []
     if sparq:
-        marker = d / "trained.json"
-        if not marker.is_file():
-            last = d / "run" / "checkpoints" / "last.ckpt"
-            run([py, "train.py", "+experiment=quickstart", f"data.dir={d / 'train'}", "logger=csv",
-                 f"hydra.run.dir={d / 'run'}", *([f"ckpt_path={last}"] if last.is_file() else [])],
-                d / "logs" / "train.log")
-            marker.write_text(json.dumps({"ckpt": str(best_checkpoint(d / "run"))}))
-        over = [f"ckpt={json.loads(marker.read_text())['ckpt']}", "conformal.draws=10"]
+        ckpt = train(d, d / "run", d / "trained.json", [], d / "logs" / "train.log")
+        over = [f"ckpt={ckpt}", "conformal.draws=10"]
     else:
         over = ["methods.sparq=false", "data.calibration_split=null"]
     if not (d / "eval" / "metrics.json").is_file():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -37,12 +38,14 @@ class PlotValidationScenes(L.Callback):
         self.every_n_epochs, self.extent = max(1, int(every_n_epochs)), float(extent)
         self._samples: list[tuple[SceneGroup, int]] | None = None
 
-    def _load(self, trainer: L.Trainer) -> list[tuple[SceneGroup, int]]:
+    def _load(self, trainer: L.Trainer) -> list[tuple[SceneGroup, int, Any]]:
         dm = trainer.datamodule
-        out: list[tuple[SceneGroup, int]] = []
+        out: list[tuple[SceneGroup, int, Any]] = []
         for g in (g for e in dm.entries("val") for g in iter_shard(e["path"], record=e)):
             missed = np.flatnonzero(g.labels["branch"] == BRANCH_MISSED_AGENT)
-            out.append((g, int(missed[0]) if len(missed) else 0))
+            k = int(missed[0]) if len(missed) else 0
+            base = g.planner_labels(dm.labeller_config(), k + 1)[k] if dm.features.base_score == "rules" else None
+            out.append((g, k, base))
             if len(out) >= self.num_scenes:
                 break
         return out
@@ -67,8 +70,8 @@ class PlotValidationScenes(L.Callback):
 
         from sparq.viz import plot_scene, save_figure
 
-        feats = [build_features(g.perceived_scene(k), g.labels["report"][k], g.plans, pl_module.feature_config)
-                 for g, k in self._samples]
+        feats = [build_features(g.perceived_scene(k), g.labels["report"][k], g.plans, pl_module.feature_config,
+                                planner_labels=base) for g, k, base in self._samples]
         batch = {k: v.to(pl_module.device) for k, v in collate(feats).items()}
         was_training = pl_module.training
         pl_module.eval()
@@ -77,7 +80,7 @@ class PlotValidationScenes(L.Callback):
         pred = pred.cpu().numpy()
         n = len(self._samples)
         fig, axes = plt.subplots(n, 2, figsize=(10, 5 * n), squeeze=False)
-        for i, (g, k) in enumerate(self._samples):
+        for i, (g, k, _) in enumerate(self._samples):
             scene, cand = g.perceived_scene(k), int(g.labels["candidate"][k])
             true = g.labels["cls"][k]
             ok = float((pred[i][g.plans.mask] == true[g.plans.mask]).mean())

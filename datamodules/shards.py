@@ -15,8 +15,10 @@ with an error naming it instead of silently losing samples.
 
 Each scene group expands into its K samples (one per failure k): the perceived scene of
 failure k, the monitor report and the plans go through :func:`sparq.models.features.build_features`
-(the road graph and plan features are computed once per group), the targets are ``cls[k]``
-and ``reward[k]``. Training may keep only the candidate plus random other plans per sample.
+(the road graph and plan features are computed once per group), the targets are ``cls[k]``,
+``reward[k]`` and ``collision`` (the true collision robustness, ``robustness[k, :, 0]``). A
+model that takes the planner's score (``features.base_score: rules``) gets it from the labeller
+the dataset was labelled with, on each failure's perceived scene (:meth:`SceneGroup.planner_labels`). Training may keep only the candidate plus random other plans per sample.
 
 Shards are opened with plain ``open`` and members decoded with numpy (``allow_pickle=False``)
 and json, so reading works with ``WDS_SECURE=1`` (whose ``gopen`` refuses local files).
@@ -24,6 +26,7 @@ and json, so reading works with ``WDS_SECURE=1`` (whose ``gopen`` refuses local 
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable, Iterator, Mapping
 from itertools import islice
@@ -39,7 +42,13 @@ from sparq.config import require, require_int
 from sparq.dataset.manifest import MANIFEST, iter_shard, shard_entries
 from sparq.dataset.schema import decode_group
 from sparq.dataset.shards import iter_raw_groups, verify_shard
+from sparq.dataset.manifest import dataset_labeller_config
 from sparq.models.features import FeatureCache, FeatureConfig, build_features, collate
+from sparq.planning.labeller import LabellerConfig
+from sparq.planning.rules import RULE_NAMES
+
+COLLISION = RULE_NAMES.index("collision")
+log = logging.getLogger(__name__)
 
 
 class ReadShards:
@@ -63,9 +72,10 @@ class ExpandGroups:
     """
 
     def __init__(self, features: FeatureConfig, plans_per_sample: int | None, seed: int | list[int],
-                 max_failures: int | None = None):
+                 max_failures: int | None = None, labeller_config: LabellerConfig | None = None):
         self.features, self.plans_per_sample, self.seed = features, plans_per_sample, seed
         self.max_failures = max_failures  # only the first K failures of each group (None: all)
+        self.labeller_config = labeller_config  # the planner's score (base_score: rules)
 
     def __call__(self, src: Iterator[dict[str, Any]], rng: np.random.Generator | None = None,
                  ) -> Iterator[dict[str, np.ndarray]]:
@@ -76,18 +86,22 @@ class ExpandGroups:
             group = decode_group(raw)
             cache = FeatureCache()
             lab = group.labels
-            for k in range(group.num_failures if self.max_failures is None
-                           else min(group.num_failures, self.max_failures)):
-                x = build_features(group.perceived_scene(k), lab["report"][k], group.plans, self.features, cache)
+            K = group.num_failures if self.max_failures is None else min(group.num_failures, self.max_failures)
+            base = (group.planner_labels(self.labeller_config, K) if self.features.base_score == "rules"
+                    else [None] * K)
+            for k in range(K):
+                x = build_features(group.perceived_scene(k), lab["report"][k], group.plans, self.features, cache,
+                                   planner_labels=base[k])
                 cand = int(lab["candidate"][k])
                 cls, reward = lab["cls"][k].astype(np.int64), lab["reward"][k].astype(np.float32)
+                collision = lab["robustness"][k][:, COLLISION].astype(np.float32)
                 if self.plans_per_sample is not None:
                     keep = self._subsample(x["plans_mask"], cand, rng)
                     x["plans"], x["plans_mask"] = x["plans"][keep], x["plans_mask"][keep] & (keep >= 0)
-                    cls, reward = cls[keep], reward[keep]
+                    cls, reward, collision = cls[keep], reward[keep], collision[keep]
                     x["plans"][keep < 0] = 0.0
                     cand = 0
-                x["cls"], x["reward"] = cls, reward
+                x["cls"], x["reward"], x["collision"] = cls, reward, collision
                 x["candidate"] = np.int64(cand)
                 x["branch"] = np.int64(lab["branch"][k])
                 x["key"] = f"{group.key}/{k}"  # collated as a list of str
@@ -259,6 +273,18 @@ class SparqDataModule(L.LightningDataModule):
         ws = world_size or (self.trainer.world_size if self.trainer is not None else 1)
         return max(1, math.ceil(self.num_samples("train") / (self.batch_size * ws)))
 
+    def labeller_config(self) -> LabellerConfig | None:
+        """The labeller the dataset was labelled with: the planner whose score a
+        ``base_score: rules`` model takes (None for a model without it). A manifest that records
+        no planner config (a dataset not written by generate.py) gets the shipped one, with a warning."""
+        if self.features.base_score != "rules":
+            return None
+        try:
+            return dataset_labeller_config(self.dir)
+        except ValueError as e:
+            log.warning("%s; the planner's score is computed with the shipped rules (conf/planner)", e)
+            return LabellerConfig.from_conf()
+
     # ---- pipelines ------------------------------------------------------------------------
     def _collate(self, samples: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
         return collate(samples, trim=self.trim)
@@ -266,7 +292,8 @@ class SparqDataModule(L.LightningDataModule):
     def train_dataset(self) -> TrainStream:
         entries = self.entries("train")
         return TrainStream([e["path"] for e in entries], {e["path"]: e for e in entries},
-                           ExpandGroups(self.features, self.plans_per_sample, self.seed), self._collate,
+                           ExpandGroups(self.features, self.plans_per_sample, self.seed,
+                                        labeller_config=self.labeller_config()), self._collate,
                            self.batch_size, self.shuffle_buffer, self.resampled, self.shardshuffle, self.seed)
 
     def _position(self) -> tuple[int, int]:
@@ -285,7 +312,7 @@ class SparqDataModule(L.LightningDataModule):
             wds.SimpleShardList([e["path"] for e in entries]), wds.split_by_node, wds.split_by_worker,
             ReadShards({e["path"]: e for e in entries}),
             ExpandGroups(self.features, self.eval_plans_per_sample, self.seed,
-                         self.test_failures_per_scene if split == "test" else None),
+                         self.test_failures_per_scene if split == "test" else None, self.labeller_config()),
             wds.batched(self.eval_batch_size, collation_fn=self._collate, partial=True),
         )
 
@@ -322,7 +349,9 @@ def monitor_inputs(data_dir: str | Path, features: FeatureConfig, split: str = "
         raise FileNotFoundError(f"{Path(data_dir) / MANIFEST}: no {split} shards listed")
     groups = [g for e in entries for g in iter_shard(e["path"], record=e)]  # each shard checked against its entry
     order = [(g, k) for k in range(max((g.num_failures for g in groups), default=0)) for g in groups if k < g.num_failures]
+    lcfg = dataset_labeller_config(data_dir) if features.base_score == "rules" else None
     for g, k in order[:limit]:
-        x = build_features(g.perceived_scene(k), g.labels["report"][k], g.plans, features)
+        base = g.planner_labels(lcfg, k + 1)[k] if lcfg is not None else None
+        x = build_features(g.perceived_scene(k), g.labels["report"][k], g.plans, features, planner_labels=base)
         batch = collate([x], trim=True)
         yield tuple(batch[n].numpy() for n in NET_INPUTS), batch["plans_mask"].numpy()

@@ -78,6 +78,14 @@ def test_experiments_set_what_they_promise(tmp_path):
     assert att.hydra.mode.name == "MULTIRUN" and att.hydra.sweeper.params["model/backbone"] == "axial,full"
     head = make_cfg(["+experiment=ablation_head"], tmp_path)
     assert head.hydra.sweeper.params["model/head"] == "classification,regression"
+    inputs = make_cfg(["+experiment=[quickstart,ablation_inputs]"], tmp_path)
+    assert inputs.hydra.sweeper.params["+model/inputs"] == "paper,rules,rules_effect,rules_collision"
+    assert inputs.model.net.d_model == 64  # the recipe listed first stays
+    for variant, head_name, base_score in (("paper", "classification", "none"), ("rules", "classification", "rules"),
+                                           ("rules_effect", "effect", "rules"), ("rules_collision", "collision", "rules")):
+        v = make_cfg(["+experiment=quickstart", f"+model/inputs={variant}"], tmp_path)
+        assert (v.model.head.name, v.model.features.base_score) == (head_name, base_score)
+        assert list(v.model.head.class_weights) == [1.0, 1.5, 3.5]  # the recipe's weights reach every head
     base = make_cfg([], tmp_path)
     assert "experiment" not in base and base.logger.wandb.offline is True and "csv" in base.logger
 
@@ -90,7 +98,8 @@ def _toy_batch(dataset: Path, cfg: DictConfig) -> dict:
 @pytest.mark.parametrize("backbone", sorted(p.stem for p in (CONF / "model" / "backbone").glob("*.yaml")))
 @pytest.mark.parametrize("head", sorted(p.stem for p in (CONF / "model" / "head").glob("*.yaml")))
 def test_model_options_instantiate_and_run(backbone, head, dataset, tmp_path):
-    cfg = make_cfg([f"model/backbone={backbone}", f"model/head={head}", f"data.dir={dataset}", *SMALL], tmp_path)
+    base = ["model.features.base_score=rules"] if head in ("effect", "collision") else []  # they compose with it
+    cfg = make_cfg([f"model/backbone={backbone}", f"model/head={head}", f"data.dir={dataset}", *base, *SMALL], tmp_path)
     model = hydra.utils.instantiate(cfg.model)
     batch = _toy_batch(dataset, cfg)
     out = model(batch)

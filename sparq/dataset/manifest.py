@@ -22,6 +22,7 @@ from sparq.dataset.provenance import code_version, config_for_manifest
 from sparq.dataset.schema import SampleError, SceneGroup, decode_group
 from sparq.dataset.shards import ShardError, atomic_write_text, iter_raw_groups, read_record, verify_shard
 from sparq.dataset.stats import merge_stats, shares
+from sparq.planning.labeller import LabellerConfig
 from sparq.planning.reward import CLASS_TITLES
 
 MANIFEST = "manifest.json"
@@ -225,6 +226,16 @@ def load_manifest(out_dir: Path | str) -> dict[str, Any]:
         raise ManifestError(f"{path}: not valid JSON ({e}); a damaged or half-written manifest: rerun the merge step "
                             f"(python -m sparq.dataset.manifest {out_dir})") from e
     return validate_manifest(m, out_dir, str(path))
+
+
+def dataset_labeller_config(data_dir: str | Path) -> LabellerConfig:
+    """The rules, reward and predictor the dataset was labelled with (from its manifest; a
+    manifest without a predictor config gets the shipped one)."""
+    cfg = load_manifest(data_dir).get("config") or {}
+    planner = cfg.get("planner") or {}
+    if planner.get("rules") is None:
+        raise ValueError(f"{Path(data_dir) / MANIFEST}: no planner.rules config recorded")
+    return LabellerConfig.from_conf(planner["rules"], planner.get("predictor"))
 
 
 def shard_entries(out_dir: Path | str, split: str) -> list[dict[str, Any]]:

@@ -37,6 +37,7 @@ from sparq.failures import (
     BRANCH_MISSED_AGENT, BRANCH_NAMES, F_VALID, FAILURE_DIM, R_SIZE_VALID, R_VELOCITY_VALID, REPORT_DIM, as_report,
     perceived_scene,
 )
+from sparq.planning.labeller import Labeller, LabellerConfig, PlanLabels
 from sparq.planning.plans import Plans
 from sparq.planning.reward import NUM_CLASSES
 from sparq.planning.rules import NUM_RULES
@@ -93,6 +94,23 @@ class SceneGroup:
     def report_model(self) -> dict:
         """The report model the sample's reports were drawn with (``failure.report``)."""
         return self.meta.get("report_model", EXACT_REPORT_MODEL)
+
+    def planner_labels(self, labeller_config: LabellerConfig | None = None,
+                       failures: int | None = None) -> list[PlanLabels]:
+        """The planner's labels of the plans on the perceived scene of each of the first
+        ``failures`` failures (all by default): what :class:`Labeller` gives on
+        :meth:`perceived_scene`, the scene's labels computed once, every missed agent dropped in
+        one step (predicted futures: the planner's view)."""
+        K = self.num_failures if failures is None else min(self.num_failures, int(failures))
+        lab = Labeller(self.scene, self.plans, labeller_config)
+        out = [lab.labels()] * K
+        branch, agent = self.labels["branch"][:K], self.labels["failure_agent"][:K]
+        missed = np.flatnonzero(branch == BRANCH_MISSED_AGENT)
+        if len(missed):
+            dropped = lab.without_agents(agent[missed].astype(np.int64))
+            for j, k in enumerate(missed):
+                out[k] = dropped.row(j)
+        return out
 
     def perceived_scene(self, k: int) -> Scene:
         """The scene the planner saw under failure ``k`` (missed agent removed in branch 3)."""

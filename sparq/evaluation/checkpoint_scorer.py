@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from sparq.models.features import build_features, collate
+from sparq.planning.labeller import Labeller
 from sparq.models.module import SparqModule
 from sparq.planning.plans import Plans
 from sparq.scene.model import Scene
@@ -45,6 +46,7 @@ class CheckpointScorer:
         n = len(plans.mask)
         if n == 0:
             return PlanScores(np.zeros((0, 3)), np.zeros(0, np.int64))
-        batch = collate([build_features(scene, report, plans, self.features)])
+        base = Labeller(scene, plans).labels() if self.features.base_score == "rules" else None
+        batch = collate([build_features(scene, report, plans, self.features, planner_labels=base)])
         classes, probs = self.module.predict_plans(batch)
         return PlanScores(probs=probs[0].numpy().astype(np.float64), classes=classes[0].numpy().astype(np.int64))

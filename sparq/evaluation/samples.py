@@ -15,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sparq.dataset.manifest import MANIFEST, iter_shard
+from sparq.dataset.manifest import MANIFEST, dataset_labeller_config, iter_shard  # noqa: F401 (re-exported)
 from sparq.dataset.schema import SceneGroup
 from sparq.config import load_conf
 from sparq.dataset.shards import ShardError
 from sparq.failures import ReportConfig
-from sparq.planning.labeller import LabellerConfig
 from sparq.planning.plans import Plans
 from sparq.planning.reward import RewardConfig, classify
 from sparq.scene.model import Scene
@@ -104,16 +103,6 @@ def dataset_reward_config(data_dir: str | Path) -> RewardConfig:
     if rules is None:
         raise ValueError(f"{Path(data_dir) / MANIFEST}: no planner.rules config recorded")
     return RewardConfig.from_conf(rules)
-
-
-def dataset_labeller_config(data_dir: str | Path) -> LabellerConfig:
-    """The rules, reward and predictor the dataset was labelled with (from its manifest; a
-    manifest without a predictor config gets the shipped one)."""
-    cfg = read_manifest(data_dir).get("config") or {}
-    planner = cfg.get("planner") or {}
-    if planner.get("rules") is None:
-        raise ValueError(f"{Path(data_dir) / MANIFEST}: no planner.rules config recorded")
-    return LabellerConfig.from_conf(planner["rules"], planner.get("predictor"))
 
 
 def dataset_report_config(data_dir: str | Path) -> ReportConfig:

@@ -32,6 +32,13 @@ key                 shape                features
 ``plans_mask``      ``[N]``              plan exists
 ==================  ===================  ======================================================
 
+With ``base_score: rules`` every plan step also carries the planner's own safety score of that
+plan on the perceived scene (the same for all its steps, ``BASE_FEATURES``, 18 columns appended
+to ``plans``): the robustness of the seven rules (divided by ``base_robustness_scale``), whether
+each is satisfied, the reward (``(R - base_reward_offset) / base_reward_scale``) and the class
+one-hot. The caller passes them as ``planner_labels`` (what :class:`sparq.planning.Labeller`
+returns for the perceived scene and the plans: the planner has them before the monitor runs).
+
 Agents are the ``max_agents`` nearest to the ego (by their last observed position) within
 ``agent_radius``; road polylines are chunks of at most ``points_per_polyline`` points (long
 segments densified to ``point_spacing``), the ``max_polylines`` nearest within ``map_radius``.
@@ -43,7 +50,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -56,6 +63,8 @@ from sparq.failures import (
 )
 from sparq.scene.geometry import DrivableArea, PolylineIndex, drivable_rings, route_polyline
 from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PSPEED, PX, PY, Plans
+from sparq.planning.reward import CLASS_NAMES, NUM_CLASSES
+from sparq.planning.rules import NUM_RULES, RULE_NAMES
 from sparq.scene.model import (
     AGENT_TYPES, HEADING, LANE_BOUNDARY, LENGTH, LIGHT_STATES, ROAD_EDGE, VX, VY, WIDTH, X, Y,
     MapData, Scene, last_valid_step,
@@ -71,6 +80,16 @@ MONITOR_FEATURES = (("x", "y", "cos_heading", "sin_heading", "speed", "length", 
 PLAN_FEATURES = ("x", "y", "cos_heading", "sin_heading", "speed", "acceleration", "curvature",
                  "route_progress", "route_offset", "route_cos_error", "route_sin_error", "route_speed_limit",
                  "route_over_limit", "drivable_margin", "gap_agents", "gap_monitor")
+#: the planner's own safety score of a plan (``base_score: rules``), appended to every plan step
+BASE_FEATURES = (tuple(f"robustness_{r}" for r in RULE_NAMES) + tuple(f"satisfied_{r}" for r in RULE_NAMES)
+                 + ("reward",) + tuple(f"class_{c}" for c in CLASS_NAMES))
+BASE_DIM = len(BASE_FEATURES)
+#: column slices of BASE_FEATURES
+BASE_ROBUSTNESS = slice(0, NUM_RULES)
+BASE_SATISFIED = slice(NUM_RULES, 2 * NUM_RULES)
+BASE_REWARD = 2 * NUM_RULES
+BASE_CLASS = slice(2 * NUM_RULES + 1, 2 * NUM_RULES + 1 + NUM_CLASSES)
+BASE_SCORES = ("none", "rules")
 
 _LANE, _EDGE, _BOUNDARY, _CROSSWALK, _STOP_LINE, _AREA = range(len(ROAD_KINDS))
 
@@ -99,6 +118,12 @@ class FeatureConfig:
     margin_clip: Positive[float]
     agent_gaps: bool
     gap_clip: Positive[float]
+    # the planner's safety score as an input (none: the paper's network; rules: BASE_FEATURES);
+    # the defaults are those of checkpoints made before the option existed
+    base_score: Literal["none", "rules"] = "none"
+    base_robustness_scale: Positive[float] = 10.0
+    base_reward_offset: float = 128.0
+    base_reward_scale: Positive[float] = 128.0
 
     @classmethod
     def from_conf(cls, cfg: Mapping[str, Any]) -> FeatureConfig:
@@ -118,7 +143,12 @@ class FeatureConfig:
     def dims(self) -> dict[str, int]:
         """Feature width of every input kind (the network's input sizes)."""
         return {"ego": len(EGO_FEATURES), "agents": len(AGENT_FEATURES), "road": len(ROAD_FEATURES),
-                "monitor": len(MONITOR_FEATURES), "plans": len(PLAN_FEATURES)}
+                "monitor": len(MONITOR_FEATURES), "plans": len(PLAN_FEATURES) + self.base_dim}
+
+    @property
+    def base_dim(self) -> int:
+        """Columns of the planner's score at the end of every plan step (0 without it)."""
+        return BASE_DIM if self.base_score == "rules" else 0
 
 
 # ---- frames -------------------------------------------------------------------------------
@@ -747,15 +777,45 @@ def _frozen(arrays: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
     return arrays
 
 
+def base_score_features(planner_labels: Any, num_plans: int, cfg: FeatureConfig) -> np.ndarray:
+    """``[N, BASE_DIM]`` float32: the planner's score of every plan (see the module docstring)
+    from anything with ``robustness [N, 7]``, ``reward [N]`` and ``cls [N]``
+    (:class:`sparq.planning.labeller.PlanLabels`)."""
+    try:
+        rob = np.asarray(planner_labels.robustness, np.float64)
+        reward = np.asarray(planner_labels.reward, np.float64)
+        cls = np.asarray(planner_labels.cls)
+    except AttributeError as e:
+        raise TypeError(f"planner_labels: expected the planner's labels of the plans (robustness, reward, cls; "
+                        f"sparq.planning.Labeller(scene, plans).labels()), got {type(planner_labels).__name__}") from e
+    for name, a, want in (("robustness", rob, (num_plans, NUM_RULES)), ("reward", reward, (num_plans,)),
+                          ("cls", cls, (num_plans,))):
+        if a.shape != want:
+            raise ValueError(f"planner_labels.{name}: shape {a.shape}, expected {want} (one row per plan)")
+    if not (np.isfinite(rob).all() and np.isfinite(reward).all()):
+        raise ValueError("planner_labels: non-finite robustness or reward")
+    if cls.size and (cls.min() < 0 or cls.max() >= NUM_CLASSES):
+        raise ValueError(f"planner_labels.cls: classes must be in 0..{NUM_CLASSES - 1}, got {sorted(set(cls.tolist()))[:5]}")
+    out = np.zeros((num_plans, BASE_DIM), np.float32)
+    out[:, BASE_ROBUSTNESS] = rob / cfg.base_robustness_scale
+    out[:, BASE_SATISFIED] = rob > 0.0
+    out[:, BASE_REWARD] = (reward - cfg.base_reward_offset) / cfg.base_reward_scale
+    out[np.arange(num_plans), BASE_CLASS.start + cls.astype(np.int64)] = 1.0
+    return out
+
+
 def build_features(scene: Scene, report: np.ndarray | Sequence[float] | None, plans: Plans,
-                   cfg: FeatureConfig, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
+                   cfg: FeatureConfig, cache: FeatureCache | None = None,
+                   planner_labels: Any = None) -> dict[str, np.ndarray]:
     """Network inputs for one monitored scene (see the module docstring for the layout).
 
     ``scene``: the perceived scene; ``report``: the ``[10]`` monitor report
     (``sparq.failures.REPORT_FEATURES``; a bare ``[8]`` failure vector is a full report) in the
     scene's frame, or None / valid = 0 for "no report";
     ``plans``: the candidate plans (``traj [N, >= plan_horizon + 1, 6]``) in the scene's frame.
-    ``cache`` lets calls on the same scene and plans share their road and plan arrays.
+    ``cache`` lets calls on the same scene and plans share their road and plan arrays;
+    ``planner_labels``: the planner's labels of the plans on ``scene`` (needed, and only read,
+    with ``base_score: rules``).
     """
     pose = _ego_pose(scene)
     cache = cache or FeatureCache()
@@ -766,7 +826,14 @@ def build_features(scene: Scene, report: np.ndarray | Sequence[float] | None, pl
     report = _check_report(report)  # validates the report first
     monitor = _monitor_features(report, pose, cfg)
     gaps = _gap_features(scene, report, plan, pose, cfg) * plan_mask[:, None, None]
-    plan = np.concatenate([plan, gaps.astype(np.float32)], axis=-1)
+    parts = [plan, gaps.astype(np.float32)]
+    if cfg.base_score == "rules":
+        if planner_labels is None:
+            raise ValueError("planner_labels: this model takes the planner's score of every plan "
+                             "(model.features.base_score = rules): pass Labeller(scene, plans).labels()")
+        base = base_score_features(planner_labels, plan.shape[0], cfg) * plan_mask[:, None]
+        parts.append(np.broadcast_to(base[:, None], (*plan.shape[:2], BASE_DIM)))
+    plan = np.concatenate(parts, axis=-1)
     return {"ego": ego, "ego_mask": ego_mask, "agents": agents, "agents_mask": agents_mask,
             "road": road, "road_mask": road_mask, "monitor": monitor,
             "plans": plan, "plans_mask": plan_mask}

@@ -18,7 +18,7 @@ from torch import Tensor
 from torchmetrics import MeanMetric
 
 from sparq.models.features import FeatureConfig
-from sparq.models.heads import build_head
+from sparq.models.heads import build_head, check_head_inputs
 from sparq.models.metrics import SafetyMetrics, SceneConfusion
 from sparq.models.network import NetConfig, SparqNet
 
@@ -53,7 +53,8 @@ class SparqModule(L.LightningModule):
         self._optimizer, self._scheduler = optimizer, scheduler
         self.feature_config = FeatureConfig.from_conf(self.hparams.features)
         self.head = build_head(self.hparams.head)
-        self.net = SparqNet(NetConfig.from_conf(net, backbone, self.feature_config), self.head.out_dim)
+        check_head_inputs(self.head, self.feature_config.base_score)
+        self.net = SparqNet(NetConfig.from_conf(net, backbone, self.feature_config), self.head.raw_dim)
         thresholds = (metrics or {}).get("auroc_thresholds", 200)
         for stage in STAGES:  # train_metrics, val_metrics, test_metrics (+ *_loss)
             setattr(self, f"{stage}_metrics", SafetyMetrics(thresholds))
@@ -66,7 +67,7 @@ class SparqModule(L.LightningModule):
     # ---- inference ------------------------------------------------------------------------
     def forward(self, batch: Mapping[str, Tensor]) -> Tensor:
         """Head outputs ``[B, N, out_dim]`` for every plan (padded plans included)."""
-        return self.net(batch)
+        return self.head.compose(self.net(batch), self.net.base_score(batch["plans"]))
 
     @torch.no_grad()
     def predict_plans(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
@@ -79,7 +80,8 @@ class SparqModule(L.LightningModule):
         out = self(batch)  # [B, N, out_dim]
         mask = batch["plans_mask"]
         cls, reward = batch["cls"].long(), batch["reward"].float()
-        loss = self.head.loss(out[mask], cls[mask], reward[mask])
+        collision = batch["collision"].float()[mask] if "collision" in batch else None
+        loss = self.head.loss(out[mask], cls[mask], reward[mask], collision=collision)
         B = mask.shape[0]
         with torch.no_grad():
             preds, probs = self.head.classes(out.detach()), self.head.probs(out.detach())

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sparq.config import NonNegativeInt, PositiveInt, read_config, require, setting
+from sparq.models.features import BASE_REWARD, BASE_ROBUSTNESS
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,11 @@ class NetConfig:
     plan_dim: int
     history: int
     plan_steps: int
+    # the planner's score at the end of every plan step (features.base_score = rules; 0: none)
+    base_dim: int = 0
+    base_robustness_scale: float = 10.0
+    base_reward_offset: float = 128.0
+    base_reward_scale: float = 128.0
 
     @classmethod
     def from_conf(cls, net: Mapping[str, Any], backbone: Mapping[str, Any], features: Any) -> NetConfig:
@@ -88,7 +94,9 @@ class NetConfig:
         return cls(**dataclasses.asdict(n), backbone=b.name, scene_layers=b.scene_layers, plan_layers=b.plan_layers,
                    decoder_layers=b.decoder_layers, ego_dim=dims["ego"], agent_dim=dims["agents"],
                    road_dim=dims["road"], monitor_dim=dims["monitor"], plan_dim=dims["plans"],
-                   history=features.history, plan_steps=features.plan_steps)
+                   history=features.history, plan_steps=features.plan_steps, base_dim=features.base_dim,
+                   base_robustness_scale=features.base_robustness_scale,
+                   base_reward_offset=features.base_reward_offset, base_reward_scale=features.base_reward_scale)
 
 
 # ---- building blocks ----------------------------------------------------------------------
@@ -252,7 +260,9 @@ class PlanEncoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """Self-attention over each plan's latents, then the aggregation MLP -> ``[B, N, out_dim]``."""
+    """Self-attention over each plan's latents, then the aggregation MLP -> ``[B, N, out_dim]``.
+    The planner's score of the plan (``base [B, N, base_dim]``, when the inputs carry it) joins
+    the aggregation MLP's input directly."""
 
     def __init__(self, cfg: NetConfig, out_dim: int):
         super().__init__()
@@ -260,14 +270,17 @@ class Decoder(nn.Module):
         self.blocks = nn.ModuleList(AttentionBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout)
                                     for _ in range(cfg.decoder_layers))
         self.norm = nn.LayerNorm(d)
-        self.aggregate = mlp(cfg.plan_steps * d, d, out_dim)
+        self.aggregate = mlp(cfg.plan_steps * d + cfg.base_dim, d, out_dim)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, base: Tensor | None = None) -> Tensor:
         B, N, T, d = x.shape
         x = x.reshape(B * N, T, d)
         for blk in self.blocks:
             x = blk(x)
-        return self.aggregate(self.norm(x).reshape(B, N, T * d))
+        z = self.norm(x).reshape(B, N, T * d)
+        if base is not None:
+            z = torch.cat([z, base], dim=-1)
+        return self.aggregate(z)
 
 
 class SparqNet(nn.Module):
@@ -279,7 +292,24 @@ class SparqNet(nn.Module):
         self.scene_encoder = SceneEncoder(cfg)
         self.plan_encoder = PlanEncoder(cfg)
         self.decoder = Decoder(cfg, out_dim)
+        if cfg.base_dim:  # undoes the normalisation of the planner's score (base_score)
+            scale, shift = torch.ones(cfg.base_dim), torch.zeros(cfg.base_dim)
+            scale[BASE_ROBUSTNESS] = cfg.base_robustness_scale
+            scale[BASE_REWARD], shift[BASE_REWARD] = cfg.base_reward_scale, cfg.base_reward_offset
+            self.register_buffer("base_scale", scale, persistent=False)
+            self.register_buffer("base_shift", shift, persistent=False)
 
     def forward(self, batch: Mapping[str, Tensor]) -> Tensor:
         memory = self.scene_encoder(batch)  # once per scene
-        return self.decoder(self.plan_encoder(batch["plans"], memory))
+        plans = batch["plans"]
+        base = plans[:, :, 0, plans.shape[-1] - self.cfg.base_dim:] if self.cfg.base_dim else None
+        return self.decoder(self.plan_encoder(plans, memory), base)
+
+    def base_score(self, plans: Tensor) -> Tensor | None:
+        """The planner's score of every plan ``[B, N, base_dim]`` in its own units (robustness in
+        m, reward in points; ``sparq.models.features.BASE_FEATURES``), read back from the plan
+        inputs; None when the inputs do not carry it."""
+        if not self.cfg.base_dim:
+            return None
+        b = plans[:, :, 0, plans.shape[-1] - self.cfg.base_dim:]
+        return b * self.base_scale + self.base_shift

@@ -44,7 +44,7 @@ import torch
 
 from sparq.config import CONF_DIR, code_version
 from sparq.failures import FAILURE_DIM, REPORT_FEATURES, REPORT_GROUPS
-from sparq.models.features import FeatureConfig
+from sparq.models.features import BASE_FEATURES, FeatureConfig
 from sparq.planning.reward import CLASS_NAMES
 from sparq.monitor.backends import OnnxBackend, TorchBackend
 from sparq.monitor.net import (
@@ -160,9 +160,12 @@ def parity(reference: Any, other: Any, head: torch.nn.Module,
 
 def _head_thresholds(head_cfg: Mapping[str, Any]) -> dict[str, Any]:
     """How classes are read from the head: argmax of 3 logits, or thresholds on predicted R."""
-    if head_cfg.get("name") == "regression":
-        return {"rule": "reward thresholds", "safe_above": float(head_cfg["safe_above"]),
-                "critical_below": float(head_cfg["critical_below"])}
+    if head_cfg.get("name") in ("regression", "collision"):
+        return {"rule": "reward thresholds" if head_cfg.get("name") == "regression"
+                else "reward thresholds on the composed reward (out[..., 0])",
+                "safe_above": float(head_cfg["safe_above"]), "critical_below": float(head_cfg["critical_below"])}
+    if head_cfg.get("name") == "effect":
+        return {"rule": "argmax of max(perceived class, the reported agent's effect)"}
     return {"rule": "argmax of the class probabilities"}
 
 
@@ -311,6 +314,10 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
             "scene": {"dt": float(scene_dt), "history": features.history,
                       "plan_steps": features.plan_horizon + 1},
             "inputs": {k: {"dtype": "bool" if k.endswith("_mask") else "float32"} for k in NET_INPUTS},
+            # the input variant: whether the network reads the planner's score of each plan
+            "base_score": {"variant": features.base_score,
+                           "features": list(BASE_FEATURES) if features.base_score == "rules" else [],
+                           "source": "the caller's planner_labels, else Labeller(scene, plans).labels()"},
             "report": _report_description(dataset_manifest),
             "outputs": list(NET_OUTPUTS), "parameters": count_parameters(model),
             "files": {f: sha256(tmp / f) for f in BUNDLE_FILES},

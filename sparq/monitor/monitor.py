@@ -292,31 +292,47 @@ class SparqMonitor:
                              "plans of another horizon would be cut or padded silently")
         return plans
 
-    def inputs(self, scene: Scene, report: Any, plans: Plans | np.ndarray) -> tuple[tuple[np.ndarray, ...], Plans]:
+    @property
+    def takes_planner_labels(self) -> bool:
+        """Whether the network reads the planner's score of each plan (``features.base_score: rules``)."""
+        return self.features.base_score == "rules"
+
+    def planner_labels(self, scene: Scene, plans: Plans | np.ndarray) -> Any:
+        """The planner's labels of the plans on the perceived scene (:class:`Labeller` with the
+        shipped rules): what a ``base_score: rules`` network reads when the caller has none."""
+        return Labeller(scene, self._plans(plans)).labels()
+
+    def inputs(self, scene: Scene, report: Any, plans: Plans | np.ndarray,
+               planner_labels: Any = None) -> tuple[tuple[np.ndarray, ...], Plans]:
         """The network inputs (:data:`NET_INPUTS` order, batch of 1, valid plans only) and the plans."""
         self.check_scene(scene)
         report = self.check_report(scene, report)
         plans = self._plans(plans)
-        x = build_features(scene, report, plans, self.features, self._cache)
+        if self.takes_planner_labels and planner_labels is None:
+            planner_labels = self.planner_labels(scene, plans)
+        x = build_features(scene, report, plans, self.features, self._cache, planner_labels=planner_labels)
         if not x["plans_mask"].all():
             x = {**x, "plans": x["plans"][x["plans_mask"]], "plans_mask": x["plans_mask"][x["plans_mask"]]}
         batch = collate([x], trim=True)
         return tuple(np.ascontiguousarray(batch[k].numpy()) for k in NET_INPUTS), plans
 
     # ---- scoring and repair -----------------------------------------------------------------
-    def score(self, scene: Scene, report: Any, plans: Plans | np.ndarray) -> PlanScores:
-        """Class probabilities and classes of every plan (see :class:`PlanScores`)."""
+    def score(self, scene: Scene, report: Any, plans: Plans | np.ndarray, planner_labels: Any = None) -> PlanScores:
+        """Class probabilities and classes of every plan (see :class:`PlanScores`).
+        ``planner_labels``: the planner's labels of ``plans`` on ``scene`` (robustness, reward,
+        cls: ``Labeller(scene, plans).labels()``), read by a network that takes the planner's
+        score; computed here when not given (about 3 ms)."""
         plans = self._plans(plans)
         N, mask = plans.traj.shape[0], np.asarray(plans.mask, bool)
         probs = np.zeros((N, 3), np.float32)
         probs[:, CRITICAL] = 1.0
         classes = np.full(N, CRITICAL, np.int64)
-        reward = np.full(N, np.nan, np.float32) if self.head.out_dim == 1 else None
+        reward = np.full(N, np.nan, np.float32) if hasattr(self.head, "reward") else None
         if not mask.any():
             self.check_scene(scene)
             self.check_report(scene, report)
             return PlanScores(probs, classes, mask, reward)
-        x, plans = self.inputs(scene, report, plans)
+        x, plans = self.inputs(scene, report, plans, planner_labels)
         p, out = self.backend(x)
         out_t = torch.from_numpy(out)
         probs[mask] = p[0]
@@ -332,13 +348,19 @@ class SparqMonitor:
         return Labeller(scene, plans).labels().reward
 
     def repair(self, scene: Scene, report: Any, plans: Plans | np.ndarray, candidate: int,
-               planner_reward: np.ndarray | None = None, scores: PlanScores | None = None) -> Repair:
+               planner_reward: np.ndarray | None = None, scores: PlanScores | None = None,
+               planner_labels: Any = None) -> Repair:
         """The plan to execute (:func:`sparq.monitor.repair.choose_repair`). ``planner_reward``:
         the planner's scores of the plans on the perceived scene, when the caller has them
-        (computed with :meth:`planner_reward` otherwise); ``scores``: from :meth:`score`."""
+        (from ``planner_labels``, or computed with :meth:`planner_reward` otherwise); ``scores``:
+        from :meth:`score`."""
         plans = self._plans(plans)
         cand = _check_candidate(candidate, np.asarray(plans.mask, bool))
-        scores = self.score(scene, report, plans) if scores is None else scores
+        if planner_labels is None and self.takes_planner_labels:
+            planner_labels = self.planner_labels(scene, plans)
+        if planner_reward is None and planner_labels is not None:
+            planner_reward = np.asarray(planner_labels.reward)
+        scores = self.score(scene, report, plans, planner_labels) if scores is None else scores
         if len(scores) != len(plans.mask):
             raise ValueError(f"scores: {len(scores)} plans scored, but {len(plans.mask)} plans given")
         if planner_reward is None:

@@ -3,7 +3,8 @@
 :class:`InferenceNet` takes the eight input tensors of :func:`sparq.models.features.collate`
 (everything but ``plans_mask``, which the network does not read) as positional arguments and
 returns ``(probs [B, N, 3], out [B, N, out_dim])``: the class probabilities of the head and its
-raw output (logits, or the normalised reward of the regression head). Positional tensors are
+output (logits, the normalised reward of the regression head, the composed outputs of the
+effect and collision heads: ``sparq.models.heads``). Positional tensors are
 what ``torch.export`` and ONNX want; the eager backend runs the very same module, so all three
 backends compute one graph.
 """
@@ -17,7 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from sparq.models.features import FeatureConfig
-from sparq.models.heads import build_head
+from sparq.models.heads import build_head, check_head_inputs
 from sparq.models.network import NetConfig, SparqNet
 
 # The network's inputs, in the order of InferenceNet.forward (and of the exported programs).
@@ -36,7 +37,7 @@ class InferenceNet(nn.Module):
                 road_mask: Tensor, monitor: Tensor, plans: Tensor) -> tuple[Tensor, Tensor]:
         batch = {"ego": ego, "ego_mask": ego_mask, "agents": agents, "agents_mask": agents_mask,
                  "road": road, "road_mask": road_mask, "monitor": monitor, "plans": plans}
-        out = self.net(batch)
+        out = self.head.compose(self.net(batch), self.net.base_score(plans))
         return self.head.probs(out), out
 
 
@@ -48,7 +49,8 @@ def build_inference_net(hparams: Mapping[str, Any]) -> tuple[InferenceNet, Featu
         raise ValueError(f"hyper-parameters: missing keys {missing} (not a SPARQ checkpoint?)")
     features = FeatureConfig.from_conf(hparams["features"])
     head = build_head(hparams["head"])
-    net = SparqNet(NetConfig.from_conf(hparams["net"], hparams["backbone"], features), head.out_dim)
+    check_head_inputs(head, features.base_score)
+    net = SparqNet(NetConfig.from_conf(hparams["net"], hparams["backbone"], features), head.raw_dim)
     model = InferenceNet(net, head)
     model.eval()
     return model, features

@@ -117,6 +117,11 @@ class LabelBatch:
     def __len__(self) -> int:
         return self.reward.shape[0]
 
+    def row(self, k: int) -> PlanLabels:
+        """The labels of edit ``k`` (without per-agent columns)."""
+        return PlanLabels(robustness=self.robustness[k], reward=self.reward[k], cls=self.cls[k],
+                          collision_per_agent=np.zeros((self.reward.shape[1], 0)), mask=self.mask)
+
 
 def _rewarded(rob: np.ndarray, mask: np.ndarray, cfg: RewardConfig, stored: bool,
               shared_terms: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -20,3 +20,11 @@ margin_resolution: 1.0   # m per raster cell of that margin (cost ~4 ms per scen
 margin_clip: 5.0         # m; margins are clipped to +-margin_clip (and divided by it)
 agent_gaps: true         # plan points carry their clearance to perceived / reported agents (constant velocity)
 gap_clip: 10.0           # m; clearances are clipped to +-gap_clip (and divided by it)
+# The planner's own safety score of every plan as an input (sparq.models.features.BASE_FEATURES):
+# none = the paper's network (scene, report and plan geometry only); rules = the perceived
+# scene's rule robustness [7], satisfied flags [7], reward and class of the plan, as the planner
+# computed them before the monitor runs (docs/design.md, "The planner's score as an input").
+base_score: none
+base_robustness_scale: 10.0    # m (and rad, s/m): divides each rule's robustness (clip 10, progression 40)
+base_reward_offset: 128.0      # the reward enters as (R - offset) / scale
+base_reward_scale: 128.0
