@@ -11,7 +11,9 @@ set (300 test scenes, 600 samples; 1 000 calib scenes for the conformal threshol
 ``paper`` is the matrix's own SPARQ run (``<setting>/run``); the others train into
 ``<setting>/inputs/<variant>`` with the quickstart recipe. ``evaluate.py`` then scores SPARQ alone
 (``<setting>/inputs/<variant>/eval``; the monitor computes the planner's labels itself, so its Hz
-include them). Every step is skipped when its output is complete, so a rerun resumes.
+include them), and every other method once per setting (``<setting>/eval_methods``, the
+Monte-Carlo rule check at each K of ``--mc``). Every step is skipped when its output is complete,
+so a rerun resumes.
 """
 
 from __future__ import annotations
@@ -43,13 +45,28 @@ def variant(work: Path, name: str, v: str, a: argparse.Namespace) -> None:
                d / "inputs" / v / "evaluate.log")
 
 
-ROW = ("| {name} | {all} | {changed} | {changed_rec} | {cand} | {cand_rec} | {cand_prec} | {hz} |")
+def other_methods(work: Path, name: str, a: argparse.Namespace) -> None:
+    """Every other method on the setting's test set, with this code's populations
+    (``<setting>/eval_methods``): the reachability baselines, the rule check, the Monte-Carlo rule
+    check at each K of ``--mc`` (the largest ones run at SPARQ's speed or slower), Ignore monitor,
+    Always Critical."""
+    d = rm.datasets(work, name, False, a)
+    ev = d / "eval_methods"
+    if not (ev / "metrics.json").is_file():
+        rm.run([sys.executable, "evaluate.py", f"data.dir={d / 'test'}", "methods.sparq=false",
+                "data.calibration_split=null", f"methods.monte_carlo.draws=[{a.mc}]", "figures.enabled=false",
+                f"runtime.threads={a.threads}", f"out_dir={ev}", f"hydra.run.dir={ev}"], d / "logs" / "evaluate_methods.log")
+
+
+ROW = ("| {name} | {all} | {changed} | {changed_rec} | {agent} | {agent_rec} | {cand} | {cand_rec} | {cand_prec} | {hz} |")
 
 
 def _row(name: str, r: dict) -> str:
     hz = (r.get("runtime") or {}).get("hz")
     return ROW.format(name=name, all=rm._cell(r["all_plans"], "f1_macro"), changed=rm._cell(r["changed_plans"], "f1_macro"),
                       changed_rec=rm._cell(r["changed_plans"], "recall_critical"),
+                      agent=rm._cell(r.get("agent_changed_plans") or {}, "f1_macro"),
+                      agent_rec=rm._cell(r.get("agent_changed_plans") or {}, "recall_critical"),
                       cand=rm._cell(r["candidates"], "f1_macro"), cand_rec=rm._cell(r["candidates"], "recall_critical"),
                       cand_prec=rm._cell(r["candidates"], "precision_critical"), hz="-" if hz is None else f"{hz:.1f}")
 
@@ -60,14 +77,16 @@ def summary(work: Path, settings: list[str], variants: list[str]) -> str:
         d = work / name.replace("/", "_")
         lines.append(f"\n#### {name.replace('/', ' reports, ')} futures\n")
         lines.append("| method | all plans macro F1 | changed plans macro F1 | changed Critical recall | "
+                     "missed agent's plans macro F1 | their Critical recall | "
                      "candidates macro F1 | candidates Critical recall | candidates Critical precision | Hz |")
-        lines.append("|---|---|---|---|---|---|---|---|")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|")
         for v in variants:
             f = d / "inputs" / v / "eval" / "metrics.json"
             if f.is_file():
                 for r in json.loads(f.read_text())["methods"].values():
                     lines.append(_row(f"SPARQ, inputs {v}", r))
-        base = d / "eval" / "metrics.json"
+        base = d / "eval_methods" / "metrics.json"  # the other methods, scored with this code's populations
+        base = base if base.is_file() else d / "eval" / "metrics.json"
         if base.is_file():
             for mname, r in json.loads(base.read_text())["methods"].items():
                 if mname != "SPARQ":
@@ -89,6 +108,7 @@ def main() -> None:
     p.add_argument("--variants", default="paper,rules,rules_effect,rules_collision")
     p.add_argument("--test-scenes", type=int, default=1300)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--mc", default="16,64,192")
     p.add_argument("--summary", action="store_true")
     a = p.parse_args()
     settings = [s for s in a.settings.split(",") if s]
@@ -97,6 +117,8 @@ def main() -> None:
         for v in variants:  # every setting of a variant first: the first rows land early
             for name in settings:
                 variant(a.work, name, v, a)
+        for name in settings:
+            other_methods(a.work, name, a)
     print(summary(a.work, settings, variants))
 
 

@@ -12,6 +12,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 
+from sparq.evaluation.samples import dataset_reward_config
 from sparq.config import CONF_DIR, ConfigError, load_conf
 from sparq.dataset.generate import actual_labeller, generate
 from sparq.evaluation.samples import read_groups
@@ -162,6 +163,21 @@ def test_an_actual_futures_dataset_keeps_the_planners_view_and_says_what_it_is(t
             np.testing.assert_array_equal(g.labels[key], p.labels[key], err_msg=key)
         differs += int((g.labels["cls"] != p.labels["cls"]).sum())
     assert differs > 0  # the agents did not all do what the predictor said
+    # the evaluation's "plans the missed agent changes": the class with the missed agent and every
+    # agent predicted, i.e. the predicted-futures label of the same scene and failure
+    from sparq.evaluation.methods import IgnoreMonitor
+    from sparq.evaluation.run import _collect, populations
+
+    col = _collect(str(tmp_path / "a"), "test", [IgnoreMonitor(dataset_reward_config(tmp_path / "a"))], None, None)
+    by_agent = 0
+    for r in col.records:
+        g, k = pred[r.scene_key], int(r.key.split("/")[1])
+        np.testing.assert_array_equal(r.cls_agent[r.mask], g.labels["cls"][k][r.mask], err_msg=r.key)
+        by_agent += int(((r.cls_agent != r.cls_perceived) & r.mask).sum())
+    pops = populations(col.records, "scene")
+    assert len(pops["agent_changed_plans"]["index"]) == by_agent > 0
+    assert "agent_changed_plans" not in populations(_collect(str(tmp_path / "p"), "test", col.methods, None, None).records,
+                                                    "scene")  # predicted futures: the changed plans themselves
     with pytest.raises(ConfigError, match="labels.futures"):  # resuming with the other futures: refused
         _generate(tmp_path / "a", "failure/report=exact")
 

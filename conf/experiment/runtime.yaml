@@ -8,6 +8,7 @@
 #   python train.py +experiment=runtime
 defaults:
   - quickstart
+  - /model/inputs: rules    # the planner's score of every plan as an input (docs/benchmarks.md, "Inputs x heads")
   - _self_
 
 task_name: runtime
@@ -17,6 +18,8 @@ model:
   net:
     d_model: 32
     num_heads: 2
+  features:
+    plan_stride: 10        # 5 plan tokens of 1 s: the forward pass ~0.75x (docs/benchmarks.md, "Runtime on a scene stream")
 
 trainer:
   max_epochs: 12

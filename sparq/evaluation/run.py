@@ -32,6 +32,7 @@ from sparq.evaluation.samples import (EvalSample, SampleRecord, dataset_labeller
 from sparq.failures import MonteCarloConfig
 from sparq.evaluation.tables import table1_text, write_tables
 from sparq.planning.reward import CRITICAL, SAFE, RewardConfig, classify
+from sparq.planning.labeller import LabellerConfig
 
 log = logging.getLogger(__name__)
 CLUSTERS = ("scene", "log")
@@ -182,16 +183,18 @@ def build_methods(cfg: DictConfig, scorer: Any, reward_config: RewardConfig) -> 
 class Collection:
     """Records of every sample and every method's output and timing on it."""
 
-    def __init__(self, methods: Sequence[Method], reward_config: RewardConfig | None = None):
+    def __init__(self, methods: Sequence[Method], reward_config: RewardConfig | None = None,
+                 agent_labeller: LabellerConfig | None = None):
         self.methods = list(methods)
         self.reward_config = reward_config  # the dataset's: gives each record its perceived class
+        self.agent_labeller = agent_labeller  # actual futures: each record's class from the missed agent alone
         self.records: list[SampleRecord] = []
         self.rewards: list[np.ndarray] = []
         self.outputs: dict[str, list[MethodOutput]] = {m.name: [] for m in methods}
         self.seconds: dict[str, list[float]] = {m.name: [] for m in methods}
 
     def add(self, sample: EvalSample) -> dict[str, MethodOutput]:
-        self.records.append(SampleRecord.of(sample, self.reward_config))
+        self.records.append(SampleRecord.of(sample, self.reward_config, self.agent_labeller))
         self.rewards.append(np.asarray(sample.reward, np.float32))
         got = {}
         for m in self.methods:
@@ -215,7 +218,10 @@ def populations(records: Sequence[SampleRecord], cluster: str) -> dict[str, dict
     """Index arrays of the populations over the concatenated plans of ``records``: ``all_plans``
     (every valid plan), ``changed_plans`` (the valid plans whose true class differs from their
     class on the perceived scene: the monitor's actual job; only when every record knows its
-    perceived class) and ``candidates`` (each sample's candidate)."""
+    perceived class), ``agent_changed_plans`` (actual-futures data: the valid plans whose class
+    with the true failure's agent and every agent predicted differs from the perceived class,
+    i.e. those the missed agent changes, not the predictor's errors) and ``candidates`` (each
+    sample's candidate)."""
     offs = np.cumsum([0] + [len(r.mask) for r in records])
     valid = np.concatenate([r.mask for r in records]) if records else np.zeros(0, bool)
     clusters = np.concatenate([np.full(len(r.mask), _cluster_of(r, cluster), dtype=object) for r in records]) \
@@ -225,6 +231,9 @@ def populations(records: Sequence[SampleRecord], cluster: str) -> dict[str, dict
     if records and all(r.cls_perceived is not None for r in records):
         changed = np.concatenate([r.cls != r.cls_perceived for r in records]) & valid
         out["changed_plans"] = {"index": np.flatnonzero(changed), "cluster": clusters}
+        if all(r.cls_agent is not None for r in records):
+            by_agent = np.concatenate([r.cls_agent != r.cls_perceived for r in records]) & valid
+            out["agent_changed_plans"] = {"index": np.flatnonzero(by_agent), "cluster": clusters}
     out["candidates"] = {"index": cand, "cluster": clusters}
     return out
 
@@ -347,7 +356,9 @@ def calibration_draws(cal_p: list, cal_c: list, te_p: list, te_c: list, draws: i
 def _collect(data_dir: str, split: str, methods: Sequence[Method], max_scenes: int | None,
              max_failures: int | None, keep: Any = None, desc: str = "", key: str = "data.split") -> Collection:
     """Every method's output on ``split``; ``key``: the setting that named the split (for errors)."""
-    col = Collection(methods, dataset_reward_config(data_dir))
+    futures = ((read_manifest(data_dir).get("config") or {}).get("labels") or {}).get("futures", "predicted")
+    col = Collection(methods, dataset_reward_config(data_dir),
+                     dataset_labeller_config(data_dir) if futures == "actual" else None)
     n_groups = read_manifest(data_dir)["splits"][split]["groups"]
     total = n_groups if max_scenes is None else min(n_groups, int(max_scenes))
     log.info("%s: reading %d scenes of split %r from %s (%d methods)", desc or "evaluation", total, split, data_dir,

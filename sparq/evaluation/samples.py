@@ -19,7 +19,8 @@ from sparq.dataset.manifest import MANIFEST, dataset_labeller_config, iter_shard
 from sparq.dataset.schema import SceneGroup
 from sparq.config import load_conf
 from sparq.dataset.shards import ShardError
-from sparq.failures import ReportConfig
+from sparq.failures import ReportConfig, rule_check_labels
+from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
 from sparq.planning.reward import RewardConfig, classify
 from sparq.scene.model import Scene
@@ -134,12 +135,20 @@ class SampleRecord:
     reward_perceived: np.ndarray  # [N] the planner's ranking (perceived scene)
     progress: np.ndarray          # [N] path length (m)
     cls_perceived: np.ndarray | None = None  # [N] class on the perceived scene (None: not known)
+    # [N] class on the perceived scene plus the true failure's agent, every agent predicted: what
+    # the missed agent alone changes when the labels follow actual futures (None: not computed)
+    cls_agent: np.ndarray | None = None
 
     @classmethod
-    def of(cls, s: EvalSample, reward_config: RewardConfig | None = None) -> SampleRecord:
-        """The record of ``s``; with ``reward_config`` (the dataset's) also the perceived class."""
+    def of(cls, s: EvalSample, reward_config: RewardConfig | None = None,
+           agent_labeller: LabellerConfig | None = None) -> SampleRecord:
+        """The record of ``s``; with ``reward_config`` (the dataset's) also the perceived class,
+        with ``agent_labeller`` also the class the true failure's agent alone gives (predicted)."""
         rp = s.reward_perceived.astype(np.float64)
         perceived = None if reward_config is None else classify(rp, reward_config).astype(np.int8)
+        agent = None
+        if agent_labeller is not None:
+            agent = rule_check_labels(Labeller(s.perceived_scene, s.plans, agent_labeller), s.failure).cls.astype(np.int8)
         return cls(key=s.key, scene_key=s.scene_key, log_id=s.log_id, branch=s.branch, candidate=s.candidate,
                    mask=np.asarray(s.plans.mask, bool), cls=s.cls.astype(np.int8),
-                   reward_perceived=rp, progress=path_length(s.plans), cls_perceived=perceived)
+                   reward_perceived=rp, progress=path_length(s.plans), cls_perceived=perceived, cls_agent=agent)

@@ -21,6 +21,8 @@ TABLE1_COLUMNS = (
     ("auroc_critical", "AUROC Critical"),
 )
 POPULATIONS = (("all_plans", "all plans"), ("changed_plans", "changed plans (true class != perceived class)"),
+               ("agent_changed_plans", "plans the missed agent changes (actual-futures data: its class with every "
+                "agent predicted != perceived class)"),
                ("candidates", "candidate plans"))
 
 

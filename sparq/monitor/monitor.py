@@ -356,8 +356,8 @@ class SparqMonitor:
         from :meth:`score`."""
         plans = self._plans(plans)
         cand = _check_candidate(candidate, np.asarray(plans.mask, bool))
-        if planner_labels is None and self.takes_planner_labels:
-            planner_labels = self.planner_labels(scene, plans)
+        if planner_labels is None and self.takes_planner_labels and (scores is None or planner_reward is None):
+            planner_labels = self.planner_labels(scene, plans)  # once, for the scores and the ranking
         if planner_reward is None and planner_labels is not None:
             planner_reward = np.asarray(planner_labels.reward)
         scores = self.score(scene, report, plans, planner_labels) if scores is None else scores
