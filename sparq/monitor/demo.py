@@ -52,7 +52,7 @@ def find_case(monitor: SparqMonitor, seed: int, tries: int, view: float = 40.0):
             plans = build_tree(perceived, tree_cfg).as_plans()
             planner = Labeller(perceived, plans).labels()
             report = f.network_vector()
-            scores = monitor.score(perceived, report, plans)
+            scores = monitor.score(perceived, report, plans, planner_labels=planner)
             case = (s, scene, f, perceived, plans, planner, report, scores)
             if scores.classes[planner.candidate] != 0:
                 return case
@@ -68,7 +68,7 @@ def render(model: Path, out: Path, backend: str, seed: int = 0, tries: int = 60)
     s, scene, f, perceived, plans, planner, report, scores = find_case(monitor, seed, tries)
     cand = planner.candidate
     t = time.perf_counter()
-    scores = monitor.score(perceived, report, plans)
+    scores = monitor.score(perceived, report, plans, planner_labels=planner)
     fix = choose_repair(scores.classes, scores.p_critical, planner.reward, cand, scores.mask)
     ms = (time.perf_counter() - t) * 1e3
     truth = Labeller(f.monitored(scene), plans).labels()
