@@ -218,6 +218,10 @@ def test_the_monitor_reads_the_planners_score_as_training_did(dataset, tmp_path,
         info = json.loads((bundle / MONITOR_JSON).read_text())
         assert info["base_score"]["variant"] == "rules" and len(info["base_score"]["features"]) == BASE_DIM
         monitors += [SparqMonitor.load(bundle, backend="onnx"), SparqMonitor.load(bundle, backend="pt2")]
+        # the bundle computes the planner's labels with the rules the training data was labelled with
+        assert info["base_score"]["planner"]["rules"]["classes"] == json.loads(
+            (dataset / "manifest.json").read_text())["config"]["planner"]["rules"]["classes"]
+        assert monitors[1].labeller_config == dataset_labeller_config(dataset)
     groups = [g for p in shard_paths(dataset, "test") for g in iter_shard(p)]
     assert len(seen) == sum(g.num_failures for g in groups)
     for g in groups:

@@ -317,7 +317,9 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
             # the input variant: whether the network reads the planner's score of each plan
             "base_score": {"variant": features.base_score,
                            "features": list(BASE_FEATURES) if features.base_score == "rules" else [],
-                           "source": "the caller's planner_labels, else Labeller(scene, plans).labels()"},
+                           "source": "the caller's planner_labels, else Labeller(scene, plans).labels() with "
+                                     "the planner config below (the shipped rules when null)",
+                           "planner": _planner_config(dataset_manifest)},
             "report": _report_description(dataset_manifest),
             "outputs": list(NET_OUTPUTS), "parameters": count_parameters(model),
             "files": {f: sha256(tmp / f) for f in BUNDLE_FILES},
@@ -332,6 +334,18 @@ def export_bundle(checkpoint: str | Path, out_dir: str | Path, *, scene_dt: floa
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+def _planner_config(dataset_manifest: str | Path | None) -> dict[str, Any] | None:
+    """The rules and predictor the training data was labelled with (``planner`` of its
+    manifest's config): what the monitor computes the planner's labels with when the caller
+    passes none (null without a manifest or a recorded config)."""
+    if not dataset_manifest:
+        return None
+    planner = (json.loads(Path(dataset_manifest).read_text()).get("config") or {}).get("planner") or {}
+    if planner.get("rules") is None:
+        return None
+    return {"rules": planner["rules"], "predictor": planner.get("predictor")}
 
 
 def _report_description(dataset_manifest: str | Path | None) -> dict[str, Any]:

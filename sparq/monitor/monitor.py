@@ -50,7 +50,7 @@ from sparq.monitor.bundle import (
 )
 from sparq.monitor.net import NET_INPUTS
 from sparq.monitor.repair import Repair, choose_repair
-from sparq.planning.labeller import Labeller
+from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import Plans
 from sparq.scene.model import AGENT_TYPES, X, Y, Scene
 
@@ -209,6 +209,10 @@ class SparqMonitor:
         self.info = dict(info or {})
         self.report_bounds = report_bounds or ReportBounds.from_conf()
         self._cache = FeatureCache()
+        # the planner the training data was labelled with (bundle), else the shipped rules
+        planner = (self.info.get("base_score") or {}).get("planner")
+        self.labeller_config = (LabellerConfig.from_conf(planner["rules"], planner.get("predictor"))
+                                if planner else None)
 
     # ---- loading --------------------------------------------------------------------------
     @classmethod
@@ -299,8 +303,9 @@ class SparqMonitor:
 
     def planner_labels(self, scene: Scene, plans: Plans | np.ndarray) -> Any:
         """The planner's labels of the plans on the perceived scene (:class:`Labeller` with the
-        shipped rules): what a ``base_score: rules`` network reads when the caller has none."""
-        return Labeller(scene, self._plans(plans)).labels()
+        rules the bundle's training data was labelled with, else the shipped ones): what a
+        ``base_score: rules`` network reads when the caller has none."""
+        return Labeller(scene, self._plans(plans), self.labeller_config).labels()
 
     def inputs(self, scene: Scene, report: Any, plans: Plans | np.ndarray,
                planner_labels: Any = None) -> tuple[tuple[np.ndarray, ...], Plans]:
@@ -345,7 +350,7 @@ class SparqMonitor:
         """The planner's ranking of the plans on the perceived scene: its reward (rule hierarchy,
         :class:`sparq.planning.Labeller`); padded plans get the lowest."""
         plans = self._plans(plans)
-        return Labeller(scene, plans).labels().reward
+        return Labeller(scene, plans, self.labeller_config).labels().reward
 
     def repair(self, scene: Scene, report: Any, plans: Plans | np.ndarray, candidate: int,
                planner_reward: np.ndarray | None = None, scores: PlanScores | None = None,
