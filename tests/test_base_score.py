@@ -236,6 +236,22 @@ def test_the_monitor_reads_the_planners_score_as_training_did(dataset, tmp_path,
             if variant == "rules_effect":  # never less severe than the planner's class
                 s = monitors[0].score(scene, report, g.plans)
                 assert (s.classes[s.mask] >= given.cls[s.mask]).all()
+    if variant == "rules_effect":  # evaluate.py scores it through the monitor with the data's planner
+        from sparq.evaluation.run import evaluate
+
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(version_base="1.3", config_dir=str(REPO / "conf")):
+            ecfg = compose("evaluate", overrides=[f"ckpt={ckpt}", f"data.dir={dataset}", "data.calibration_split=null",
+                                                  "methods.baselines=[]", "methods.monte_carlo.draws=[]",
+                                                  "figures.enabled=false", "metrics.replicates=20",
+                                                  "metrics.auroc_replicates=5", f"out_dir={tmp_path / 'eval'}"],
+                           return_hydra_config=True)
+        HydraConfig.instance().set_config(ecfg)
+        m = evaluate(ecfg)
+        assert m["methods"]["SPARQ"]["all_plans"]["f1_macro"]["value"] >= 0.0
+        # the monitor's classes, sample by sample, are what the evaluation scored
+        rows = m["methods"]["SPARQ"]["all_plans"]["confusion"]
+        assert sum(map(sum, rows)) == sum(int(g.plans.mask.sum()) * g.num_failures for g in groups)
 
 
 @pytest.mark.parametrize("head", ["classification", "effect", "collision"])

@@ -33,6 +33,7 @@ class CheckpointScorer:
     def __init__(self, module: SparqModule):
         self.module = module.eval()
         self.features = module.feature_config
+        self.labeller_config = None  # the planner's rules for base_score inputs (None: the shipped ones)
 
     @classmethod
     def load(cls, path: str | Path) -> CheckpointScorer:
@@ -46,7 +47,8 @@ class CheckpointScorer:
         n = len(plans.mask)
         if n == 0:
             return PlanScores(np.zeros((0, 3)), np.zeros(0, np.int64))
-        base = Labeller(scene, plans).labels() if self.features.base_score == "rules" else None
+        base = (Labeller(scene, plans, self.labeller_config).labels() if self.features.base_score == "rules"
+                else None)
         batch = collate([build_features(scene, report, plans, self.features, planner_labels=base)])
         classes, probs = self.module.predict_plans(batch)
         return PlanScores(probs=probs[0].numpy().astype(np.float64), classes=classes[0].numpy().astype(np.int64))

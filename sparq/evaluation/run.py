@@ -447,6 +447,8 @@ def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
     if cfg.methods.sparq and scorer is None:
         require(cfg.get("ckpt") is not None, "ckpt", "SPARQ needs a checkpoint: ckpt=PATH")
         scorer = load_sparq_scorer(cfg.ckpt, str(cfg.sparq.scorer), int(cfg.runtime.threads))
+        if getattr(scorer, "labeller_config", False) is None:  # a checkpoint: the planner of the evaluated data
+            scorer.labeller_config = dataset_labeller_config(data_dir)
     methods = build_methods(cfg, scorer, reward_config)
     sparq_name = methods[0].name if isinstance(methods[0], SparqMethod) else None
     ex = _Examples(sparq_name, int(cfg.figures.repair_pool))
