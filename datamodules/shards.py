@@ -18,7 +18,8 @@ failure k, the monitor report and the plans go through :func:`sparq.models.featu
 (the road graph and plan features are computed once per group), the targets are ``cls[k]``,
 ``reward[k]`` and ``collision`` (the true collision robustness, ``robustness[k, :, 0]``). A
 model that takes the planner's score (``features.base_score: rules``) gets it from the labeller
-the dataset was labelled with, on each failure's perceived scene (:meth:`SceneGroup.planner_labels`). Training may keep only the candidate plus random other plans per sample.
+the dataset was labelled with, on each failure's perceived scene (:meth:`SceneGroup.planner_labels`).
+Training may keep only the candidate plus random other plans per sample.
 
 Shards are opened with plain ``open`` and members decoded with numpy (``allow_pickle=False``)
 and json, so reading works with ``WDS_SECURE=1`` (whose ``gopen`` refuses local files).
@@ -39,10 +40,9 @@ import torch
 import webdataset as wds
 
 from sparq.config import require, require_int
-from sparq.dataset.manifest import MANIFEST, iter_shard, shard_entries
+from sparq.dataset.manifest import MANIFEST, dataset_labeller_config, iter_shard, shard_entries
 from sparq.dataset.schema import decode_group
 from sparq.dataset.shards import iter_raw_groups, verify_shard
-from sparq.dataset.manifest import dataset_labeller_config
 from sparq.models.features import FeatureCache, FeatureConfig, build_features, collate
 from sparq.planning.labeller import LabellerConfig
 from sparq.planning.rules import RULE_NAMES
@@ -350,8 +350,13 @@ def monitor_inputs(data_dir: str | Path, features: FeatureConfig, split: str = "
     groups = [g for e in entries for g in iter_shard(e["path"], record=e)]  # each shard checked against its entry
     order = [(g, k) for k in range(max((g.num_failures for g in groups), default=0)) for g in groups if k < g.num_failures]
     lcfg = dataset_labeller_config(data_dir) if features.base_score == "rules" else None
+    scores: dict[int, list] = {}  # the planner's labels of every failure of a group, computed once
     for g, k in order[:limit]:
-        base = g.planner_labels(lcfg, k + 1)[k] if lcfg is not None else None
+        base = None
+        if lcfg is not None:
+            if id(g) not in scores:
+                scores[id(g)] = g.planner_labels(lcfg)
+            base = scores[id(g)][k]
         x = build_features(g.perceived_scene(k), g.labels["report"][k], g.plans, features, planner_labels=base)
         batch = collate([x], trim=True)
         yield tuple(batch[n].numpy() for n in NET_INPUTS), batch["plans_mask"].numpy()

@@ -4,7 +4,7 @@
 # planner's score of every plan as an input (model/inputs: rules) and 5 plan tokens (plan_stride
 # 10), trained up to 12 epochs (early stopping), exported to a monitor bundle when fitting ends
 # (<run dir>/bundle: model.pt2, model.onnx, monitor.json, parity checked on the test split).
-# 64 Hz end to end on a stream of different scenes with onnx on 2 threads (1.27x the paper-input
+# 61 Hz end to end on a stream of different scenes with onnx on 2 threads (1.23x the paper-input
 # runtime model of before); test macro F1 0.977 on the quickstart split. ~15 minutes on 2 cores.
 #   python train.py +experiment=runtime
 # The runtime model of before (the paper's inputs): model/inputs=paper model.features.plan_stride=5

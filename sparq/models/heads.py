@@ -202,9 +202,10 @@ class CollisionHead(nn.Module):
         w = self.class_weights[cls]
         return (per_plan * w).sum() / w.sum().clamp(min=1e-12)
 
+    classes_of_reward = RegressionHead.classes_of_reward  # the same thresholds (SPEC 6.3)
+
     def classes(self, out: Tensor) -> Tensor:
-        r = out[..., 0]
-        return torch.where(r > self.safe_above, SAFE, torch.where(r < self.critical_below, CRITICAL, RISKY))
+        return self.classes_of_reward(self.reward(out))
 
     def probs(self, out: Tensor) -> Tensor:
         return _soft_classes(out[..., 1], self.safe_above, self.critical_below, self.temperature)
