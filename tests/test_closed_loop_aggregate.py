@@ -93,7 +93,9 @@ assert all(set(r) == set(PER_EPISODE) for r in RECORDS.values())
 
 def _per_episode() -> list[dict[str, dict[str, float]]]:
     """What :func:`episode_metrics` returns, one dict per episode."""
-    return [{arm: {m: float(RECORDS[arm][m][e]) for m in PER_EPISODE} for arm in ARMS} for e in range(E)]
+    return [{arm: {**{m: float(RECORDS[arm][m][e]) for m in PER_EPISODE},
+                   "collision_time": e + 0.5 if RECORDS[arm]["collision"][e] else None} for arm in ARMS}
+            for e in range(E)]
 
 
 def _mcfg(replicates: int = 2000, confidence: float = 0.9, seed: int = 7) -> MetricsConfig:
@@ -104,13 +106,13 @@ def _mcfg(replicates: int = 2000, confidence: float = 0.9, seed: int = 7) -> Met
 
 # rates worked out by hand from RECORDS
 HAND = {
-    "perfect": {"collision": 1 / 6, "collision_reduction": 1 - 1 / 4, "progress_vs_perfect": 1.0,
+    "perfect": {"prevented": 1.0, "collision": 1 / 6, "collision_reduction": 1 - 1 / 4, "progress_vs_perfect": 1.0,
                 "false_share": float("nan"), "false_interventions": 0.0, "interventions": 0.0, "score": 5 / 6},
-    "no_monitor": {"collision": 4 / 6, "collision_reduction": 0.0, "progress_vs_perfect": 272 / 280,
+    "no_monitor": {"prevented": 0.0, "collision": 4 / 6, "collision_reduction": 0.0, "progress_vs_perfect": 272 / 280,
                    "false_share": float("nan"), "false_interventions": 0.0, "interventions": 0.0, "score": 1.7 / 6},
-    "rule_check": {"collision": 2 / 6, "collision_reduction": 1 - 2 / 4, "progress_vs_perfect": 274 / 280,
+    "rule_check": {"prevented": 2 / 3, "collision": 2 / 6, "collision_reduction": 1 - 2 / 4, "progress_vs_perfect": 274 / 280,
                "false_share": 2 / 8, "false_interventions": 2 / 6, "interventions": 8 / 6, "score": 3.4 / 6},
-    "brake_on_report": {"collision": 4 / 6, "collision_reduction": 0.0, "progress_vs_perfect": 120 / 280,
+    "brake_on_report": {"prevented": 0.0, "collision": 4 / 6, "collision_reduction": 0.0, "progress_vs_perfect": 120 / 280,
                         "false_share": 13 / 16, "false_interventions": 13 / 6, "interventions": 16 / 6,
                         "score": 1.1 / 6},
 }
@@ -130,6 +132,16 @@ def test_aggregate_values_equal_the_rates_worked_out_by_hand() -> None:
         for m in PER_EPISODE:  # every per-episode metric: its mean over the episodes
             want = sum(RECORDS[arm][m]) / E
             assert r[m]["value"] == pytest.approx(want, abs=1e-12), f"{arm} {m}: {r[m]['value']}, by hand {want}"
+
+
+def test_prevented_share_is_paired_and_exact_for_perfect_perception() -> None:
+    agg = aggregate(_per_episode(), ARMS, _mcfg())
+    perfect, check = agg["arms"]["perfect"]["prevented"], agg["arms"]["rule_check"]["prevented"]
+    # every resample with a preventable collision gives perfect perception exactly 1 (paired)
+    assert (perfect["low"], perfect["value"], perfect["high"]) == (1.0, 1.0, 1.0)
+    assert check["low"] <= check["value"] <= check["high"] and check["low"] < check["high"]
+    times = agg["arms"]["no_monitor"]["collision_time"]
+    assert times["count"] == 4 and sum(times["histogram"].values()) == 4
 
 
 def test_collision_reduction_is_against_no_monitor_and_nan_without_its_collisions() -> None:
@@ -267,18 +279,6 @@ def _planned_ego(ep: Episode, arm: str) -> np.ndarray:
     return out
 
 
-def _first_flagged_step(ep: Episode, arm: str, ctx) -> int | None:
-    """The first step k at which the metrics flag a collision of ``arm``: the episode cut after
-    step k collides, the one cut after step k - 1 does not."""
-    H, T = ep.history, len(ep.arms[arm].accel)
-    for k in range(1, T + 1):
-        cut = replace(ep, arms={a: replace(r, ego=r.ego[:H + k], accel=r.accel[:k], agents=r.agents[:, :H + k],
-                                           agents_valid=r.agents_valid[:, :H + k]) for a, r in ep.arms.items()})
-        if episode_metrics(cut, ctx.labeller, ctx.sim.metrics)[arm]["collision"] == 1.0:
-            return k
-    return None
-
-
 def test_a_collision_with_a_moving_body_is_flagged_at_the_step_the_boxes_first_overlap() -> None:
     """An oncoming car in the ego's lane, missed the whole episode: no_monitor drives into it.
     Its track is known (constant velocity), the ego's is that of its plans; they first overlap at
@@ -303,7 +303,8 @@ def test_a_collision_with_a_moving_body_is_flagged_at_the_step_the_boxes_first_o
     ep = run(x0)
     assert ep.missed_id == 0
     ego = _planned_ego(ep, "no_monitor")
-    np.testing.assert_array_equal(ego, far)
+    np.testing.assert_array_equal(ego[:K + 1], far[:K + 1])  # the same drive up to the collision
+    ego = far
 
     def gap(i: int, j: int) -> float:  # the ego at step i, the car at step j
         return _sat_gap(ego[i, :2], ego[i, 2], *ego_size, np.array([x0 - car[0] * j * dt, 0.0]), np.pi, car[1], car[2])
@@ -311,11 +312,15 @@ def test_a_collision_with_a_moving_body_is_flagged_at_the_step_the_boxes_first_o
     first = next(k for k in range(1, T + 1) if gap(k, k) < 0)
     assert first == K and gap(K, K) == pytest.approx(-depth, abs=1e-6)
     assert gap(K - 1, K) > 0 and gap(K, K - 1) > 0  # a check one step late sees no contact at K
-    assert episode_metrics(ep, ctx.labeller, ctx.sim.metrics)["no_monitor"]["collision"] == 1.0
-    flagged = _first_flagged_step(ep, "no_monitor", ctx)
-    assert flagged == K, f"the collision is first flagged at step {flagged}; the boxes first overlap at step {K}"
-    # and the recorded tracks are the ones the collision check should see, step by step
-    H = ep.history
+    m = episode_metrics(ep, ctx.labeller, ctx.sim.metrics)["no_monitor"]
+    assert m["collision"] == 1.0
     rec = ep.arms["no_monitor"]
-    np.testing.assert_allclose(rec.ego[H - 1:, [X, Y]], ego[:, :2], atol=1e-9)
-    np.testing.assert_allclose(rec.agents[0, H - 1:, X], x0 - car[0] * dt * np.arange(T + 1), atol=1e-9)
+    assert rec.collision_step == K, f"the collision is flagged at step {rec.collision_step}; the boxes first overlap at step {K}"
+    assert rec.collision_body == 0 and m["collision_time"] == pytest.approx(K * dt)
+    # the arm's episode ends there: nothing is driven after it, progress counts up to it
+    assert rec.steps == K and not rec.ego[ep.history + K:].any()
+    assert m["progress"] == pytest.approx(ego[K, 0] - ego[0, 0], abs=1e-6)
+    # and the recorded tracks up to it are the ones the collision check should see, step by step
+    H = ep.history
+    np.testing.assert_allclose(rec.ego[H - 1:H + K, [X, Y]], ego[:K + 1, :2], atol=1e-9)
+    np.testing.assert_allclose(rec.agents[0, H - 1:H + K, X], x0 - car[0] * dt * np.arange(K + 1), atol=1e-9)

@@ -38,7 +38,8 @@ from sparq.planning.lanegraph import lane_graph
 from sparq.planning.predict import PredictorConfig, predict_agent_state, predict_agents, predict_states
 from sparq.planning.reward import CRITICAL, RewardConfig, classify, reward_from_terms, tanh_terms
 from sparq.planning.rules import (
-    COLLISION, NUM_RULES, EgoFootprints, MapRules, RuleConfig, agent_sizes, collision_per_agent,
+    COLLISION, NUM_RULES, EgoFootprints, MapRules, RuleConfig, agent_sizes, collision_after_overlap,
+    collision_per_agent, overlaps_waived,
 )
 from sparq.scene.model import LENGTH, STATE_DIM, WIDTH, Scene, validate_agent
 
@@ -180,8 +181,10 @@ class Labeller:
             raise ValueError(f"predictor.horizon_steps = {self.cfg.predictor.horizon_steps} but the "
                              f"plans have {T} steps after t0")
         self.futures = predict_agents(scene, self.cfg.predictor) if futures is None else np.asarray(futures)
-        sizes, active = agent_sizes(scene)
-        self.columns = collision_per_agent(self.ego, self.futures, sizes, self.cfg.rules, active)  # [Nv, A]
+        self._traj = traj
+        # agents overlapping the ego at t0 in an overlap that began as a rear-end (waived while it lasts)
+        self.waived = overlaps_waived(scene.ego, scene.agents, scene.agents_valid, self.cfg.rules)
+        self.columns = self._columns(self.futures)  # [Nv, A]
         self._scene_labels: PlanLabels | None = None
         self._stored_scene_labels: PlanLabels | None = None
         self._map_terms_cache: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
@@ -196,11 +199,22 @@ class Labeller:
                              f"x/y/heading), got {futures.shape}")
         other = copy.copy(self)
         other.futures = futures
-        sizes, active = agent_sizes(self.scene)
-        other.columns = collision_per_agent(self.ego, futures, sizes, self.cfg.rules, active)
+        other.columns = self._columns(futures)
         other._scene_labels = other._stored_scene_labels = None
         other._map_terms_cache = self._map_terms_cache  # map rules only: shared
         return other
+
+    def _columns(self, futures: np.ndarray) -> np.ndarray:
+        """Collision robustness ``[N_valid, A]`` of the valid plans against the scene's agents
+        following ``futures``; an agent in a waived rear-end overlap at t0 (:attr:`waived`) is
+        judged after that overlap (:func:`~sparq.planning.rules.collision_after_overlap`)."""
+        sizes, active = agent_sizes(self.scene)
+        columns = collision_per_agent(self.ego, futures, sizes, self.cfg.rules, active)
+        ego = self.scene.ego[-1]
+        for a in np.flatnonzero(self.waived & active):
+            columns[:, a] = collision_after_overlap(self._traj, (float(ego[LENGTH]), float(ego[WIDTH])), futures[a],
+                                                    sizes[a], self.cfg.rules)
+        return columns
 
     # ---- building labels ------------------------------------------------------------------
     def _labels(self, columns: np.ndarray, stored: bool = False) -> PlanLabels:

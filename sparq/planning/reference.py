@@ -383,16 +383,87 @@ def map_rules(scene: Scene, traj: np.ndarray, cfg: RuleConfig, route: RouteLine 
     return out
 
 
+def _rear_end(ex: float, ey: float, eh: float, ego_length: float, ax: float, ay: float, ah: float,
+              cfg: RuleConfig, behind_centre: bool) -> bool:
+    along = math.cos(eh) * (ax - ex) + math.sin(eh) * (ay - ey)
+    beside = math.cos(eh) * (ay - ey) - math.sin(eh) * (ax - ex)
+    limit = 0.0 if behind_centre else -0.5 * ego_length
+    return (along < limit and abs(beside) <= cfg.rear_end_max_lateral_offset
+            and abs(_wrap(ah - eh)) < cfg.rear_end_max_heading_diff)
+
+
+def waived_overlaps(scene: Scene, cfg: RuleConfig) -> np.ndarray:
+    """``[A]`` agents in a rear-end overlap with the ego at t0, plainly: walk back from t0 over
+    the overlapping history steps; a valid, free step before them makes the first of them the
+    first contact (centre behind the ego's rear edge), otherwise the start is unknown (centre
+    behind the ego's centre at the earliest overlapping step)."""
+    A, H = scene.agents_valid.shape
+    out = np.zeros(A, bool)
+    if not cfg.ignore_rear_end:
+        return out
+
+    def overlap(a: int, k: int) -> bool:
+        e, g = scene.ego[k], scene.agents[a, k]
+        return bool(scene.agents_valid[a, k]) and box_signed_distance(
+            (e[0], e[1], e[2], e[LENGTH], e[WIDTH]), (g[0], g[1], g[2], g[LENGTH], g[WIDTH])) <= 0.0
+
+    for a in range(A):
+        if not overlap(a, H - 1):
+            continue
+        k = H - 1
+        while k > 0 and overlap(a, k - 1):
+            k -= 1
+        known = k > 0 and bool(scene.agents_valid[a, k - 1])
+        e, g = scene.ego[k], scene.agents[a, k]
+        out[a] = _rear_end(e[0], e[1], e[2], e[LENGTH], g[0], g[1], g[2], cfg, behind_centre=not known)
+    return out
+
+
+def collision_after_overlap(traj: np.ndarray, ego_size: tuple[float, float], future: np.ndarray,
+                            size: tuple[float, float], cfg: RuleConfig) -> np.ndarray:
+    """``[N]`` collision robustness against an agent in a waived overlap at t0, plainly: the
+    plan's first run of overlapping steps does not count, then the first-contact rule."""
+    el, ew = ego_size
+    out = np.empty(traj.shape[0])
+    for n in range(traj.shape[0]):
+        d = [box_signed_distance((traj[n, t, PX], traj[n, t, PY], traj[n, t, PHEADING], el, ew),
+                                 (future[t - 1, 0], future[t - 1, 1], future[t - 1, 2], size[0], size[1]))
+             for t in range(1, traj.shape[1])]
+        t = 0
+        while t < len(d) and d[t] <= 0.0:
+            t += 1
+        rest = []
+        for k in range(t, len(d)):
+            if d[k] <= 0.0 and _rear_end(traj[n, k + 1, PX], traj[n, k + 1, PY], traj[n, k + 1, PHEADING], el,
+                                         future[k, 0], future[k, 1], future[k, 2], cfg, behind_centre=False):
+                break
+            rest.append(d[k])
+            if d[k] <= 0.0:
+                rest.extend(d[k + 1:])
+                break
+        out[n] = max(-cfg.clip, min(cfg.clip, min(rest) if rest else cfg.clip))
+    return out
+
+
+def _collision_columns(scene: Scene, traj: np.ndarray, futures: np.ndarray, cfg: RuleConfig) -> np.ndarray:
+    """``[N, A]`` collision robustness against every agent, the waived overlaps at t0 included."""
+    sizes, active = agent_sizes(scene)
+    ego_size = (float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH]))
+    futures = np.asarray(futures, np.float64)
+    col = collision_per_agent(traj, ego_size, futures, sizes, active, cfg)
+    for a in np.flatnonzero(waived_overlaps(scene, cfg) & active):
+        col[:, a] = collision_after_overlap(traj, ego_size, futures[a], tuple(sizes[a]), cfg)
+    return col
+
+
 def rule_robustness(scene: Scene, traj: np.ndarray, futures: np.ndarray, cfg: RuleConfig,
                     agents: np.ndarray | None = None, gap: float = SLIVER_GAP) -> np.ndarray:
     """``[N, 7]`` robustness of plans ``traj [N, T+1, 6]`` against ``futures [A, T, 3]`` of the
     scene's agents; ``agents`` (indices) restricts the collision rule to those agents; ``gap``:
     see :func:`drivable_polygon`."""
     traj = np.asarray(traj, dtype=np.float64)
-    sizes, active = agent_sizes(scene)
     idx = np.arange(len(futures)) if agents is None else np.asarray(agents, np.int64)
-    ego_size = (float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH]))
-    col = collision_per_agent(traj, ego_size, np.asarray(futures, np.float64)[idx], sizes[idx], active[idx], cfg)
+    col = _collision_columns(scene, traj, futures, cfg)[:, idx]
     out = np.empty((traj.shape[0], NUM_RULES))
     for n in range(traj.shape[0]):
         out[n, 0] = min([cfg.clip] + list(col[n]))
@@ -416,9 +487,7 @@ def label_plans(scene: Scene, traj: np.ndarray, futures: np.ndarray, rules: Rule
     """Robustness (per rule and per agent), reward, class and candidate of plans ``traj [N, T+1, 6]``
     against every agent's future ``futures [A, T, 3]``, plainly."""
     traj = np.asarray(traj, dtype=np.float64)
-    sizes, active = agent_sizes(scene)
-    ego_size = (float(scene.ego[-1, LENGTH]), float(scene.ego[-1, WIDTH]))
-    col = collision_per_agent(traj, ego_size, np.asarray(futures, np.float64), sizes, active, rules)
+    col = _collision_columns(scene, traj, futures, rules)
     rob = np.empty((traj.shape[0], NUM_RULES))
     rob[:, 0] = [min([rules.clip] + list(row)) for row in col]
     rob[:, 1:] = map_rules(scene, traj, rules, gap=gap)

@@ -358,6 +358,90 @@ def collision_per_agent(ego: EgoFootprints, futures: np.ndarray, sizes: np.ndarr
     return out
 
 
+
+def is_rear_end(ego_xy: np.ndarray, ego_heading: np.ndarray, ego_half_length, agent_xy: np.ndarray,
+                agent_heading: np.ndarray, cfg: RuleConfig, behind: str = "rear_edge") -> np.ndarray:
+    """Whether a contact at these poses is a rear-end (broadcast over leading dimensions): the
+    agent's centre behind the ego's rear edge (``behind="rear_edge"``, the first-contact rule) or
+    behind the ego's centre (``behind="centre"``, for an overlap whose start is not known), within
+    ``rear_end_max_lateral_offset`` of the ego's axis, headings within ``rear_end_max_heading_diff``."""
+    ego_xy, agent_xy = np.asarray(ego_xy, np.float64), np.asarray(agent_xy, np.float64)
+    c, s = np.cos(ego_heading), np.sin(ego_heading)
+    dx, dy = agent_xy[..., 0] - ego_xy[..., 0], agent_xy[..., 1] - ego_xy[..., 1]
+    along, beside = c * dx + s * dy, c * dy - s * dx
+    limit = -np.asarray(ego_half_length, np.float64) if behind == "rear_edge" else 0.0
+    return ((along < limit) & (np.abs(beside) <= cfg.rear_end_max_lateral_offset)
+            & (np.abs(wrap_angle(np.asarray(agent_heading) - ego_heading)) < cfg.rear_end_max_heading_diff))
+
+
+def overlaps_waived(ego: np.ndarray, agents: np.ndarray, valid: np.ndarray, cfg: RuleConfig) -> np.ndarray:
+    """``[A]`` whether each agent overlaps the ego at the last step of ``ego [H, 7]`` /
+    ``agents [A, H, 7]`` (``valid [A, H]``) in an overlap that began as a rear-end. The overlap's
+    start is the first step of the run of overlapping steps that ends at the last one; where it
+    began inside these steps the first-contact rule decides (centre behind the ego's rear edge);
+    where it covers all of them its start is unknown and the geometry at the first step decides
+    with the centre behind the ego's centre (a follower that ran into the ego keeps its centre
+    behind the ego's; one that the ego cut in front of is beside it). Without
+    ``ignore_rear_end`` nothing is waived."""
+    agents, valid = np.asarray(agents, np.float64), np.asarray(valid, bool)
+    A, H = valid.shape
+    out = np.zeros(A, bool)
+    if A == 0 or H == 0 or not cfg.ignore_rear_end:
+        return out
+    hl, hw = 0.5 * ego[:, LENGTH], 0.5 * ego[:, WIDTH]
+    reach = np.hypot(hl, hw)[None] + 0.5 * np.hypot(agents[..., LENGTH], agents[..., WIDTH])
+    near = valid & (np.hypot(agents[..., 0] - ego[None, :, 0], agents[..., 1] - ego[None, :, 1]) <= reach)
+    rows = np.flatnonzero(near[:, -1])
+    if len(rows) == 0:
+        return out
+    ag, eg = agents[rows], np.broadcast_to(ego[None], (len(rows), H, ego.shape[-1]))
+    d = box_signed_distance(eg[..., :2], np.cos(eg[..., 2]), np.sin(eg[..., 2]), 0.5 * eg[..., LENGTH],
+                            0.5 * eg[..., WIDTH], ag[..., :2], np.cos(ag[..., 2]), np.sin(ag[..., 2]),
+                            0.5 * ag[..., LENGTH], 0.5 * ag[..., WIDTH])
+    over = near[rows] & (d <= 0.0)  # [R, H]
+    # the start of the trailing run of overlapping steps
+    run = np.cumprod(over[:, ::-1], axis=1).sum(axis=1)  # [R] length of the run ending at the last step
+    start = H - run
+    k = np.minimum(start, H - 1)
+    i = np.arange(len(rows))
+    seen = (start > 0) & valid[rows, np.maximum(start - 1, 0)]  # a free step before it: the start is known
+    strict = is_rear_end(eg[i, k, :2], eg[i, k, 2], hl[k], ag[i, k, :2], ag[i, k, 2], cfg, "rear_edge")
+    loose = is_rear_end(eg[i, k, :2], eg[i, k, 2], hl[k], ag[i, k, :2], ag[i, k, 2], cfg, "centre")
+    out[rows] = (run > 0) & np.where(seen, strict, loose)
+    return out
+
+
+def collision_after_overlap(traj: np.ndarray, ego_size: tuple[float, float], future: np.ndarray,
+                            size: np.ndarray, cfg: RuleConfig) -> np.ndarray:
+    """``[N]`` collision robustness (clipped) of the plans ``traj [N, T+1, 6]`` against an agent
+    (``future [T, 3]``, ``size [2]``) whose overlap with the ego at t0 is a waived rear-end
+    (:func:`overlaps_waived`): the waiver lasts while the overlap does, so the steps of the
+    plan's first overlapping run do not count; a later contact is judged by the first-contact
+    rule as any other (a rear-end again: only the steps before it count)."""
+    traj, future = np.asarray(traj, np.float64), np.asarray(future, np.float64)
+    N, T = traj.shape[0], traj.shape[1] - 1
+    clip = cfg.clip
+    if N == 0:
+        return np.zeros(0)
+    ex, ey, eh = traj[:, 1:, PX], traj[:, 1:, PY], traj[:, 1:, PHEADING]
+    ax, ay, ah = (np.broadcast_to(future[None, :, k], (N, T)) for k in range(3))
+    el, ew = ego_size
+    d = box_signed_distance(np.stack([ex, ey], -1), np.cos(eh), np.sin(eh), 0.5 * el, 0.5 * ew,
+                            np.stack([ax, ay], -1), np.cos(ah), np.sin(ah), 0.5 * float(size[0]), 0.5 * float(size[1]))
+    over = d <= 0.0
+    t = np.arange(T)[None]
+    first_free = np.where((~over).any(axis=1), np.argmax(~over, axis=1), T)[:, None]
+    after = t >= first_free
+    contact = over & after
+    has = contact.any(axis=1)
+    k = np.argmax(contact, axis=1)
+    n = np.arange(N)
+    rear = has & is_rear_end(np.stack([ex[n, k], ey[n, k]], -1), eh[n, k], 0.5 * el,
+                             np.stack([ax[n, k], ay[n, k]], -1), ah[n, k], cfg, "rear_edge")
+    end = np.where(rear, k, T)[:, None]
+    value = np.where(after & (t < end), d, np.inf).min(axis=1)
+    return np.clip(value, -clip, clip)
+
 # ---------------------------------------------------------------------------------------------
 # route geometry
 # ---------------------------------------------------------------------------------------------
@@ -616,6 +700,6 @@ __all__ = [
     "SPEED_LIMIT", "PROGRESSION", "ROUTE_CENTERLINE_DISTANCE", "ROUTE_ALIGNMENT", "RuleConfig",
     "EgoFootprints", "MapRules", "RouteFrame", "box_signed_distance", "collision_per_agent",
     "route_frame", "drivable_area_for", "distinct_states", "front_arc_length", "red_route_lights",
-    "agent_sizes",
+    "agent_sizes", "is_rear_end", "overlaps_waived", "collision_after_overlap",
     "rule_robustness",
 ]

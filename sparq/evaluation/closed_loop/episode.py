@@ -31,6 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from sparq.evaluation.closed_loop.config import SimulateConfig
+from sparq.evaluation.closed_loop.contacts import ContactTracker
 from sparq.evaluation.closed_loop.worlds import World
 from sparq.failures import F_VALID, FailureConfig, ReportConfig, complete_report, draw_report, rule_check_labels
 from sparq.failures.injection import anchor_weights
@@ -86,6 +87,13 @@ class ArmRecord:
     no_plan: int = 0  # replans without a feasible plan (the ego then brakes comfortably)
     left_route: int = 0  # replans with the ego too far from its route for a scene (it brakes, no plan)
     plans: list = field(default_factory=list)  # (step, chosen plan [51, 6] world frame, repaired)
+    collision_step: int = -1  # step of the first at-fault collision (the arm's episode ends there); -1: none
+    collision_body: int = -1  # body id it hit
+    steps: int = 0  # steps driven: the episode's length, or up to the collision
+
+    @property
+    def collided(self) -> bool:
+        return self.collision_step >= 0
 
 
 @dataclass
@@ -206,7 +214,17 @@ class _ArmState:
         self.valid = np.zeros((M, H + T), bool)
         self.agents[:, :H], self.valid[:, :H] = hist, hv
         self.accel = np.zeros(T)
-        self.rec = ArmRecord(self.ego, self.accel, self.agents, self.valid)
+        self.rec = ArmRecord(self.ego, self.accel, self.agents, self.valid, steps=T)
+        self.contacts: ContactTracker | None = None
+
+    def end(self, step: int, row: int) -> None:
+        """The first at-fault collision, at ``step`` with body row ``row``: the arm's episode ends."""
+        self.rec.collision_step, self.rec.steps = step, step
+        self.rec.collision_body = int(self.world.body_ids[row])
+
+    @property
+    def ended(self) -> bool:
+        return self.rec.collided
 
 
 @dataclass(frozen=True)
@@ -279,6 +297,10 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
     frame = _Frame.at(world0.ego_history[-1], world0.map)
     worlds = {a: copy.deepcopy(world0, memo={id(world0.map): world0.map}) for a in arms}
     states = {a: _ArmState(a, worlds[a], H, T) for a in arms}
+    for st in states.values():
+        st.contacts = ContactTracker(st.ego[:H], st.agents[:, :H], st.valid[:, :H], ctx.labeller.rules)
+        if st.contacts.start_hit >= 0:  # an at-fault overlap already at t0
+            st.end(0, st.contacts.start_hit)
     planner = _Planner(ctx)
     rng = np.random.default_rng([spec.seed, 7])
     missed_id, missed_type = -1, 0
@@ -291,6 +313,8 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
         active = fail_lo <= n < fail_hi and missed_id >= 0
         for a in arms:
             st, w = states[a], worlds[a]
+            if st.ended:
+                continue
             drop = missed_id if (active and st.failure) else -1
             st.rec.replans += 1
             try:
@@ -341,6 +365,10 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
                 st.ego[H - 1 + k] = [row[PX], row[PY], row[PHEADING], row[PSPEED] * np.cos(row[PHEADING]),
                                      row[PSPEED] * np.sin(row[PHEADING]), L, W]
                 st.accel[k - 1] = row[PACCEL]
+                hit = st.contacts.step(st.ego[H - 1 + k], ag, va)
+                if hit >= 0:
+                    st.end(k, hit)
+                    break
     return Episode(spec=spec, provenance=dict(world0.provenance), missed_id=missed_id, body_ids=world0.body_ids,
                    body_types=world0.body_types, light_lane=lanes0, light_state=lights0, map=world0.map,
                    route=world0.route, history=H, dt=dt, arms={a: states[a].rec for a in arms})

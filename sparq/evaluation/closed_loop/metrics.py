@@ -2,9 +2,10 @@
 
 Per episode and arm, from what was executed (not from predictions):
 
-- ``collision``: an at-fault collision with any body (the rule hierarchy's collision rule on the
-  executed ego track against the bodies' actual tracks; its rear-end waiver decides fault, as in
-  the labels: a follower running into the ego from behind in its path is not the ego's fault);
+- ``collision``: an at-fault collision with any body (the ego's box overlapping a body's box on
+  the executed tracks; the rear-end waiver decides fault at the pair's first contact, as in the
+  labels, and lasts while that overlap does: :mod:`~sparq.evaluation.closed_loop.contacts`). The
+  arm's episode ends there (``collision_time``), and every other metric counts up to it;
 - ``offroad``, ``red_light``, ``speed_limit``: the map rules on the executed track (< 0: violated);
 - ``progress``: metres along the route; ``progress_ratio``: over the perfect-perception arm's;
 - ``interventions``, ``false_interventions``: repairs, and repairs while the candidate was truly
@@ -29,14 +30,12 @@ from sparq.models.intervals import bootstrap_counts
 from sparq.planning.labeller import LabellerConfig
 from sparq.planning.plans import PACCEL, PHEADING, PSPEED, PX, PY
 from sparq.planning.rules import (
-    OFFROAD, SPEED_LIMIT, TRAFFIC_LIGHT, EgoFootprints, MapRules, box_signed_distance, collision_per_agent,
-    route_frame,
+    OFFROAD, SPEED_LIMIT, TRAFFIC_LIGHT, MapRules, box_signed_distance, route_frame,
 )
 from sparq.scene.model import HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene
 
 PER_EPISODE = ("collision", "offroad", "red_light", "speed_limit", "progress", "progress_ratio", "interventions",
                "false_interventions", "reports", "min_ttc", "mean_abs_jerk", "max_abs_jerk", "score")
-FAR = 1e6
 
 
 def _ego_plan(ego: np.ndarray, accel: np.ndarray) -> np.ndarray:
@@ -73,42 +72,41 @@ def min_ttc(ego: np.ndarray, agents: np.ndarray, valid: np.ndarray, dt: float, h
 
 
 def episode_metrics(ep: Episode, labeller: LabellerConfig, cfg: MetricsConfig) -> dict[str, dict[str, float]]:
-    """``{arm: {metric: value}}`` of one episode (names in :data:`PER_EPISODE`)."""
+    """``{arm: {metric: value}}`` of one episode (names in :data:`PER_EPISODE`, plus
+    ``collision_time``: s to the first at-fault collision, None without one). An arm's episode
+    ends at its first at-fault collision: every metric counts the steps up to it."""
     H, dt = ep.history, ep.dt
     rules = labeller.rules
     out: dict[str, dict[str, float]] = {}
     for name, rec in ep.arms.items():
-        ego = rec.ego[H - 1:]  # the start, then every step
-        T = len(ego) - 1
+        T = int(rec.steps)
+        ego = rec.ego[H - 1:H + T]  # the start, then every step driven
+        m = {"collision": float(rec.collided), "collision_time": rec.collision_step * dt if rec.collided else None,
+             "interventions": float(rec.interventions), "false_interventions": float(rec.false_interventions),
+             "reports": float(rec.reports)}
+        if T == 0:  # an at-fault overlap at the start: nothing was driven
+            m.update(offroad=0.0, red_light=0.0, speed_limit=0.0, progress=0.0, min_ttc=0.0, mean_abs_jerk=0.0,
+                     max_abs_jerk=0.0)
+            out[name] = m
+            continue
         traj = _ego_plan(ego, rec.accel[:T])
         start = Scene(ego=rec.ego[:H], route=ep.route, agents=np.zeros((0, H, 7)), agents_valid=np.zeros((0, H), bool),
                       agents_type=np.zeros(0, np.int8), agents_id=np.zeros(0, np.int64), map=ep.map,
                       light_lane=ep.light_lane, light_state=ep.light_state[:, :T + 1], dt=dt)
         mr = MapRules.compute(start, traj[None], rules).robustness[0]
-        fut = rec.agents[:, H:H + T].copy()
-        v = rec.agents_valid[:, H:H + T]
-        fut[~v] = FAR
-        fp = EgoFootprints.from_traj(traj[None], ego[0, LENGTH], ego[0, WIDTH])
-        sizes = np.array([rec.agents[i, np.argmax(rec.agents_valid[i]), [LENGTH, WIDTH]]
-                          for i in range(len(rec.agents))]).reshape(-1, 2)
-        active = rec.agents_valid[:, H - 1:H + T].any(axis=1)
-        col = collision_per_agent(fp, fut[..., [X, Y, HEADING]], sizes, rules, active)
         rf = route_frame(start, rules)
         s, _, _ = rf.project(ego[[0, -1], X:Y + 1])
         jerk = np.diff(rec.accel[:T]) / dt if T > 1 else np.zeros(1)
-        out[name] = {
-            "collision": float(col.min(initial=np.inf) < 0.0),
+        m.update({
             "offroad": float(mr[OFFROAD - 1] < 0.0),
             "red_light": float(mr[TRAFFIC_LIGHT - 1] < 0.0),
             "speed_limit": float(mr[SPEED_LIMIT - 1] < 0.0),
             "progress": float(s[1] - s[0]),
-            "interventions": float(rec.interventions),
-            "false_interventions": float(rec.false_interventions),
-            "reports": float(rec.reports),
             "min_ttc": min_ttc(ego, rec.agents[:, H - 1:H + T], rec.agents_valid[:, H - 1:H + T], dt, cfg.ttc_horizon),
             "mean_abs_jerk": float(np.abs(jerk).mean()),
             "max_abs_jerk": float(np.abs(jerk).max()),
-        }
+        })
+        out[name] = m
     ref = out["perfect"]["progress"]
     w = cfg.score_weights
     for m in out.values():
@@ -146,6 +144,8 @@ def aggregate(per_episode: list[dict[str, dict[str, float]]], arms: list[str], c
     data = {arm: {m: np.array([ep[arm][m] for ep in per_episode], np.float64) for m in PER_EPISODE} for arm in arms}
     out: dict[str, Any] = {"episodes": E, "arms": {}}
     base = data["no_monitor"]["collision"]
+    perfect = data["perfect"]["collision"]
+    rn, rp = counts @ base, counts @ perfect
     for arm in arms:
         d = data[arm]
         r = {m: est(d[m]) for m in PER_EPISODE}
@@ -154,5 +154,39 @@ def aggregate(per_episode: list[dict[str, dict[str, float]]], arms: list[str], c
         red = 1.0 - ratio(d["collision"], base)["value"] if base.sum() > 0 else float("nan")
         rr = ratio(d["collision"], base)
         r["collision_reduction"] = {"value": red, "low": 1.0 - rr["high"], "high": 1.0 - rr["low"]}
+        r["prevented"] = prevented_share(d["collision"], base, perfect, counts, cfg.confidence, rn, rp)
+        times = [ep[arm].get("collision_time") for ep in per_episode]
+        r["collision_time"] = time_to_collision(np.array([np.nan if t is None else t for t in times], np.float64))
         out["arms"][arm] = r
     return out
+
+
+def prevented_share(arm: np.ndarray, no_monitor: np.ndarray, perfect: np.ndarray, counts: np.ndarray,
+                    confidence: float, rn: np.ndarray | None = None, rp: np.ndarray | None = None) -> dict[str, float]:
+    """The share of preventable collisions an arm prevents, ``(no monitor - arm) / (no monitor -
+    perfect)`` over the episodes' at-fault collision indicators, with a paired bootstrap interval
+    (``counts [B, E]``: the same episode resamples for the three arms; resamples without a
+    preventable collision are left out). NaN where no monitor crashes no more than perfect
+    perception."""
+    rn = counts @ no_monitor if rn is None else rn
+    rp = counts @ perfect if rp is None else rp
+    ra = counts @ arm
+    den = no_monitor.sum() - perfect.sum()
+    value = float((no_monitor.sum() - arm.sum()) / den) if den > 0 else float("nan")
+    ok = (rn - rp) > 0
+    reps = (rn[ok] - ra[ok]) / (rn[ok] - rp[ok])
+    a = (1.0 - confidence) / 2
+    lo, hi = np.quantile(reps, [a, 1 - a]) if len(reps) else (np.nan, np.nan)
+    return {"value": value, "low": float(lo), "high": float(hi)}
+
+
+def time_to_collision(times: np.ndarray) -> dict[str, Any]:
+    """Distribution of the time (s) to the first at-fault collision over the episodes that have
+    one: count, quartiles and a histogram by whole seconds."""
+    t = times[np.isfinite(times)]
+    if len(t) == 0:
+        return {"count": 0, "median": float("nan"), "q25": float("nan"), "q75": float("nan"), "histogram": {}}
+    q25, med, q75 = np.quantile(t, [0.25, 0.5, 0.75])
+    bins = np.floor(t).astype(int)
+    return {"count": int(len(t)), "median": float(med), "q25": float(q25), "q75": float(q75),
+            "histogram": {f"{b}-{b + 1} s": int((bins == b).sum()) for b in range(int(bins.max()) + 1)}}

@@ -177,7 +177,8 @@ def run_episodes(cfg: DictConfig, indices: list[int] | None = None) -> tuple[lis
 LABELS = {"perfect": "Perfect perception", "no_monitor": "Failure, no monitor", "sparq": "Failure + SPARQ",
           "frt3d": "Failure + FRT-3D", "frt4d": "Failure + FRT-4D", "game": "Failure + 2P-Game",
           "brake_on_report": "Failure + brake on report", "rule_check": "Failure + rule check on the report"}
-COLUMNS = [("collision", "At-fault collisions", 100, "%"), ("collision_reduction", "Reduction vs no monitor", 100, "%"),
+COLUMNS = [("prevented", "Preventable collisions prevented", 100, "%"), ("collision", "At-fault collisions", 100, "%"),
+           ("collision_reduction", "Reduction vs no monitor", 100, "%"),
            ("offroad", "Off-road", 100, "%"), ("red_light", "Red light", 100, "%"),
            ("progress_vs_perfect", "Progress vs perfect", 100, "%"),
            ("false_interventions", "False interventions / ep.", 1, ""), ("interventions", "Repairs / ep.", 1, ""),
@@ -201,6 +202,13 @@ def tables(agg: dict[str, Any]) -> tuple[str, str]:
         md.append(f"| {LABELS.get(arm, arm)} | " + " | ".join(_cell(r[c[0]], c[2], c[3]) for c in COLUMNS) + " |")
         csv.append(arm + "," + ",".join(f"{r[c[0]]['value']:.6g},{r[c[0]]['low']:.6g},{r[c[0]]['high']:.6g}"
                                         for c in COLUMNS))
+    md += ["", "Time to the first at-fault collision (s; the arm's episode ends there), over the episodes "
+           "with one:", "", "| Arm | episodes | median | quartiles | per second |", "|---|---|---|---|---|"]
+    for arm, r in agg["arms"].items():
+        t = r["collision_time"]
+        hist = ", ".join(f"{k}: {v}" for k, v in t["histogram"].items() if v)
+        md.append(f"| {LABELS.get(arm, arm)} | {t['count']} | {t['median']:.1f} | [{t['q25']:.1f}, {t['q75']:.1f}] | "
+                  f"{hist or '-'} |" if t["count"] else f"| {LABELS.get(arm, arm)} | 0 | - | - | - |")
     return "\n".join(md) + "\n", "\n".join(csv) + "\n"
 
 
