@@ -49,6 +49,20 @@ arms:                       # run in this order; perfect and no_monitor are need
   brake_on_report: true     # failure + the comfortable-stop plan whenever a report arrives
   rule_check: true          # failure + the repair rule on the rule check on the (noisy) report:
                             # the perceived scene plus the reported agent, SPARQ's input
+  mc_rule_check: true       # failure + the repair rule on the Monte-Carlo rule check (mc_rule_check below)
+  oracle: true              # failure + the repair rule on the labels of the perceived scene plus the missed
+                            # agent at its true state on its true future (no report needed: an upper bound)
+
+base_planner:               # the planner every arm drives with (docs/closed_loop.md, "The base planner")
+  emergency_deceleration: 6.0   # m/s^2: the tree gets an emergency-stop plan at the vehicle's braking limit
+                                # (planner.tree.max_longitudinal_acceleration); 0: the datasets' tree, without it
+  clearance_margin: 0.0     # m: the candidate is the best plan with the collision robustness lowered by this
+                            # (a margin in the choice, not in the labels); 0: the best plan
+
+mc_rule_check:              # the Monte-Carlo rule check arm: draws agents from the report model given the report
+  draws: 64                 # K
+  quantile: null            # null: a plan's class is the worst over the draws
+  seed: 0                   # draws seeded per episode and replan
 
 monitor:
   backend: eager

@@ -22,7 +22,7 @@ from sparq.evaluation.closed_loop.run import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
-OUTPUTS = ["closed_loop.md", "closed_loop.csv", "closed_loop.json", "episodes.json", "filmstrip.png"]
+OUTPUTS = ["closed_loop.md", "closed_loop.csv", "closed_loop.json", "episodes.json", "filmstrip.png", "chunks"]
 TINY = ["arms.sparq=false", "arms.baselines=[]", "episodes.count=1", "episodes.duration=1.0", "workers=1",
         "figures.filmstrip=false", "metrics.replicates=10"]
 
@@ -59,6 +59,36 @@ def test_the_config_is_recorded_before_any_work_and_hydra_files_do_not_count(tmp
         simulate(_cfg(out, "episodes.seed=3"))
     recorded = OmegaConf.load(out / "simulate_config.yaml")
     assert recorded.episodes.seed == 3 and recorded.out_dir == str(out) and recorded.resume is False
+
+
+def test_an_interrupted_run_resumes_to_the_same_table_as_an_uninterrupted_one(tmp_path: Path, monkeypatch) -> None:
+    more = ["episodes.count=4", "chunk=1", "episodes.duration=2.0", "metrics.replicates=200"]
+    whole = tmp_path / "whole"
+    simulate(_cfg(whole, *more))
+    # the same run, killed during its third chunk
+    out = tmp_path / "cut"
+    real, calls = run_mod._worker_run, []
+
+    def dies_on_the_third(*args, **kwargs):
+        calls.append(args[1])
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(run_mod, "_worker_run", dies_on_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        simulate(_cfg(out, *more))
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == ["00000.json", "00001.json"]
+    assert not any((out / n).exists() for n in OUTPUTS[:4])  # an unfinished run never looks finished
+    monkeypatch.setattr(run_mod, "_worker_run", real)
+    with pytest.raises(ConfigError, match="resume=true"):
+        simulate(_cfg(out, *more))
+    ran = []
+    monkeypatch.setattr(run_mod, "_worker_run", lambda *a, **k: ran.append(a[1]) or real(*a, **k))
+    agg = simulate(_cfg(out, *more, "resume=true"))
+    assert ran == [[2], [3]] and agg["episodes_run_now"] == 2  # the finished chunks were not run again
+    assert (out / "episodes.json").read_text() == (whole / "episodes.json").read_text()
+    assert (out / "closed_loop.csv").read_text() == (whole / "closed_loop.csv").read_text()
 
 
 def test_resume_redoes_a_run_with_the_same_config_and_refuses_another_naming_the_keys(tmp_path: Path) -> None:

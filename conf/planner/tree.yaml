@@ -24,3 +24,5 @@ lane_fallback_max_offset: 6.0
 chain_lookahead: 200.0        # m of successor lanes joined past a lane's end (straight beyond)
 chain_max_lanes: 12           # at most this many lanes in a successor chain
 seed: 0                       # selection seed (combined with the scene seed)
+emergency_deceleration: 0.0   # m/s^2 of an emergency-stop plan (the braking limit); 0: none, as in the datasets
+                              # (the closed loop's base planner sets it: conf/simulate.yaml base_planner)

@@ -328,6 +328,18 @@ class Labeller:
         future = predict_agent_state(self.scene, state, int(agent_type), self.cfg.predictor)
         return collision_per_agent(self.ego, future[None], state[None, [LENGTH, WIDTH]], self.cfg.rules)[:, 0]
 
+    def future_column(self, future: np.ndarray, size: np.ndarray) -> np.ndarray:
+        """Collision robustness ``[N_valid]`` of the valid plans against one extra body on a
+        given future ``[T, 3]`` (x, y, heading at the plan steps; e.g. its actual one) of
+        ``size [2]`` (length, width)."""
+        future = np.asarray(future, dtype=np.float64)
+        T = self.plans.traj.shape[1] - 1
+        if future.shape != (T, 3):
+            raise ValueError(f"future_column: expected a future of shape [{T}, 3] (plan steps, x/y/heading), "
+                             f"got {future.shape}")
+        size = np.asarray(size, dtype=np.float64).reshape(1, 2)
+        return collision_per_agent(self.ego, future[None], size, self.cfg.rules)[:, 0]
+
     def with_agent(self, state: np.ndarray, agent_type: int, stored: bool = False) -> PlanLabels:
         """Labels on the scene with one more agent (``scene.add_agent(state, agent_type)``),
         predicting only that agent."""

@@ -102,7 +102,9 @@ from sparq.planning.plans import PACCEL, PCURVATURE, PHEADING, PLAN_DIM, PSPEED,
 from sparq.scene.geometry import LaneIndex
 from sparq.scene.model import HEADING, NO_LANE, VX, VY, X, Y, Scene
 
-KIND_NAMES = {KIND_LANE: "lane", KIND_CONSTANT_SPEED: "constant_speed", KIND_COMFORT_STOP: "comfort_stop"}
+KIND_EMERGENCY_STOP = 3  # a whole plan, not a per-stage primitive of the kernels (see build_tree)
+KIND_NAMES = {KIND_LANE: "lane", KIND_CONSTANT_SPEED: "constant_speed", KIND_COMFORT_STOP: "comfort_stop",
+              KIND_EMERGENCY_STOP: "emergency_stop"}
 
 _QUANTUM = 1e-3  # m, m/s, s: terminals closer than this are duplicates
 _WINDOW_SLACK = 6  # candidates per node sampled beyond max_children in the first window
@@ -134,6 +136,8 @@ class TreeConfig:
     chain_lookahead: NonNegative[float]
     chain_max_lanes: PositiveInt
     seed: int
+    # m/s^2 of the emergency-stop plan (0: none, the datasets' tree); see build_tree
+    emergency_deceleration: float = setting(0.0, ge=0.0)
 
     def __post_init__(self) -> None:
         k = self.stage_duration / self.dt
@@ -145,6 +149,9 @@ class TreeConfig:
             require(len(set(values)) == len(values), key, "values must be distinct")
         require(self.max_children ** self.num_stages <= self.max_plans, "max_plans",
                 f"must be >= max_children ** num_stages = {self.max_children ** self.num_stages}")
+        require(self.emergency_deceleration <= self.max_longitudinal_acceleration, "emergency_deceleration",
+                f"must be <= max_longitudinal_acceleration = {self.max_longitudinal_acceleration} (the feasibility "
+                f"limit), got {self.emergency_deceleration}")
 
     @classmethod
     def from_conf(cls, conf: DictConfig | dict) -> TreeConfig:
@@ -196,6 +203,12 @@ class TreePlans(Plans):
     def constant_speed_plan(self) -> int:
         """Index of the plan that is the constant-speed primitive at every stage (-1: none)."""
         hit = np.flatnonzero(self.mask & np.all(self.kind == KIND_CONSTANT_SPEED, axis=1))
+        return int(hit[0]) if len(hit) else -1
+
+    @property
+    def emergency_stop_plan(self) -> int:
+        """Index of the emergency-stop plan (-1: none; ``emergency_deceleration`` 0)."""
+        hit = np.flatnonzero(self.mask & np.all(self.kind == KIND_EMERGENCY_STOP, axis=1))
         return int(hit[0]) if len(hit) else -1
 
     @property
@@ -511,12 +524,52 @@ def build_tree(scene: Scene, cfg: TreeConfig, lane_index: LaneIndex | LaneGraph 
         offset[:n_leaves, s], accel[:n_leaves, s] = ch.offset[ix], ch.accel[ix]
     stage1 = np.full(N, -1, np.int64)
     stage1[:n_leaves] = idx[0]
+    if cfg.emergency_deceleration > 0:
+        comfort = np.flatnonzero(mask & np.all(kind == KIND_COMFORT_STOP, axis=1))
+        row = n_leaves if n_leaves < N else N - 1  # a full tree gives up its last (lowest-ranked) plan
+        path = traj[comfort[0]] if len(comfort) else None
+        traj[row] = emergency_stop(start, path, float(cfg.emergency_deceleration), cfg.dt, T)
+        mask[row] = True
+        kind[row], lane[row], slot[row], offset[row] = KIND_EMERGENCY_STOP, NO_LANE, SLOT_NONE, np.nan
+        accel[row], stage1[row] = -float(cfg.emergency_deceleration), -1
     return TreePlans(traj=traj, mask=mask, kind=kind, terminal_lane=lane, terminal_lane_slot=slot,
                      terminal_offset=offset, terminal_accel=accel, stage1_index=stage1)
 
 
+def emergency_stop(start: np.ndarray, path: np.ndarray | None, deceleration: float, dt: float,
+                   steps: int) -> np.ndarray:
+    """``[steps + 1, 6]`` the hardest stop the vehicle can make: ``-deceleration`` (the braking
+    limit) from the start state ``[6]`` to a standstill, along ``path`` (the comfortable-stop
+    plan, which follows the node's lane and covers more ground than this stop) or straight ahead
+    without one. The path is re-timed by arc length: same geometry, a shorter stopping distance."""
+    v0 = max(float(start[PSPEED]), 0.0)
+    t = np.arange(steps + 1) * dt
+    t_stop = v0 / deceleration
+    tt = np.minimum(t, t_stop)
+    s = v0 * tt - 0.5 * deceleration * tt * tt
+    out = np.empty((steps + 1, PLAN_DIM))
+    out[:, PSPEED] = np.maximum(v0 - deceleration * tt, 0.0)
+    out[:, PACCEL] = np.where(t < t_stop, -deceleration, 0.0)
+    if path is None:
+        out[:, PX] = start[PX] + s * np.cos(start[PHEADING])
+        out[:, PY] = start[PY] + s * np.sin(start[PHEADING])
+        out[:, PHEADING], out[:, PCURVATURE] = start[PHEADING], 0.0
+        return out
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(path[:, PX]), np.diff(path[:, PY])))])
+    keep = np.concatenate([[True], np.diff(cum) > 1e-9])  # np.interp needs increasing abscissae
+    cum, p = cum[keep], path[keep]
+    out[:, PX] = np.interp(s, cum, p[:, PX])
+    out[:, PY] = np.interp(s, cum, p[:, PY])
+    out[:, PHEADING] = np.interp(s, cum, np.unwrap(p[:, PHEADING]))
+    out[:, PCURVATURE] = np.interp(s, cum, p[:, PCURVATURE])
+    out[:, PHEADING] = (out[:, PHEADING] + np.pi) % (2 * np.pi) - np.pi
+    out[0] = [start[PX], start[PY], start[PHEADING], v0, out[0, PACCEL], out[0, PCURVATURE]]
+    return out
+
+
 __all__ = [
     "TreeConfig", "TreePlans", "Edges", "build_tree", "hermite_edges", "longitudinal_targets",
-    "KIND_PADDING", "KIND_LANE", "KIND_CONSTANT_SPEED", "KIND_COMFORT_STOP", "KIND_NAMES",
+    "KIND_PADDING", "KIND_LANE", "KIND_CONSTANT_SPEED", "KIND_COMFORT_STOP", "KIND_EMERGENCY_STOP", "KIND_NAMES",
+    "emergency_stop",
     "SLOT_NONE", "SLOT_CURRENT", "SLOT_LEFT", "SLOT_RIGHT",
 ]

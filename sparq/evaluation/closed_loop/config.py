@@ -42,12 +42,29 @@ class ArmsConfig:
     baselines: tuple[str, ...]
     brake_on_report: bool
     rule_check: bool
+    mc_rule_check: bool
+    oracle: bool
 
     def __post_init__(self) -> None:
         for b in self.baselines:
             require(b in BASELINES, "baselines", f"unknown baseline {b!r} (known: {', '.join(BASELINES)})")
         require(self.perfect and self.no_monitor, "perfect",
                 "the perfect and no_monitor arms are the references of the metrics and must stay on")
+
+
+@dataclass(frozen=True)
+class BasePlannerConfig:
+    """The closed loop's base planner on top of the tree and the rule hierarchy."""
+
+    emergency_deceleration: NonNegative[float]  # m/s^2 of the tree's emergency-stop plan (0: none)
+    clearance_margin: NonNegative[float]  # m subtracted from the collision robustness when choosing the candidate
+
+
+@dataclass(frozen=True)
+class MonteCarloArmConfig:
+    draws: PositiveInt
+    quantile: Probability | None
+    seed: NonNegativeInt
 
 
 @dataclass(frozen=True)
@@ -89,6 +106,8 @@ class SimulateConfig:
     episodes: EpisodeConfig
     failure: FailureWindowConfig = setting(key="perception_failure")
     arms: ArmsConfig
+    base_planner: BasePlannerConfig
+    mc_rule_check: MonteCarloArmConfig
     monitor: MonitorConfig
     metrics: MetricsConfig
     workers: PositiveInt
@@ -108,8 +127,8 @@ class SimulateConfig:
 
     @classmethod
     def from_conf(cls, cfg: Any, dt: float) -> SimulateConfig:
-        keys = ("episodes", "perception_failure", "arms", "monitor", "metrics", "workers", "chunk", "figures",
-                "resume", "ckpt")
+        keys = ("episodes", "perception_failure", "arms", "base_planner", "mc_rule_check", "monitor", "metrics",
+                "workers", "chunk", "figures", "resume", "ckpt")
         data = {k: cfg[k] for k in keys if k in cfg}
         out = read_config(cls, data, "")
         for key in ("replan_interval", "duration"):
@@ -128,4 +147,8 @@ class SimulateConfig:
             names.append("brake_on_report")
         if a.rule_check:
             names.append("rule_check")
+        if a.mc_rule_check:
+            names.append("mc_rule_check")
+        if a.oracle:
+            names.append("oracle")
         return names

@@ -33,18 +33,20 @@ import numpy as np
 from sparq.evaluation.closed_loop.config import SimulateConfig
 from sparq.evaluation.closed_loop.contacts import ContactTracker
 from sparq.evaluation.closed_loop.worlds import World
-from sparq.failures import F_VALID, FailureConfig, ReportConfig, complete_report, draw_report, rule_check_labels
+from sparq.failures import (F_VALID, FailureConfig, MonteCarloConfig, ReportConfig, complete_report, draw_report,
+                            monte_carlo_rule_check, rule_check_labels)
 from sparq.failures.injection import anchor_weights
 from sparq.monitor.repair import choose_repair
 from sparq.planning.labeller import Labeller, LabellerConfig
 from sparq.planning.plans import PACCEL, PHEADING, PSPEED, PX, PY
-from sparq.planning.reward import SAFE
+from sparq.planning.reward import SAFE, reward
+from sparq.planning.rules import COLLISION
 from sparq.planning.tree import TreeConfig, build_tree
 from sparq.scene.model import (HEADING, LENGTH, VX, VY, WIDTH, X, Y, Scene, SceneValidationError, transform_states,
                                wrap_angle)
 
 POLICIES = {"perfect": "planner", "no_monitor": "planner", "sparq": "sparq", "brake_on_report": "brake",
-            "rule_check": "rule_check"}
+            "rule_check": "rule_check", "mc_rule_check": "mc_rule_check", "oracle": "oracle"}
 
 
 @dataclass
@@ -160,22 +162,49 @@ class _Planner:
             if plans.mask.any():
                 lab = Labeller(se, plans, self.ctx.labeller)
                 labels = lab.labels()
-                hit.update(labeller=lab, labels=labels, candidate=labels.candidate)
+                hit.update(labeller=lab, labels=labels, candidate=self._choose(labels, plans.mask))
             self.cache[key] = hit
         return hit
 
-    def method(self, p: dict, name: str, report: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(classes [N], critical score [N])`` of a method on the perceived scene and report."""
+    def _choose(self, labels: Any, mask: np.ndarray) -> int:
+        """The base planner's candidate: the best reward, with the collision robustness lowered
+        by ``base_planner.clearance_margin`` (a margin in the choice, not in the labels)."""
+        margin = self.ctx.sim.base_planner.clearance_margin
+        if margin <= 0:
+            return int(labels.candidate)
+        clip = self.ctx.labeller.rules.clip
+        rob = np.array(labels.robustness, np.float64, copy=True)
+        rob[:, COLLISION] = np.maximum(rob[:, COLLISION] - margin, -clip)
+        r = np.where(mask, reward(rob, self.ctx.labeller.reward), -np.inf)
+        return int(np.argmax(r))
+
+    def method(self, p: dict, name: str, report: np.ndarray, seed: tuple = ()) -> tuple[np.ndarray, np.ndarray]:
+        """``(classes [N], critical score [N])`` of a method on the perceived scene and report
+        (``oracle``: ``report`` is the missed agent's true future ``[T, 3]`` and size, see
+        :meth:`oracle_input`)."""
         k = (name, report.tobytes())
         if k in p["methods"]:
             return p["methods"][k]
         se, plans, lab = p["scene"], p["plans"], p["labeller"]
         if name == "sparq":
-            s = self.ctx.monitor.score(se, report, plans)
+            mon = self.ctx.monitor
+            kw = {"planner_labels": p["labels"]} if getattr(mon, "takes_planner_labels", False) else {}
+            s = mon.score(se, report, plans, **kw)
             probs = np.asarray(s.probs, np.float64)
             out = (np.asarray(s.classes, np.int64), probs[:, 2])
         elif name == "rule_check":
             labels = rule_check_labels(lab, report, self.ctx.report.unknown)
+            out = (labels.cls.astype(np.int64), -labels.reward)
+        elif name == "mc_rule_check":
+            mc = self.ctx.sim.mc_rule_check
+            rng = np.random.default_rng([mc.seed, *seed])
+            cls, r, critical_share = monte_carlo_rule_check(lab, report, self.ctx.report,
+                                                            MonteCarloConfig(mc.draws, mc.quantile), rng)
+            out = (np.asarray(cls, np.int64), critical_share - np.tanh(r) / (2.0 * mc.draws))
+        elif name == "oracle":
+            T = plans.traj.shape[1] - 1
+            future, size = report[:T * 3].reshape(T, 3), report[T * 3:]
+            labels = lab.with_column(lab.future_column(future, size))
             out = (labels.cls.astype(np.int64), -labels.reward)
         else:
             full = complete_report(report, se, self.ctx.report.unknown)  # a tube starts from a full state
@@ -192,6 +221,33 @@ class _Planner:
         if k not in p["methods"]:
             p["methods"][k] = p["labeller"].with_agent(missed_state, missed_type).cls
         return int(p["methods"][k][p["candidate"]])
+
+
+def _true_future(world: World, ego: np.ndarray, plan: np.ndarray, row: int, horizon: int, origin: np.ndarray,
+                 state: np.ndarray) -> np.ndarray:
+    """What the oracle knows of the missed agent (body ``row``): its future ``[horizon, 3]``
+    (x, y, heading in the scene frame of ``origin``) if the ego drove the plan ``plan``
+    (``[horizon + 1, 6]``, world frame), from a copy of the world rolled on (the reactive traffic
+    answers that ego), then its length and width, flattened. Past the world's end it moves on at
+    its last velocity; steps where it is gone are far away."""
+    w = copy.deepcopy(world, memo={id(world.map): world.map})
+    out = np.zeros((horizon, 3))
+    prev, last = ego, state
+    for j in range(horizon):
+        try:
+            ag, va = w.step(prev)
+            cur = ag[row] if va[row] else np.array([1e6, 1e6, 0.0, 0.0, 0.0, state[LENGTH], state[WIDTH]])
+            last = cur
+        except IndexError:  # the world ends (a log, or the steps prepared): constant velocity from there
+            cur = last.copy()
+            cur[X] += cur[VX] * world.dt
+            cur[Y] += cur[VY] * world.dt
+            last = cur
+        out[j] = _to_frame(cur, origin)[[X, Y, HEADING]]
+        q = plan[j + 1]
+        prev = np.array([q[PX], q[PY], q[PHEADING], q[PSPEED] * np.cos(q[PHEADING]), q[PSPEED] * np.sin(q[PHEADING]),
+                         ego[LENGTH], ego[WIDTH]])
+    return np.concatenate([out.ravel(), [state[LENGTH], state[WIDTH]]])
 
 
 def _report(state: np.ndarray, agent_type: int, rng: np.random.Generator, ctx: Context) -> np.ndarray | None:
@@ -336,7 +392,11 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
                 if row >= 0 and st.valid[row, n + H - 1]:  # the missed agent is there now
                     missed_state = _to_frame(st.agents[row, n + H - 1], se.frame_origin)
                 report = None
-                if missed_state is not None and st.policy not in ("planner",):
+                if missed_state is not None and st.policy == "oracle":  # the truth, not a report
+                    plan_world = _to_world(p["plans"].traj[cand], se.frame_origin)
+                    report = _true_future(w, st.ego[H - 1 + n], plan_world, row, horizon, se.frame_origin,
+                                          st.agents[row, n + H - 1])
+                elif missed_state is not None and st.policy != "planner":
                     report = _report(missed_state, missed_type, np.random.default_rng([spec.seed, 11, n]), ctx)
                 if report is not None:
                     st.rec.reports += 1
@@ -345,7 +405,7 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
                         chosen = stop if stop >= 0 else cand
                     else:
                         name = a if st.policy == "baseline" else st.policy
-                        cls, score = planner.method(p, name, report)
+                        cls, score = planner.method(p, name, report, seed=(spec.seed, n))
                         chosen = choose_repair(cls, score, p["labels"].reward, cand, p["plans"].mask).index
                 repaired = chosen != cand
                 if repaired:

@@ -15,15 +15,15 @@ from sparq.scene.model import HEADING, LENGTH, WIDTH, X, Y, Scene  # noqa: E402
 from sparq.viz.plot import box_corners, plot_scene, save_figure  # noqa: E402
 
 
-def pick_episode(kept: dict[int, Episode], per_episode: list[dict]) -> Episode:
-    """The kept episode where the arms differ most (no_monitor collides and the others not first)."""
+def pick_episode(per_episode: list[dict]) -> int:
+    """Index of the episode where the arms differ most (some arm collides and another not first,
+    then the spread of progress)."""
     def gap(i: int) -> tuple:
         m = per_episode[i]
         cols = [v["collision"] for v in m.values()]
         spread = max(v["progress"] for v in m.values()) - min(v["progress"] for v in m.values())
         return (max(cols) - min(cols), spread, -i)
-    best = max(kept, key=gap)
-    return kept[best]
+    return max(range(len(per_episode)), key=gap)
 
 
 def render_filmstrip(ep: Episode, out: Path, frames: int = 5, extent: float = 45.0) -> Path:

@@ -3,6 +3,7 @@ aggregate the metrics and write the tables (markdown, csv, json) and a filmstrip
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import json
 import os
@@ -35,7 +36,9 @@ def make_context(cfg: DictConfig | dict, with_methods: bool = True) -> Context:
     """Configs, monitor and baselines for the episodes (the monitor and tables loaded once)."""
     cfg = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
     sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))
-    ctx = Context(sim=sim, tree=TreeConfig.from_conf(cfg.planner.tree),
+    tree = dataclasses.replace(TreeConfig.from_conf(cfg.planner.tree),
+                               emergency_deceleration=sim.base_planner.emergency_deceleration)
+    ctx = Context(sim=sim, tree=tree,
                   labeller=LabellerConfig.from_conf(cfg.planner.rules, cfg.planner.predictor),
                   failure=FailureConfig.from_conf(cfg.failure), report=ReportConfig.from_conf(cfg.failure.report),
                   agent_radius=float(cfg.generator.get("agent_radius", 100.0)) if "generator" in cfg else 100.0)
@@ -86,27 +89,63 @@ def episode_spec(sim: SimulateConfig, index: int, seed: int, dt: float) -> Episo
                        duration_steps=int(round(rng.uniform(lo, hi) / dt)))
 
 
-def _worker_run(cfg_yaml: str, indices: list[int]) -> list[tuple[int, dict, float, Episode | None]]:
-    """Run the episodes ``indices`` in this process (the context is built once per process)."""
+def _context(cfg_yaml: str) -> tuple[Context, Any, DictConfig]:
+    """The context and scene source of a config (built once per process)."""
     ctx = _CONTEXT.get(cfg_yaml)
     cfg = OmegaConf.create(cfg_yaml)
     if ctx is None:
         ctx = _CONTEXT[cfg_yaml] = make_context(cfg)
         _CONTEXT[cfg_yaml + "/source"] = _source(cfg)
-    source = _CONTEXT[cfg_yaml + "/source"]
+    return ctx, _CONTEXT[cfg_yaml + "/source"], cfg
+
+
+def run_one(cfg_yaml: str, index: int) -> Episode:
+    """Episode ``index`` of the config (every arm): the same whichever process runs it."""
+    ctx, source, cfg = _context(cfg_yaml)
     sim = ctx.sim
-    steps = int(round(sim.episodes.duration / float(cfg.time.dt)))
-    keep = sim.figures.episode
+    # the worlds run a plan horizon past the episode: the oracle arm rolls them on to learn the missed
+    # agent's true future
+    steps = int(round(sim.episodes.duration / float(cfg.time.dt))) + ctx.tree.horizon_steps
+    make, seed = episode_world(source, sim, index, steps)
+    spec = episode_spec(sim, index, seed, float(cfg.time.dt))
+    return run_episode(make, spec, ctx, sim.arm_names())
+
+
+def _worker_run(cfg_yaml: str, indices: list[int], chunk_file: str | None = None) -> list[tuple[int, dict, tuple]]:
+    """Run the episodes ``indices`` in this process; with ``chunk_file`` their metrics are
+    written there (atomically) when the chunk is done, so that a resumed run skips it."""
+    ctx, _, _ = _context(cfg_yaml)
     out = []
     for i in indices:
         t, c = time.perf_counter(), time.process_time()
-        make, seed = episode_world(source, sim, i, steps)
-        spec = episode_spec(sim, i, seed, float(cfg.time.dt))
-        ep = run_episode(make, spec, ctx, sim.arm_names())
-        m = episode_metrics(ep, ctx.labeller, sim.metrics)
-        wanted = sim.figures.filmstrip and (i == keep if keep is not None else i < 8)
-        out.append((i, m, (time.perf_counter() - t, time.process_time() - c), ep if wanted else None))
+        ep = run_one(cfg_yaml, i)
+        m = episode_metrics(ep, ctx.labeller, ctx.sim.metrics)
+        out.append((i, m, (time.perf_counter() - t, time.process_time() - c)))
+    if chunk_file is not None:
+        atomic_write_text(Path(chunk_file), json.dumps({"episodes": [[i, m, list(sec)] for i, m, sec in out]}))
     return out
+
+
+CHUNKS = "chunks"  # out_dir/chunks/NNNNN.json: the metrics of each finished chunk of episodes
+
+
+def _chunk_file(out_dir: Path | None, k: int) -> str | None:
+    return None if out_dir is None else str(out_dir / CHUNKS / f"{k:05d}.json")
+
+
+def _finished_chunk(path: str | None, indices: list[int]) -> list[tuple[int, dict, tuple]] | None:
+    """The results of a chunk a previous run finished (None: not finished, or not these episodes)."""
+    if path is None or not os.path.isfile(path):
+        return None
+    try:
+        rows = json.loads(Path(path).read_text())["episodes"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"{path}: unreadable chunk of a previous run ({e}); delete it to run those episodes "
+                          "again", key="resume") from e
+    if [int(r[0]) for r in rows] != list(indices):
+        raise ConfigError(f"{path}: holds episodes {[r[0] for r in rows]}, this run's chunk is {list(indices)}; "
+                          "delete it to run them again", key="resume")
+    return [(int(i), m, tuple(sec)) for i, m, sec in rows]
 
 
 class Terminated(KeyboardInterrupt):
@@ -151,32 +190,40 @@ def _workers_end_on_sigterm() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def run_episodes(cfg: DictConfig, indices: list[int] | None = None) -> tuple[list[dict], list[float], dict[int, Episode]]:
-    """Per-episode metrics (in episode order), (wall, CPU) seconds per episode, and the kept
-    episodes. With ``workers`` > 1 a SIGTERM ends the worker processes too (see
-    :func:`_workers_end_on_sigterm`)."""
+def run_episodes(cfg: DictConfig, indices: list[int] | None = None,
+                 out_dir: Path | None = None) -> tuple[list[dict], list[tuple], int]:
+    """Per-episode metrics (in episode order), (wall, CPU) seconds per episode and the number of
+    episodes run now. With ``out_dir`` every finished chunk is kept in ``out_dir/chunks/`` and
+    the chunks found there are not run again (a resumed run). With ``workers`` > 1 a SIGTERM
+    ends the worker processes too (see :func:`_workers_end_on_sigterm`)."""
     sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))
     idx = list(range(sim.episodes.count)) if indices is None else list(indices)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     chunks = [idx[k:k + sim.chunk] for k in range(0, len(idx), sim.chunk)]
-    if sim.workers == 1:
-        results = [r for c in chunks for r in _worker_run(cfg_yaml, c)]
+    if out_dir is not None:
+        (out_dir / CHUNKS).mkdir(parents=True, exist_ok=True)
+    results, todo = [], []
+    for k, c in enumerate(chunks):
+        done = _finished_chunk(_chunk_file(out_dir, k), c)
+        if done is None:
+            todo.append((k, c))
+        else:
+            results += done
+    if sim.workers == 1 or len(todo) <= 1:
+        results += [r for k, c in todo for r in _worker_run(cfg_yaml, c, _chunk_file(out_dir, k))]
     else:
         from joblib import Parallel, delayed
         with _workers_end_on_sigterm():
-            results = [r for part in Parallel(n_jobs=sim.workers, backend="loky")(
-                delayed(_worker_run)(cfg_yaml, c) for c in chunks) for r in part]
+            results += [r for part in Parallel(n_jobs=sim.workers, backend="loky")(
+                delayed(_worker_run)(cfg_yaml, c, _chunk_file(out_dir, k)) for k, c in todo) for r in part]
     results.sort(key=lambda r: r[0])
-    keep: dict[int, Episode] = {}
-    for i, _, _, ep in results:
-        if ep is not None:
-            keep[i] = ep
-    return [r[1] for r in results], [r[2] for r in results], keep
+    return [r[1] for r in results], [r[2] for r in results], sum(len(c) for _, c in todo)
 
 
 LABELS = {"perfect": "Perfect perception", "no_monitor": "Failure, no monitor", "sparq": "Failure + SPARQ",
           "frt3d": "Failure + FRT-3D", "frt4d": "Failure + FRT-4D", "game": "Failure + 2P-Game",
-          "brake_on_report": "Failure + brake on report", "rule_check": "Failure + rule check on the report"}
+          "brake_on_report": "Failure + brake on report", "rule_check": "Failure + rule check on the report",
+          "mc_rule_check": "Failure + MC rule check", "oracle": "Failure + oracle (true state and future)"}
 COLUMNS = [("prevented", "Preventable collisions prevented", 100, "%"), ("collision", "At-fault collisions", 100, "%"),
            ("collision_reduction", "Reduction vs no monitor", 100, "%"),
            ("offroad", "Off-road", 100, "%"), ("red_light", "Red light", 100, "%"),
@@ -213,7 +260,7 @@ def tables(agg: dict[str, Any]) -> tuple[str, str]:
 
 
 CLAIM = "simulate_config.yaml"  # the config of the run that claimed the folder
-OUTPUTS = ("closed_loop.md", "closed_loop.csv", "closed_loop.json", "episodes.json", "filmstrip.png")
+OUTPUTS = ("closed_loop.md", "closed_loop.csv", "closed_loop.json", "episodes.json", "filmstrip.png", CHUNKS)
 # keys that say where and how fast, not what: an episode depends only on its index and the config
 RUN_KEYS = ("out_dir", "resume", "paths.output_dir", "workers", "monitor.threads")
 
@@ -288,11 +335,12 @@ def simulate(cfg: DictConfig) -> dict[str, Any]:
     out_dir = Path(str(cfg.out_dir))
     claim_out_dir(out_dir, cfg, sim.resume)
     t = time.time()
-    per_ep, secs, kept = run_episodes(cfg)
+    per_ep, secs, ran = run_episodes(cfg, out_dir=out_dir)
     wall = time.time() - t
     arms = sim.arm_names()
     agg = aggregate(per_ep, arms, sim.metrics)
     agg["wall_s"] = wall
+    agg["episodes_run_now"] = ran  # the others were finished chunks of an interrupted run
     agg["episode_s_mean"] = float(np.mean([s[0] for s in secs]))
     agg["episode_cpu_s_mean"] = float(np.mean([s[1] for s in secs]))
     agg["workers"] = sim.workers
@@ -302,12 +350,12 @@ def simulate(cfg: DictConfig) -> dict[str, Any]:
     atomic_write_text(out_dir / "closed_loop.csv", csv)
     atomic_write_text(out_dir / "closed_loop.json", json.dumps(agg, indent=1))
     atomic_write_text(out_dir / "episodes.json", json.dumps(per_ep))
-    if sim.figures.filmstrip and kept:
+    if sim.figures.filmstrip and per_ep:
         from sparq.evaluation.closed_loop.filmstrip import pick_episode, render_filmstrip
-        ep = kept[sim.figures.episode] if sim.figures.episode is not None else pick_episode(kept, per_ep)
-        render_filmstrip(ep, Path(sim.figures.out), sim.figures.frames)
+        k = sim.figures.episode if sim.figures.episode is not None else pick_episode(per_ep[:8])
+        render_filmstrip(run_one(OmegaConf.to_yaml(cfg, resolve=True), k), Path(sim.figures.out), sim.figures.frames)
     print(md)
-    print(f"{len(per_ep)} episodes x {len(arms)} arms in {wall:.0f} s with {sim.workers} workers "
+    print(f"{len(per_ep)} episodes x {len(arms)} arms ({ran} run now) in {wall:.0f} s with {sim.workers} workers "
           f"({agg['episode_s_mean']:.2f} s wall, {agg['episode_cpu_s_mean']:.2f} s CPU per episode, all arms; "
           f"load {agg['load'][0]:.1f})")
     return agg
