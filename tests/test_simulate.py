@@ -168,11 +168,13 @@ def test_an_ego_that_leaves_its_route_brakes_and_the_episode_goes_on(monkeypatch
     episode_metrics(ep, ctx.labeller, ctx.sim.metrics)  # the metrics take such an episode
 
 
-def test_follower_that_stays_inside_the_stopped_ego_keeps_its_waiver() -> None:
+@pytest.mark.parametrize("stop", [-2.0, 2.0])
+def test_follower_that_stays_inside_the_stopped_ego_keeps_its_waiver(stop: float) -> None:
     """The ego waits behind a stopped car; a follower runs into it from behind and stops with
-    its centre inside the ego's box. That contact is not the ego's fault while it lasts: the
-    episode goes on, and the planner (whose labels see the overlap in the scene's history) does
-    not take every plan for a collision and creep towards the car ahead."""
+    its centre inside the ego's box (behind the ego's centre, or past it). That contact is not
+    the ego's fault while it lasts: the episode goes on, and the planner (its labels told of the
+    waived overlap by the arm's contact tracker) does not take every plan for a collision and
+    creep towards the car ahead."""
     from sparq.evaluation.closed_loop.worlds import ReplayWorld
     from sparq.planning.labeller import Labeller
     from sparq.planning.reward import CRITICAL
@@ -184,7 +186,7 @@ def test_follower_that_stays_inside_the_stopped_ego_keeps_its_waiver() -> None:
     T = 40
     scene = make_scene(straight_road(2), (0.0, 0.0, 0.0, 0.0),
                        agents=[((10.0, 0.0, 0.0, 0.0), VEHICLE), ((-12.0, 0.0, 0.0, 6.0), VEHICLE)])
-    x = np.minimum(-12.0 + 6.0 * 0.1 * np.arange(T + 1), -2.0)  # 6 m/s, then stopped 2.6 m deep in the ego
+    x = np.minimum(-12.0 + 6.0 * 0.1 * np.arange(T + 1), stop)  # 6 m/s, then stopped deep in the ego
     tracks = np.repeat(scene.agents[:, -1:], T + 1, axis=1)
     tracks[1, :, 0] = x
     tracks[1, :, 3] = np.where(np.diff(x, append=x[-1]) > 0, 6.0, 0.0)
@@ -195,15 +197,18 @@ def test_follower_that_stays_inside_the_stopped_ego_keeps_its_waiver() -> None:
     ep = run_episode(lambda: world, spec, ctx, ["perfect", "no_monitor"])
     rec = ep.arms["perfect"]
     H = ep.history
-    assert rec.agents[1, H + T - 1, 0] == pytest.approx(-2.0)  # the follower ended inside the ego's box
+    assert rec.agents[1, H + T - 1, 0] == pytest.approx(stop)  # the follower ended inside the ego's box
     assert not rec.collided and rec.steps == T  # the rear-end contact did not end the episode
     assert episode_metrics(ep, ctx.labeller, ctx.sim.metrics)["perfect"]["collision"] == 0.0
     assert rec.ego[H - 1:, 0].max() < 1.0  # nor did the ego creep towards the car ahead
-    # the scene at the replan of step 30, the follower inside the ego over its whole history
-    n = 30
+    # the scene at the replan of step 35, the follower inside the ego over its whole history
+    n = 35
     seen = Scene(ego=rec.ego[n:n + H], route=scene.route, agents=rec.agents[:, n:n + H],
                  agents_valid=rec.agents_valid[:, n:n + H], agents_type=scene.agents_type, agents_id=scene.agents_id,
                  map=scene.map, light_lane=scene.light_lane, light_state=scene.light_state, dt=scene.dt)
     plans = build_tree(seen, ctx.tree)
-    labels = Labeller(seen, plans, ctx.labeller).labels()
+    labels = Labeller(seen, plans, ctx.labeller, waived=np.array([False, True])).labels()
     assert labels.cls[labels.candidate] != CRITICAL and plans.stopping()[labels.candidate]
+    # the history alone tells a follower behind the ego's centre; one past it needs the first contact
+    alone = Labeller(seen, plans, ctx.labeller).labels()
+    assert (alone.cls[labels.candidate] == CRITICAL) == (stop > 0)

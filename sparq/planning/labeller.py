@@ -159,11 +159,13 @@ def _finish(rob: np.ndarray, col: np.ndarray, mask: np.ndarray, cfg: RewardConfi
 class Labeller:
     """Labels of one set of plans on one scene, with the agent-independent parts cached.
 
-    ``futures`` (``[A, T, 3]``) may be given to skip the prediction of the scene's agents.
+    ``futures`` (``[A, T, 3]``) may be given to skip the prediction of the scene's agents;
+    ``waived`` (``[A]``) marks agents known to be in a rear-end overlap with the ego at t0 (the
+    first contact was seen), beyond those the history shows (:func:`~sparq.planning.rules.overlaps_waived`).
     """
 
     def __init__(self, scene: Scene, plans: Plans | np.ndarray, cfg: LabellerConfig | None = None,
-                 *, futures: np.ndarray | None = None) -> None:
+                 *, futures: np.ndarray | None = None, waived: np.ndarray | None = None) -> None:
         self.cfg = default_config() if cfg is None else cfg
         self.scene = scene
         self.plans = _as_plans(plans)
@@ -182,8 +184,15 @@ class Labeller:
                              f"plans have {T} steps after t0")
         self.futures = predict_agents(scene, self.cfg.predictor) if futures is None else np.asarray(futures)
         self._traj = traj
-        # agents overlapping the ego at t0 in an overlap that began as a rear-end (waived while it lasts)
+        # agents overlapping the ego at t0 in an overlap that began as a rear-end (waived while it lasts):
+        # judged from the history, or known from the first contact (``waived [A]``, e.g. by a simulator
+        # that saw it: a follower that drove on into the ego may have its centre ahead of the ego's by now)
         self.waived = overlaps_waived(scene.ego, scene.agents, scene.agents_valid, self.cfg.rules)
+        if waived is not None:
+            waived = np.asarray(waived, bool).reshape(-1)
+            if waived.shape != self.waived.shape:
+                raise ValueError(f"waived: expected {len(self.waived)} flags (the scene's agents), got {waived.shape}")
+            self.waived = self.waived | (waived & bool(self.cfg.rules.ignore_rear_end))
         self.columns = self._columns(self.futures)  # [Nv, A]
         self._scene_labels: PlanLabels | None = None
         self._stored_scene_labels: PlanLabels | None = None

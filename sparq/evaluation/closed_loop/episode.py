@@ -152,7 +152,9 @@ class _Planner:
         self.ctx = ctx
         self.cache: dict[bytes, dict] = {}
 
-    def plan(self, scene: Scene, key: bytes) -> dict:
+    def plan(self, scene: Scene, key: bytes, waived: np.ndarray | None = None) -> dict:
+        """``waived [A]``: the scene's agents in a rear-end overlap with the ego whose first
+        contact the arm's contact tracker saw (part of ``key``)."""
         hit = self.cache.get(key)
         if hit is None:
             se = scene
@@ -160,7 +162,7 @@ class _Planner:
             plans = tree.as_plans()
             hit = {"scene": se, "tree": tree, "plans": plans, "methods": {}}
             if plans.mask.any():
-                lab = Labeller(se, plans, self.ctx.labeller)
+                lab = Labeller(se, plans, self.ctx.labeller, waived=waived)
                 labels = lab.labels()
                 hit.update(labeller=lab, labels=labels, candidate=self._choose(labels, plans.mask))
             self.cache[key] = hit
@@ -305,9 +307,10 @@ class _Frame:
 
 
 def _scene_at(st: _ArmState, n: int, H: int, world: World, ctx: Context, seed: int, drop_id: int,
-              horizon: int, frame: _Frame) -> tuple[Scene, int]:
+              horizon: int, frame: _Frame) -> tuple[Scene, int, np.ndarray]:
     """The true scene at step ``n`` (episode frame) minus body ``drop_id``; also the row of the
-    dropped body in the scene's agents before dropping (-1: not in the scene)."""
+    dropped body in the scene's agents before dropping (-1: not in the scene), and which of the
+    scene's agents are in a waived rear-end overlap with the ego (the arm's contact tracker)."""
     ego = st.ego[n:n + H]
     ag, va = st.agents[:, n:n + H], st.valid[:, n:n + H]
     last = np.where(va[:, -1], np.hypot(ag[:, -1, X] - ego[-1, X], ag[:, -1, Y] - ego[-1, Y]), np.inf)
@@ -321,7 +324,8 @@ def _scene_at(st: _ArmState, n: int, H: int, world: World, ctx: Context, seed: i
                   agents_valid=va[rows], agents_type=world.body_types[rows], agents_id=world.body_ids[rows], map=f.map,
                   light_lane=lanes, light_state=lights, dt=world.dt, source=str(world.provenance["source"]),
                   log_id=str(world.provenance["log_id"]), time_index=n, seed=seed, frame_origin=f.origin)
-    return scene, int(np.flatnonzero(dropped)[0]) if dropped.any() else -1
+    waived = st.contacts.waived[rows] if st.contacts is not None else np.zeros(len(rows), bool)
+    return scene, int(np.flatnonzero(dropped)[0]) if dropped.any() else -1, waived
 
 
 def _brake_plan(ego: np.ndarray, steps: int, dt: float, decel: float) -> np.ndarray:
@@ -374,12 +378,12 @@ def run_episode(make_world: Callable[[], World], spec: EpisodeSpec, ctx: Context
             drop = missed_id if (active and st.failure) else -1
             st.rec.replans += 1
             try:
-                scene, drop_row = _scene_at(st, n, H, w, ctx, spec.seed, drop, horizon, frame)
+                scene, drop_row, waived = _scene_at(st, n, H, w, ctx, spec.seed, drop, horizon, frame)
             except SceneValidationError:  # the ego left its route (after a crash or a bad repair)
                 scene, p = None, {}
                 st.rec.left_route += 1
             if scene is not None:
-                p = planner.plan(scene, _scene_key(scene, n))
+                p = planner.plan(scene, _scene_key(scene, n, waived), waived)
                 se = p["scene"]
             if "candidate" not in p:
                 st.rec.no_plan += 1
@@ -440,13 +444,13 @@ def _choose_missed(st: _ArmState, n: int, H: int, world: World, ctx: Context, sp
     the ego, near its route) among the agents of the true scene at step ``n``; with
     ``perception_failure.matters_only`` only among the agents whose absence makes the planner's
     candidate truly not Safe (when there is none: among all)."""
-    se, _ = _scene_at(st, n, H, world, ctx, spec.seed, -1, horizon, frame)
+    se, _, waived = _scene_at(st, n, H, world, ctx, spec.seed, -1, horizon, frame)
     present = np.flatnonzero(se.agents_valid[:, -1])
     if len(present) == 0:
         return -1, 0
     w = anchor_weights(se, present, ctx.failure)
     w = np.full(len(present), 1.0 / len(present)) if w is None else w
-    p = planner.plan(se, _scene_key(se, n))
+    p = planner.plan(se, _scene_key(se, n, waived), waived)
     if ctx.sim.failure.matters_only and "labeller" in p:
         truth = p["labels"].cls
         matters = np.array([truth[p["labeller"].without_agent(int(j)).candidate] != SAFE for j in present])
@@ -457,5 +461,5 @@ def _choose_missed(st: _ArmState, n: int, H: int, world: World, ctx: Context, sp
     return int(se.agents_id[j]), int(se.agents_type[j])
 
 
-def _scene_key(scene: Scene, n: int) -> bytes:
-    return _key(scene.ego, scene.agents, scene.agents_valid, scene.agents_id, scene.light_state, np.array([n]))
+def _scene_key(scene: Scene, n: int, waived: np.ndarray) -> bytes:
+    return _key(scene.ego, scene.agents, scene.agents_valid, scene.agents_id, scene.light_state, np.array([n]), waived)
