@@ -212,3 +212,18 @@ def test_follower_that_stays_inside_the_stopped_ego_keeps_its_waiver(stop: float
     # the history alone tells a follower behind the ego's centre; one past it needs the first contact
     alone = Labeller(seen, plans, ctx.labeller).labels()
     assert (alone.cls[labels.candidate] == CRITICAL) == (stop > 0)
+
+
+@pytest.mark.parametrize("limit, collides", [(0.0, True), (6.0, False)])
+def test_the_emergency_stop_keeps_the_base_planner_off_a_stopped_car(limit: float, collides: bool) -> None:
+    """Walled in (no swerve gets past) at 15 m/s with a stopped car 19.4 m ahead of its bumper:
+    the datasets' tree brakes at most 5 m/s^2 and hits it; with the emergency-stop plan the ego
+    stops short."""
+    ctx = make_context(_noiseless("episodes.duration=5.0", f"base_planner.emergency_deceleration={limit}"),
+                       with_methods=False)
+    walls = [((14.0, y, 0.0, 0.0, 24.0, 2.0), VEHICLE) for y in (3.0, -3.0)]
+    scene = make_scene(straight_road(1), (0.0, 0.0, 0.0, 15.0), agents=[((24.0, 0.0, 0.0, 0.0), VEHICLE), *walls])
+    ep = run_episode(lambda: replay_scene(scene, 50), EpisodeSpec(0, 3, 0, 0), ctx, ["perfect", "no_monitor"])
+    assert ep.arms["perfect"].collided == collides
+    if collides:
+        assert ep.arms["perfect"].collision_body == 0

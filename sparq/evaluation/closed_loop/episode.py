@@ -169,16 +169,8 @@ class _Planner:
         return hit
 
     def _choose(self, labels: Any, mask: np.ndarray) -> int:
-        """The base planner's candidate: the best reward, with the collision robustness lowered
-        by ``base_planner.clearance_margin`` (a margin in the choice, not in the labels)."""
-        margin = self.ctx.sim.base_planner.clearance_margin
-        if margin <= 0:
-            return int(labels.candidate)
-        clip = self.ctx.labeller.rules.clip
-        rob = np.array(labels.robustness, np.float64, copy=True)
-        rob[:, COLLISION] = np.maximum(rob[:, COLLISION] - margin, -clip)
-        r = np.where(mask, reward(rob, self.ctx.labeller.reward), -np.inf)
-        return int(np.argmax(r))
+        return choose_with_margin(labels.robustness, mask, self.ctx.sim.base_planner.clearance_margin,
+                                  self.ctx.labeller, int(labels.candidate))
 
     def method(self, p: dict, name: str, report: np.ndarray, seed: tuple = ()) -> tuple[np.ndarray, np.ndarray]:
         """``(classes [N], critical score [N])`` of a method on the perceived scene and report
@@ -223,6 +215,21 @@ class _Planner:
         if k not in p["methods"]:
             p["methods"][k] = p["labeller"].with_agent(missed_state, missed_type).cls
         return int(p["methods"][k][p["candidate"]])
+
+
+def choose_with_margin(robustness: np.ndarray, mask: np.ndarray, margin: float, labeller: LabellerConfig,
+                       candidate: int | None = None) -> int:
+    """The base planner's candidate: the plan of best reward with every plan's collision
+    robustness lowered by ``margin`` m (clipped), so that of two plans otherwise alike the one
+    that keeps ``margin`` more clearance wins and a plan closer than ``margin`` counts as a
+    contact. A margin in the choice, not in the labels; 0: ``candidate`` (the labels' best)."""
+    if margin <= 0 and candidate is not None:
+        return int(candidate)
+    clip = labeller.rules.clip
+    rob = np.array(robustness, np.float64, copy=True)
+    rob[:, COLLISION] = np.maximum(rob[:, COLLISION] - margin, -clip)
+    r = np.where(mask, reward(rob, labeller.reward), -np.inf)
+    return int(np.argmax(r))
 
 
 def _true_future(world: World, ego: np.ndarray, plan: np.ndarray, row: int, horizon: int, origin: np.ndarray,
