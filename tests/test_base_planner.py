@@ -77,10 +77,16 @@ def test_an_emergency_deceleration_beyond_the_braking_limit_is_refused():
 
 
 def test_the_clearance_margin_prefers_the_plan_that_keeps_more_room():
-    # two plans alike but for their clearance (0.2 m and 0.8 m) and a little progress
-    rob = np.array([[0.2, 1.0, 10.0, 10.0, 5.5, 1.0, 0.2],
-                    [0.8, 1.0, 10.0, 10.0, 5.0, 1.0, 0.2]])
-    mask = np.ones(2, bool)
-    assert choose_with_margin(rob, mask, 0.0, LCFG, candidate=0) == 0  # the labels' best: more progress
-    assert choose_with_margin(rob, mask, 0.5, LCFG) == 1  # 0.2 m is within the margin: a contact
-    assert choose_with_margin(rob, np.array([True, False]), 0.5, LCFG) == 0  # nothing better left
+    # plans alike but for their clearance and how well they keep to the route's centerline; one
+    # leaves the road, one touches an agent
+    rob = np.array([[0.2, 1.0, 10.0, 10.0, 5.0, 1.5, 0.2],
+                    [0.8, 1.0, 10.0, 10.0, 5.0, 0.2, 0.2],
+                    [2.0, -0.5, 10.0, 10.0, 5.0, 1.0, 0.2],
+                    [-0.3, 1.0, 10.0, 10.0, 6.0, 1.0, 0.2]])
+    mask = np.ones(4, bool)
+    assert choose_with_margin(rob, mask, 0.0, LCFG) == 0  # the labels' best: closer to the centerline
+    assert choose_with_margin(rob, mask, 0.5, LCFG) == 1  # 0.2 m is within the margin
+    # never room for a lower rule (off-road), never a contact for a near miss
+    only = np.array([True, False, True, True])
+    assert choose_with_margin(rob, only, 0.5, LCFG) == 0
+    assert choose_with_margin(rob, mask, 1.0, LCFG) == 0  # no plan alike keeps 1 m: the labels' best

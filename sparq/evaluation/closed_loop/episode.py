@@ -219,17 +219,22 @@ class _Planner:
 
 def choose_with_margin(robustness: np.ndarray, mask: np.ndarray, margin: float, labeller: LabellerConfig,
                        candidate: int | None = None) -> int:
-    """The base planner's candidate: the plan of best reward with every plan's collision
-    robustness lowered by ``margin`` m (clipped), so that of two plans otherwise alike the one
-    that keeps ``margin`` more clearance wins and a plan closer than ``margin`` counts as a
-    contact. A margin in the choice, not in the labels; 0: ``candidate`` (the labels' best)."""
-    if margin <= 0 and candidate is not None:
-        return int(candidate)
-    clip = labeller.rules.clip
-    rob = np.array(robustness, np.float64, copy=True)
-    rob[:, COLLISION] = np.maximum(rob[:, COLLISION] - margin, -clip)
+    """The base planner's candidate with a clearance margin: among the plans that keep at least
+    ``margin`` m from every agent and satisfy the same rules as the labels' best plan
+    (``candidate``; computed when not given), the one of best reward; the labels' best where none
+    does, or where it does not keep clear of every agent itself. So a margin never trades a
+    lower rule (staying on the road, the route) for room, and a contact is never preferred to a
+    near miss. A margin in the choice, not in the labels; 0: the labels' best."""
+    rob = np.asarray(robustness, np.float64)
     r = np.where(mask, reward(rob, labeller.reward), -np.inf)
-    return int(np.argmax(r))
+    best = int(np.argmax(r)) if candidate is None else int(candidate)
+    if margin <= 0 or rob[best, COLLISION] <= 0:
+        return best
+    sat = rob > 0
+    ok = mask & (rob[:, COLLISION] >= margin) & (sat[:, 1:] == sat[best, 1:]).all(axis=1)
+    if not ok.any() or ok[best]:
+        return best
+    return int(np.argmax(np.where(ok, r, -np.inf)))
 
 
 def _true_future(world: World, ego: np.ndarray, plan: np.ndarray, row: int, horizon: int, origin: np.ndarray,
