@@ -56,8 +56,8 @@ arms:                       # run in this order; perfect and no_monitor are need
 base_planner:               # the planner every arm drives with (docs/closed_loop.md, "The base planner")
   emergency_deceleration: 6.0   # m/s^2: the tree gets an emergency-stop plan at the vehicle's braking limit
                                 # (planner.tree.max_longitudinal_acceleration); 0: the datasets' tree, without it
-  clearance_margin: 0.0     # m: the candidate is the best plan with the collision robustness lowered by this
-                            # (a margin in the choice, not in the labels); 0: the best plan
+  clearance_margin: 0.5     # m: the candidate is the best plan among those that keep this far from every agent
+                            # and satisfy the same rules as the best (a margin in the choice, not in the labels); 0: the best
 
 mc_rule_check:              # the Monte-Carlo rule check arm: draws agents from the report model given the report
   draws: 64                 # K
