@@ -227,3 +227,26 @@ def test_the_emergency_stop_keeps_the_base_planner_off_a_stopped_car(limit: floa
     assert ep.arms["perfect"].collided == collides
     if collides:
         assert ep.arms["perfect"].collision_body == 0
+
+
+def test_the_oracle_and_the_monte_carlo_rule_check_avoid_a_missed_stopped_car() -> None:
+    from sparq.evaluation.closed_loop.episode import _true_future
+
+    cfg = _cfg("episodes.duration=6.0", "mc_rule_check.draws=8")  # noisy reports
+    ctx = make_context(cfg, with_methods=False)
+    scene = make_scene(straight_road(2), (0.0, 0.0, 0.0, 12.0), agents=[((35.0, 0.0, 0.0, 0.0), VEHICLE)])
+    spec = EpisodeSpec(index=0, seed=3, onset_step=0, duration_steps=60)
+    ep = run_episode(lambda: replay_scene(scene, 110), spec, ctx, ["perfect", "no_monitor", "mc_rule_check", "oracle"])
+    m = episode_metrics(ep, ctx.labeller, ctx.sim.metrics)
+    assert m["no_monitor"]["collision"] == 1.0
+    assert m["oracle"]["collision"] == 0.0 and m["mc_rule_check"]["collision"] == 0.0
+    assert m["oracle"]["false_interventions"] == 0 and m["oracle"]["interventions"] >= 1
+    # the oracle's future of a replayed body is its logged track (here: it stays where it stopped)
+    world = replay_scene(scene, 110)
+    plan = np.zeros((51, 6))
+    plan[:, 0] = 12.0 * 0.1 * np.arange(51)
+    plan[:, 3] = 12.0
+    fut = _true_future(world, scene.ego[-1], plan, 0, 50, np.zeros(3), scene.agents[0, -1])
+    np.testing.assert_allclose(fut[:150].reshape(50, 3), np.tile([35.0, 0.0, 0.0], (50, 1)), atol=1e-9)
+    np.testing.assert_allclose(fut[150:], scene.agents[0, -1, [5, 6]])
+    assert world.k == 0  # rolled on a copy: the world itself did not move

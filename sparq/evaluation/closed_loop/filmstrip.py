@@ -37,8 +37,9 @@ def render_filmstrip(ep: Episode, out: Path, frames: int = 5, extent: float = 45
     missed_row = np.flatnonzero(ep.body_ids == ep.missed_id)
     for r, arm in enumerate(arms):
         rec = ep.arms[arm]
-        for c, k in enumerate(moments):
+        for c, k0 in enumerate(moments):
             ax = axes[r, c]
+            k = min(int(k0), int(rec.steps))  # an arm whose episode ended at a collision: its last moment
             w = slice(k, k + H)
             va = rec.agents_valid[:, w]
             keep = va[:, -1]
@@ -55,7 +56,9 @@ def render_filmstrip(ep: Episode, out: Path, frames: int = 5, extent: float = 45
                 ax.add_patch(plt.Polygon(box_corners(s[X], s[Y], s[HEADING], s[LENGTH], s[WIDTH]), facecolor="none",
                                          edgecolor="#d62728", linewidth=2.0, linestyle="--", zorder=12))
             repaired = bool(plan and plan[-1][2])
-            ax.set_title(f"{arm}  t={k * ep.dt:.1f}s" + ("  repaired" if repaired else ""), fontsize=7)
+            crash = rec.collided and k == rec.collision_step
+            ax.set_title(f"{arm}  t={k * ep.dt:.1f}s" + ("  repaired" if repaired else "")
+                         + ("  COLLISION (end)" if crash else ""), fontsize=7, color="#d62728" if crash else "black")
             ax.set_xticks([])
             ax.set_yticks([])
     fig.suptitle(f"episode {ep.spec.index} ({ep.provenance.get('source', '')}); red dashed: the agent perception "
