@@ -18,9 +18,9 @@ defaults:
 task_name: simulate         # run directory: outputs/simulate/runs/<time>
 out_dir: ${paths.output_dir}
 resume: false               # out_dir already holds a simulate run (its simulate_config.yaml): false refuses it;
-                            # true redoes that run there, if its recorded config equals this one (out_dir,
-                            # workers and monitor.threads aside), replacing all of its outputs (no chunk-level
-                            # resume yet: every episode is run again)
+                            # true goes on with that run there, if its recorded config equals this one (out_dir,
+                            # workers and monitor.threads aside): the chunks it finished (out_dir/chunks) are
+                            # kept, the other episodes run, then every output is written again
 ckpt: null                  # SPARQ checkpoint (.ckpt) or exported bundle; needed by the sparq arm
 
 episodes:

@@ -299,8 +299,9 @@ def claim_out_dir(out_dir: Path, cfg: DictConfig, resume: bool) -> None:
     """Record ``cfg`` (resolved) in ``out_dir/simulate_config.yaml`` before any work, refusing a
     folder that already holds simulate output (:data:`OUTPUTS`, or a recorded config): a second
     run there would leave its tables beside the first one's figure. ``resume`` lets the run go on
-    there if the recorded config equals ``cfg`` (:data:`RUN_KEYS` aside), replacing every output
-    (no chunk-level resume yet). Hydra's own files (``.hydra/``, ``*.log``) do not count."""
+    there if the recorded config equals ``cfg`` (:data:`RUN_KEYS` aside): its finished chunks
+    are kept and the other episodes run (:func:`run_episodes`), then every output is written
+    again. Hydra's own files (``.hydra/``, ``*.log``) do not count."""
     record = out_dir / CLAIM
     current = OmegaConf.to_container(cfg, resolve=True)
     out_dir.mkdir(parents=True, exist_ok=True)
