@@ -129,10 +129,13 @@ def test_replay_reproduces_the_logged_tracks(scenarionet_dir: Path) -> None:
     ("workers=0", "workers"),
     ("episodes.source=carla", "episodes.source"),
     ("+metrics.score_weights.speed=1.0", "metrics.score_weights.speed"),
+    ("base_planner.emergency_deceleration=9.0", "base_planner.emergency_deceleration"),
+    ("base_planner.clearance_margin=-0.5", "base_planner.clearance_margin"),
+    ("mc_rule_check.draws=0", "mc_rule_check.draws"),
 ])
 def test_bad_settings_are_refused_naming_the_key(override: str, key: str) -> None:
     with pytest.raises(ConfigError, match=key.replace(".", r"\.").replace("[", r"\[")):
-        SimulateConfig.from_conf(_cfg(override), 0.1)
+        make_context(_cfg(override), with_methods=False)  # what simulate() checks before claiming out_dir
 
 
 def test_sparq_arm_needs_a_checkpoint() -> None:

@@ -91,6 +91,30 @@ def test_an_interrupted_run_resumes_to_the_same_table_as_an_uninterrupted_one(tm
     assert (out / "closed_loop.csv").read_text() == (whole / "closed_loop.csv").read_text()
 
 
+@pytest.mark.parametrize("edit", ["garbled", "other_episodes", "other_arms", "missing_metric"])
+def test_a_chunk_file_that_is_not_the_chunks_is_refused_naming_it(tmp_path: Path, edit: str) -> None:
+    import json
+
+    out = tmp_path / "run"
+    simulate(_cfg(out))
+    chunk = out / "chunks" / "00000.json"
+    rows = json.loads(chunk.read_text())
+    if edit == "garbled":
+        chunk.write_text(chunk.read_text()[:40])
+    else:
+        if edit == "other_episodes":
+            rows["episodes"][0][0] = 7
+        elif edit == "other_arms":
+            rows["episodes"][0][1].pop("oracle")
+        else:
+            rows["episodes"][0][1]["perfect"].pop("progress")
+        chunk.write_text(json.dumps(rows))
+    before = (out / "episodes.json").read_text()
+    with pytest.raises(ConfigError, match=rf"resume: {chunk}: .*delete it"):
+        simulate(_cfg(out, "resume=true"))
+    assert (out / "episodes.json").read_text() == before  # nothing written over the finished run
+
+
 def test_resume_redoes_a_run_with_the_same_config_and_refuses_another_naming_the_keys(tmp_path: Path) -> None:
     out = tmp_path / "run"
     simulate(_cfg(out))

@@ -57,7 +57,7 @@ class BasePlannerConfig:
     """The closed loop's base planner on top of the tree and the rule hierarchy."""
 
     emergency_deceleration: NonNegative[float]  # m/s^2 of the tree's emergency-stop plan (0: none)
-    clearance_margin: NonNegative[float]  # m subtracted from the collision robustness when choosing the candidate
+    clearance_margin: NonNegative[float]  # m a candidate keeps from every agent where a plan alike can (choose_with_margin)
 
 
 @dataclass(frozen=True)

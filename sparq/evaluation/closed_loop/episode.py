@@ -174,8 +174,8 @@ class _Planner:
 
     def method(self, p: dict, name: str, report: np.ndarray, seed: tuple = ()) -> tuple[np.ndarray, np.ndarray]:
         """``(classes [N], critical score [N])`` of a method on the perceived scene and report
-        (``oracle``: ``report`` is the missed agent's true future ``[T, 3]`` and size, see
-        :meth:`oracle_input`)."""
+        (``oracle``: ``report`` is the missed agent's true future ``[T, 3]`` and size, flattened:
+        :func:`_true_future`)."""
         k = (name, report.tobytes())
         if k in p["methods"]:
             return p["methods"][k]

@@ -36,8 +36,12 @@ def make_context(cfg: DictConfig | dict, with_methods: bool = True) -> Context:
     """Configs, monitor and baselines for the episodes (the monitor and tables loaded once)."""
     cfg = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
     sim = SimulateConfig.from_conf(cfg, float(cfg.time.dt))
-    tree = dataclasses.replace(TreeConfig.from_conf(cfg.planner.tree),
-                               emergency_deceleration=sim.base_planner.emergency_deceleration)
+    tree = TreeConfig.from_conf(cfg.planner.tree)
+    limit = tree.max_longitudinal_acceleration
+    require(sim.base_planner.emergency_deceleration <= limit, "base_planner.emergency_deceleration",
+            f"must be <= planner.tree.max_longitudinal_acceleration = {limit} m/s^2 (the braking limit), got "
+            f"{sim.base_planner.emergency_deceleration}")
+    tree = dataclasses.replace(tree, emergency_deceleration=sim.base_planner.emergency_deceleration)
     ctx = Context(sim=sim, tree=tree,
                   labeller=LabellerConfig.from_conf(cfg.planner.rules, cfg.planner.predictor),
                   failure=FailureConfig.from_conf(cfg.failure), report=ReportConfig.from_conf(cfg.failure.report),
@@ -133,19 +137,27 @@ def _chunk_file(out_dir: Path | None, k: int) -> str | None:
     return None if out_dir is None else str(out_dir / CHUNKS / f"{k:05d}.json")
 
 
-def _finished_chunk(path: str | None, indices: list[int]) -> list[tuple[int, dict, tuple]] | None:
-    """The results of a chunk a previous run finished (None: not finished, or not these episodes)."""
+def _finished_chunk(path: str | None, indices: list[int], arms: list[str]) -> list[tuple[int, dict, tuple]] | None:
+    """The results of a chunk a previous run finished (None: not finished). A file that is not
+    this chunk's (other episodes, other arms, a missing metric) is refused, naming it."""
     if path is None or not os.path.isfile(path):
         return None
+    again = "delete it to run those episodes again"
     try:
-        rows = json.loads(Path(path).read_text())["episodes"]
+        rows = [(int(i), m, tuple(float(x) for x in sec)) for i, m, sec in json.loads(Path(path).read_text())["episodes"]]
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ConfigError(f"{path}: unreadable chunk of a previous run ({e}); delete it to run those episodes "
-                          "again", key="resume") from e
-    if [int(r[0]) for r in rows] != list(indices):
+        raise ConfigError(f"{path}: unreadable chunk of a previous run ({e}); {again}", key="resume") from e
+    if [r[0] for r in rows] != list(indices):
         raise ConfigError(f"{path}: holds episodes {[r[0] for r in rows]}, this run's chunk is {list(indices)}; "
-                          "delete it to run them again", key="resume")
-    return [(int(i), m, tuple(sec)) for i, m, sec in rows]
+                          f"{again}", key="resume")
+    for i, m, _ in rows:
+        if not isinstance(m, dict) or sorted(m) != sorted(arms):
+            raise ConfigError(f"{path}: episode {i} holds the arms {sorted(m) if isinstance(m, dict) else m}, this "
+                              f"run's are {sorted(arms)}; {again}", key="resume")
+        short = [f"{a}.{k}" for a in arms for k in (*PER_EPISODE, "collision_time") if k not in m[a]]
+        if short:
+            raise ConfigError(f"{path}: episode {i} lacks {', '.join(short[:3])}; {again}", key="resume")
+    return rows
 
 
 class Terminated(KeyboardInterrupt):
@@ -204,7 +216,7 @@ def run_episodes(cfg: DictConfig, indices: list[int] | None = None,
         (out_dir / CHUNKS).mkdir(parents=True, exist_ok=True)
     results, todo = [], []
     for k, c in enumerate(chunks):
-        done = _finished_chunk(_chunk_file(out_dir, k), c)
+        done = _finished_chunk(_chunk_file(out_dir, k), c, sim.arm_names())
         if done is None:
             todo.append((k, c))
         else:
