@@ -31,6 +31,9 @@ data:
 sparq:
   scorer: monitor          # monitor: through sparq.monitor.SparqMonitor (what is deployed); checkpoint: the
                            # Lightning checkpoint scored sample by sample (same features and network)
+  folds: null              # leave-one-log-out: a JSON file {"by_log": {log_id: checkpoint}}; each sample is scored
+                           # by the checkpoint trained without its log (ckpt is then not used; docs/data.md,
+                           # "Real logs mixed into training")
 
 methods:                   # Table I rows, in this order
   sparq: true              # SPARQ through the runtime scorer

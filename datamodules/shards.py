@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from itertools import islice
 from pathlib import Path
 from typing import Any
@@ -40,7 +40,7 @@ import torch
 import webdataset as wds
 
 from sparq.config import require, require_int
-from sparq.dataset.manifest import MANIFEST, dataset_labeller_config, iter_shard, shard_entries
+from sparq.dataset.manifest import MANIFEST, check_compatible, dataset_labeller_config, iter_shard, shard_entries
 from sparq.dataset.schema import decode_group
 from sparq.dataset.shards import iter_raw_groups, verify_shard
 from sparq.models.features import FeatureCache, FeatureConfig, build_features, collate
@@ -128,9 +128,11 @@ class TrainStream(torch.utils.data.IterableDataset):
 
     def __init__(self, urls: list[str], records: Mapping[str, Mapping[str, Any]], expand: ExpandGroups,
                  collate_fn: Callable, batch_size: int, shuffle_buffer: int, resampled: bool,
-                 shardshuffle: int | bool, seed: int):
+                 shardshuffle: int | bool, seed: int, weights: list[float] | None = None):
         super().__init__()
         self.urls, self.read, self.expand, self.collate_fn = list(urls), ReadShards(records), expand, collate_fn
+        # resampled draws: shard i with probability weights[i] (None: every shard alike)
+        self.cdf = None if weights is None else np.cumsum(np.asarray(weights, np.float64) / float(np.sum(weights)))
         self.batch_size, self.shuffle_buffer = batch_size, shuffle_buffer
         self.resampled, self.shardshuffle, self.seed = resampled, shardshuffle, seed
         self.epoch, self.skip = 0, 0
@@ -139,7 +141,9 @@ class TrainStream(torch.utils.data.IterableDataset):
         rng = np.random.default_rng([self.seed, self.epoch, rank, worker, 1])
         if self.resampled:  # an endless random stream of shards
             while True:
-                yield {"url": self.urls[int(rng.integers(len(self.urls)))]}
+                i = (int(rng.integers(len(self.urls))) if self.cdf is None
+                     else min(int(np.searchsorted(self.cdf, rng.random(), side="right")), len(self.urls) - 1))
+                yield {"url": self.urls[i]}
         mine = self.urls[rank::world][worker::workers]
         require(len(mine) > 0, "data.resampled", f"false needs >= one train shard per rank and worker "
                 f"({len(self.urls)} shards, {world} ranks x {workers} workers)")
@@ -200,7 +204,8 @@ class SparqDataModule(L.LightningDataModule):
                  plans_per_sample: int | None = 64, eval_plans_per_sample: int | None = None,
                  trim: bool = True, pin_memory: bool = False, prefetch_factor: int | None = 2,
                  seed: int = 0, train_shards: int | None = None, test_shards: int | None = None,
-                 test_failures_per_scene: int | None = None):
+                 test_failures_per_scene: int | None = None,
+                 extra_train: Sequence[Mapping[str, Any]] | None = None):
         super().__init__()
         batch_size = require_int(batch_size, "data.batch_size", 1)
         eval_batch_size = require_int(eval_batch_size, "data.eval_batch_size", 1, allow_none=True)
@@ -220,6 +225,7 @@ class SparqDataModule(L.LightningDataModule):
         if shardshuffle is not False:
             require_int(shardshuffle, "data.shardshuffle", 1)
         self.dir = Path(dir)
+        self.extra_train = self._read_extra_train(extra_train, bool(resampled))
         self.features = features if isinstance(features, FeatureConfig) else FeatureConfig.from_conf(features)
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size
@@ -232,9 +238,39 @@ class SparqDataModule(L.LightningDataModule):
         self.trim, self.pin_memory, self.prefetch_factor, self.seed = trim, pin_memory, prefetch_factor, int(seed)
 
     # ---- the dataset on disk --------------------------------------------------------------
+    @staticmethod
+    def _read_extra_train(extra: Sequence[Mapping[str, Any]] | None, resampled: bool) -> list[dict[str, Any]]:
+        """``data.extra_train`` as ``[{dir, split, share}]``, refusing unknown keys, a missing
+        ``dir``, shares outside (0, 1) or summing to 1 or more, and shares without resampling."""
+        if extra is None:
+            return []
+        require(isinstance(extra, Sequence) and not isinstance(extra, str), "data.extra_train",
+                f"must be a list of {{dir, split, share}}, got {extra!r}")
+        out = []
+        for i, item in enumerate(extra):
+            key = f"data.extra_train[{i}]"
+            require(isinstance(item, Mapping), key, f"must be a mapping {{dir, split, share}}, got {item!r}")
+            unknown = sorted(set(item) - {"dir", "split", "share"})
+            require(not unknown, f"{key}.{unknown[0]}" if unknown else key, "unknown key (known: dir, split, share)")
+            require(bool(item.get("dir")), f"{key}.dir", "missing: the folder of a dataset written by generate.py")
+            split = item.get("split", "train")
+            require(split in ("train", "val", "calib", "test"), f"{key}.split",
+                    f"must be one of train, val, calib, test, got {split!r}")
+            share = item.get("share")
+            if share is not None:
+                require(isinstance(share, (int, float)) and not isinstance(share, bool) and 0.0 < float(share) < 1.0,
+                        f"{key}.share", f"must be a fraction in (0, 1) of the training shards drawn, or null, got {share!r}")
+                require(resampled, f"{key}.share", "needs data.resampled=true (shares weight the shard draws)")
+            out.append({"dir": Path(str(item["dir"])), "split": str(split), "share": None if share is None else float(share)})
+        total = sum(e["share"] for e in out if e["share"] is not None)
+        require(total < 1.0, "data.extra_train", f"the shares sum to {total:g}; data.dir needs the rest (< 1)")
+        return out
+
     def entries(self, split: str) -> list[dict[str, Any]]:
         """The validated manifest entries of ``split``, each shard's size checked (cheap); the
-        sha256 and group count are checked as each shard streams."""
+        sha256 and group count are checked as each shard streams. ``train`` also holds the shards
+        of every ``data.extra_train`` dataset (each entry's ``source``: 0 for ``data.dir``, i + 1
+        for extra dataset i)."""
         if split not in self._entries:
             entries = shard_entries(self.dir, split)
             if not entries:
@@ -242,10 +278,40 @@ class SparqDataModule(L.LightningDataModule):
             limit = {"train": self.train_shards, "test": self.test_shards}.get(split)
             if limit is not None:
                 entries = self._first_of_each_set(entries, limit, f"data.{split}_shards")
+            entries = [{**e, "source": 0} for e in entries]
+            if split == "train":
+                for i, x in enumerate(self.extra_train):
+                    key = f"data.extra_train[{i}].dir"
+                    require((x["dir"] / MANIFEST).is_file(), key, f"{x['dir'] / MANIFEST}: no manifest (not a dataset "
+                            f"written by generate.py, or not complete)")
+                    check_compatible(self.dir, x["dir"], key)
+                    more = shard_entries(x["dir"], x["split"])
+                    require(len(more) > 0, key, f"{x['dir'] / MANIFEST}: no {x['split']} shards listed")
+                    entries += [{**e, "source": i + 1} for e in more]
             for e in entries:
                 verify_shard(Path(e["path"]), e, full=False)
             self._entries[split] = entries
         return self._entries[split]
+
+    def train_weights(self) -> list[float] | None:
+        """The draw probability of each training shard, such that a dataset of
+        ``data.extra_train`` with a ``share`` gives that share of the training samples and the
+        other datasets the rest, in proportion to their samples (every sample of one dataset as
+        likely as any other). None without extra datasets: every shard alike, as before."""
+        if not self.extra_train:
+            return None
+        entries = self.entries("train")
+        shares = [None] + [x["share"] for x in self.extra_train]
+        rest = 1.0 - sum(sh for sh in shares if sh is not None)
+        samples = np.array([e["num_samples"] for e in entries], np.float64)
+        src = np.array([e["source"] for e in entries])
+        free = np.array([shares[s] is None for s in src])
+        w = np.zeros(len(entries))
+        for s, sh in enumerate(shares):
+            if sh is not None:
+                w[src == s] = sh / samples[src == s].sum()  # a drawn shard brings its samples
+        w[free] = rest / samples[free].sum()
+        return (w / w.sum()).tolist()
 
     def _first_of_each_set(self, entries: list[dict[str, Any]], n: int, key: str) -> list[dict[str, Any]]:
         """The first ``n`` shards of each set of a split (multi and single failure scenes keep
@@ -294,7 +360,8 @@ class SparqDataModule(L.LightningDataModule):
         return TrainStream([e["path"] for e in entries], {e["path"]: e for e in entries},
                            ExpandGroups(self.features, self.plans_per_sample, self.seed,
                                         labeller_config=self.labeller_config()), self._collate,
-                           self.batch_size, self.shuffle_buffer, self.resampled, self.shardshuffle, self.seed)
+                           self.batch_size, self.shuffle_buffer, self.resampled, self.shardshuffle, self.seed,
+                           weights=self.train_weights())
 
     def _position(self) -> tuple[int, int]:
         """(epoch, batches of it done) from the trainer; without one, each iteration is a new epoch."""

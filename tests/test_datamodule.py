@@ -250,3 +250,58 @@ def test_each_epoch_reshuffles_with_its_own_seed(dataset):
     first, again, second = keys(0), keys(0), keys(1)
     assert first == again
     assert first != second and len(first) == len(second) == 20
+
+
+@pytest.fixture(scope="module")
+def second(tmp_path_factory):
+    """Another toy dataset whose train groups have their own keys (indices 40-47; data.dir's end at 21)."""
+    return write_dataset(tmp_path_factory.mktemp("toy2"), {"val": 40, "train": 8}, groups_per_shard=2, failures=3,
+                         num_plans=48, seed=1)
+
+
+def _source_of(key: str) -> int:
+    return int(int(key.split("/")[0].split("-")[1]) >= 40)
+
+
+def test_extra_train_datasets_give_their_share_of_the_training_samples(dataset, second):
+    """``data.extra_train``: a dataset with ``share`` s gives s of the training samples (every
+    sample of one dataset as likely as any other); validation and test stay data.dir's."""
+    d = dm(dataset, extra_train=[{"dir": str(second), "share": 0.25}], train_batches_per_epoch=150)
+    w, entries = np.array(d.train_weights()), d.entries("train")
+    n = np.array([e["num_samples"] for e in entries])
+    src = np.array([e["source"] for e in entries])
+    assert len(entries) == 8 and (w * n)[src == 1].sum() / (w * n).sum() == pytest.approx(0.25)
+    keys = [k for b in d.train_dataloader() for k in b["key"]]
+    share = np.mean([_source_of(k) for k in keys])
+    assert 0.12 < share < 0.38, share  # 600 samples from ~100 shard draws of 6
+    assert {_source_of(k) for b in d.val_dataloader() for k in b["key"]} == {0}
+    # without a share: in proportion to the samples (24 and 24 here)
+    even = dm(dataset, extra_train=[{"dir": str(second), "split": "train"}])
+    assert np.array(even.train_weights()) == pytest.approx(np.full(8, 1 / 8))
+    assert dm(dataset).train_weights() is None  # no extra dataset: the stream of before
+
+
+def test_extra_train_refuses_what_it_cannot_mix(dataset, second, tmp_path):
+    bad = [({"dir": str(second), "share": 1.0}, "data.extra_train[0].share"),
+           ({"dir": str(second), "share": 0.0}, "data.extra_train[0].share"),
+           ({"dir": str(second), "weight": 0.2}, "data.extra_train[0].weight"),
+           ({"split": "train"}, "data.extra_train[0].dir"),
+           ({"dir": str(second), "split": "everything"}, "data.extra_train[0].split")]
+    for item, key in bad:
+        with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):
+            dm(dataset, extra_train=[item])
+    with pytest.raises(ConfigError, match=r"data.extra_train.*shares sum to 1"):
+        dm(dataset, extra_train=[{"dir": str(second), "share": 0.5}, {"dir": str(second), "share": 0.5}])
+    with pytest.raises(ConfigError, match=r"data.extra_train\[0\].share.*resampled"):
+        dm(dataset, resampled=False, extra_train=[{"dir": str(second), "share": 0.5}])
+    with pytest.raises(ConfigError, match=r"data.extra_train\[0\].dir.*no test shards"):
+        dm(dataset, extra_train=[{"dir": str(second), "split": "test"}]).train_dataloader()
+    with pytest.raises(ConfigError, match=r"data.extra_train\[0\].dir.*no manifest"):
+        dm(dataset, extra_train=[{"dir": str(tmp_path / "nowhere")}]).train_dataloader()
+    # samples labelled otherwise (here: other label futures) are refused naming the setting
+    other = write_dataset(tmp_path / "other", {"train": 4}, groups_per_shard=2, failures=3, num_plans=48)
+    m = json.loads((other / "manifest.json").read_text())
+    m["config"] = {"labels": {"futures": "actual"}}
+    (other / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ConfigError, match=r"data.extra_train\[0\].dir.*labels.futures = 'actual'"):
+        dm(dataset, extra_train=[{"dir": str(other)}]).train_dataloader()

@@ -249,3 +249,53 @@ def test_real_logs_every_log_in_the_test_split(scenarionet_dir, ckpt, tmp_path):
     assert m["populations"]["all_plans"]["logs"] == 5 and m["cluster"] == "log"
     assert m["populations"]["candidates"]["plans"] == manifest["splits"]["test"]["samples"]
     assert (tmp_path / "run" / "table1.md").is_file()
+
+
+def _test_logs(data: Path) -> list[str]:
+    return [str(g.meta.get("log_id") or g.key) for g in read_groups(data, "test")]
+
+
+def test_leave_one_log_out_folds_score_each_log_with_its_own_checkpoint(toy, ckpt, tmp_path):
+    """``sparq.folds``: every log mapped to the same checkpoint scores exactly as ``ckpt=``; a
+    log without a fold is refused naming it and the folds file."""
+    logs = _test_logs(toy)
+    folds = tmp_path / "folds.json"
+    folds.write_text(json.dumps({"by_log": {log_id: str(ckpt) for log_id in logs}}))
+    args = [f"data.dir={toy}", "data.calibration_split=null", "figures.enabled=false", "methods.rule_check=false",
+            "methods.ignore_monitor=false", "methods.always_critical=false", *FAST, "methods.monte_carlo.draws=[]"]
+    one = evaluate(_compose("evaluate", [f"ckpt={ckpt}", *args], tmp_path / "one"))
+    by_log = evaluate(_compose("evaluate", [f"sparq.folds={folds}", *args], tmp_path / "folds"))
+    assert by_log["ckpt"] == str(folds)
+    for pop in ("all_plans", "candidates"):
+        assert by_log["methods"]["SPARQ"][pop]["confusion"] == one["methods"]["SPARQ"][pop]["confusion"]
+    folds.write_text(json.dumps({"by_log": {log_id: str(ckpt) for log_id in logs[1:]}}))
+    with pytest.raises(ValueError, match=f"no fold for log '{logs[0]}'") as e:
+        evaluate(_compose("evaluate", [f"sparq.folds={folds}", *args], tmp_path / "short"))
+    assert str(folds) in str(e.value)
+    folds.write_text(json.dumps({"by_log": {logs[0]: str(tmp_path / "gone.ckpt")}}))
+    with pytest.raises(ValueError, match="sparq.folds.*gone.ckpt, does not exist"):
+        evaluate(_compose("evaluate", [f"sparq.folds={folds}", *args], tmp_path / "gone"))
+
+
+def test_scorer_by_log_sends_each_sample_to_its_logs_scorer(toy):
+    """The fold of a sample is chosen by its log, never by its position in the stream."""
+    from sparq.evaluation.checkpoint_scorer import PlanScores
+    from sparq.evaluation.methods import ScorerByLog, SparqMethod
+    from sparq.evaluation.samples import samples_of
+
+    class Constant:
+        def __init__(self, cls: int):
+            self.cls = cls
+
+        def score(self, scene, report, plans):
+            n = len(plans.mask)
+            probs = np.zeros((n, 3))
+            probs[:, self.cls] = 1.0
+            return PlanScores(probs, np.full(n, self.cls))
+
+    groups = list(read_groups(toy, "test"))
+    logs = [str(g.meta.get("log_id") or g.key) for g in groups]
+    method = SparqMethod(ScorerByLog({log_id: Constant(i % 3) for i, log_id in enumerate(logs)}, "folds.json"))
+    for i, g in enumerate(groups):
+        for s in samples_of(g, None):
+            assert set(method.classify(s).classes.tolist()) == {i % 3}

@@ -403,3 +403,19 @@ def test_checkpoint_round_trip_best_checkpoint_tested_and_a_test_only_run(datase
     for name, key in (("f1_macro", "f1_macro"), ("balanced_accuracy", "acc_balanced"), ("recall_critical", "recall_critical")):
         assert saved[f"test/{key}"] == pytest.approx(ref[name].value, abs=1e-5)
         assert (saved[f"test/ci/{key}_low"], saved[f"test/ci/{key}_high"]) == pytest.approx((ref[name].low, ref[name].high))
+
+
+def test_extra_train_datasets_from_the_command_line(dataset, tmp_path):
+    """``data.extra_train`` as a user types it reaches the data module: the extra dataset's
+    shards join training with their share, validation stays data.dir's."""
+    extra = write_dataset(tmp_path / "extra", {"train": 4}, groups_per_shard=2, failures=2, num_plans=32)
+    cfg = make_cfg([f"data.dir={dataset}", f"data.extra_train=[{{dir: {extra}, share: 0.4}}]"], tmp_path)
+    dm = hydra.utils.instantiate(cfg.data)
+    train = dm.entries("train")
+    assert sorted({e["source"] for e in train}) == [0, 1] and len(train) == 5
+    assert all(e["source"] == 0 for e in dm.entries("val"))
+    w = {e["source"]: 0.0 for e in train}
+    for e, p in zip(train, dm.train_weights()):
+        w[e["source"]] += p * e["num_samples"]
+    assert w[1] / sum(w.values()) == pytest.approx(0.4)
+    assert make_cfg([], tmp_path).data.extra_train == []

@@ -18,6 +18,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from sparq.config import ConfigError
 from sparq.dataset.provenance import code_version, config_for_manifest
 from sparq.dataset.schema import SampleError, SceneGroup, decode_group
 from sparq.dataset.shards import ShardError, atomic_write_text, iter_raw_groups, read_record, verify_shard
@@ -236,6 +237,46 @@ def dataset_labeller_config(data_dir: str | Path) -> LabellerConfig:
     if planner.get("rules") is None:
         raise ValueError(f"{Path(data_dir) / MANIFEST}: no planner.rules config recorded")
     return LabellerConfig.from_conf(planner["rules"], planner.get("predictor"))
+
+
+#: what two datasets must agree on to be trained on together: the planner (tree, rules,
+#: predictor: the plans and the planner's score), the label futures, the report model (what the
+#: monitor's report means) and the scene timing
+COMPATIBLE_KEYS = (("planner",), ("labels",), ("failure", "report"), ("generator", "dt"),
+                   ("generator", "history"), ("generator", "horizon"))
+
+
+_ABSENT = "<absent>"
+
+
+def _differences(a: Any, b: Any, path: str) -> list[str]:
+    """The dotted keys under which ``a`` and ``b`` differ, with both values (a key one side
+    lacks reads ``<absent>``)."""
+    if isinstance(a, Mapping) or isinstance(b, Mapping):
+        if isinstance(a, Mapping) == isinstance(b, Mapping) or _ABSENT in (a, b):
+            a, b = (a if isinstance(a, Mapping) else {}), (b if isinstance(b, Mapping) else {})
+            return [d for k in sorted(set(a) | set(b), key=str)
+                    for d in _differences(a.get(k, _ABSENT), b.get(k, _ABSENT), f"{path}.{k}")]
+    return [] if a == b else [f"{path} = {b!r} (against {a!r})"]
+
+
+def check_compatible(base_dir: str | Path, other_dir: str | Path, key: str) -> None:
+    """Refuse (naming ``key``, both datasets and the first differing settings) to mix ``other_dir``
+    into ``base_dir``: their samples must mean the same (:data:`COMPATIBLE_KEYS`)."""
+    a = load_manifest(base_dir).get("config") or {}
+    b = load_manifest(other_dir).get("config") or {}
+    diffs: list[str] = []
+    for path in COMPATIBLE_KEYS:
+        va, vb = a, b
+        for part in path:
+            va = va.get(part, _ABSENT) if isinstance(va, Mapping) else _ABSENT
+            vb = vb.get(part, _ABSENT) if isinstance(vb, Mapping) else _ABSENT
+        diffs += _differences(va, vb, ".".join(path))
+    if diffs:
+        more = f" (and {len(diffs) - 3} more)" if len(diffs) > 3 else ""
+        raise ConfigError(f"{Path(other_dir) / MANIFEST} was generated with other settings than {Path(base_dir) / MANIFEST}: "
+                          f"{'; '.join(diffs[:3])}{more}; generate it with the same planner, labels, report model "
+                          f"and timing", key=key)
 
 
 def shard_entries(out_dir: Path | str, split: str) -> list[dict[str, Any]]:

@@ -62,8 +62,23 @@ def _check_output(name: str, out: MethodOutput, n: int) -> MethodOutput:
     return out
 
 
+class ScorerByLog:
+    """One scorer per log, each trained without that log (leave-one-log-out folds): a sample is
+    scored by the scorer of its own log, so no model scores a log it saw in training."""
+
+    def __init__(self, scorers: dict[str, Any], source: str):
+        self.scorers, self.source = dict(scorers), source  # source: the folds file (for errors)
+
+    def for_log(self, log_id: str) -> Any:
+        if log_id not in self.scorers:
+            raise ValueError(f"{self.source}: no fold for log {log_id!r} (its folds: {', '.join(sorted(self.scorers))}); "
+                             f"every evaluated log needs the checkpoint trained without it")
+        return self.scorers[log_id]
+
+
 class SparqMethod:
-    """SPARQ through a scorer with the runtime monitor's ``score(scene, report, plans)``."""
+    """SPARQ through a scorer with the runtime monitor's ``score(scene, report, plans)``, or
+    through a :class:`ScorerByLog` (each sample scored by its log's fold)."""
 
     timed = True
 
@@ -71,7 +86,8 @@ class SparqMethod:
         self.scorer, self.name = scorer, name
 
     def classify(self, sample: EvalSample) -> MethodOutput:
-        s = self.scorer.score(sample.perceived_scene, sample.report, sample.plans)
+        scorer = self.scorer.for_log(sample.log_id) if isinstance(self.scorer, ScorerByLog) else self.scorer
+        s = scorer.score(sample.perceived_scene, sample.report, sample.plans)
         probs = _as_numpy(s.probs).astype(np.float64)
         out = MethodOutput(classes=_as_numpy(s.classes).astype(np.int64), critical_score=probs[:, CRITICAL],
                            probs=probs)

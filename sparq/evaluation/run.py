@@ -8,6 +8,7 @@ split) and the figures are computed and written to the run directory. See docs/e
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Iterable, Sequence
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from sparq.config import ConfigError, read_config, require, require_int
 from sparq.evaluation import figures
 from sparq.evaluation.conformal import MODES, calibrate, reliability
-from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput,
+from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput, ScorerByLog,
                                      MonteCarloRuleCheck, RuleCheck, SparqMethod)
 from sparq.models.intervals import classification_report, confusion, estimates_to_dict, ratio_estimate
 from sparq.evaluation.plan_repair import choose_repair, repair_report
@@ -135,6 +136,26 @@ def load_sparq_scorer(ckpt: str | Path, scorer: str = "checkpoint", threads: int
     from sparq.evaluation.checkpoint_scorer import CheckpointScorer
 
     return CheckpointScorer.load(ckpt)
+
+
+def load_fold_scorers(path: str | Path, scorer: str = "checkpoint", threads: int | None = None) -> ScorerByLog:
+    """The leave-one-log-out folds of ``path`` (``sparq.folds``: JSON ``{"by_log": {log_id:
+    checkpoint}}``, relative paths from the file's folder), one scorer per log, refusing a missing
+    file, a malformed one or a missing checkpoint with the file and the log named."""
+    path = Path(path)
+    require(path.is_file(), "sparq.folds", f"{path} does not exist (a JSON file {{\"by_log\": {{log_id: checkpoint}}}})")
+    try:
+        by_log = json.loads(path.read_text()).get("by_log")
+    except (ValueError, AttributeError) as e:
+        raise ConfigError(f"{path}: not a JSON object with by_log ({e})", key="sparq.folds") from e
+    require(isinstance(by_log, dict) and len(by_log) > 0 and all(isinstance(v, str) for v in by_log.values()),
+            "sparq.folds", f"{path}: by_log must map each log id to its checkpoint, got {by_log!r}")
+    scorers = {}
+    for log_id, ckpt in by_log.items():
+        ckpt_path = Path(ckpt) if Path(ckpt).is_absolute() else path.parent / ckpt
+        require(ckpt_path.is_file(), "sparq.folds", f"{path}: the checkpoint of log {log_id!r}, {ckpt_path}, does not exist")
+        scorers[str(log_id)] = load_sparq_scorer(ckpt_path, scorer, threads)
+    return ScorerByLog(scorers, str(path))
 
 
 def monte_carlo_configs(mc: Any) -> list[tuple[MonteCarloConfig, int]]:
@@ -415,7 +436,8 @@ def _figures(col: Collection, ex: _Examples, metrics: dict, scorer: Any, reward_
             tau = (metrics.get("conformal") or {}).get("tau")
             paths.append(figures.plot_reliability(rel, out_dir / "reliability.png", ex.sparq, tau))
         if ex.heatmap is not None:
-            xs, ys, p = figures.candidate_critical_map(scorer, ex.heatmap, float(fc.heatmap.half_width),
+            one = scorer.for_log(ex.heatmap.log_id) if isinstance(scorer, ScorerByLog) else scorer
+            xs, ys, p = figures.candidate_critical_map(one, ex.heatmap, float(fc.heatmap.half_width),
                                                        float(fc.heatmap.step))
             paths.append(figures.plot_critical_map(ex.heatmap, xs, ys, p, out_dir / "critical_map.png"))
         # repair examples: prefer a repair that is truly Safe, then one truly Risky (paper Fig. 6)
@@ -444,18 +466,23 @@ def evaluate(cfg: DictConfig, scorer: Any | None = None) -> dict[str, Any]:
     torch.set_num_threads(int(cfg.runtime.threads))
     data_dir = str(cfg.data.dir)
     reward_config = dataset_reward_config(data_dir)
+    folds = cfg.sparq.get("folds")
     if cfg.methods.sparq and scorer is None:
-        require(cfg.get("ckpt") is not None, "ckpt", "SPARQ needs a checkpoint: ckpt=PATH")
-        scorer = load_sparq_scorer(cfg.ckpt, str(cfg.sparq.scorer), int(cfg.runtime.threads))
-        if getattr(scorer, "labeller_config", False) is None:  # a checkpoint: the planner of the evaluated data
-            scorer.labeller_config = dataset_labeller_config(data_dir)
+        if folds:
+            scorer = load_fold_scorers(folds, str(cfg.sparq.scorer), int(cfg.runtime.threads))
+        else:
+            require(cfg.get("ckpt") is not None, "ckpt", "SPARQ needs a checkpoint: ckpt=PATH (or sparq.folds=FILE)")
+            scorer = load_sparq_scorer(cfg.ckpt, str(cfg.sparq.scorer), int(cfg.runtime.threads))
+        for one in (scorer.scorers.values() if isinstance(scorer, ScorerByLog) else [scorer]):
+            if getattr(one, "labeller_config", False) is None:  # a checkpoint: the planner of the evaluated data
+                one.labeller_config = dataset_labeller_config(data_dir)
     methods = build_methods(cfg, scorer, reward_config)
     sparq_name = methods[0].name if isinstance(methods[0], SparqMethod) else None
     ex = _Examples(sparq_name, int(cfg.figures.repair_pool))
     col = _collect(data_dir, str(cfg.data.split), methods, cfg.data.max_scenes, cfg.data.failures_per_scene, ex,
                    desc=f"{cfg.data.split}")
     metrics: dict[str, Any] = {
-        "data_dir": data_dir, "split": str(cfg.data.split), "ckpt": str(cfg.get("ckpt")),
+        "data_dir": data_dir, "split": str(cfg.data.split), "ckpt": str(folds if folds else cfg.get("ckpt")),
         "cluster": str(cfg.metrics.cluster), "confidence": float(cfg.metrics.confidence),
         "threads": int(cfg.runtime.threads),
         "populations": {}, "methods": method_metrics(col, cfg),

@@ -1,0 +1,133 @@
+"""Real logs mixed into training, evaluated leave-one-log-out (docs/benchmarks.md, "Real logs
+mixed into training"): for each real log, SPARQ trained on the synthetic set plus every *other*
+log (``data.extra_train``, a fixed share of the training samples), then every real scene scored
+by the model that never saw its log (``evaluate.py sparq.folds=...``), beside the same recipe
+without real scenes and the rule checks, intervals over logs.
+
+    python benchmarks/real_lolo.py --logs DIR_OF_SD_PKL --synthetic DATASET [--work DIR]
+        [--variant rules] [--share 0.3] [--report noisy] [--futures actual] [--summary]
+
+``--synthetic``: a synthetic training set of the same report model and futures (the matrix's
+quickstart set, ``benchmarks/report_matrix.py``); generated there with ``+dataset=quickstart``
+when absent. Every step is skipped when its output is complete (datasets claim their folder,
+a finished training leaves ``trained.json``, an evaluation its ``metrics.json``), so a rerun
+resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import report_matrix as rm  # noqa: E402
+
+from sparq.dataset.manifest import iter_dataset, shard_paths  # noqa: E402
+
+OTHERS = ["methods.rule_check=true", "methods.monte_carlo.draws=[16]", "methods.ignore_monitor=true"]
+NO_OTHERS = ["methods.rule_check=false", "methods.monte_carlo.draws=[]", "methods.ignore_monitor=false"]
+
+
+def generate_real(out: Path, logs: list[Path], a: argparse.Namespace, split: str) -> Path:
+    """The scenes of ``logs`` as one dataset, every scene in ``split``."""
+    splits = {s: (1.0 if s == split else 0.0) for s in ("train", "val", "test")}
+    paths = ",".join(str(p) for p in logs)
+    rm.run([sys.executable, "generate.py", "generator=scenarionet", f"generator.paths=[{paths}]",
+            "dataset.num_scenes=null", "dataset.name=real", "dataset.set_name=real",
+            f"dataset.failures_per_scene={a.failures}", f"failure/report={a.report}", f"labels.futures={a.futures}",
+            "dataset.progress=false", "dataset.splits={" + ", ".join(f"{k}: {v}" for k, v in splits.items()) + "}",
+            f"out_dir={out}", f"hydra.run.dir={out.parent / (out.name + '_logs')}"], out.parent / f"{out.name}.log")
+    return out
+
+
+def log_ids(data: Path, split: str) -> set[str]:
+    return {str(g.meta.get("log_id") or g.key) for g in iter_dataset(shard_paths(data, split))}
+
+
+def train(run_dir: Path, overrides: list[str], a: argparse.Namespace) -> Path:
+    """The quickstart recipe with ``--variant`` inputs (plus ``overrides``), resumed from its last
+    checkpoint; the best checkpoint, recorded in ``run_dir/../trained.json``."""
+    marker = run_dir.parent / "trained.json"
+    if not marker.is_file():
+        last = run_dir / "checkpoints" / "last.ckpt"
+        rm.run([sys.executable, "train.py", "+experiment=quickstart", f"+model/inputs={a.variant}",
+                f"data.dir={a.synthetic}", *overrides, "logger=csv", f"hydra.run.dir={run_dir}",
+                *([f"ckpt_path={last}"] if last.is_file() else [])], run_dir.parent / "train.log")
+        marker.write_text(json.dumps({"ckpt": str(rm.best_checkpoint(run_dir))}))
+    return Path(json.loads(marker.read_text())["ckpt"])
+
+
+def evaluate(out: Path, real: Path, sparq: list[str], others: list[str], a: argparse.Namespace) -> None:
+    if not (out / "metrics.json").is_file():
+        rm.run([sys.executable, "evaluate.py", f"data.dir={real}", *sparq, *others, "data.calibration_split=null",
+                "data.selection_split=null", "metrics.cluster=log", "methods.baselines=[]", "methods.always_critical=false",
+                "figures.enabled=false", f"runtime.threads={a.threads}", f"out_dir={out}", f"hydra.run.dir={out}"],
+               out.parent / f"{out.name}.log")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--logs", type=Path, help="a folder of ScenarioNet logs (sd_*.pkl), one fold per log")
+    ap.add_argument("--synthetic", type=Path, help="the synthetic training set (generated when absent)")
+    ap.add_argument("--work", type=Path, default=rm.REPO / "outputs" / "real_lolo")
+    ap.add_argument("--variant", default="rules", help="model/inputs of every training")
+    ap.add_argument("--share", type=float, default=0.3, help="share of the training samples from the real logs")
+    ap.add_argument("--report", default="noisy")
+    ap.add_argument("--futures", default="actual")
+    ap.add_argument("--failures", type=int, default=5, help="failures per real scene")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--summary", action="store_true", help="only print the table of what has finished")
+    a = ap.parse_args()
+    w = a.work
+    if not a.summary:
+        if a.logs is None or a.synthetic is None:
+            ap.error("--logs and --synthetic are needed (except with --summary)")
+        logs = sorted(a.logs.glob("**/sd_*.pkl"))
+        if len(logs) < 2:
+            ap.error(f"{a.logs}: {len(logs)} ScenarioNet logs (sd_*.pkl) found; leave-one-log-out needs at least 2")
+        rm.run([sys.executable, "generate.py", "+dataset=quickstart", f"out_dir={a.synthetic}", f"failure/report={a.report}",
+                f"labels.futures={a.futures}", "dataset.progress=false",
+                f"hydra.run.dir={a.synthetic.parent / (a.synthetic.name + '_logs')}"], w / "generate_synthetic.log")
+        real = generate_real(w / "real", logs, a, "test")
+        every = log_ids(real, "test")
+        folds = {}
+        for held in logs:
+            f = w / "folds" / held.stem
+            train_real = generate_real(f / "train_real", [p for p in logs if p != held], a, "train")
+            held_ids = every - log_ids(train_real, "train")
+            if len(held_ids) != 1:
+                raise RuntimeError(f"{held}: {len(held_ids)} log ids outside its fold's training logs ({held_ids})")
+            ckpt = train(f / "run", [f"data.extra_train=[{{dir: {train_real}, share: {a.share}}}]"], a)
+            folds[held_ids.pop()] = str(ckpt)
+        (w / "folds.json").write_text(json.dumps({"by_log": folds}, indent=1))
+        synthetic_only = train(w / "synthetic_only" / "run", [], a)
+        evaluate(w / "eval_lolo", real, [f"sparq.folds={w / 'folds.json'}"], OTHERS, a)
+        evaluate(w / "eval_synthetic_only", real, [f"ckpt={synthetic_only}"], NO_OTHERS, a)
+    print(summary(w))
+
+
+POPS = (("all_plans", "f1_macro"), ("all_plans", "recall_critical"), ("all_plans", "precision_critical"),
+        ("changed_plans", "f1_macro"), ("agent_changed_plans", "f1_macro"), ("candidates", "f1_macro"),
+        ("candidates", "recall_critical"), ("candidates", "precision_critical"))
+
+
+def summary(w: Path) -> str:
+    lines = ["| method | all plans macro F1 | Critical recall | Critical precision | changed plans macro F1 | "
+             "missed agent's plans macro F1 | candidates macro F1 | candidates Critical recall | "
+             "candidates Critical precision |", "|---" * 9 + "|"]
+    for ev, label in (("eval_lolo", "SPARQ, real logs mixed in (leave-one-log-out)"),
+                      ("eval_synthetic_only", "SPARQ, synthetic only")):
+        f = w / ev / "metrics.json"
+        if not f.is_file():
+            continue
+        m = json.loads(f.read_text())
+        for name, r in m["methods"].items():
+            shown = label if name == "SPARQ" else name
+            lines.append(f"| {shown} | " + " | ".join(rm._cell(r.get(pop) or {}, k) for pop, k in POPS) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
