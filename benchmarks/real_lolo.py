@@ -126,6 +126,19 @@ def summary(w: Path) -> str:
         for name, r in m["methods"].items():
             shown = label if name == "SPARQ" else name
             lines.append(f"| {shown} | " + " | ".join(rm._cell(r.get(pop) or {}, k) for pop, k in POPS) + " |")
+    lines += ["", "all plans macro F1 per log (point estimates):", ""]
+    logs: list[str] = []
+    rows = []
+    for ev, label in (("eval_lolo", "SPARQ, real logs mixed in (leave-one-log-out)"),
+                      ("eval_synthetic_only", "SPARQ, synthetic only")):
+        f = w / ev / "metrics.json"
+        if f.is_file():
+            for name, r in json.loads(f.read_text())["methods"].items():
+                per = r["all_plans"].get("by_log") or {}
+                logs = logs or sorted(per)
+                rows.append(f"| {label if name == 'SPARQ' else name} | "
+                            + " | ".join(f"{per[g]['f1_macro']:.2f}" if g in per else "-" for g in logs) + " |")
+    lines += ["| method | " + " | ".join(logs) + " |", "|---" * (len(logs) + 1) + "|", *rows]
     return "\n".join(lines)
 
 

@@ -266,6 +266,11 @@ def test_leave_one_log_out_folds_score_each_log_with_its_own_checkpoint(toy, ckp
     one = evaluate(_compose("evaluate", [f"ckpt={ckpt}", *args], tmp_path / "one"))
     by_log = evaluate(_compose("evaluate", [f"sparq.folds={folds}", *args], tmp_path / "folds"))
     assert by_log["ckpt"] == str(folds)
+    # intervals over logs also give each log's own figures
+    per_log = evaluate(_compose("evaluate", [f"sparq.folds={folds}", "metrics.cluster=log", *args], tmp_path / "logs"))
+    rows = per_log["methods"]["SPARQ"]["all_plans"]["by_log"]
+    assert sorted(rows) == sorted(logs) and sum(r["plans"] for r in rows.values()) == per_log["populations"]["all_plans"]["plans"]
+    assert "by_log" not in by_log["methods"]["SPARQ"]["all_plans"]
     for pop in ("all_plans", "candidates"):
         assert by_log["methods"]["SPARQ"][pop]["confusion"] == one["methods"]["SPARQ"][pop]["confusion"]
     folds.write_text(json.dumps({"by_log": {log_id: str(ckpt) for log_id in logs[1:]}}))

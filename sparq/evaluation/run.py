@@ -25,7 +25,8 @@ from sparq.evaluation import figures
 from sparq.evaluation.conformal import MODES, calibrate, reliability
 from sparq.evaluation.methods import (AlwaysCritical, BaselineMethod, IgnoreMonitor, Method, MethodOutput, ScorerByLog,
                                      MonteCarloRuleCheck, RuleCheck, SparqMethod)
-from sparq.models.intervals import classification_report, confusion, estimates_to_dict, ratio_estimate
+from sparq.models.intervals import (classification_report, confusion, estimates_to_dict, ratio_estimate,
+                                    scores_from_confusion)
 from sparq.evaluation.plan_repair import choose_repair, repair_report
 from sparq.evaluation.safety_filter import safety_filter_report
 from sparq.evaluation.samples import (EvalSample, SampleRecord, dataset_labeller_config, dataset_report_config,
@@ -274,6 +275,18 @@ def _runtime(seconds: Sequence[float], warmup: int) -> dict[str, float] | None:
             "p90_ms": float(np.quantile(s, 0.9) * 1e3), "calls": int(len(s))}
 
 
+def _by_log(y: np.ndarray, pred: np.ndarray, logs: np.ndarray) -> dict[str, dict[str, float]]:
+    """Point estimates per log (``metrics.cluster=log``): how each log fares, e.g. the held-out
+    log of each leave-one-log-out fold."""
+    out = {}
+    for log_id in sorted(set(logs.tolist())):
+        at = logs == log_id
+        sc = scores_from_confusion(confusion(y[at], pred[at]))
+        out[str(log_id)] = {"plans": int(at.sum()), **{k: float(sc[k]) for k in
+                                                        ("f1_macro", "recall_critical", "precision_critical")}}
+    return out
+
+
 def method_metrics(col: Collection, cfg: DictConfig) -> dict[str, Any]:
     """Table I, safety filter and plan repair of every method."""
     mc = cfg.metrics
@@ -292,6 +305,8 @@ def method_metrics(col: Collection, cfg: DictConfig) -> dict[str, Any]:
                                         auroc_replicates=int(mc.auroc_replicates), **kw)
             res[pop] = estimates_to_dict(est)
             res[pop]["confusion"] = confusion(y[i], pred[i]).tolist()
+            if mc.cluster == "log":
+                res[pop]["by_log"] = _by_log(y[i], pred[i], p["cluster"][i])
         res["runtime"] = _runtime(col.seconds[m.name], int(cfg.runtime.warmup)) if m.timed else None
         res["safety_filter"] = safety_filter_report(col.records, outs, cluster=mc.cluster, **kw)
         res["plan_repair"] = repair_report(col.records, outs, cluster=mc.cluster, **kw)
