@@ -5,7 +5,11 @@ by the model that never saw its log (``evaluate.py sparq.folds=...``), beside th
 without real scenes and the rule checks, intervals over logs.
 
     python benchmarks/real_lolo.py --logs DIR_OF_SD_PKL --synthetic DATASET [--work DIR]
-        [--variant rules] [--share 0.3] [--report noisy] [--futures actual] [--summary]
+        [--variant rules] [--share 0.3] [--report noisy] [--futures actual] [--folds-only] [--summary]
+
+Each training is scored twice: by its checkpoint of the best validation epoch (the recipe's
+choice, on synthetic val scenes) and by its final model. ``--folds-only`` skips the
+synthetic-only model (for another ``--share`` beside a finished run).
 
 ``--synthetic``: a synthetic training set of the same report model and futures (the matrix's
 quickstart set, ``benchmarks/report_matrix.py``); generated there with ``+dataset=quickstart``
@@ -78,6 +82,8 @@ def main() -> None:
     ap.add_argument("--futures", default="actual")
     ap.add_argument("--failures", type=int, default=5, help="failures per real scene")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--folds-only", action="store_true",
+                    help="skip the synthetic-only model (another share beside a finished run)")
     ap.add_argument("--summary", action="store_true", help="only print the table of what has finished")
     a = ap.parse_args()
     w = a.work
@@ -92,7 +98,7 @@ def main() -> None:
                 f"hydra.run.dir={a.synthetic.parent / (a.synthetic.name + '_logs')}"], w / "generate_synthetic.log")
         real = generate_real(w / "real", logs, a, "test")
         every = log_ids(real, "test")
-        folds = {}
+        folds, last = {}, {}
         for held in logs:
             f = w / "folds" / held.stem
             train_real = generate_real(f / "train_real", [p for p in logs if p != held], a, "train")
@@ -100,14 +106,25 @@ def main() -> None:
             if len(held_ids) != 1:
                 raise RuntimeError(f"{held}: {len(held_ids)} log ids outside its fold's training logs ({held_ids})")
             ckpt = train(f / "run", [f"data.extra_train=[{{dir: {train_real}, share: {a.share}}}]"], a)
-            folds[held_ids.pop()] = str(ckpt)
+            held_id = held_ids.pop()
+            folds[held_id], last[held_id] = str(ckpt), str(f / "run" / "checkpoints" / "last.ckpt")
         (w / "folds.json").write_text(json.dumps({"by_log": folds}, indent=1))
-        synthetic_only = train(w / "synthetic_only" / "run", [], a)
-        evaluate(w / "eval_lolo", real, [f"sparq.folds={w / 'folds.json'}"], OTHERS, a)
-        evaluate(w / "eval_synthetic_only", real, [f"ckpt={synthetic_only}"], NO_OTHERS, a)
+        (w / "folds_last.json").write_text(json.dumps({"by_log": last}, indent=1))
+        evaluate(w / "eval_lolo", real, [f"sparq.folds={w / 'folds.json'}"], NO_OTHERS if a.folds_only else OTHERS, a)
+        # the final models too: the recipe keeps the best epoch on 20 synthetic val scenes, a noisy choice
+        evaluate(w / "eval_lolo_last", real, [f"sparq.folds={w / 'folds_last.json'}"], NO_OTHERS, a)
+        if not a.folds_only:
+            synthetic_only = train(w / "synthetic_only" / "run", [], a)
+            evaluate(w / "eval_synthetic_only", real, [f"ckpt={synthetic_only}"], NO_OTHERS, a)
+            evaluate(w / "eval_synthetic_only_last", real,
+                     [f"ckpt={w / 'synthetic_only' / 'run' / 'checkpoints' / 'last.ckpt'}"], NO_OTHERS, a)
     print(summary(w))
 
 
+EVALS = (("eval_lolo", "SPARQ, real logs mixed in (leave-one-log-out), best val epoch"),
+         ("eval_lolo_last", "SPARQ, real logs mixed in (leave-one-log-out), final model"),
+         ("eval_synthetic_only", "SPARQ, synthetic only, best val epoch"),
+         ("eval_synthetic_only_last", "SPARQ, synthetic only, final model"))
 POPS = (("all_plans", "f1_macro"), ("all_plans", "recall_critical"), ("all_plans", "precision_critical"),
         ("changed_plans", "f1_macro"), ("agent_changed_plans", "f1_macro"), ("candidates", "f1_macro"),
         ("candidates", "recall_critical"), ("candidates", "precision_critical"))
@@ -117,8 +134,7 @@ def summary(w: Path) -> str:
     lines = ["| method | all plans macro F1 | Critical recall | Critical precision | changed plans macro F1 | "
              "missed agent's plans macro F1 | candidates macro F1 | candidates Critical recall | "
              "candidates Critical precision |", "|---" * 9 + "|"]
-    for ev, label in (("eval_lolo", "SPARQ, real logs mixed in (leave-one-log-out)"),
-                      ("eval_synthetic_only", "SPARQ, synthetic only")):
+    for ev, label in EVALS:
         f = w / ev / "metrics.json"
         if not f.is_file():
             continue
@@ -129,8 +145,7 @@ def summary(w: Path) -> str:
     lines += ["", "all plans macro F1 per log (point estimates):", ""]
     logs: list[str] = []
     rows = []
-    for ev, label in (("eval_lolo", "SPARQ, real logs mixed in (leave-one-log-out)"),
-                      ("eval_synthetic_only", "SPARQ, synthetic only")):
+    for ev, label in EVALS:
         f = w / ev / "metrics.json"
         if f.is_file():
             for name, r in json.loads(f.read_text())["methods"].items():
