@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import report_matrix as rm  # noqa: E402
 
 from sparq.dataset.manifest import iter_dataset, shard_paths  # noqa: E402
+from sparq.dataset.shards import atomic_write_text  # noqa: E402
 
 OTHERS = ["methods.rule_check=true", "methods.monte_carlo.draws=[16]", "methods.ignore_monitor=true"]
 NO_OTHERS = ["methods.rule_check=false", "methods.monte_carlo.draws=[]", "methods.ignore_monitor=false"]
@@ -51,16 +52,10 @@ def log_ids(data: Path, split: str) -> set[str]:
 
 
 def train(run_dir: Path, overrides: list[str], a: argparse.Namespace) -> Path:
-    """The quickstart recipe with ``--variant`` inputs (plus ``overrides``), resumed from its last
-    checkpoint; the best checkpoint, recorded in ``run_dir/../trained.json``."""
-    marker = run_dir.parent / "trained.json"
-    if not marker.is_file():
-        last = run_dir / "checkpoints" / "last.ckpt"
-        rm.run([sys.executable, "train.py", "+experiment=quickstart", f"+model/inputs={a.variant}",
-                f"data.dir={a.synthetic}", *overrides, "logger=csv", f"hydra.run.dir={run_dir}",
-                *([f"ckpt_path={last}"] if last.is_file() else [])], run_dir.parent / "train.log")
-        marker.write_text(json.dumps({"ckpt": str(rm.best_checkpoint(run_dir))}))
-    return Path(json.loads(marker.read_text())["ckpt"])
+    """The quickstart recipe with ``--variant`` inputs (plus ``overrides``) on ``--synthetic``,
+    resumed from its last checkpoint; the best checkpoint, recorded in ``run_dir/../trained.json``."""
+    return rm.train(run_dir.parent, run_dir, run_dir.parent / "trained.json", [f"+model/inputs={a.variant}", *overrides],
+                    run_dir.parent / "train.log", data_dir=a.synthetic)
 
 
 def evaluate(out: Path, real: Path, sparq: list[str], others: list[str], a: argparse.Namespace) -> None:
@@ -108,8 +103,8 @@ def main() -> None:
             ckpt = train(f / "run", [f"data.extra_train=[{{dir: {train_real}, share: {a.share}}}]"], a)
             held_id = held_ids.pop()
             folds[held_id], last[held_id] = str(ckpt), str(f / "run" / "checkpoints" / "last.ckpt")
-        (w / "folds.json").write_text(json.dumps({"by_log": folds}, indent=1))
-        (w / "folds_last.json").write_text(json.dumps({"by_log": last}, indent=1))
+        atomic_write_text(w / "folds.json", json.dumps({"by_log": folds}, indent=1))
+        atomic_write_text(w / "folds_last.json", json.dumps({"by_log": last}, indent=1))
         evaluate(w / "eval_lolo", real, [f"sparq.folds={w / 'folds.json'}"], NO_OTHERS if a.folds_only else OTHERS, a)
         # the final models too: the recipe keeps the best epoch on 20 synthetic val scenes, a noisy choice
         evaluate(w / "eval_lolo_last", real, [f"sparq.folds={w / 'folds_last.json'}"], NO_OTHERS, a)

@@ -27,6 +27,9 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from sparq.dataset.shards import atomic_write_text  # noqa: E402
+
 POPULATIONS = ("all_plans", "changed_plans", "candidates")
 
 
@@ -62,14 +65,15 @@ def datasets(work: Path, name: str, train: bool, a: argparse.Namespace) -> Path:
     return d
 
 
-def train(d: Path, run_dir: Path, marker: Path, overrides: list[str], log: Path) -> Path:
-    """SPARQ trained on ``d/train`` with the quickstart recipe (plus ``overrides``) into
-    ``run_dir``, resumed from its last checkpoint; the best checkpoint, recorded in ``marker``."""
+def train(d: Path, run_dir: Path, marker: Path, overrides: list[str], log: Path, data_dir: Path | None = None) -> Path:
+    """SPARQ trained on ``data_dir`` (default ``d/train``) with the quickstart recipe (plus
+    ``overrides``) into ``run_dir``, resumed from its last checkpoint; the best checkpoint,
+    recorded in ``marker`` (written atomically: a marker is a finished training)."""
     if not marker.is_file():
         last = run_dir / "checkpoints" / "last.ckpt"
-        run([sys.executable, "train.py", "+experiment=quickstart", *overrides, f"data.dir={d / 'train'}", "logger=csv",
-             f"hydra.run.dir={run_dir}", *([f"ckpt_path={last}"] if last.is_file() else [])], log)
-        marker.write_text(json.dumps({"ckpt": str(best_checkpoint(run_dir))}))
+        run([sys.executable, "train.py", "+experiment=quickstart", *overrides, f"data.dir={data_dir or d / 'train'}",
+             "logger=csv", f"hydra.run.dir={run_dir}", *([f"ckpt_path={last}"] if last.is_file() else [])], log)
+        atomic_write_text(marker, json.dumps({"ckpt": str(best_checkpoint(run_dir))}))
     return Path(json.loads(marker.read_text())["ckpt"])
 
 
